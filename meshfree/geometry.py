@@ -1,0 +1,269 @@
+"""Geometry kinds of the scene contract: node sets, inside tests, boundary quadrature and normals.
+
+Every geometry offers, with points first in every array:
+
+* ``bbox`` -> (lo (dim,), hi (dim,)); ``measure`` (area or volume);
+* ``contains(points)`` -> (n,) bool; ``on_boundary(points, name)`` -> (n,) bool;
+* ``grid_nodes(h)`` -> (n_nodes, dim), a regular node set of spacing about h that includes the
+  boundary; ``jitter_nodes``;
+* ``boundary_quadrature(name, h, order)`` -> points (q, dim), weights (q,), outward unit normals
+  (q, dim), segment index (q,) (boundary pieces of size about h, used for piecewise-constant
+  Lagrange multipliers);
+* ``conforming_quadrature(h, order)`` -> (points, weights) exact-geometry cells, or None.
+"""
+
+import numpy as np
+
+from .errors import SceneError
+from .quadrature import gauss_legendre, tensor_rule
+
+
+def build_geometry(spec, dim, source=None):
+    kind = spec["kind"]
+    if kind == "rectangle" or kind == "box":
+        return Box(spec["origin"], spec["size"])
+    if kind == "annulus":
+        return Annulus(spec["center"], spec["inner_radius"], spec["outer_radius"])
+    if kind == "spherical_shell":
+        return SphericalShell(spec["center"], spec["inner_radius"], spec["outer_radius"])
+    if kind == "gmsh":
+        from .gmsh_geometry import GmshGeometry
+        return GmshGeometry(spec["path"], dim, source=source)
+    raise SceneError(f"unknown geometry kind {kind!r}", key="geometry.kind", source=source)
+
+
+def _divisions(length, h):
+    return max(1, int(round(length / h)))
+
+
+class _Geometry:
+    region_names = ()
+
+    def sample_points(self, n, seed=12345):
+        """Deterministic pseudo-random points inside the domain (about n of them)."""
+        rng = np.random.default_rng(seed)
+        lo, hi = self.bbox
+        pts = lo + rng.random((4 * n, len(lo))) * (hi - lo)
+        return pts[self.contains(pts)][:n]
+
+    def jitter_nodes(self, nodes, h, fraction, seed):
+        """Perturb interior nodes by up to ``fraction * h`` per axis (seeded); boundary nodes stay."""
+        rng = np.random.default_rng(seed)
+        on_b = np.zeros(len(nodes), bool)
+        for name in self.boundary_names:
+            on_b |= self.on_boundary(nodes, name)
+        moved = nodes + rng.uniform(-fraction * h, fraction * h, nodes.shape)
+        ok = ~on_b & self.contains(moved) & ~np.any([self.on_boundary(moved, b) for b in self.boundary_names], 0)
+        out = nodes.copy()
+        out[ok] = moved[ok]
+        return out
+
+    def in_region(self, points, name):
+        raise SceneError(f"geometry has no named region {name!r}", key="regions")
+
+
+class Box(_Geometry):
+    """Rectangle (2D; boundaries left/right/bottom/top) or box (3D; xmin/xmax/ymin/ymax/zmin/zmax)."""
+
+    def __init__(self, origin, size):
+        self.lo = np.asarray(origin, dtype=float)
+        self.size = np.asarray(size, dtype=float)
+        self.hi = self.lo + self.size
+        self.dim = len(self.lo)
+        names2 = ("left", "right", "bottom", "top")
+        names3 = ("xmin", "xmax", "ymin", "ymax", "zmin", "zmax")
+        self.boundary_names = names2 if self.dim == 2 else names3
+        self._faces = {n: (k // 2, k % 2) for k, n in enumerate(self.boundary_names)}  # (axis, side)
+        self._tol = 1e-10 * float(np.max(np.abs(np.concatenate([self.lo, self.hi]))) + np.max(self.size))
+
+    @property
+    def bbox(self):
+        return self.lo.copy(), self.hi.copy()
+
+    @property
+    def measure(self):
+        return float(np.prod(self.size))
+
+    def contains(self, points):
+        p = np.asarray(points, dtype=float)
+        return np.all((p >= self.lo - self._tol) & (p <= self.hi + self._tol), axis=1)
+
+    def on_boundary(self, points, name):
+        axis, side = self._faces[name]
+        p = np.asarray(points, dtype=float)
+        value = self.hi[axis] if side else self.lo[axis]
+        return np.abs(p[:, axis] - value) <= self._tol * 10 + 1e-12 * np.max(self.size)
+
+    def grid_nodes(self, h):
+        axes = [np.linspace(self.lo[k], self.hi[k], _divisions(self.size[k], h) + 1) for k in range(self.dim)]
+        mesh = np.meshgrid(*axes, indexing="ij")
+        return np.stack([m.ravel(order="F") for m in mesh], axis=1)
+
+    def boundary_quadrature(self, name, h, order):
+        axis, side = self._faces[name]
+        others = [k for k in range(self.dim) if k != axis]
+        counts = [_divisions(self.size[k], h) for k in others]
+        ref, rw = tensor_rule(order, self.dim - 1)
+        cell_size = np.array([self.size[k] / c for k, c in zip(others, counts)])
+        grids = np.meshgrid(*[np.arange(c) for c in counts], indexing="ij")
+        corners = np.stack([g.ravel() for g in grids], 1) * cell_size + self.lo[others]
+        pts_o = (corners[:, None, :] + ref[None] * cell_size).reshape(-1, self.dim - 1)
+        n_seg = len(corners)
+        pts = np.empty((len(pts_o), self.dim))
+        pts[:, others] = pts_o
+        pts[:, axis] = self.hi[axis] if side else self.lo[axis]
+        w = np.tile(rw * np.prod(cell_size), n_seg)
+        normal = np.zeros(self.dim)
+        normal[axis] = 1.0 if side else -1.0
+        seg = np.repeat(np.arange(n_seg), len(rw))
+        return pts, w, np.tile(normal, (len(pts), 1)), seg
+
+    def conforming_quadrature(self, h, order):
+        counts = np.array([_divisions(s, h) for s in self.size])
+        size = self.size / counts
+        ref, rw = tensor_rule(order, self.dim)
+        grids = np.meshgrid(*[np.arange(c) for c in counts], indexing="ij")
+        corners = np.stack([g.ravel() for g in grids], 1) * size + self.lo
+        pts = (corners[:, None, :] + ref[None] * size).reshape(-1, self.dim)
+        return pts, np.tile(rw * np.prod(size), len(corners))
+
+
+class Annulus(_Geometry):
+    """Annulus (2D) between inner_radius and outer_radius; boundaries inner and outer."""
+
+    dim = 2
+    boundary_names = ("inner", "outer")
+
+    def __init__(self, center, inner_radius, outer_radius):
+        self.center = np.asarray(center, dtype=float)
+        self.ri, self.ro = float(inner_radius), float(outer_radius)
+        self._tol = 1e-10 * (self.ro + np.max(np.abs(self.center)))
+
+    @property
+    def bbox(self):
+        return self.center - self.ro, self.center + self.ro
+
+    @property
+    def measure(self):
+        return np.pi * (self.ro ** 2 - self.ri ** 2)
+
+    def _radius(self, points):
+        return np.linalg.norm(np.asarray(points, dtype=float) - self.center, axis=1)
+
+    def contains(self, points):
+        r = self._radius(points)
+        return (r >= self.ri - self._tol) & (r <= self.ro + self._tol)
+
+    def on_boundary(self, points, name):
+        r = self._radius(points)
+        target = self.ri if name == "inner" else self.ro
+        return np.abs(r - target) <= 1e-9 * self.ro
+
+    def grid_nodes(self, h):
+        nr = _divisions(self.ro - self.ri, h)
+        out = []
+        for k, r in enumerate(np.linspace(self.ri, self.ro, nr + 1)):
+            nt = max(8, _divisions(2 * np.pi * r, h))
+            t = (np.arange(nt) + 0.5 * (k % 2)) * 2 * np.pi / nt
+            out.append(self.center + r * np.stack([np.cos(t), np.sin(t)], 1))
+        return np.concatenate(out)
+
+    def boundary_quadrature(self, name, h, order):
+        r = self.ri if name == "inner" else self.ro
+        nt = max(8, _divisions(2 * np.pi * r, h))
+        x, w = gauss_legendre(order)
+        t = ((np.arange(nt)[:, None] + x[None]) * 2 * np.pi / nt).ravel()
+        e_r = np.stack([np.cos(t), np.sin(t)], 1)
+        weights = np.tile(w * 2 * np.pi / nt * r, nt)
+        normal = -e_r if name == "inner" else e_r
+        return self.center + r * e_r, weights, normal, np.repeat(np.arange(nt), order)
+
+    def conforming_quadrature(self, h, order):
+        nr = _divisions(self.ro - self.ri, h)
+        nt = max(8, _divisions(np.pi * (self.ri + self.ro), h))
+        ref, rw = tensor_rule(order, 2)
+        ir, it = np.meshgrid(np.arange(nr), np.arange(nt), indexing="ij")
+        dr, dt = (self.ro - self.ri) / nr, 2 * np.pi / nt
+        r = (self.ri + (ir.ravel()[:, None] + ref[None, :, 0]) * dr).ravel()
+        t = ((it.ravel()[:, None] + ref[None, :, 1]) * dt).ravel()
+        w = np.tile(rw, nr * nt) * dr * dt * r
+        return self.center + r[:, None] * np.stack([np.cos(t), np.sin(t)], 1), w
+
+
+class SphericalShell(_Geometry):
+    """Spherical shell (3D) between inner_radius and outer_radius; boundaries inner and outer."""
+
+    dim = 3
+    boundary_names = ("inner", "outer")
+
+    def __init__(self, center, inner_radius, outer_radius):
+        self.center = np.asarray(center, dtype=float)
+        self.ri, self.ro = float(inner_radius), float(outer_radius)
+        self._tol = 1e-10 * (self.ro + np.max(np.abs(self.center)))
+
+    @property
+    def bbox(self):
+        return self.center - self.ro, self.center + self.ro
+
+    @property
+    def measure(self):
+        return 4 / 3 * np.pi * (self.ro ** 3 - self.ri ** 3)
+
+    def _radius(self, points):
+        return np.linalg.norm(np.asarray(points, dtype=float) - self.center, axis=1)
+
+    def contains(self, points):
+        r = self._radius(points)
+        return (r >= self.ri - self._tol) & (r <= self.ro + self._tol)
+
+    def on_boundary(self, points, name):
+        r = self._radius(points)
+        return np.abs(r - (self.ri if name == "inner" else self.ro)) <= 1e-9 * self.ro
+
+    def grid_nodes(self, h):
+        """Concentric layers of Fibonacci-sphere points (about h apart on each layer)."""
+        nr = _divisions(self.ro - self.ri, h)
+        golden = np.pi * (3 - np.sqrt(5))
+        out = []
+        for k, r in enumerate(np.linspace(self.ri, self.ro, nr + 1)):
+            n = max(12, int(round(4 * np.pi * r * r / (h * h))))
+            i = np.arange(n) + 0.5
+            z = 1 - 2 * i / n
+            rho = np.sqrt(1 - z * z)
+            phi = golden * i + 0.7 * k
+            out.append(self.center + r * np.stack([rho * np.cos(phi), rho * np.sin(phi), z], 1))
+        return np.concatenate(out)
+
+    def _sphere_cells(self, r, h):
+        nu = max(4, _divisions(2 * r, h))
+        nphi = max(8, _divisions(2 * np.pi * r, h))
+        return nu, nphi
+
+    def boundary_quadrature(self, name, h, order):
+        r = self.ri if name == "inner" else self.ro
+        nu, nphi = self._sphere_cells(r, h)
+        ref, rw = tensor_rule(order, 2)
+        iu, ip = np.meshgrid(np.arange(nu), np.arange(nphi), indexing="ij")
+        du, dp = 2.0 / nu, 2 * np.pi / nphi
+        u = (-1 + (iu.ravel()[:, None] + ref[None, :, 0]) * du).ravel()
+        p = ((ip.ravel()[:, None] + ref[None, :, 1]) * dp).ravel()
+        s = np.sqrt(np.clip(1 - u * u, 0, None))
+        e_r = np.stack([s * np.cos(p), s * np.sin(p), u], 1)
+        w = np.tile(rw, nu * nphi) * du * dp * r * r
+        normal = -e_r if name == "inner" else e_r
+        return self.center + r * e_r, w, normal, np.repeat(np.arange(nu * nphi), len(rw))
+
+    def conforming_quadrature(self, h, order):
+        nr = _divisions(self.ro - self.ri, h)
+        rm = 0.5 * (self.ri + self.ro)
+        nu, nphi = self._sphere_cells(rm, h)
+        ref, rw = tensor_rule(order, 3)
+        grid = np.stack([g.ravel() for g in np.meshgrid(np.arange(nr), np.arange(nu), np.arange(nphi),
+                                                          indexing="ij")], 1)
+        dr, du, dp = (self.ro - self.ri) / nr, 2.0 / nu, 2 * np.pi / nphi
+        r = (self.ri + (grid[:, None, 0] + ref[None, :, 0]) * dr).ravel()
+        u = (-1 + (grid[:, None, 1] + ref[None, :, 1]) * du).ravel()
+        p = ((grid[:, None, 2] + ref[None, :, 2]) * dp).ravel()
+        s = np.sqrt(np.clip(1 - u * u, 0, None))
+        pts = self.center + r[:, None] * np.stack([s * np.cos(p), s * np.sin(p), u], 1)
+        return pts, np.tile(rw, len(grid)) * dr * du * dp * r * r

@@ -1,0 +1,509 @@
+"""The scene: a declarative, backend-neutral description of one elasticity problem.
+
+A scene comes from a TOML file (:meth:`Scene.from_toml`) or a Python dict with the same keys
+(:meth:`Scene.from_dict`); Python callables are accepted wherever an expression string is. Validation
+is strict: unknown keys, missing keys, wrong types and out-of-range values raise :class:`SceneError`
+naming the key (dotted path) and the file. See README.md for the full key reference.
+"""
+
+import copy
+import math
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+from .errors import SceneError
+from .expressions import VectorField
+from .materials import Material
+
+GEOMETRY_KEYS = {
+    "rectangle": {"origin": "vector", "size": "vector"},
+    "annulus": {"center": "vector", "inner_radius": "positive", "outer_radius": "positive"},
+    "box": {"origin": "vector", "size": "vector"},
+    "spherical_shell": {"center": "vector", "inner_radius": "positive", "outer_radius": "positive"},
+    "gmsh": {"file": "string"},
+}
+GEOMETRY_DIM = {"rectangle": 2, "annulus": 2, "box": 3, "spherical_shell": 3}
+LOAD_KINDS = ("pressure", "traction", "body_force")
+BC_METHODS = ("penalty", "nitsche", "lagrange", "dirichlet")
+
+EFGM_DEFAULTS = {
+    "basis": "linear", "weight": "cubic", "support": "circle", "dilation": 2.0,
+    "adaptive": True, "min_neighbours": 0, "visibility": False,
+    "condition_limit": 1e10, "max_growth_steps": 12, "growth_factor": 1.2,
+}
+QUADRATURE_DEFAULTS = {"cells": "paper", "order": "paper", "scheme": "background", "boundary_order": 0}
+FEM_DEFAULTS = {"degree": 1, "mesh": "gmsh"}
+OVERRIDE_SHORTCUTS = {
+    "spacing": "discretization.spacing", "nodes": "discretization.nodes",
+    "jitter": "discretization.jitter", "seed": "discretization.seed",
+    "degree": "discretization.fem.degree",
+    **{k: f"discretization.efgm.{k}" for k in EFGM_DEFAULTS},
+    **{f"quadrature_{k}": f"discretization.efgm.quadrature.{k}" for k in QUADRATURE_DEFAULTS},
+}
+
+
+def _is_number(v):
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+class _Reader:
+    """Helpers that read one table of the raw scene dict and name offending keys."""
+
+    def __init__(self, source):
+        self.source = source
+
+    def fail(self, key, message):
+        raise SceneError(message, key=key, source=self.source)
+
+    def table(self, parent, key, path, required=False):
+        if key not in parent:
+            if required:
+                self.fail(path, "missing table")
+            return {}
+        value = parent[key]
+        if not isinstance(value, dict):
+            self.fail(path, f"must be a table, got {type(value).__name__}")
+        return value
+
+    def array_of_tables(self, parent, key):
+        value = parent.get(key, [])
+        if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
+            self.fail(key, "must be an array of tables ([[...]])")
+        return value
+
+    def no_unknown(self, table, allowed, path):
+        for k in table:
+            if k not in allowed:
+                hint = f"; allowed: {', '.join(sorted(allowed))}" if allowed else ""
+                self.fail(f"{path}.{k}" if path else k, f"unknown key{hint}")
+
+    def get(self, table, key, path, kind, required=False, default=None, choices=None):
+        full = f"{path}.{key}" if path else key
+        if key not in table:
+            if required:
+                self.fail(full, "missing key")
+            return default
+        v = table[key]
+        if kind == "number" and not _is_number(v):
+            self.fail(full, f"must be a finite number, got {v!r}")
+        if kind == "positive" and not (_is_number(v) and v > 0):
+            self.fail(full, f"must be a positive number, got {v!r}")
+        if kind == "int" and not (isinstance(v, int) and not isinstance(v, bool)):
+            self.fail(full, f"must be an integer, got {v!r}")
+        if kind == "bool" and not isinstance(v, bool):
+            self.fail(full, f"must be true or false, got {v!r}")
+        if kind == "string" and not isinstance(v, str):
+            self.fail(full, f"must be a string, got {v!r}")
+        if kind == "vector" and not (isinstance(v, (list, tuple)) and all(_is_number(x) for x in v)):
+            self.fail(full, f"must be a list of numbers, got {v!r}")
+        if choices is not None and v not in choices:
+            self.fail(full, f"must be one of {', '.join(map(str, choices))}; got {v!r}")
+        return v
+
+
+class Scene:
+    """A validated scene. Attributes: ``name, dim, plane, geometry, regions, materials, loads,
+    constraints, dynamics, discretization`` (normalised dicts) plus ``raw`` (the input dict) and
+    ``source`` (file path or None).
+
+    ``materials`` maps region name -> :class:`meshfree.materials.Material`; ``regions`` is a list of
+    ``{"name", "box"}`` in priority order (a point belongs to the first region whose box contains it,
+    else to the implicit region ``all``).
+    """
+
+    def __init__(self, raw, source=None):
+        self.raw = raw
+        self.source = str(source) if source is not None else None
+        self._parse(raw)
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_toml(cls, path):
+        path = Path(path)
+        try:
+            text = path.read_text()
+        except OSError as exc:
+            raise SceneError(f"cannot read scene file: {exc.strerror}", source=str(path)) from None
+        try:
+            raw = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise SceneError(f"invalid TOML: {exc}", source=str(path)) from None
+        return cls(raw, source=path)
+
+    @classmethod
+    def from_dict(cls, d, source=None):
+        if not isinstance(d, dict):
+            raise SceneError(f"a scene must be a dict, got {type(d).__name__}", source=source)
+        return cls(copy.deepcopy(d), source=source)
+
+    def with_overrides(self, **overrides):
+        """A new scene with keys replaced. Keys are dotted paths ('discretization.efgm.dilation')
+        given with '__' for '.', or shortcuts (spacing, dilation, basis, degree, quadrature_order...)."""
+        if not overrides:
+            return self
+        raw = copy.deepcopy(self.raw)
+        for key, value in overrides.items():
+            path = OVERRIDE_SHORTCUTS.get(key, key.replace("__", "."))
+            table = raw
+            parts = path.split(".")
+            for p in parts[:-1]:
+                table = table.setdefault(p, {})
+                if not isinstance(table, dict):
+                    raise SceneError("override path crosses a non-table", key=path, source=self.source)
+            table[parts[-1]] = value
+        return Scene(raw, source=self.source)
+
+    # ------------------------------------------------------------------ parsing
+    def _parse(self, raw):
+        rd = _Reader(self.source)
+        top_keys = {"name", "description", "dim", "plane", "constants", "geometry", "regions", "materials",
+                    "loads", "constraints", "dynamics", "discretization", "solver"}
+        rd.no_unknown(raw, top_keys, "")
+        self.name = rd.get(raw, "name", "", "string", required=True)
+        self.description = rd.get(raw, "description", "", "string", default="")
+        self.dim = rd.get(raw, "dim", "", "int", required=True, choices=(2, 3))
+        if self.dim == 3 and "plane" in raw:
+            rd.fail("plane", "only meaningful for dim = 2")
+        self.plane = rd.get(raw, "plane", "", "string", default="strain", choices=("strain", "stress"))
+        consts = rd.table(raw, "constants", "constants")
+        for k, v in consts.items():
+            if not _is_number(v) or not k.isidentifier():
+                rd.fail(f"constants.{k}", "constants must be finite numbers with identifier names")
+        self.constants = dict(consts)
+        self._parse_geometry(rd, raw)
+        self._parse_regions(rd, raw)
+        self._parse_materials(rd, raw)
+        self._parse_loads(rd, raw)
+        self._parse_constraints(rd, raw)
+        self._parse_dynamics(rd, raw)
+        self._parse_discretization(rd, raw)
+        solver = rd.table(raw, "solver", "solver")
+        rd.no_unknown(solver, {"method", "tolerance"}, "solver")
+        self.solver = {"method": rd.get(solver, "method", "solver", "string", default="direct",
+                                        choices=("direct", "cg")),
+                       "tolerance": rd.get(solver, "tolerance", "solver", "positive", default=1e-10)}
+
+    def _parse_geometry(self, rd, raw):
+        g = rd.table(raw, "geometry", "geometry", required=True)
+        kind = rd.get(g, "kind", "geometry", "string", required=True, choices=tuple(GEOMETRY_KEYS))
+        spec = GEOMETRY_KEYS[kind]
+        rd.no_unknown(g, set(spec) | {"kind"}, "geometry")
+        geo = {"kind": kind}
+        for key, typ in spec.items():
+            geo[key] = rd.get(g, key, "geometry", typ, required=True)
+        if kind in GEOMETRY_DIM and GEOMETRY_DIM[kind] != self.dim:
+            rd.fail("geometry.kind", f"{kind} is a {GEOMETRY_DIM[kind]}D geometry but dim = {self.dim}")
+        for key in ("origin", "size", "center"):
+            if key in geo and len(geo[key]) != self.dim:
+                rd.fail(f"geometry.{key}", f"must have {self.dim} components")
+        if "size" in geo and min(geo["size"]) <= 0:
+            rd.fail("geometry.size", "all sizes must be positive")
+        if "inner_radius" in geo and geo["inner_radius"] >= geo["outer_radius"]:
+            rd.fail("geometry.inner_radius", "must be smaller than outer_radius")
+        if kind == "gmsh":
+            path = Path(geo["file"])
+            if not path.is_absolute() and self.source:
+                path = Path(self.source).parent / path
+            if not path.exists():
+                rd.fail("geometry.file", f"file not found: {path}")
+            if path.suffix not in (".geo", ".msh"):
+                rd.fail("geometry.file", "must be a .geo or .msh file")
+            geo["path"] = str(path)
+        self.geometry = geo
+        from .geometry import build_geometry  # deferred: geometry imports gmsh only when needed
+        self.domain = build_geometry(geo, self.dim, source=self.source)
+
+    def _parse_regions(self, rd, raw):
+        self.regions = []
+        names = set()
+        for i, r in enumerate(rd.array_of_tables(raw, "regions")):
+            path = f"regions[{i}]"
+            rd.no_unknown(r, {"name", "box"}, path)
+            name = rd.get(r, "name", path, "string", required=True)
+            if name in names or name == "all":
+                rd.fail(f"{path}.name", f"duplicate or reserved region name {name!r}")
+            names.add(name)
+            box = r.get("box")
+            if box is None:
+                if self.geometry["kind"] == "gmsh" and name in self.domain.region_names:
+                    self.regions.append({"name": name, "box": None})
+                    continue
+                rd.fail(f"{path}.box", "missing key")
+            ok = (isinstance(box, list) and len(box) == self.dim
+                  and all(isinstance(b, list) and len(b) == 2 and all(_is_number(x) for x in b) and b[0] < b[1]
+                          for b in box))
+            if not ok:
+                rd.fail(f"{path}.box", f"must be {self.dim} pairs [min, max] with min < max")
+            self.regions.append({"name": name, "box": np.array(box, dtype=float)})
+        # a region must cover part of the domain
+        probe = self.domain.sample_points(4000)
+        labels = self.region_index(probe)
+        for k, r in enumerate(self.regions):
+            if not np.any(labels == k):
+                rd.fail(f"regions[{k}].box", f"region {r['name']!r} covers no part of the domain")
+        self._covers_all = bool(np.any(labels == len(self.regions)))
+
+    @property
+    def region_names(self):
+        return [r["name"] for r in self.regions] + ["all"]
+
+    def region_index(self, points):
+        """Region index of each point (n_points,): position in ``region_names`` (last = 'all')."""
+        points = np.asarray(points, dtype=float)
+        labels = np.full(len(points), len(self.regions), dtype=np.int64)
+        for k in reversed(range(len(self.regions))):
+            r = self.regions[k]
+            if r["box"] is None:
+                inside = self.domain.in_region(points, r["name"])
+            else:
+                b = r["box"]
+                tol = 1e-12 * (1 + np.abs(b).max())
+                inside = np.all((points >= b[:, 0] - tol) & (points <= b[:, 1] + tol), axis=1)
+            labels[inside] = k
+        return labels
+
+    def _parse_materials(self, rd, raw):
+        mats = rd.array_of_tables(raw, "materials")
+        if not mats:
+            rd.fail("materials", "missing: at least one [[materials]] table is required")
+        self.materials = {}
+        for i, m in enumerate(mats):
+            path = f"materials[{i}]"
+            region = rd.get(m, "region", path, "string", default="all")
+            if region not in self.region_names:
+                rd.fail(f"{path}.region", f"unknown region {region!r}; known: {', '.join(self.region_names)}")
+            if region in self.materials:
+                rd.fail(f"{path}.region", f"region {region!r} has two materials")
+            model = rd.get(m, "model", path, "string", required=True,
+                           choices=("isotropic", "transversely_isotropic"))
+            spec = {"model": model, "region": region}
+            if model == "isotropic":
+                rd.no_unknown(m, {"region", "model", "E", "nu", "density"}, path)
+                spec["E"] = rd.get(m, "E", path, "number", required=True)
+                if spec["E"] <= 0:
+                    rd.fail(f"{path}.E", f"must be > 0, got {spec['E']}")
+            else:
+                allowed = {"region", "model", "E_fiber", "E_cross", "nu", "density", "shear_modulus"}
+                allowed |= {"fiber_angle"} if self.dim == 2 else {"fiber"}
+                rd.no_unknown(m, allowed, path)
+                for key in ("E_fiber", "E_cross"):
+                    spec[key] = rd.get(m, key, path, "number", required=True)
+                    if spec[key] <= 0:
+                        rd.fail(f"{path}.{key}", f"must be > 0, got {spec[key]}")
+                g = rd.get(m, "shear_modulus", path, "positive")
+                if g is not None:
+                    spec["shear_modulus"] = g
+                key = "fiber_angle" if self.dim == 2 else "fiber"
+                if key not in m:
+                    rd.fail(f"{path}.{key}", "missing key (fibre orientation in degrees)")
+                value = m[key]
+                ncomp = 1 if self.dim == 2 else 2
+                spec["_fiber_field"] = VectorField(value, ncomp, self.constants, key=f"{path}.{key}",
+                                                   source=self.source)
+            spec["nu"] = rd.get(m, "nu", path, "number", required=True)
+            if not -1 < spec["nu"] < 0.5:
+                rd.fail(f"{path}.nu", f"Poisson's ratio must lie in (-1, 0.5), got {spec['nu']}")
+            dens = rd.get(m, "density", path, "positive")
+            if dens is not None:
+                spec["density"] = dens
+            mat = Material(spec, self.dim, self.plane)
+            if mat.is_anisotropic:
+                c = mat.stiffness(self.domain.sample_points(50))
+                if np.min(np.linalg.eigvalsh(c)) <= 0:
+                    rd.fail(f"{path}", "material matrix is not positive definite for these moduli")
+            self.materials[region] = mat
+        for k, name in enumerate(self.region_names):
+            covered = k < len(self.regions) or self._covers_all
+            if covered and name not in self.materials:
+                rd.fail("materials", f"region {name!r} has no material")
+
+    def _boundary(self, rd, table, path):
+        b = rd.get(table, "boundary", path, "string", required=True)
+        if b not in self.domain.boundary_names:
+            rd.fail(f"{path}.boundary", f"unknown boundary {b!r}; known: {', '.join(self.domain.boundary_names)}")
+        return b
+
+    def _parse_loads(self, rd, raw):
+        self.loads = []
+        for i, ld in enumerate(rd.array_of_tables(raw, "loads")):
+            path = f"loads[{i}]"
+            kind = rd.get(ld, "kind", path, "string", required=True, choices=LOAD_KINDS)
+            allowed = {"kind", "value", "boundary"} if kind != "body_force" else {"kind", "value", "region"}
+            rd.no_unknown(ld, allowed, path)
+            if "value" not in ld:
+                rd.fail(f"{path}.value", "missing key")
+            item = {"kind": kind}
+            if kind == "body_force":
+                region = rd.get(ld, "region", path, "string", default=None)
+                if region is not None and region not in self.region_names:
+                    rd.fail(f"{path}.region", f"unknown region {region!r}")
+                item["region"] = region
+            else:
+                item["boundary"] = self._boundary(rd, ld, path)
+            ncomp = 1 if kind == "pressure" else self.dim
+            item["field"] = VectorField(ld["value"], ncomp, self.constants, key=f"{path}.value", source=self.source)
+            self.loads.append(item)
+
+    def _parse_constraints(self, rd, raw):
+        self.constraints = []
+        for i, c in enumerate(rd.array_of_tables(raw, "constraints")):
+            path = f"constraints[{i}]"
+            rd.no_unknown(c, {"boundary", "value", "components", "method", "alpha", "alpha_factor", "beta"}, path)
+            item = {"boundary": self._boundary(rd, c, path)}
+            comps = c.get("components", list(range(self.dim)))
+            if (not isinstance(comps, list) or not comps or len(set(comps)) != len(comps)
+                    or not all(isinstance(k, int) and not isinstance(k, bool) and 0 <= k < self.dim for k in comps)):
+                rd.fail(f"{path}.components", f"must be a non-empty list of distinct indices in 0..{self.dim - 1}")
+            item["components"] = sorted(comps)
+            value = c.get("value", 0.0)
+            field = VectorField(value, self.dim, self.constants, key=f"{path}.value", source=self.source) \
+                if not (isinstance(value, list) and len(value) == len(comps) and len(comps) < self.dim) \
+                else None
+            if field is None:  # value given only for the constrained components
+                full = [0.0] * self.dim
+                for k, v in zip(item["components"], value):
+                    full[k] = v
+                field = VectorField(full, self.dim, self.constants, key=f"{path}.value", source=self.source)
+            item["field"] = field
+            # None = the backend's natural method: penalty for EFGM (the paper), strong Dirichlet for FEM
+            item["method"] = rd.get(c, "method", path, "string", default=None, choices=BC_METHODS)
+            if "alpha" in c and "alpha_factor" in c:
+                rd.fail(f"{path}.alpha", "give alpha or alpha_factor, not both")
+            item["alpha"] = rd.get(c, "alpha", path, "positive")
+            item["alpha_factor"] = rd.get(c, "alpha_factor", path, "positive")
+            item["beta"] = rd.get(c, "beta", path, "positive", default=None)
+            if item["method"] not in (None, "penalty") and (item["alpha"] is not None or item["alpha_factor"] is not None):
+                rd.fail(f"{path}.alpha", f"alpha only applies to method = 'penalty', not {item['method']!r}")
+            if item["method"] != "nitsche" and item["beta"] is not None:
+                rd.fail(f"{path}.beta", "beta only applies to method = 'nitsche'")
+            if item["method"] in (None, "penalty") and item["alpha"] is None and item["alpha_factor"] is None:
+                item["alpha_factor"] = 1e3
+            if item["method"] == "nitsche" and item["beta"] is None:
+                item["beta"] = 100.0
+            self.constraints.append(item)
+
+    def _parse_dynamics(self, rd, raw):
+        d = rd.table(raw, "dynamics", "dynamics")
+        if not d:
+            self.dynamics = None
+            return
+        rd.no_unknown(d, {"rayleigh", "dt", "density"}, "dynamics")
+        ray = d.get("rayleigh", [0.0, 0.0])
+        if not (isinstance(ray, list) and len(ray) == 2 and all(_is_number(v) and v >= 0 for v in ray)):
+            rd.fail("dynamics.rayleigh", "must be [lambda1, lambda2] with non-negative numbers")
+        density = rd.get(d, "density", "dynamics", "positive")
+        for name, mat in self.materials.items():
+            if mat.density is None and density is None:
+                rd.fail("dynamics", f"material of region {name!r} has no density and no dynamics.density default")
+        self.dynamics = {"rayleigh": [float(v) for v in ray], "dt": rd.get(d, "dt", "dynamics", "positive"),
+                         "density": density}
+
+    def _parse_discretization(self, rd, raw):
+        d = rd.table(raw, "discretization", "discretization", required=True)
+        rd.no_unknown(d, {"spacing", "nodes", "jitter", "seed", "efgm", "fem"}, "discretization")
+        spacing = rd.get(d, "spacing", "discretization", "number", required=True)
+        if spacing <= 0:
+            rd.fail("discretization.spacing", f"must be > 0, got {spacing}")
+        nodes = d.get("nodes", "grid")
+        if isinstance(nodes, str):
+            if nodes not in ("grid", "jittered"):
+                rd.fail("discretization.nodes", "must be 'grid', 'jittered' or a list of node coordinates")
+        else:
+            arr = np.asarray(nodes, dtype=float) if isinstance(nodes, (list, np.ndarray)) else None
+            if arr is None or arr.ndim != 2 or arr.shape[1] != self.dim or len(arr) < self.dim + 1 \
+                    or not np.all(np.isfinite(arr)):
+                rd.fail("discretization.nodes", f"must be a list of [{'x, y' if self.dim == 2 else 'x, y, z'}] points")
+            nodes = arr
+        jitter = rd.get(d, "jitter", "discretization", "number", default=0.0)
+        if not 0 <= jitter < 0.5:
+            rd.fail("discretization.jitter", "must be in [0, 0.5) (fraction of spacing)")
+        seed = rd.get(d, "seed", "discretization", "int", default=0)
+        e = rd.table(d, "efgm", "discretization.efgm")
+        rd.no_unknown(e, set(EFGM_DEFAULTS) | {"quadrature"}, "discretization.efgm")
+        ep = "discretization.efgm"
+        efgm = dict(EFGM_DEFAULTS)
+        efgm["basis"] = rd.get(e, "basis", ep, "string", default="linear", choices=("linear", "quadratic"))
+        efgm["weight"] = rd.get(e, "weight", ep, "string", default="cubic", choices=("cubic", "quartic"))
+        efgm["support"] = rd.get(e, "support", ep, "string", default="circle", choices=("circle", "rectangle"))
+        efgm["dilation"] = rd.get(e, "dilation", ep, "positive", default=EFGM_DEFAULTS["dilation"])
+        efgm["adaptive"] = rd.get(e, "adaptive", ep, "bool", default=True)
+        efgm["visibility"] = rd.get(e, "visibility", ep, "bool", default=False)
+        efgm["min_neighbours"] = rd.get(e, "min_neighbours", ep, "int", default=0)
+        efgm["condition_limit"] = rd.get(e, "condition_limit", ep, "positive", default=1e10)
+        efgm["max_growth_steps"] = rd.get(e, "max_growth_steps", ep, "int", default=12)
+        efgm["growth_factor"] = rd.get(e, "growth_factor", ep, "positive", default=1.2)
+        if efgm["growth_factor"] <= 1:
+            rd.fail(f"{ep}.growth_factor", "must be > 1")
+        q = rd.table(e, "quadrature", f"{ep}.quadrature")
+        qp = f"{ep}.quadrature"
+        rd.no_unknown(q, set(QUADRATURE_DEFAULTS), qp)
+        quad = dict(QUADRATURE_DEFAULTS)
+        cells = q.get("cells", "paper")
+        if not (cells == "paper" or (isinstance(cells, int) and not isinstance(cells, bool) and cells > 0)
+                or (isinstance(cells, list) and len(cells) == self.dim
+                    and all(isinstance(c, int) and c > 0 for c in cells))):
+            rd.fail(f"{qp}.cells", "must be 'paper', a positive integer or one per dimension")
+        quad["cells"] = cells
+        order = q.get("order", "paper")
+        if not (order == "paper" or (isinstance(order, int) and not isinstance(order, bool) and 1 <= order <= 20)):
+            rd.fail(f"{qp}.order", "must be 'paper' or an integer 1..20 (Gauss points per direction)")
+        quad["order"] = order
+        quad["scheme"] = rd.get(q, "scheme", qp, "string", default="background", choices=("background", "conforming"))
+        quad["boundary_order"] = rd.get(q, "boundary_order", qp, "int", default=0)
+        efgm["quadrature"] = quad
+        f = rd.table(d, "fem", "discretization.fem")
+        rd.no_unknown(f, set(FEM_DEFAULTS), "discretization.fem")
+        fem = {"degree": rd.get(f, "degree", "discretization.fem", "int", default=1, choices=(1, 2)),
+               "mesh": rd.get(f, "mesh", "discretization.fem", "string", default="gmsh", choices=("gmsh", "nodes"))}
+        self.discretization = {"spacing": float(spacing), "nodes": nodes, "jitter": float(jitter), "seed": seed,
+                               "efgm": efgm, "fem": fem}
+
+    # ------------------------------------------------------------------ queries
+    @property
+    def is_dynamic(self):
+        return self.dynamics is not None
+
+    @property
+    def is_anisotropic(self):
+        return any(m.is_anisotropic for m in self.materials.values())
+
+    @property
+    def E_max(self):
+        return max(m.E_max for m in self.materials.values())
+
+    def node_positions(self):
+        """Node set of the scene (n_nodes, dim): explicit list, geometry grid, or jittered grid."""
+        d = self.discretization
+        if isinstance(d["nodes"], np.ndarray):
+            return d["nodes"].copy()
+        nodes = self.domain.grid_nodes(d["spacing"])
+        if d["nodes"] == "jittered" or d["jitter"] > 0:
+            nodes = self.domain.jitter_nodes(nodes, d["spacing"], d["jitter"] or 0.25, d["seed"])
+        return nodes
+
+    def density_at(self, points):
+        """Mass density at points (n_points,)."""
+        labels = self.region_index(points)
+        rho = np.empty(len(points))
+        for k, name in enumerate(self.region_names):
+            mask = labels == k
+            if np.any(mask):
+                m = self.materials[name]
+                rho[mask] = m.density if m.density is not None else self.dynamics["density"]
+        return rho
+
+    def summary(self):
+        """JSON-friendly description of the scene parameters (for provenance)."""
+        def clean(v):
+            if isinstance(v, dict):
+                return {k: clean(x) for k, x in v.items() if not k.startswith("_")}
+            if isinstance(v, (list, tuple)):
+                return [clean(x) for x in v]
+            if isinstance(v, np.ndarray):
+                return v.tolist() if v.size <= 64 else f"<array {v.shape}>"
+            if callable(v):
+                return f"<callable {getattr(v, '__name__', type(v).__name__)}>"
+            return v
+        return clean(self.raw)
