@@ -43,7 +43,9 @@ def simplex_rule(n, dim):
 def background_cells(domain, nodes, cells="paper", order="paper"):
     """Background-cell Gauss quadrature over ``domain``.
 
-    cells: 'paper' (m_c = ceil(sqrt(n_t)) per direction), an int, or one int per direction.
+    cells: 'paper' (about n_t cells in 2D, n_t**1.5 in 3D, i.e. m_c = sqrt(n_t) per direction on a
+    square/cube, split in proportion to the extents otherwise), 'paper_literal' (m_c = ceil(sqrt(n_t))
+    in every direction whatever the aspect ratio), an int, or one int per direction.
     order: 'paper' (n_Q = ceil(sqrt(m)) + 2, m = nodes in the cell) or a fixed number per direction.
     Returns points (q, dim), weights (q,). Cells partly outside keep only the inside points.
     """
@@ -51,6 +53,12 @@ def background_cells(domain, nodes, cells="paper", order="paper"):
     dim = len(lo)
     n_t = len(nodes)
     if cells == "paper":
+        # m_c = sqrt(n_t) per direction on a square domain, i.e. about n_t cells in all (2D); on an
+        # elongated domain the same total is split in proportion to the extents so cells stay square.
+        total = n_t if dim == 2 else n_t ** 1.5
+        ext = hi - lo
+        counts = np.maximum(1, np.round(ext * (total / np.prod(ext)) ** (1 / dim))).astype(int)
+    elif cells == "paper_literal":
         counts = np.full(dim, int(np.ceil(np.sqrt(n_t))))
     elif isinstance(cells, int):
         counts = np.full(dim, cells)

@@ -441,7 +441,7 @@ class Scene:
         rd.no_unknown(q, set(QUADRATURE_DEFAULTS), qp)
         quad = dict(QUADRATURE_DEFAULTS)
         cells = q.get("cells", "paper")
-        if not (cells == "paper" or (isinstance(cells, int) and not isinstance(cells, bool) and cells > 0)
+        if not (cells in ("paper", "paper_literal") or (isinstance(cells, int) and not isinstance(cells, bool) and cells > 0)
                 or (isinstance(cells, list) and len(cells) == self.dim
                     and all(isinstance(c, int) and c > 0 for c in cells))):
             rd.fail(f"{qp}.cells", "must be 'paper', a positive integer or one per dimension")

@@ -1,0 +1,381 @@
+"""Element-free Galerkin backend of the scene contract (Section II.B).
+
+``discretize(scene)`` builds the EFGM model: nodes, adaptive (and optionally material-aware)
+influence domains, background-cell Gauss quadrature, K (Eq. 11), f, the essential-BC terms - penalty
+K^b, R^b (Eq. 13-14), symmetric Nitsche, or Lagrange multipliers - and M, C (Eq. 10, 12) only when
+the scene has ``[dynamics]``. ``solve(scene)`` solves the static problem (K + K^b) U = f + R^b.
+
+Degrees of freedom are node-major: dof = node * dim + component, so U.reshape(n_nodes, dim).
+"""
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from scipy.spatial import cKDTree
+
+from . import mls
+from .errors import NumericalError, SceneError, SingularMomentError
+from .materials import n_voigt
+from .quadrature import background_cells
+from .results import PhaseTimer, Result, peak_rss_mb
+
+
+# ----------------------------------------------------------------------------- operators
+def component_selector(n_nodes, dim, k):
+    """(n_nodes, n_nodes*dim) CSR that places nodal values into component k of the dof vector."""
+    return sp.csr_matrix((np.ones(n_nodes), (np.arange(n_nodes), np.arange(n_nodes) * dim + k)),
+                         shape=(n_nodes, n_nodes * dim))
+
+
+def vector_operator(Phi, dim):
+    """Phi (q, n) -> (dim*q, dim*n) CSR, rows component-major (component k, point q)."""
+    n = Phi.shape[1]
+    return sp.vstack([Phi @ component_selector(n, dim, k) for k in range(dim)], format="csr")
+
+
+def strain_operator(grads):
+    """B of Eq. 15/17: (n_voigt*q, dim*n) CSR, rows Voigt-major, engineering shear."""
+    dim = len(grads)
+    n = grads[0].shape[1]
+    S = [component_selector(n, dim, k) for k in range(dim)]
+    g = grads
+    if dim == 2:
+        rows = [g[0] @ S[0], g[1] @ S[1], g[1] @ S[0] + g[0] @ S[1]]
+    else:
+        rows = [g[0] @ S[0], g[1] @ S[1], g[2] @ S[2],
+                g[1] @ S[0] + g[0] @ S[1], g[2] @ S[1] + g[1] @ S[2], g[2] @ S[0] + g[0] @ S[2]]
+    return sp.vstack(rows, format="csr")
+
+
+def material_operator(c, weights):
+    """Block matrix D (nv*q, nv*q), Voigt-major, with blocks diag(w_q c_q[a, b]); c is (nv, nv) or (q, nv, nv)."""
+    q = len(weights)
+    c = np.asarray(c)
+    nv = c.shape[-1]
+    blocks = [[sp.diags(weights * (c[a, b] if c.ndim == 2 else c[:, a, b])) for b in range(nv)]
+              for a in range(nv)]
+    return sp.bmat(blocks, format="csr") if q else sp.csr_matrix((0, 0))
+
+
+def traction_operator(normals, dim):
+    """N (dim*q, nv*q): t_k(q) = sum_a N[k, a](q) sigma_a(q), rows component-major, columns Voigt-major."""
+    nx = normals
+    if dim == 2:
+        table = {(0, 0): nx[:, 0], (0, 2): nx[:, 1], (1, 1): nx[:, 1], (1, 2): nx[:, 0]}
+        nv = 3
+    else:
+        table = {(0, 0): nx[:, 0], (0, 3): nx[:, 1], (0, 5): nx[:, 2],
+                 (1, 1): nx[:, 1], (1, 3): nx[:, 0], (1, 4): nx[:, 2],
+                 (2, 2): nx[:, 2], (2, 4): nx[:, 1], (2, 5): nx[:, 0]}
+        nv = 6
+    blocks = [[sp.diags(table[(k, a)]) if (k, a) in table else None for a in range(nv)] for k in range(dim)]
+    return sp.bmat(blocks, format="csr")
+
+
+def stiffness_at(scene, points):
+    """Material matrix at points: (nv, nv) when uniform over the points, else (q, nv, nv)."""
+    labels = scene.region_index(points)
+    used = np.unique(labels)
+    names = scene.region_names
+    if len(used) == 1:
+        c = scene.materials[names[used[0]]].stiffness(points)
+        return c
+    nv = n_voigt(scene.dim)
+    out = np.empty((len(points), nv, nv))
+    for k in used:
+        mask = labels == k
+        out[mask] = scene.materials[names[k]].stiffness(points[mask])
+    return out
+
+
+# ----------------------------------------------------------------------------- model
+class EFGMModel:
+    """Discretised EFGM model of a scene.
+
+    Attributes: ``nodes`` (n, dim); ``K``, ``f``; ``M``, ``C`` (None for static scenes); ``Kb``, ``Rb``
+    (penalty and/or Nitsche terms, zero if none); ``G``, ``g`` (Lagrange constraints G U = g, None if
+    none); ``radius`` support sizes; ``quadrature`` (points, weights); ``stats``.
+    """
+
+    backend = "efgm"
+
+    def __init__(self, scene, nodes, radius, node_bits, timer):
+        self.scene = scene
+        self.dim = scene.dim
+        self.nodes = nodes
+        self.radius = radius
+        self.node_bits = node_bits
+        self.timer = timer
+        self._tree = cKDTree(nodes)
+        e = scene.discretization["efgm"]
+        self._sf = dict(basis=e["basis"], weight=e["weight"], support=e["support"],
+                        condition_limit=max(e["condition_limit"], 1e12))
+        self.K = self.f = self.M = self.C = self.G = self.g = None
+
+    @property
+    def n_nodes(self):
+        return len(self.nodes)
+
+    @property
+    def dofs(self):
+        return self.n_nodes * self.dim
+
+    def _labels(self, points):
+        if self.node_bits is None:
+            return {}
+        return {"point_labels": self.scene.region_index(points), "node_bits": self.node_bits}
+
+    def shape(self, points, derivatives=True):
+        """(Phi, grads) at points; see :func:`meshfree.mls.shape_functions`."""
+        points = np.asarray(points, dtype=float)
+        return mls.shape_functions(self.nodes, points, self.radius, derivatives=derivatives, tree=self._tree,
+                                   **self._sf, **self._labels(points))
+
+    def interpolation(self, points):
+        """CSR (m, n_nodes): displacement at points = Phi @ U.reshape(n_nodes, dim)."""
+        return self.shape(points, derivatives=False)[0]
+
+    def gradient(self, points):
+        """List of dim CSR (m, n_nodes): d/dx_k of the field at points."""
+        return self.shape(points)[1]
+
+    def system(self):
+        """(K + K^b, f + R^b) of Eq. 9 (static part)."""
+        return (self.K + self.Kb).tocsr(), self.f + self.Rb
+
+    def load_vector(self, t=0.0):
+        """External force vector R (dofs,) at time t (loads may depend on t)."""
+        return assemble_loads(self.scene, self, t)
+
+
+def support_radii(scene, nodes, sample_points, node_bits=None):
+    """Node support sizes (n,) circle / (n, dim) rectangle: dilation x local node spacing, grown by
+    ``growth_factor`` around points whose moment matrix is singular or has cond > condition_limit
+    (the paper's adaptive influence domain), at most ``max_growth_steps`` times."""
+    e = scene.discretization["efgm"]
+    dim = scene.dim
+    if isinstance(scene.discretization["nodes"], np.ndarray):
+        k = min(2 * dim + 1, len(nodes))
+        dist, _ = cKDTree(nodes).query(nodes, k=k)
+        spacing = dist[:, -1]
+    else:
+        spacing = np.full(len(nodes), scene.discretization["spacing"])
+    radius = e["dilation"] * spacing
+    if e["support"] == "rectangle":
+        radius = np.repeat(radius[:, None], dim, axis=1)
+    nbas = mls.n_basis(dim, e["basis"])
+    need = max(nbas, e["min_neighbours"])
+    labels = {} if node_bits is None else {"point_labels": scene.region_index(sample_points), "node_bits": node_bits}
+    tree = cKDTree(nodes)
+    for step in range(e["max_growth_steps"] + 1):
+        cond, nb = mls.moment_condition(nodes, sample_points, radius, e["basis"], e["weight"], e["support"],
+                                        tree=tree, **labels)
+        bad = (cond > e["condition_limit"]) | (nb.count < need)
+        if not np.any(bad):
+            return radius
+        i = int(np.nonzero(bad)[0][0])
+        if not e["adaptive"] or step == e["max_growth_steps"]:
+            why = "adaptive growth exhausted" if e["adaptive"] else "adaptive = false"
+            raise SingularMomentError(
+                f"support too small: moment matrix singular or cond={cond[i]:.3g} > condition_limit at point "
+                f"{np.array2string(sample_points[i], precision=6)} with {int(nb.count[i])} neighbours "
+                f"(needs {need}; {why}); increase dilation", point=sample_points[i],
+                n_neighbours=int(nb.count[i]), key="discretization.efgm.dilation", source=scene.source)
+        # grow the supports of the nodes nearest to each failing point (visible ones if visibility is on)
+        _, near = tree.query(sample_points[bad], k=min(len(nodes), 2 * need))
+        grow = np.unique(near)
+        radius[grow] = radius[grow] * e["growth_factor"]
+    return radius
+
+
+def node_region_bits(scene, nodes):
+    """Bitmask (n,) of the regions each node belongs to; nodes on an interface belong to both sides."""
+    eps = 1e-6 * scene.discretization["spacing"]
+    bits = np.zeros(len(nodes), dtype=np.int64)
+    offsets = [np.zeros(scene.dim)]
+    for k in range(scene.dim):
+        for s in (-1, 1):
+            o = np.zeros(scene.dim)
+            o[k] = s * eps
+            offsets.append(o)
+    for o in offsets:
+        p = nodes + o
+        inside = scene.domain.contains(p)
+        bits[inside] |= np.left_shift(1, scene.region_index(p[inside]))
+    return bits
+
+
+def domain_quadrature(scene, nodes):
+    q = scene.discretization["efgm"]["quadrature"]
+    h = scene.discretization["spacing"]
+    if hasattr(scene.domain, "cell_quadrature"):          # gmsh meshes integrate on their cells
+        order = 3 if q["order"] == "paper" else q["order"]
+        return scene.domain.cell_quadrature(order)
+    if q["scheme"] == "conforming":
+        order = 4 if q["order"] == "paper" else q["order"]
+        return scene.domain.conforming_quadrature(h, order)
+    return background_cells(scene.domain, nodes, q["cells"], q["order"])
+
+
+def boundary_order(scene):
+    q = scene.discretization["efgm"]["quadrature"]
+    if q["boundary_order"]:
+        return q["boundary_order"]
+    return 4 if q["order"] == "paper" else max(2, q["order"])
+
+
+def assemble_loads(scene, model, t=0.0):
+    """External load vector R (dofs,): body forces over the quadrature, tractions and pressures on boundaries."""
+    dim, n = scene.dim, model.n_nodes
+    f = np.zeros(model.dofs)
+    h = scene.discretization["spacing"]
+    for load in scene.loads:
+        if load["kind"] == "body_force":
+            pts, w = model.quadrature
+            if load["region"] is not None:
+                keep = scene.region_index(pts) == scene.region_names.index(load["region"])
+                pts, w = pts[keep], w[keep]
+            Phi = model.interpolation(pts)
+            val = load["field"](pts, t)
+        else:
+            pts, w, normals, _ = scene.domain.boundary_quadrature(load["boundary"], h, boundary_order(scene))
+            Phi = model.interpolation(pts)
+            val = load["field"](pts, t)
+            if load["kind"] == "pressure":
+                val = -val[:, :1] * normals          # t = -p n, n the outward unit normal
+        f += (Phi.T @ (w[:, None] * val)).reshape(-1)
+    return f
+
+
+def assemble_constraints(scene, model):
+    """Penalty and Nitsche terms (Kb, Rb) and Lagrange constraints (G, g)."""
+    dim, ndof = scene.dim, model.dofs
+    h = scene.discretization["spacing"]
+    Kb = sp.csr_matrix((ndof, ndof))
+    Rb = np.zeros(ndof)
+    G_rows, g_vals = [], []
+    for i, c in enumerate(scene.constraints):
+        method = c["method"] or "penalty"
+        if method == "dirichlet":
+            raise SceneError("strong Dirichlet conditions need interpolating shape functions; EFGM shape "
+                             "functions are not (no Kronecker delta): use penalty, nitsche or lagrange",
+                             key=f"constraints[{i}].method", source=scene.source)
+        pts, w, normals, seg = scene.domain.boundary_quadrature(c["boundary"], h, boundary_order(scene))
+        Phi, grads = model.shape(pts, derivatives=(method == "nitsche"))
+        ubar = c["field"](pts, 0.0)                                     # (q, dim)
+        mask = np.zeros(dim)
+        mask[c["components"]] = 1.0
+        Nphi = vector_operator(Phi, dim)                                # (dim q, ndof) component-major
+        wP = np.concatenate([w * mask[k] for k in range(dim)])          # weights x component projection
+        ubar_cm = ubar.T.reshape(-1)
+        if method == "penalty":
+            alpha = c["alpha"] if c["alpha"] is not None else c["alpha_factor"] * scene.E_max / h
+            Kb = Kb + alpha * (Nphi.T @ sp.diags(wP) @ Nphi)
+            Rb = Rb + alpha * (Nphi.T @ (wP * ubar_cm))
+        elif method == "nitsche":
+            cmat = stiffness_at(scene, pts)
+            B = strain_operator(grads)
+            Tr = traction_operator(normals, dim) @ material_operator(cmat, np.ones(len(pts))) @ B
+            beta = c["beta"] * scene.E_max / h
+            WP = sp.diags(wP)
+            cross = Nphi.T @ WP @ Tr
+            Kb = Kb - cross - cross.T + beta * (Nphi.T @ WP @ Nphi)
+            Rb = Rb - Tr.T @ (wP * ubar_cm) + beta * (Nphi.T @ (wP * ubar_cm))
+        else:  # lagrange: piecewise-constant multipliers on boundary pieces of size ~h
+            n_seg = int(seg.max()) + 1
+            S = sp.csr_matrix((w, (seg, np.arange(len(pts)))), shape=(n_seg, len(pts)))
+            for k in c["components"]:
+                G_rows.append(S @ Phi @ component_selector(model.n_nodes, dim, k))
+                g_vals.append(S @ ubar[:, k])
+    G = sp.vstack(G_rows, format="csr") if G_rows else None
+    g = np.concatenate(g_vals) if g_vals else None
+    return Kb.tocsr(), Rb, G, g
+
+
+def discretize(scene, **overrides):
+    """Build the EFGM model of ``scene`` (see module docstring). Returns :class:`EFGMModel`."""
+    scene = scene.with_overrides(**overrides)
+    timer = PhaseTimer()
+    dim = scene.dim
+    with timer.phase("geometry"):
+        nodes = scene.node_positions()
+        if not np.all(scene.domain.contains(nodes)):
+            bad = int(np.nonzero(~scene.domain.contains(nodes))[0][0])
+            raise SceneError(f"node {bad} {nodes[bad]} lies outside the domain", key="discretization.nodes",
+                             source=scene.source)
+        qpts, qw = domain_quadrature(scene, nodes)
+        bpts = [scene.domain.boundary_quadrature(b, scene.discretization["spacing"], boundary_order(scene))[0]
+                for b in {c["boundary"] for c in scene.constraints} | {l["boundary"] for l in scene.loads
+                                                                       if "boundary" in l}]
+    with timer.phase("discretize"):
+        e = scene.discretization["efgm"]
+        node_bits = node_region_bits(scene, nodes) if e["visibility"] else None
+        sample = np.concatenate([qpts] + bpts) if bpts else qpts
+        radius = support_radii(scene, nodes, sample, node_bits)
+        model = EFGMModel(scene, nodes, radius, node_bits, timer)
+        model.quadrature = (qpts, qw)
+        Phi, grads = model.shape(qpts, derivatives=True)
+    with timer.phase("assemble"):
+        B = strain_operator(grads)
+        D = material_operator(stiffness_at(scene, qpts), qw)
+        model.K = (B.T @ D @ B).tocsr()
+        model.K = (0.5 * (model.K + model.K.T)).tocsr()
+        model.f = assemble_loads(scene, model)
+        model.Kb, model.Rb, model.G, model.g = assemble_constraints(scene, model)
+        if scene.is_dynamic:
+            rho = scene.density_at(qpts)
+            Ms = (Phi.T @ sp.diags(rho * qw) @ Phi).tocsr()
+            model.M = sp.kron(Ms, sp.identity(dim), format="csr")
+            l1, l2 = scene.dynamics["rayleigh"]
+            model.C = (l1 * model.M + l2 * model.K).tocsr()
+    model.stats = {"backend": "efgm", "n_nodes": model.n_nodes, "dofs": model.dofs,
+                   "n_quadrature": int(len(qw)), "nnz": int(model.K.nnz),
+                   "mean_neighbours": float(Phi.nnz / max(len(qw), 1)), "timings": timer.timings}
+    return model
+
+
+def solve_linear(A, b, G=None, g=None, method="direct", tol=1e-10):
+    """Solve A x = b, or the saddle point [[A, G^T], [G, 0]] [x; lam] = [b; g]. Returns (x, lam).
+
+    Raises NumericalError if the solution is not finite or the relative residual exceeds 1e-6
+    (an ill-conditioned system, e.g. a penalty far too large)."""
+    n = A.shape[0]
+    if G is not None:
+        S = sp.bmat([[A, G.T], [G, None]], format="csc")
+        rhs = np.concatenate([b, g])
+    else:
+        S, rhs = A.tocsc(), b
+    if method == "cg" and G is None:
+        x, info = spla.cg(S, rhs, tol=tol, maxiter=10 * n) if _cg_has_tol() else spla.cg(S, rhs, rtol=tol, maxiter=10 * n)
+        if info != 0:
+            raise NumericalError(f"conjugate gradients did not converge (info={info})")
+    else:
+        try:
+            x = spla.splu(S).solve(rhs)
+        except RuntimeError as exc:
+            raise NumericalError(f"system matrix is singular ({exc}); check constraints and quadrature") from None
+    if not np.all(np.isfinite(x)):
+        raise NumericalError("solution contains NaN or inf: the system is singular or ill-conditioned")
+    res = np.linalg.norm(S @ x - rhs) / max(np.linalg.norm(rhs), 1e-300)
+    if res > 1e-6:
+        raise NumericalError(f"relative residual {res:.2e} > 1e-6: the system is ill-conditioned")
+    return (x[:n], x[n:]) if G is not None else (x, None)
+
+
+def _cg_has_tol():
+    import inspect
+    return "tol" in inspect.signature(spla.cg).parameters
+
+
+def solve(scene, **overrides):
+    """Static EFGM solve of ``scene``: returns :class:`meshfree.results.Result`."""
+    model = discretize(scene, **overrides)
+    timer = model.timer
+    with timer.phase("solve"):
+        A, b = model.system()
+        U, lam = solve_linear(A, b, model.G, model.g, model.scene.solver["method"], model.scene.solver["tolerance"])
+    with timer.phase("post"):
+        stats = dict(model.stats)
+        stats["solution_norm"] = float(np.linalg.norm(U))
+        stats["peak_rss_mb"] = peak_rss_mb()
+    return Result(model, U, stats, multipliers=lam)

@@ -1,0 +1,47 @@
+"""Provenance record attached to every result: commit, package versions, machine, seed, parameters."""
+
+import datetime
+import os
+import platform
+import subprocess
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def git_commit():
+    try:
+        out = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True,
+                             timeout=10)
+        commit = out.stdout.strip() or "unknown"
+        dirty = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+        return commit + ("+dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def package_versions():
+    versions = {"python": platform.python_version()}
+    for name in ("numpy", "scipy", "dolfinx", "gmsh", "meshio", "petsc4py", "pandas", "matplotlib"):
+        try:
+            mod = __import__(name)
+            versions[name] = getattr(mod, "__version__", "unknown")
+        except Exception:  # an optional package may be absent or fail to import; record that
+            versions[name] = None
+    return versions
+
+
+def provenance(seed=None, scene=None, parameters=None, timestamp=True):
+    """Dict with commit, versions, machine, seed and parameters (JSON-serialisable)."""
+    rec = {"commit": git_commit(), "versions": package_versions(),
+           "machine": {"node": platform.node(), "platform": platform.platform(), "processor": platform.machine(),
+                       "cpus": os.cpu_count()},
+           "seed": seed}
+    if scene is not None:
+        rec["scene"] = scene
+    if parameters is not None:
+        rec["parameters"] = parameters
+    if timestamp:
+        rec["utc"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    return rec

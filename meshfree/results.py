@@ -1,0 +1,79 @@
+"""The result schema and phase timers shared by both backends.
+
+Phase names are fixed so that studies and benchmarks compare like with like:
+``geometry`` (nodes, mesh, quadrature points), ``discretize`` (shape functions / function spaces),
+``assemble`` (K, f, boundary terms, M and C when needed), ``solve`` and ``post``.
+"""
+
+import resource
+import sys
+import time
+from contextlib import contextmanager
+
+import numpy as np
+
+PHASES = ("geometry", "discretize", "assemble", "solve", "post")
+
+
+class PhaseTimer:
+    """Wall-clock seconds per named phase (accumulating)."""
+
+    def __init__(self):
+        self.timings = {p: 0.0 for p in PHASES}
+
+    @contextmanager
+    def phase(self, name):
+        if name not in self.timings:
+            raise KeyError(f"unknown phase {name!r}; phases are {PHASES}")
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timings[name] += time.perf_counter() - start
+
+
+def peak_rss_mb():
+    """Peak resident set size of this process in MiB."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 1024.0 if sys.platform != "darwin" else peak / 2 ** 20
+
+
+def strain_tensor(grads):
+    """Tensor strain (n_points, dim, dim) from displacement gradients (n_points, dim, dim) [i, j] = du_i/dx_j."""
+    return 0.5 * (grads + np.swapaxes(grads, 1, 2))
+
+
+class Result:
+    """A static solution. ``displacement(points)`` -> (m, dim); ``strain(points)`` -> (m, dim, dim)
+    tensor strain; ``stats`` dict with n_nodes, dofs, n_quadrature, nnz, timings, peak_rss_mb, backend.
+
+    ``model`` is the discretised model the solution belongs to, ``U`` the solution vector (dofs,)
+    in node-major order (U.reshape(n_nodes, dim)); for EFGM these are nodal *parameters*, not nodal
+    displacements: use ``displacement(model.nodes)``.
+    """
+
+    def __init__(self, model, U, stats, multipliers=None):
+        self.model = model
+        self.U = U
+        self.stats = stats
+        self.multipliers = multipliers
+
+    @property
+    def dim(self):
+        return self.model.dim
+
+    def displacement(self, points):
+        points = np.asarray(points, dtype=float)
+        return self.model.interpolation(points) @ self.U.reshape(-1, self.dim)
+
+    def displacement_gradient(self, points):
+        points = np.asarray(points, dtype=float)
+        u = self.U.reshape(-1, self.dim)
+        return np.stack([g @ u for g in self.model.gradient(points)], axis=2)
+
+    def strain(self, points):
+        return strain_tensor(self.displacement_gradient(points))
+
+    def strain_energy(self):
+        """U^T K U / 2 with the bulk stiffness only (no boundary-condition terms)."""
+        return 0.5 * float(self.U @ (self.model.K @ self.U))

@@ -1,0 +1,44 @@
+"""Essential boundary conditions: penalty vs Nitsche vs Lagrange multipliers on the cantilever (h = 1)."""
+
+import numpy as np
+import pytest
+
+from scenes import cantilever, with_constraint_method
+
+import meshfree
+
+
+@pytest.fixture(scope="module")
+def setup():
+    base = cantilever(spacing=1.0)
+    X = base.domain.sample_points(400)
+    ul = meshfree.solve(with_constraint_method(base, "lagrange")).displacement(X)
+    un = meshfree.solve(with_constraint_method(base, "nitsche")).displacement(X)
+    return base, X, ul, un
+
+
+def penalty_gap(setup, factor):
+    base, X, ul, _ = setup
+    up = meshfree.solve(with_constraint_method(base, "penalty", alpha_factor=factor)).displacement(X)
+    return np.linalg.norm(up - ul) / np.linalg.norm(ul)
+
+
+def test_nitsche_and_lagrange_agree(setup):
+    _, _, ul, un = setup
+    assert np.linalg.norm(ul - un) / np.linalg.norm(ul) < 5e-5     # measured 8.7e-6
+
+
+def test_penalty_converges_like_one_over_alpha_in_its_window(setup):
+    factors = np.array([1e-1, 1e0, 1e1, 1e2])                      # alpha = factor * E / h
+    gaps = np.array([penalty_gap(setup, f) for f in factors])
+    slope = np.polyfit(np.log(factors), np.log(gaps), 1)[0]
+    assert abs(slope + 1.0) < 0.1, slope
+    assert gaps[-1] < 1e-3                                          # measured 7.3e-4
+
+
+def test_penalty_overconstrains_beyond_its_window(setup):
+    """Past alpha ~ 1e3 E/h the penalty pins every boundary quadrature point and the error grows
+    again (NOTES.md pitfall): the good window is bounded on both sides."""
+    best = penalty_gap(setup, 1e3)
+    assert best < 3e-4                                              # measured 1.4e-4
+    assert penalty_gap(setup, 1e8) > 10 * best

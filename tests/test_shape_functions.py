@@ -1,0 +1,101 @@
+"""MLS shape functions: partition of unity, polynomial reproduction, gradients, invariance to
+coordinate offset and scale, and the named error for a singular moment matrix."""
+
+import numpy as np
+import pytest
+
+import meshfree
+from meshfree.mls import shape_functions
+
+
+def scattered(dim, n, seed=0):
+    rng = np.random.default_rng(seed)
+    nodes = rng.random((n, dim))
+    points = 0.15 + 0.7 * rng.random((300, dim))
+    return nodes, points, n ** (-1.0 / dim)
+
+
+def poly(points, basis):
+    """A linear or quadratic test field and its gradient (n, dim)."""
+    x = points
+    dim = x.shape[1]
+    a = np.arange(1, dim + 1, dtype=float)
+    f = 0.5 + x @ a
+    g = np.tile(a, (len(x), 1))
+    if basis == "quadratic":
+        f = f + 0.7 * x[:, 0] ** 2 - 1.3 * x[:, 0] * x[:, 1] + 0.4 * x[:, -1] ** 2
+        g = g.copy()
+        g[:, 0] += 1.4 * x[:, 0] - 1.3 * x[:, 1]
+        g[:, 1] += -1.3 * x[:, 0]
+        g[:, -1] += 0.8 * x[:, -1]
+    return f, g
+
+
+CASES = [(dim, basis, support) for dim in (2, 3) for basis in ("linear", "quadratic")
+         for support in ("circle", "rectangle")]
+
+
+@pytest.mark.parametrize("dim,basis,support", CASES)
+@pytest.mark.parametrize("offset,scale", [(0.0, 1.0), (1e5, 1.0), (0.0, 1e-3)])
+def test_reproduction(dim, basis, support, offset, scale):
+    nodes, points, h = scattered(dim, 300 if dim == 2 else 700)
+    dil = 2.2 if basis == "linear" else 3.0
+    N, X = nodes * scale + offset, points * scale + offset
+    Phi, grads = shape_functions(N, X, dil * h * scale, basis, support=support)
+    assert Phi.shape == (len(X), len(N))
+    assert np.abs(np.asarray(Phi.sum(axis=1)).ravel() - 1).max() < 1e-10
+    # fields defined in the unscaled frame so the tolerance is relative to O(1) values; (N - offset) is
+    # exact in floating point, so the test measures the method, not the rounding of the inputs
+    f_nodes, _ = poly((N - offset) / scale, basis)
+    f_pts, g_pts = poly((X - offset) / scale, basis)
+    assert np.abs(Phi @ f_nodes - f_pts).max() < 1e-10
+    for k in range(dim):
+        assert np.abs((grads[k] @ f_nodes) * scale - g_pts[:, k]).max() < 1e-10
+    # derivatives of the partition of unity vanish
+    for k in range(dim):
+        assert np.abs(np.asarray(grads[k].sum(axis=1)).ravel()).max() * scale < 1e-10
+
+
+@pytest.mark.parametrize("dim,support", [(2, "circle"), (2, "rectangle"), (3, "circle")])
+def test_gradients_match_finite_differences(dim, support):
+    nodes, points, h = scattered(dim, 200 if dim == 2 else 500, seed=3)
+    r = 2.5 * h
+    _, grads = shape_functions(nodes, points, r, support=support)
+    step = 1e-6
+    for k in range(dim):
+        e = np.zeros(dim)
+        e[k] = step
+        fd = (shape_functions(nodes, points + e, r, support=support, derivatives=False)[0]
+              - shape_functions(nodes, points - e, r, support=support, derivatives=False)[0]) / (2 * step)
+        # central differences of a C1 (cubic spline) function: error O(step^2 * |phi'''|) ~ 1e-6 relative
+        scale = abs(grads[k]).max()
+        assert abs(fd - grads[k]).max() < 1e-5 * scale
+
+
+def test_per_node_radius_and_rectangle_widths():
+    nodes, points, h = scattered(2, 250, seed=5)
+    rng = np.random.default_rng(1)
+    radius = (2.0 + rng.random(len(nodes))) * h
+    Phi, _ = shape_functions(nodes, points, radius)
+    f, _ = poly(nodes, "linear")
+    assert np.abs(Phi @ f - poly(points, "linear")[0]).max() < 1e-10
+    widths = np.column_stack([radius, 1.3 * radius])
+    Phi, _ = shape_functions(nodes, points, widths, support="rectangle")
+    assert np.abs(Phi @ f - poly(points, "linear")[0]).max() < 1e-10
+
+
+def test_singular_moment_matrix_names_point_and_neighbours():
+    nodes, points, h = scattered(2, 100)
+    with pytest.raises(meshfree.SingularMomentError) as err:
+        shape_functions(nodes, points, 0.6 * h)
+    msg = str(err.value)
+    assert "point" in msg and "neighbours" in msg
+    assert err.value.n_neighbours is not None and err.value.n_neighbours >= 0
+    assert err.value.point is not None and err.value.point.shape == (2,)
+
+
+def test_collinear_neighbours_are_detected():
+    # nodes on a line cannot support a 2D linear basis: the moment matrix is singular everywhere
+    nodes = np.column_stack([np.linspace(0, 1, 20), np.zeros(20)])
+    with pytest.raises(meshfree.SingularMomentError):
+        shape_functions(nodes, np.array([[0.5, 0.0]]), 0.3)
