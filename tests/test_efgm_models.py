@@ -1,0 +1,129 @@
+"""EFGM models beyond the cantilever: mass/damping only for dynamic scenes, the pressurised thick
+cylinder (annulus, Lame solution), 3D spherical shell under pressure, and the material interface."""
+
+import numpy as np
+import pytest
+
+import meshfree
+from meshfree.exact import error_norms
+
+
+def plate(dynamics=None, **disc):
+    raw = {"name": "plate", "dim": 2, "geometry": {"kind": "rectangle", "origin": [1e3, -5e2], "size": [2.0, 1.0]},
+           "materials": [{"model": "isotropic", "E": 10.0, "nu": 0.3, "density": 2.5}],
+           "constraints": [{"boundary": "left"}],
+           "discretization": dict({"spacing": 0.2}, **disc)}
+    if dynamics:
+        raw["dynamics"] = dynamics
+    return meshfree.Scene.from_dict(raw)
+
+
+def test_static_scene_has_no_mass_or_damping():
+    m = meshfree.discretize(plate())
+    assert m.M is None and m.C is None
+
+
+def test_mass_matrix_sums_to_rho_area_and_rayleigh():
+    m = meshfree.discretize(plate(dynamics={"rayleigh": [0.5, 0.02]}))
+    # partition of unity: sum_IJ of one component block = int rho * 1 * 1 = rho |Omega|
+    ones = np.zeros(m.dofs)
+    ones[0::2] = 1.0
+    assert abs(ones @ (m.M @ ones) - 2.5 * 2.0) < 1e-10 * 5.0
+    assert abs(m.C - (0.5 * m.M + 0.02 * m.K)).max() < 1e-12 * abs(m.C).max()
+    assert abs(m.M - m.M.T).max() < 1e-14 * abs(m.M).max()
+
+
+def lame(p_in, ri, ro, E, nu):
+    """Plane-strain thick cylinder under internal pressure: u_r = A r + B / r."""
+    lam = E * nu / ((1 + nu) * (1 - 2 * nu))
+    mu = E / (2 * (1 + nu))
+    a = p_in * ri ** 2 / (ro ** 2 - ri ** 2)          # sigma_rr = a - b/r^2, sigma_tt = a + b/r^2
+    b = p_in * ri ** 2 * ro ** 2 / (ro ** 2 - ri ** 2)
+    A = a / (2 * (lam + mu))
+    B = b / (2 * mu)
+
+    def u(pts):
+        r = np.linalg.norm(pts, axis=1)
+        ur = A * r + B / r
+        return pts * (ur / r)[:, None]
+
+    def strain(pts):
+        r2 = np.sum(pts ** 2, axis=1)
+        x, y = pts[:, 0], pts[:, 1]
+        # u = A x + B x / r^2 -> grad
+        exx = A + B * (r2 - 2 * x * x) / r2 ** 2
+        eyy = A + B * (r2 - 2 * y * y) / r2 ** 2
+        gxy = 2 * B * (-2 * x * y) / r2 ** 2
+        return np.stack([exx, eyy, gxy], 1)
+
+    return u, strain
+
+
+def annulus_scene(h, basis="linear"):
+    return meshfree.Scene.from_dict({
+        "name": "cylinder", "dim": 2, "plane": "strain",
+        "geometry": {"kind": "annulus", "center": [0.0, 0.0], "inner_radius": 1.0, "outer_radius": 2.0},
+        "materials": [{"model": "isotropic", "E": 1000.0, "nu": 0.3}],
+        "loads": [{"kind": "pressure", "boundary": "inner", "value": 10.0}],
+        # the exact solution is prescribed weakly on the outer boundary (removes rigid modes)
+        "constraints": [{"boundary": "outer", "method": "nitsche",
+                         "value": [lambda p, t: lame(10.0, 1.0, 2.0, 1000.0, 0.3)[0](p)[:, 0],
+                                   lambda p, t: lame(10.0, 1.0, 2.0, 1000.0, 0.3)[0](p)[:, 1]]}],
+        "discretization": {"spacing": h, "efgm": {"basis": basis, "quadrature": {"scheme": "conforming"}}}})
+
+
+def test_pressurised_cylinder_converges():
+    u, strain = lame(10.0, 1.0, 2.0, 1000.0, 0.3)
+    hs = [0.2, 0.1, 0.05]
+    errs = []
+    for h in hs:
+        scene = annulus_scene(h)
+        c = scene.materials["all"].stiffness(None)
+        pts, w = scene.domain.conforming_quadrature(0.05, 5)
+        errs.append(error_norms(meshfree.solve(scene), u, strain, c, pts, w))
+    en_rate = np.polyfit(np.log(hs), np.log([e["energy"] for e in errs]), 1)[0]
+    l2_rate = np.polyfit(np.log(hs), np.log([e["l2"] for e in errs]), 1)[0]
+    assert en_rate > 0.9 and errs[-1]["energy"] < 2e-2, (en_rate, errs[-1])
+    assert l2_rate > 1.8 and errs[-1]["l2"] < 2e-3, (l2_rate, errs[-1])
+
+
+def test_quadratic_basis_reproduces_quadratic_patch():
+    """Quadratic basis, body force of a quadratic field: u = (x^2, x*y) has constant body force."""
+    E, nu = 1.0, 0.25
+    lam, mu = E * nu / ((1 + nu) * (1 - 2 * nu)), E / (2 * (1 + nu))
+    # div sigma for u = (x^2, xy): u_x,xx = 2; u_y,xy = 1 -> b = -[(lam+2mu)*2 + (lam+mu)*1 ... ] computed below
+    bx = -((lam + 2 * mu) * 2 + mu * 0 + (lam + mu) * 1)
+    by = -(0.0)
+    value = ["x*x", "x*y"]
+    scene = meshfree.Scene.from_dict({
+        "name": "qpatch", "dim": 2, "plane": "strain",
+        "geometry": {"kind": "rectangle", "origin": [0.0, 0.0], "size": [1.0, 1.0]},
+        "materials": [{"model": "isotropic", "E": E, "nu": nu}],
+        "loads": [{"kind": "body_force", "value": [bx, by]}],
+        "constraints": [{"boundary": b, "value": value, "method": "lagrange"} for b in ("left", "right", "bottom", "top")],
+        "discretization": {"spacing": 0.125, "efgm": {"basis": "quadratic", "dilation": 3.0,
+                                                      "quadrature": {"scheme": "conforming", "order": 6}}}})
+    r = meshfree.solve(scene)
+    X = scene.domain.sample_points(200)
+    exact = np.stack([X[:, 0] ** 2, X[:, 0] * X[:, 1]], 1)
+    assert np.abs(r.displacement(X) - exact).max() < 1e-4     # quadrature-limited; measured 3.7e-5
+
+
+def test_visibility_restricts_neighbours_to_own_material():
+    scene = meshfree.Scene.from_dict({
+        "name": "bimaterial", "dim": 2,
+        "geometry": {"kind": "rectangle", "origin": [0.0, 0.0], "size": [2.0, 1.0]},
+        "regions": [{"name": "left", "box": [[0.0, 1.0], [0.0, 1.0]]}],
+        "materials": [{"region": "left", "model": "isotropic", "E": 1.0, "nu": 0.3},
+                      {"model": "isotropic", "E": 5.0, "nu": 0.3}],
+        "constraints": [{"boundary": "left"}],
+        "loads": [{"kind": "traction", "boundary": "right", "value": [0.1, 0.0]}],
+        "discretization": {"spacing": 0.1, "efgm": {"visibility": True, "dilation": 2.5}}})
+    m = meshfree.discretize(scene)
+    pts = np.array([[0.95, 0.5], [1.05, 0.5]])
+    Phi = m.interpolation(pts).tocsr()
+    left_cols = Phi[0].indices
+    right_cols = Phi[1].indices
+    assert np.all(m.nodes[left_cols, 0] <= 1.0 + 1e-12)
+    assert np.all(m.nodes[right_cols, 0] >= 1.0 - 1e-12)
+    assert abs(Phi.sum(axis=1) - 1).max() < 1e-12

@@ -1,0 +1,154 @@
+"""Scene validation: every malformed scene raises SceneError naming the key (and the file)."""
+
+import copy
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from scenes import ROOT
+
+import meshfree
+from meshfree.expressions import Expression
+
+BASE = {
+    "name": "plate", "dim": 2, "plane": "strain",
+    "geometry": {"kind": "rectangle", "origin": [0.0, 0.0], "size": [2.0, 1.0]},
+    "regions": [{"name": "left_half", "box": [[0.0, 1.0], [0.0, 1.0]]}],
+    "materials": [{"region": "left_half", "model": "isotropic", "E": 10.0, "nu": 0.3},
+                  {"model": "transversely_isotropic", "E_fiber": 75.0, "E_cross": 25.0, "nu": 0.47,
+                   "fiber_angle": 45.0}],
+    "loads": [{"kind": "traction", "boundary": "right", "value": [1.0, 0.0]}],
+    "constraints": [{"boundary": "left", "value": 0.0, "method": "penalty", "alpha": 1e4}],
+    "discretization": {"spacing": 0.25},
+}
+
+
+def mutate(path, value=None, delete=False):
+    d = copy.deepcopy(BASE)
+    t = d
+    for p in path[:-1]:
+        t = t[p]
+    if delete:
+        del t[path[-1]]
+    else:
+        t[path[-1]] = value
+    return d
+
+
+BAD = [
+    ("unknown top-level key", mutate(["colour"], "red"), "colour"),
+    ("unknown nested key", mutate(["geometry", "radius"], 1.0), "geometry.radius"),
+    ("missing name", mutate(["name"], delete=True), "name"),
+    ("missing geometry", mutate(["geometry"], delete=True), "geometry"),
+    ("missing spacing", mutate(["discretization", "spacing"], delete=True), "discretization.spacing"),
+    ("wrong type dim", mutate(["dim"], "two"), "dim"),
+    ("wrong type size", mutate(["geometry", "size"], "big"), "geometry.size"),
+    ("E <= 0", mutate(["materials", 0, "E"], 0.0), "materials[0].E"),
+    ("E_cross < 0", mutate(["materials", 1, "E_cross"], -1.0), "materials[1].E_cross"),
+    ("nu = 0.5", mutate(["materials", 0, "nu"], 0.5), "materials[0].nu"),
+    ("nu = -1", mutate(["materials", 1, "nu"], -1.0), "materials[1].nu"),
+    ("unknown boundary", mutate(["loads", 0, "boundary"], "east"), "loads[0].boundary"),
+    ("unknown region", mutate(["materials", 0, "region"], "nowhere"), "materials[0].region"),
+    ("region covers nothing", mutate(["regions", 0, "box"], [[5.0, 6.0], [5.0, 6.0]]), "regions[0].box"),
+    ("spacing <= 0", mutate(["discretization", "spacing"], 0.0), "discretization.spacing"),
+    ("unsafe expression", mutate(["loads", 0, "value"], ["__import__('os').system('true')", "0"]), "loads[0].value"),
+    ("attribute access", mutate(["loads", 0, "value"], ["x.real", "0"]), "loads[0].value"),
+    ("unknown name in expression", mutate(["loads", 0, "value"], ["foo*x", "0"]), "loads[0].value"),
+    ("bad load kind", mutate(["loads", 0, "kind"], "magnetic"), "loads[0].kind"),
+    ("bad component", mutate(["constraints", 0, "components"], [2]), "constraints[0].components"),
+    ("alpha with nitsche", mutate(["constraints", 0, "method"], "nitsche"), "constraints[0].alpha"),
+    ("dynamics without density", mutate(["dynamics"], {"rayleigh": [0.1, 0.01]}), "dynamics"),
+    ("plane in 3D", mutate(["dim"], 3), "plane"),
+    ("bad basis", mutate(["discretization", "efgm"], {"basis": "cubic"}), "discretization.efgm.basis"),
+    ("region without material", mutate(["materials"], [BASE["materials"][1]]), "materials"),
+]
+
+
+@pytest.mark.parametrize("label,raw,key", BAD, ids=[b[0] for b in BAD])
+def test_bad_scene_names_key(label, raw, key):
+    with pytest.raises(meshfree.SceneError) as err:
+        meshfree.Scene.from_dict(raw)
+    msg = str(err.value)
+    assert f"[{key}]" in msg, msg
+    assert "\n" not in msg
+
+
+def test_good_scene_parses_and_solves():
+    scene = meshfree.Scene.from_dict(BASE)
+    assert scene.region_names == ["left_half", "all"]
+    labels = scene.region_index(np.array([[0.5, 0.5], [1.5, 0.5]]))
+    assert list(labels) == [0, 1]
+    r = meshfree.solve(scene)
+    assert r.stats["dofs"] == 2 * r.stats["n_nodes"] and r.model.M is None and r.model.C is None
+    ux = r.displacement(np.array([[2.0, 0.5]]))[0, 0]
+    assert ux > 0 and np.isfinite(ux)
+
+
+def test_support_too_small_raises_named_error():
+    raw = mutate(["discretization", "efgm"], {"dilation": 0.6, "adaptive": False})
+    with pytest.raises(meshfree.SingularMomentError) as err:
+        meshfree.solve(meshfree.Scene.from_dict(raw))
+    assert "[discretization.efgm.dilation]" in str(err.value) and "neighbours" in str(err.value)
+
+
+def test_adaptive_growth_rescues_small_support():
+    raw = mutate(["discretization", "efgm"], {"dilation": 0.6, "adaptive": True})
+    r = meshfree.solve(meshfree.Scene.from_dict(raw))
+    assert np.all(np.isfinite(r.U)) and r.model.radius.max() > 0.6 * 0.25
+
+
+def test_expression_evaluation_and_callables():
+    e = Expression("0.01*x - 2*y**2 + sin(pi*z) + where(x > 0.5, 1, 0)")
+    p = np.array([[1.0, 2.0, 0.5], [0.0, 0.0, 0.0]])
+    assert np.allclose(e(p), [0.01 - 8 + 1 + 1, 0.0])
+    raw = mutate(["loads", 0, "value"], lambda pts, t: np.column_stack([np.ones(len(pts)), np.zeros(len(pts))]))
+    r1 = meshfree.solve(meshfree.Scene.from_dict(raw))
+    r2 = meshfree.solve(meshfree.Scene.from_dict(BASE))
+    assert np.allclose(r1.U, r2.U, rtol=1e-12, atol=1e-15)
+
+
+def test_toml_error_names_file(tmp_path):
+    f = tmp_path / "bad.toml"
+    f.write_text((ROOT / "examples" / "cantilever.toml").read_text().replace('kind = "rectangle"', 'kind = "hexagon"'))
+    with pytest.raises(meshfree.SceneError) as err:
+        meshfree.Scene.from_toml(f)
+    assert str(f) in str(err.value) and "[geometry.kind]" in str(err.value)
+
+
+def run_cli(*args):
+    env = dict(os.environ)
+    return subprocess.run([sys.executable, "-m", "meshfree.cli", *args], capture_output=True, text=True,
+                          cwd=ROOT, env=env, timeout=300)
+
+
+def test_cli_bad_input_one_line_exit_2_no_output(tmp_path):
+    f = tmp_path / "bad.toml"
+    f.write_text((ROOT / "examples" / "cantilever.toml").read_text().replace("nu = 0.3\n\n[[loads]]",
+                                                                             "nu = 0.7\n\n[[loads]]"))
+    out = tmp_path / "out"
+    p = run_cli("solve", str(f), "--out", str(out))
+    assert p.returncode == 2
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in p.stderr
+    assert "[materials[0].nu]" in lines[0] and str(f) in lines[0]
+    assert not out.exists() and [x.name for x in tmp_path.iterdir()] == ["bad.toml"]
+
+
+def test_cli_solve_writes_vtu_and_summary(tmp_path):
+    import json
+    import meshio
+    out = tmp_path / "run"
+    p = run_cli("solve", "examples/cantilever.toml", "--out", str(out), "--set", "spacing=4.0")
+    assert p.returncode == 0, p.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["stats"]["dofs"] == 2 * summary["stats"]["n_nodes"]
+    assert set(summary["stats"]["timings"]) == set(meshfree.PHASES)
+    assert summary["provenance"]["versions"]["numpy"]
+    mesh = meshio.read(out / "displacement.vtu")
+    tip = np.argmax(mesh.points[:, 0] - np.abs(mesh.points[:, 1]))
+    # tip deflection of the coarse run within 2 % of the exact 0.00889
+    assert abs(mesh.point_data["displacement"][tip, 1] / 0.0088857 - 1) < 0.02
