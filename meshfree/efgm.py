@@ -149,43 +149,25 @@ class EFGMModel:
 
 
 def support_radii(scene, nodes, sample_points, node_bits=None):
-    """Node support sizes (n,) circle / (n, dim) rectangle: dilation x local node spacing, grown by
-    ``growth_factor`` around points whose moment matrix is singular or has cond > condition_limit
-    (the paper's adaptive influence domain), at most ``max_growth_steps`` times."""
+    """Node support sizes for a scene: dilation x local node spacing (the scene spacing for generated
+    node sets, the distance to the (2 dim)-th nearest node for explicit ones), grown adaptively by
+    :func:`meshfree.mls.adaptive_radii` (the paper's adaptive influence domain)."""
     e = scene.discretization["efgm"]
     dim = scene.dim
     if isinstance(scene.discretization["nodes"], np.ndarray):
-        k = min(2 * dim + 1, len(nodes))
-        dist, _ = cKDTree(nodes).query(nodes, k=k)
-        spacing = dist[:, -1]
+        spacing = mls.local_spacing(nodes)
     else:
         spacing = np.full(len(nodes), scene.discretization["spacing"])
-    radius = e["dilation"] * spacing
-    if e["support"] == "rectangle":
-        radius = np.repeat(radius[:, None], dim, axis=1)
-    nbas = mls.n_basis(dim, e["basis"])
-    need = max(nbas, e["min_neighbours"])
     labels = {} if node_bits is None else {"point_labels": scene.region_index(sample_points), "node_bits": node_bits}
-    tree = cKDTree(nodes)
-    for step in range(e["max_growth_steps"] + 1):
-        cond, nb = mls.moment_condition(nodes, sample_points, radius, e["basis"], e["weight"], e["support"],
-                                        tree=tree, **labels)
-        bad = (cond > e["condition_limit"]) | (nb.count < need)
-        if not np.any(bad):
-            return radius
-        i = int(np.nonzero(bad)[0][0])
-        if not e["adaptive"] or step == e["max_growth_steps"]:
-            why = "adaptive growth exhausted" if e["adaptive"] else "adaptive = false"
-            raise SingularMomentError(
-                f"support too small: moment matrix singular or cond={cond[i]:.3g} > condition_limit at point "
-                f"{np.array2string(sample_points[i], precision=6)} with {int(nb.count[i])} neighbours "
-                f"(needs {need}; {why}); increase dilation", point=sample_points[i],
-                n_neighbours=int(nb.count[i]), key="discretization.efgm.dilation", source=scene.source)
-        # grow the supports of the nodes nearest to each failing point (visible ones if visibility is on)
-        _, near = tree.query(sample_points[bad], k=min(len(nodes), 2 * need))
-        grow = np.unique(near)
-        radius[grow] = radius[grow] * e["growth_factor"]
-    return radius
+    try:
+        return mls.adaptive_radii(nodes, sample_points, e["dilation"] * spacing, basis=e["basis"],
+                                  weight=e["weight"], support=e["support"], adaptive=e["adaptive"],
+                                  min_neighbours=e["min_neighbours"], condition_limit=e["condition_limit"],
+                                  growth_factor=e["growth_factor"], max_growth_steps=e["max_growth_steps"],
+                                  **labels)
+    except SingularMomentError as exc:
+        raise SingularMomentError(str(exc), point=exc.point, n_neighbours=exc.n_neighbours,
+                                  key="discretization.efgm.dilation", source=scene.source) from None
 
 
 def node_region_bits(scene, nodes):

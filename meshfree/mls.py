@@ -231,3 +231,61 @@ def shape_functions(nodes, points, radius, basis="linear", weight="cubic", suppo
         dphi = dw[k] * Pg + w * np.einsum("mka,ma->mk", P, dgamma)
         grads.append(sp.csr_matrix((dphi[nb.mask], (rows, cols)), shape=shape))
     return Phi, grads
+
+
+def local_spacing(nodes):
+    """Local node spacing (n_nodes,): distance to the (2 dim)-th nearest other node (h on a regular grid)."""
+    nodes = np.asarray(nodes, dtype=float)
+    k = min(2 * nodes.shape[1] + 1, len(nodes))
+    dist, _ = cKDTree(nodes).query(nodes, k=k)
+    return dist[:, -1]
+
+
+def adaptive_radii(nodes, points, radius, basis="linear", weight="cubic", support="circle", *, adaptive=True,
+                   min_neighbours=0, condition_limit=1e10, growth_factor=1.2, max_growth_steps=12,
+                   point_labels=None, node_bits=None):
+    """Grow node supports until the moment matrix is invertible and well conditioned at every point.
+
+    radius: initial (n_nodes,) sizes. Each round, the supports of the 2 x n_basis nodes nearest to every
+    failing point (fewer than max(n_basis, min_neighbours) neighbours or cond > condition_limit) grow by
+    ``growth_factor``. Returns (n_nodes,) for circles or (n_nodes, dim) for rectangles. Raises
+    SingularMomentError naming the first failing point when ``adaptive`` is False or the growth is
+    exhausted.
+    """
+    nodes = np.asarray(nodes, dtype=float)
+    points = np.asarray(points, dtype=float)
+    dim = nodes.shape[1]
+    radius = np.array(radius, dtype=float)
+    if radius.ndim == 0:
+        radius = np.full(len(nodes), float(radius))
+    if support == "rectangle" and radius.ndim == 1:
+        radius = np.repeat(radius[:, None], dim, axis=1)
+    need = max(n_basis(dim, basis), min_neighbours)
+    tree = cKDTree(nodes)
+    for step in range(max_growth_steps + 1):
+        cond, nb = moment_condition(nodes, points, radius, basis, weight, support, tree=tree,
+                                    point_labels=point_labels, node_bits=node_bits)
+        bad = (cond > condition_limit) | (nb.count < need)
+        if not np.any(bad):
+            return radius
+        i = int(np.nonzero(bad)[0][0])
+        if not adaptive or step == max_growth_steps:
+            why = "adaptive growth exhausted" if adaptive else "adaptive = false"
+            raise SingularMomentError(
+                f"support too small: moment matrix singular or cond={cond[i]:.3g} > condition_limit at point "
+                f"{i} {np.array2string(points[i], precision=6)} with {int(nb.count[i])} neighbours "
+                f"(needs {need}; {why}); increase dilation", point=points[i], n_neighbours=int(nb.count[i]))
+        k = min(len(nodes), 2 * need)
+        if point_labels is None:
+            _, near = tree.query(points[bad], k=k)
+            grow = np.unique(near)
+        else:  # grow the nearest nodes the failing points can see
+            _, near = tree.query(points[bad], k=min(len(nodes), 4 * k))
+            near = np.atleast_2d(near)
+            visible = ((node_bits[near] >> point_labels[bad][:, None]) & 1).astype(bool)
+            rank = np.cumsum(visible, axis=1)
+            grow = np.unique(near[visible & (rank <= k)])
+            if grow.size == 0:
+                grow = np.unique(near)
+        radius[grow] = radius[grow] * growth_factor
+    return radius
