@@ -13,7 +13,7 @@ STAMP := $(VENV)/.installed
 
 install: $(STAMP)
 
-$(STAMP): pyproject.toml scripts/install.sh
+$(STAMP): pyproject.toml scripts/install.sh Makefile
 	bash scripts/install.sh "$(VENV)" $(DEB_PACKAGES)
 	touch $(STAMP)
 
