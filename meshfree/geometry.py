@@ -128,10 +128,9 @@ class Box(_Geometry):
         return pts, np.tile(rw * np.prod(size), len(corners))
 
 
-class Annulus(_Geometry):
-    """Annulus (2D) between inner_radius and outer_radius; boundaries inner and outer."""
+class _RadialShell(_Geometry):
+    """Region between two concentric circles (2D) or spheres (3D); boundaries inner and outer."""
 
-    dim = 2
     boundary_names = ("inner", "outer")
 
     def __init__(self, center, inner_radius, outer_radius):
@@ -143,10 +142,6 @@ class Annulus(_Geometry):
     def bbox(self):
         return self.center - self.ro, self.center + self.ro
 
-    @property
-    def measure(self):
-        return np.pi * (self.ro ** 2 - self.ri ** 2)
-
     def _radius(self, points):
         return np.linalg.norm(np.asarray(points, dtype=float) - self.center, axis=1)
 
@@ -156,8 +151,17 @@ class Annulus(_Geometry):
 
     def on_boundary(self, points, name):
         r = self._radius(points)
-        target = self.ri if name == "inner" else self.ro
-        return np.abs(r - target) <= 1e-9 * self.ro
+        return np.abs(r - (self.ri if name == "inner" else self.ro)) <= 1e-9 * self.ro
+
+
+class Annulus(_RadialShell):
+    """Annulus (2D) between inner_radius and outer_radius; boundaries inner and outer."""
+
+    dim = 2
+
+    @property
+    def measure(self):
+        return np.pi * (self.ro ** 2 - self.ri ** 2)
 
     def grid_nodes(self, h):
         nr = _divisions(self.ro - self.ri, h)
@@ -190,35 +194,14 @@ class Annulus(_Geometry):
         return self.center + r[:, None] * np.stack([np.cos(t), np.sin(t)], 1), w
 
 
-class SphericalShell(_Geometry):
+class SphericalShell(_RadialShell):
     """Spherical shell (3D) between inner_radius and outer_radius; boundaries inner and outer."""
 
     dim = 3
-    boundary_names = ("inner", "outer")
-
-    def __init__(self, center, inner_radius, outer_radius):
-        self.center = np.asarray(center, dtype=float)
-        self.ri, self.ro = float(inner_radius), float(outer_radius)
-        self._tol = 1e-10 * (self.ro + np.max(np.abs(self.center)))
-
-    @property
-    def bbox(self):
-        return self.center - self.ro, self.center + self.ro
 
     @property
     def measure(self):
         return 4 / 3 * np.pi * (self.ro ** 3 - self.ri ** 3)
-
-    def _radius(self, points):
-        return np.linalg.norm(np.asarray(points, dtype=float) - self.center, axis=1)
-
-    def contains(self, points):
-        r = self._radius(points)
-        return (r >= self.ri - self._tol) & (r <= self.ro + self._tol)
-
-    def on_boundary(self, points, name):
-        r = self._radius(points)
-        return np.abs(r - (self.ri if name == "inner" else self.ro)) <= 1e-9 * self.ro
 
     def grid_nodes(self, h):
         """Concentric layers of Fibonacci-sphere points (about h apart on each layer)."""
