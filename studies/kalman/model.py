@@ -1,0 +1,233 @@
+"""Scenes, ground truth and the state-space filter model of the Kalman study, backend-agnostic.
+
+Everything here goes through the scene contract: ``backend.discretize(scene)`` gives M, C, K, K^b,
+R^b and ``interpolation(points)``, for EFGM and FEM alike.
+"""
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+import meshfree
+from meshfree import statespace
+
+EDGES = ("left", "right")
+
+
+def backend(name):
+    if name == "efgm":
+        return meshfree
+    import fem_reference
+    return fem_reference
+
+
+def plate_size(cfg):
+    p = cfg["plate"]
+    return [(p["nx"] - 1) * p["spacing"], (p["ny"] - 1) * p["spacing"]]
+
+
+def plate_nodes(cfg):
+    """The 66 nodes (n, 2), x fastest."""
+    p = cfg["plate"]
+    Lx, Ly = plate_size(cfg)
+    x, y = np.meshgrid(np.linspace(0, Lx, p["nx"]), np.linspace(0, Ly, p["ny"]))
+    return np.column_stack([x.ravel(), y.ravel()])
+
+
+def edge_node_index(cfg, nodes):
+    """Indices of the left-edge then right-edge nodes, each sorted by y (12 for the paper)."""
+    Lx, _ = plate_size(cfg)
+    tol = 1e-9 * Lx
+    out = []
+    for x0 in (0.0, Lx):
+        idx = np.nonzero(np.abs(nodes[:, 0] - x0) < tol)[0]
+        out.append(idx[np.argsort(nodes[idx, 1])])
+    return np.concatenate(out)
+
+
+def materials(cfg, anisotropic):
+    m = cfg["material"]
+    if not anisotropic:
+        return [{"region": "left", "model": "isotropic", "E": m["isotropic_E"], "nu": m["nu"], "density": m["density"]},
+                {"model": "isotropic", "E": m["isotropic_E"], "nu": m["nu"], "density": m["density"]}]
+    common = {"model": "transversely_isotropic", "E_fiber": m["E_fiber"], "E_cross": m["E_cross"], "nu": m["nu"],
+              "density": m["density"]}
+    return [dict(common, region="left", fiber_angle=m["left_fiber_angle"]),
+            dict(common, fiber_angle=m["right_fiber_angle"])]
+
+
+def base_scene(cfg, anisotropic, name):
+    Lx, Ly = plate_size(cfg)
+    return {
+        "name": name, "dim": 2, "plane": cfg["material"]["plane"],
+        "geometry": {"kind": "rectangle", "origin": [0.0, 0.0], "size": [Lx, Ly]},
+        "regions": [{"name": "left", "box": [[0.0, Lx / 2], [0.0, Ly]]}],
+        "materials": materials(cfg, anisotropic),
+        "dynamics": {"rayleigh": list(cfg["dynamics"]["rayleigh"])},
+        "discretization": {"spacing": cfg["plate"]["spacing"]},
+    }
+
+
+def hat(ys, j):
+    """Piecewise-linear hat function of node j along an edge with node ordinates ys (callable(points, t))."""
+    def f(points, t=0.0):
+        e = np.zeros(len(ys))
+        e[j] = 1.0
+        return np.interp(points[:, 1], ys, e)
+    return f
+
+
+def model_scene(cfg, anisotropic, values=None):
+    """The compared model on the 66 nodes: penalty alpha on the measured (left, right) edges.
+
+    values: {edge: [fx, fy]} prescribed displacement fields (default zero) - only R^b depends on them.
+    """
+    raw = base_scene(cfg, anisotropic, "kalman_model")
+    raw["discretization"]["nodes"] = plate_nodes(cfg).tolist()
+    raw["discretization"]["fem"] = {"mesh": "nodes", "degree": 1}
+    raw["constraints"] = [{"boundary": e, "method": "penalty", "alpha": cfg["filter"]["alpha"],
+                           "value": (values or {}).get(e, 0.0)} for e in EDGES]
+    return meshfree.Scene.from_dict(raw)
+
+
+def truth_scene(cfg):
+    """Fine P2 anisotropic model with unit outward tractions on the left and right edges (free body)."""
+    raw = base_scene(cfg, True, "kalman_truth")
+    raw["discretization"] = {"spacing": cfg["plate"]["spacing"] / cfg["truth"]["refinement"],
+                             "fem": {"degree": cfg["truth"]["degree"], "mesh": "gmsh"}}
+    raw["loads"] = [{"kind": "traction", "boundary": "left", "value": [-1.0, 0.0]},
+                    {"kind": "traction", "boundary": "right", "value": [1.0, 0.0]}]
+    return meshfree.Scene.from_dict(raw)
+
+
+def load_profile(cfg, t):
+    """p(t) = traction * (1 - cos(2 pi t / period)) / 2."""
+    L = cfg["loading"]
+    return L["traction"] * 0.5 * (1.0 - np.cos(2 * np.pi * np.asarray(t) / L["period"]))
+
+
+def frame_times(cfg):
+    L = cfg["loading"]
+    return np.arange(L["frames"]) * L["period"] / L["frames"]
+
+
+def _key(obj):
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def newmark(M, C, K, f_of_t, times, substeps, beta=0.25, gamma=0.5):
+    """Displacements (len(times), n) of M u'' + C u' + K u = f(t) from rest, Newmark average acceleration
+    with ``substeps`` steps per frame interval (an integrator independent of the compared models' ZOH)."""
+    dt = (times[1] - times[0]) / substeps
+    n = M.shape[0]
+    u = np.zeros(n)
+    v = np.zeros(n)
+    lu = spla.splu((M + gamma * dt * C + beta * dt * dt * K).tocsc())
+    f0 = f_of_t(times[0])
+    a = spla.splu(M.tocsc()).solve(f0 - K @ u - C @ v)
+    out = [u.copy()]
+    t = times[0]
+    for _ in range(len(times) - 1):
+        for _ in range(substeps):
+            t += dt
+            up = u + dt * v + (0.5 - beta) * dt * dt * a
+            vp = v + (1 - gamma) * dt * a
+            a = lu.solve(f_of_t(t) - C @ vp - K @ up)
+            u = up + beta * dt * dt * a
+            v = vp + gamma * dt * a
+        out.append(u.copy())
+    U = np.array(out)
+    if not np.all(np.isfinite(U)):
+        raise meshfree.NumericalError("ground-truth integration produced NaN/inf")
+    return U
+
+
+def ground_truth(cfg, cache_dir, dense_points):
+    """Truth displacements at the 66 nodes (frames, 66, 2) and at dense points (frames, m, 2), cached
+    on disk keyed by every input that determines them."""
+    key = _key({k: cfg[k] for k in ("plate", "material", "loading", "dynamics", "truth")} |
+               {"dense": np.asarray(dense_points).round(12).tolist(), "version": 1})
+    path = Path(cache_dir) / f"kalman_truth_{key}.npz"
+    if path.exists():
+        data = np.load(path)
+        return data["nodes"], data["dense"], json.loads(str(data["stats"]))
+    fem = backend("fem")
+    model = fem.discretize(truth_scene(cfg))
+    times = frame_times(cfg)
+    f_unit = model.f
+    U = newmark(model.M, model.C, model.K, lambda t: load_profile(cfg, t) * f_unit, times, cfg["truth"]["substeps"])
+    nodes = plate_nodes(cfg)
+    Pn = model.interpolation(nodes)
+    Pd = model.interpolation(dense_points)
+    at_nodes = np.stack([Pn @ u.reshape(-1, 2) for u in U])
+    at_dense = np.stack([Pd @ u.reshape(-1, 2) for u in U])
+    stats = {"dofs": int(model.dofs) if hasattr(model, "dofs") else int(model.K.shape[0]),
+             "n_nodes": int(len(model.nodes))}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, nodes=at_nodes, dense=at_dense, stats=json.dumps(stats))
+    tmp.replace(path)
+    return at_nodes, at_dense, stats
+
+
+class FilterModel:
+    """State-space model of one method (backend) and material choice.
+
+    A, B, Q of x = [V; V'] (Eq. 21-25) with K + K^b, H (24, 2n) mapping the state to the measured
+    edge-node displacements, L (n_dofs, 24) mapping measured edge values to R^b, and Phi_nodes
+    (66, n_nodes) giving the displacement at the 66 nodes (EFGM unknowns are not nodal values).
+    """
+
+    def __init__(self, cfg, method, anisotropic, rb_operator=None):
+        be = backend(method)
+        model = be.discretize(model_scene(cfg, anisotropic))
+        nodes = plate_nodes(cfg)
+        edge = edge_node_index(cfg, nodes)
+        self.dim = 2
+        self.model = model
+        n = model.K.shape[0]
+        Kt = (model.K + model.Kb).tocsr()
+        self.system = statespace.discretize(model.M, model.C, Kt, float(frame_times(cfg)[1]),
+                                            process_noise=cfg["filter"]["process_noise"])
+        Phi_e = model.interpolation(nodes[edge])
+        Hu = sp.kron(Phi_e, sp.identity(2)).toarray()
+        self.H = np.hstack([Hu, np.zeros_like(Hu)])
+        self.Phi_nodes = model.interpolation(nodes)
+        self.L = rb_operator if rb_operator is not None else self.rb_operator(cfg, method, anisotropic, n)
+        self.n = n
+
+    @staticmethod
+    def rb_operator(cfg, method, anisotropic, n):
+        """Columns: R^b for a unit hat-shaped prescribed displacement at each measured edge node and
+        component (the penalty right-hand side is linear in the prescribed field)."""
+        be = backend(method)
+        nodes = plate_nodes(cfg)
+        edge = edge_node_index(cfg, nodes)
+        per_edge = len(edge) // 2
+        cols = []
+        for e_idx, e in enumerate(EDGES):
+            ys = nodes[edge[e_idx * per_edge:(e_idx + 1) * per_edge], 1]
+            for j in range(per_edge):
+                for c in range(2):
+                    value = [hat(ys, j), 0.0] if c == 0 else [0.0, hat(ys, j)]
+                    cols.append(be.discretize(model_scene(cfg, anisotropic, {e: value})).Rb)
+        return np.column_stack(cols)
+
+    def run(self, y, cfg, sigma2):
+        """Filtered and RTS-smoothed nodal displacements (frames, 66, 2) for measurements y (frames, 24)."""
+        from meshfree.kalman import kalman_filter, rts_smoother
+        A, B, Q = self.system
+        u = None
+        if cfg["filter"]["input"] == "measurements":
+            u = (B @ (self.L @ y[:-1].T)).T
+        R = sigma2 * np.eye(y.shape[1])
+        x0 = np.zeros(2 * self.n)
+        P0 = cfg["filter"]["initial_variance"] * np.eye(2 * self.n)
+        xf, _ = kalman_filter(y, A, self.H, Q, R, x0, P0, u)
+        xs, _ = rts_smoother(y, A, self.H, Q, R, x0, P0, u)
+        to_nodes = lambda X: np.stack([self.Phi_nodes @ x[:self.n].reshape(-1, 2) for x in X])
+        return to_nodes(xf), to_nodes(xs)
