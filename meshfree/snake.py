@@ -1,0 +1,115 @@
+"""Elastic-body snake (paper Section III.A, Eq. 18-20), backend-agnostic.
+
+The snake is an elastic solid (an annulus: two boundaries and nodes in between) whose stiffness K
+comes from either backend. The image force t (e.g. normalised GVF) is sampled at the *current*
+positions of the boundary quadrature points and mapped to the unknowns, F = int_Gamma Phi^T t dGamma
+(Eq. 18), and the unknowns evolve by the semi-implicit step (Eq. 19-20)
+
+    (I + tau K) V^t = V^(t-1) + tau F^(t-1),
+
+stopped when the largest boundary movement of a step falls below ``tol`` pixels. Divergence (NaN, or
+a boundary leaving the image) is detected and reported, never returned as a result.
+"""
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from .gvf import sample
+
+
+@dataclass
+class SnakeRun:
+    """Outcome of an evolution: unknowns U (n_dofs,), iterations, converged flag, failure reason or None."""
+    U: np.ndarray
+    iterations: int
+    converged: bool
+    failure: str = None
+    history: list = field(default_factory=list)
+
+
+class ElasticSnake:
+    """Evolve an elastic body in an image force field.
+
+    model: a backend Model (K, interpolation(points), gradient(points), nodes);
+    boundary: (points (q, 2), weights (q,)) reference boundary quadrature in pixel coordinates (x, y);
+    tau: time step; force_scale: multiplies the sampled force.
+    """
+
+    def __init__(self, model, boundary, tau, force_scale=1.0):
+        self.model = model
+        self.points, self.weights = boundary
+        self.Phi = model.interpolation(self.points)
+        self.tau = tau
+        self.force_scale = force_scale
+        n = model.K.shape[0]
+        self._lu = spla.splu((sp.identity(n, format="csc") + tau * model.K).tocsc())
+
+    def positions(self, U, points=None, Phi=None):
+        """Current positions of reference points (m, 2)."""
+        if Phi is None:
+            Phi = self.Phi if points is None else self.model.interpolation(points)
+            points = self.points if points is None else points
+        return points + Phi @ U.reshape(-1, 2)
+
+    def evolve(self, fx, fy, max_iterations=500, tol=0.01, U0=None):
+        shape = fx.shape
+        limit = 2.0 * max(shape)
+        U = np.zeros(self.model.K.shape[0]) if U0 is None else U0.copy()
+        x = self.positions(U)
+        for it in range(1, max_iterations + 1):
+            force = self.force_scale * sample(fx, fy, x)
+            F = (self.Phi.T @ (self.weights[:, None] * force)).reshape(-1)
+            U = self._lu.solve(U + self.tau * F)
+            x_new = self.positions(U)
+            if not np.all(np.isfinite(x_new)):
+                return SnakeRun(U, it, False, "diverged: NaN in the unknowns")
+            if np.abs(x_new - self.points).max() > limit:
+                return SnakeRun(U, it, False, "diverged: boundary left the image")
+            step = float(np.abs(x_new - x).max())
+            x = x_new
+            if step < tol:
+                return SnakeRun(U, it, True)
+        return SnakeRun(U, max_iterations, False)
+
+    def jacobian_determinants(self, U, points):
+        """det(I + grad u) at points (m,): <= 0 means the map folds (an inverted region)."""
+        g = self.model.gradient(points)
+        u = U.reshape(-1, 2)
+        dux = g[0] @ u          # (m, 2): d u / dx
+        duy = g[1] @ u
+        return (1 + dux[:, 0]) * (1 + duy[:, 1]) - duy[:, 0] * dux[:, 1]
+
+
+def _orient(p1, p2, p3):
+    """Sign of the turn p1 -> p2 -> p3 (broadcasting over leading axes)."""
+    return np.sign((p2[..., 0] - p1[..., 0]) * (p3[..., 1] - p1[..., 1])
+                   - (p2[..., 1] - p1[..., 1]) * (p3[..., 0] - p1[..., 0]))
+
+
+def _segments_cross(a, b, c, d):
+    """(len(a), len(c)) bool: segment a_i b_i properly crosses segment c_j d_j."""
+    A, B, C, D = a[:, None], b[:, None], c[None, :], d[None, :]
+    return (_orient(A, B, C) * _orient(A, B, D) < 0) & (_orient(C, D, A) * _orient(C, D, B) < 0)
+
+
+def polygon_self_intersects(points):
+    """True if the closed polygon (n, 2) has two non-adjacent edges that cross."""
+    p = np.asarray(points, dtype=float)
+    a, b = p, np.roll(p, -1, axis=0)
+    n = len(p)
+
+    cross = _segments_cross(a, b, a, b)
+    i, j = np.triu_indices(n, k=2)
+    keep = ~((i == 0) & (j == n - 1))
+    return bool(np.any(cross[i[keep], j[keep]]))
+
+
+def polygons_cross(p, q):
+    """True if any edge of closed polygon p crosses any edge of closed polygon q."""
+    a, b = p, np.roll(p, -1, axis=0)
+    c, d = q, np.roll(q, -1, axis=0)
+
+    return bool(np.any(_segments_cross(a, b, c, d)))
