@@ -50,3 +50,95 @@ def voigt_strain(eps):
         return np.stack([eps[:, 0, 0], eps[:, 1, 1], 2 * eps[:, 0, 1]], 1)
     return np.stack([eps[:, 0, 0], eps[:, 1, 1], eps[:, 2, 2], 2 * eps[:, 0, 1], 2 * eps[:, 1, 2],
                      2 * eps[:, 2, 0]], 1)
+
+
+def _plane_constants(E, nu, plane):
+    mu = E / (2 * (1 + nu))
+    kappa = 3 - 4 * nu if plane == "strain" else (3 - nu) / (1 + nu)
+    return mu, kappa
+
+
+def kirsch_plate(sigma0=1.0, a=1.0, E=1.0e3, nu=0.3, plane="strain"):
+    """Infinite plate with a circular hole of radius a under uniaxial tension sigma0 along x (Kirsch).
+
+    Returns u(points) -> (n, 2) and stress(points) -> (n, 3) Voigt [xx, yy, xy] (Timoshenko & Goodier).
+    """
+    mu, kappa = _plane_constants(E, nu, plane)
+
+    def polar(p):
+        r = np.hypot(p[:, 0], p[:, 1])
+        return r, np.arctan2(p[:, 1], p[:, 0])
+
+    def u(p):
+        r, t = polar(p)
+        c = sigma0 * a / (8 * mu)
+        ux = c * (r / a * (kappa + 1) * np.cos(t) + 2 * a / r * ((1 + kappa) * np.cos(t) + np.cos(3 * t))
+                  - 2 * a ** 3 / r ** 3 * np.cos(3 * t))
+        uy = c * (r / a * (kappa - 3) * np.sin(t) + 2 * a / r * ((1 - kappa) * np.sin(t) + np.sin(3 * t))
+                  - 2 * a ** 3 / r ** 3 * np.sin(3 * t))
+        return np.stack([ux, uy], 1)
+
+    def stress(p):
+        r, t = polar(p)
+        q2, q4 = a ** 2 / r ** 2, a ** 4 / r ** 4
+        sxx = sigma0 * (1 - q2 * (1.5 * np.cos(2 * t) + np.cos(4 * t)) + 1.5 * q4 * np.cos(4 * t))
+        syy = sigma0 * (-q2 * (0.5 * np.cos(2 * t) - np.cos(4 * t)) - 1.5 * q4 * np.cos(4 * t))
+        sxy = sigma0 * (-q2 * (0.5 * np.sin(2 * t) + np.sin(4 * t)) + 1.5 * q4 * np.sin(4 * t))
+        return np.stack([sxx, syy, sxy], 1)
+
+    return u, stress
+
+
+def lame_cylinder(p_in, ri, ro, E, nu):
+    """Plane-strain thick cylinder under internal pressure p_in (u_r = A r + B / r).
+
+    Returns u(points) -> (n, 2) and strain(points) -> (n, 3) Voigt engineering strain, centred at 0.
+    """
+    lam = E * nu / ((1 + nu) * (1 - 2 * nu))
+    mu = E / (2 * (1 + nu))
+    a = p_in * ri ** 2 / (ro ** 2 - ri ** 2)          # sigma_rr = a - b / r^2
+    b = p_in * ri ** 2 * ro ** 2 / (ro ** 2 - ri ** 2)
+    A = a / (2 * (lam + mu))
+    B = b / (2 * mu)
+
+    def u(pts):
+        r2 = np.sum(pts ** 2, axis=1)
+        return pts * (A + B / r2)[:, None]
+
+    def strain(pts):
+        r2 = np.sum(pts ** 2, axis=1)
+        x, y = pts[:, 0], pts[:, 1]
+        exx = A + B * (r2 - 2 * x * x) / r2 ** 2
+        eyy = A + B * (r2 - 2 * y * y) / r2 ** 2
+        gxy = -4 * B * x * y / r2 ** 2
+        return np.stack([exx, eyy, gxy], 1)
+
+    return u, strain
+
+
+def lame_sphere(p_in, ri, ro, E, nu):
+    """Thick spherical shell under internal pressure p_in (u_r = A r + B / r^2), centred at 0.
+
+    Returns u(points) -> (n, 3) and strain(points) -> (n, 6) Voigt engineering strain.
+    """
+    lam = E * nu / ((1 + nu) * (1 - 2 * nu))
+    mu = E / (2 * (1 + nu))
+    # sigma_rr = (3 lam + 2 mu) A - 4 mu B / r^3 ; sigma_rr(ri) = -p_in, sigma_rr(ro) = 0
+    B = p_in * ri ** 3 * ro ** 3 / (4 * mu * (ro ** 3 - ri ** 3))
+    A = 4 * mu * B / ((3 * lam + 2 * mu) * ro ** 3)
+
+    def u(pts):
+        r3 = np.sum(pts ** 2, axis=1) ** 1.5
+        return pts * (A + B / r3)[:, None]
+
+    def strain(pts):
+        r2 = np.sum(pts ** 2, axis=1)
+        r5 = r2 ** 2.5
+        r3 = r2 ** 1.5
+        g = np.empty((len(pts), 3, 3))
+        for i in range(3):
+            for j in range(3):
+                g[:, i, j] = (A + B / r3) * (i == j) - 3 * B * pts[:, i] * pts[:, j] / r5
+        return np.stack([g[:, 0, 0], g[:, 1, 1], g[:, 2, 2], 2 * g[:, 0, 1], 2 * g[:, 1, 2], 2 * g[:, 2, 0]], 1)
+
+    return u, strain

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import meshfree
-from meshfree.exact import error_norms
+from meshfree.exact import error_norms, lame_cylinder, lame_sphere
 
 
 def plate(dynamics=None, **disc):
@@ -34,29 +34,7 @@ def test_mass_matrix_sums_to_rho_area_and_rayleigh():
 
 
 def lame(p_in, ri, ro, E, nu):
-    """Plane-strain thick cylinder under internal pressure: u_r = A r + B / r."""
-    lam = E * nu / ((1 + nu) * (1 - 2 * nu))
-    mu = E / (2 * (1 + nu))
-    a = p_in * ri ** 2 / (ro ** 2 - ri ** 2)          # sigma_rr = a - b/r^2, sigma_tt = a + b/r^2
-    b = p_in * ri ** 2 * ro ** 2 / (ro ** 2 - ri ** 2)
-    A = a / (2 * (lam + mu))
-    B = b / (2 * mu)
-
-    def u(pts):
-        r = np.linalg.norm(pts, axis=1)
-        ur = A * r + B / r
-        return pts * (ur / r)[:, None]
-
-    def strain(pts):
-        r2 = np.sum(pts ** 2, axis=1)
-        x, y = pts[:, 0], pts[:, 1]
-        # u = A x + B x / r^2 -> grad
-        exx = A + B * (r2 - 2 * x * x) / r2 ** 2
-        eyy = A + B * (r2 - 2 * y * y) / r2 ** 2
-        gxy = 2 * B * (-2 * x * y) / r2 ** 2
-        return np.stack([exx, eyy, gxy], 1)
-
-    return u, strain
+    return lame_cylinder(p_in, ri, ro, E, nu)
 
 
 def annulus_scene(h, basis="linear"):
@@ -127,3 +105,25 @@ def test_visibility_restricts_neighbours_to_own_material():
     assert np.all(m.nodes[left_cols, 0] <= 1.0 + 1e-12)
     assert np.all(m.nodes[right_cols, 0] >= 1.0 - 1e-12)
     assert abs(Phi.sum(axis=1) - 1).max() < 1e-12
+
+
+def test_spherical_shell_under_pressure_3d():
+    """3D: thick spherical shell, internal pressure, exact Lame displacement prescribed (Nitsche) outside."""
+    u, strain = lame_sphere(10.0, 1.0, 2.0, 1000.0, 0.3)
+    errs = []
+    hs = [0.5, 0.35]
+    for h in hs:
+        scene = meshfree.Scene.from_dict({
+            "name": "shell", "dim": 3,
+            "geometry": {"kind": "spherical_shell", "center": [0.0, 0.0, 0.0], "inner_radius": 1.0, "outer_radius": 2.0},
+            "materials": [{"model": "isotropic", "E": 1000.0, "nu": 0.3}],
+            "loads": [{"kind": "pressure", "boundary": "inner", "value": 10.0}],
+            "constraints": [{"boundary": "outer", "method": "nitsche",
+                             "value": [lambda p, t, k=k: u(p)[:, k] for k in range(3)]}],
+            "discretization": {"spacing": h, "efgm": {"quadrature": {"scheme": "conforming", "order": 3}}}})
+        c = scene.materials["all"].stiffness(None)
+        pts, w = scene.domain.conforming_quadrature(0.3, 3)
+        errs.append(error_norms(meshfree.solve(scene), u, strain, c, pts, w))
+    rate = np.log(errs[0]["energy"] / errs[1]["energy"]) / np.log(hs[0] / hs[1])
+    assert rate > 0.5, (rate, errs)          # coarse, irregular (Fibonacci) 3D node layers: pre-asymptotic
+    assert errs[-1]["energy"] < 0.2 and errs[-1]["l2"] < 0.03, errs[-1]   # measured 0.151 and 0.021
