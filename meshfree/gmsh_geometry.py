@@ -1,0 +1,434 @@
+"""Geometry kind ``gmsh``: a domain given by a gmsh ``.geo`` or ``.msh`` file.
+
+:class:`GmshGeometry` reads the file with the gmsh Python API (``.geo`` files are parsed and meshed,
+with the mesh sizes written in the file, in a child Python process that hands over a binary ``.msh``
+file, see :func:`open_gmsh_file`; ``.msh`` files are read as they are), always with one thread so
+that the mesh is bit-reproducible, and offers what the analytic geometries of :mod:`meshfree.geometry`
+offer:
+
+* ``boundary_names``: the physical groups of dimension ``dim - 1``, by name (an unnamed group is
+  called by its tag, e.g. ``"3"``); at least one is required;
+* ``region_names``: the physical groups of dimension ``dim`` (optional);
+* ``bbox``, ``measure``, ``contains(points)``, ``on_boundary(points, name)``, ``in_region(points, name)``;
+* ``grid_nodes(h)`` returns the mesh vertices and ignores ``h`` (the node density is the mesh's);
+* ``boundary_quadrature(name, h, order)``: Gauss points on every boundary facet of the group
+  (``h`` ignored, one segment per facet, normals pointing out of the adjacent cell);
+* ``cell_quadrature(order)`` and ``conforming_quadrature(h, order)``: collapsed Gauss rules
+  (:func:`meshfree.quadrature.simplex_rule`) on the mesh simplices.
+
+Only linear simplices (triangles in 2D, tetrahedra in 3D) are accepted. Every problem with the file
+(unreadable, no elements, missing boundary groups) raises :class:`SceneError` with key
+``geometry.file``.
+
+:func:`gmsh_session` is the one place where gmsh is initialised; the FEM backend uses it too.
+"""
+
+import itertools
+import math
+import subprocess
+import sys
+import tempfile
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+
+from .errors import SceneError
+from .geometry import _Geometry
+from .quadrature import gauss_legendre, simplex_rule
+
+_SESSION_DEPTH = 0
+_SIMPLEX_TYPES = {2: 2, 3: 4}   # gmsh element type of the linear triangle / tetrahedron
+_FACET_TYPES = {2: 1, 3: 2}     # linear line / triangle
+
+
+def _import_gmsh():
+    try:
+        import gmsh
+    except ImportError as exc:  # pragma: no cover - depends on the installation
+        raise ImportError("the gmsh Python module is required for gmsh geometries and the FEM backend "
+                          "(Debian: apt-get install python3-gmsh)") from exc
+    return gmsh
+
+
+@contextmanager
+def gmsh_session(model_name="mfbench"):
+    """Initialise gmsh (quiet, one thread, no user configuration files), add a fresh model, and
+    finalise on exit. Nested sessions reuse the running gmsh and only add/remove their model."""
+    global _SESSION_DEPTH
+    gmsh = _import_gmsh()
+    outer = _SESSION_DEPTH > 0 or (hasattr(gmsh, "isInitialized") and gmsh.isInitialized())
+    if not outer:
+        try:
+            gmsh.initialize([], readConfigFiles=False, interruptible=False)
+        except TypeError:  # gmsh < 4.10 has no 'interruptible' and installs no signal handler
+            gmsh.initialize([], readConfigFiles=False)
+    _SESSION_DEPTH += 1
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.option.setNumber("General.Verbosity", 0)
+        gmsh.option.setNumber("General.NumThreads", 1)
+        for d in ("1D", "2D", "3D"):
+            gmsh.option.setNumber(f"Mesh.MaxNumThreads{d}", 1)
+        gmsh.model.add(model_name)
+        gmsh.model.setCurrent(model_name)
+        yield gmsh
+    finally:
+        _SESSION_DEPTH -= 1
+        if outer:
+            try:
+                gmsh.model.remove()
+            except Exception:  # pragma: no cover
+                pass
+        else:
+            gmsh.finalize()
+
+
+# A .geo file is parsed and meshed in a child Python process that writes a binary .msh file: gmsh's
+# .geo parser (4.8 at least) keeps unconsumed tokens after a syntax error, which would corrupt every
+# later parse in this process. Reading .msh files in-process is safe.
+_GEO_TO_MSH = r"""
+import sys
+import gmsh
+src, dst, dim = sys.argv[1], sys.argv[2], int(sys.argv[3])
+try:
+    gmsh.initialize([], readConfigFiles=False, interruptible=False)
+except TypeError:
+    gmsh.initialize([], readConfigFiles=False)
+gmsh.option.setNumber("General.Terminal", 0)
+gmsh.option.setNumber("General.NumThreads", 1)
+for d in ("1D", "2D", "3D"):
+    gmsh.option.setNumber("Mesh.MaxNumThreads" + d, 1)
+try:
+    gmsh.open(src)
+    if not len(gmsh.model.mesh.getElements(dim)[0]):
+        gmsh.model.mesh.generate(dim)
+    gmsh.option.setNumber("Mesh.SaveAll", 1)
+    gmsh.option.setNumber("Mesh.Binary", 1)
+    gmsh.option.setNumber("Mesh.MshFileVersion", 4.1)
+    gmsh.write(dst)
+except Exception as exc:
+    sys.stderr.write(str(exc).strip() or "gmsh error")
+    sys.exit(2)
+gmsh.finalize()
+"""
+
+
+def _fail_file(path, message, source):
+    raise SceneError(f"{message} ({path})", key="geometry.file", source=source)
+
+
+def _geo_to_msh(src, dst, dim, source=None):
+    proc = subprocess.run([sys.executable, "-c", _GEO_TO_MSH, str(src), str(dst), str(int(dim))],
+                          capture_output=True, text=True, cwd=str(Path(src).parent))
+    if proc.returncode != 0 or not Path(dst).is_file():
+        lines = [ln for ln in (proc.stderr or "").strip().splitlines() if ln.strip()]
+        _fail_file(src, f"gmsh cannot read or mesh the file: {lines[-1] if lines else 'unknown error'}", source)
+
+
+@contextmanager
+def open_gmsh_file(path, dim, source=None):
+    """A gmsh session whose current model holds the mesh of a .geo file (meshed in a child process
+    with the sizes of the file, one thread) or of a .msh file, with its physical groups."""
+    path = Path(path)
+    if not path.is_file():
+        _fail_file(path, "file not found", source)
+    if path.suffix not in (".geo", ".msh"):
+        _fail_file(path, "must be a .geo or .msh file", source)
+    with tempfile.TemporaryDirectory(prefix="mfbench-gmsh-") as tmp:
+        msh = path
+        if path.suffix == ".geo":
+            msh = Path(tmp) / (path.stem + ".msh")
+            _geo_to_msh(path, msh, dim, source)
+        with gmsh_session("gmsh_file") as gmsh:
+            try:
+                gmsh.open(str(msh))
+            except Exception as exc:
+                _fail_file(path, f"gmsh cannot read the file: {exc}", source)
+            yield gmsh
+
+
+def simplex_facets(dim):
+    """Local vertex indices of the facets of a simplex, facet i opposite vertex i."""
+    return [tuple(j for j in range(dim + 1) if j != i) for i in range(dim + 1)]
+
+
+class _SimplexLocator:
+    """Point location in a simplex mesh with a uniform bucket grid (vectorised, no Python loop per point)."""
+
+    def __init__(self, vertices, simplices):
+        self.v = np.asarray(vertices, dtype=float)
+        self.s = np.asarray(simplices, dtype=np.int64)
+        d = self.v.shape[1]
+        corners = self.v[self.s]                              # (nc, d+1, d)
+        lo_c, hi_c = corners.min(1), corners.max(1)
+        self.lo = lo_c.min(0)
+        ext = np.maximum(hi_c.max(0) - self.lo, 1e-300)
+        self.size = (np.prod(ext) / max(len(self.s), 1)) ** (1.0 / d) * 1.5
+        self.counts = np.maximum(1, np.ceil(ext / self.size)).astype(np.int64)
+        ilo = np.clip(np.floor((lo_c - self.lo) / self.size).astype(np.int64), 0, self.counts - 1)
+        ihi = np.clip(np.floor((hi_c - self.lo) / self.size).astype(np.int64), 0, self.counts - 1)
+        span = int((ihi - ilo).max()) + 1 if len(self.s) else 1
+        buckets, cells = [], []
+        for off in itertools.product(range(span), repeat=d):
+            idx = ilo + np.array(off)
+            ok = np.all(idx <= ihi, axis=1)
+            buckets.append(np.ravel_multi_index(idx[ok].T, self.counts))
+            cells.append(np.nonzero(ok)[0])
+        buckets, cells = np.concatenate(buckets), np.concatenate(cells)
+        order = np.argsort(buckets, kind="stable")
+        self.bucket_cells = cells[order]
+        self.offsets = np.searchsorted(buckets[order], np.arange(np.prod(self.counts) + 1))
+        J = (corners[:, 1:, :] - corners[:, :1, :]).transpose(0, 2, 1)   # columns v_i - v_0
+        det = np.linalg.det(J)
+        good = np.abs(det) > 1e-14 * self.size ** d
+        self.Jinv = np.full_like(J, np.nan)
+        self.Jinv[good] = np.linalg.inv(J[good])
+        self.J = J
+        self.v0 = corners[:, 0, :]
+        self.abs_det = np.abs(det)
+
+    def locate(self, points, tol=1e-10):
+        """Index of a simplex containing each point (-1 if none); tol on barycentric coordinates."""
+        p = np.asarray(points, dtype=float)
+        out = np.full(len(p), -1, dtype=np.int64)
+        if len(self.s) == 0 or len(p) == 0:
+            return out
+        idx = np.floor((p - self.lo) / self.size).astype(np.int64)
+        inside_grid = np.all((idx >= -1) & (idx <= self.counts), axis=1)
+        idx = np.clip(idx, 0, self.counts - 1)
+        b = np.ravel_multi_index(idx.T, self.counts)
+        start, stop = self.offsets[b], self.offsets[b + 1]
+        n_cand = np.where(inside_grid, stop - start, 0)
+        for k in range(int(n_cand.max()) if len(n_cand) else 0):
+            sel = np.nonzero((out < 0) & (n_cand > k))[0]
+            if not len(sel):
+                break
+            c = self.bucket_cells[start[sel] + k]
+            lam = np.einsum("nij,nj->ni", self.Jinv[c], p[sel] - self.v0[c])
+            lam_min = np.minimum(lam.min(1), 1.0 - lam.sum(1))
+            hit = lam_min >= -tol
+            out[sel[hit]] = c[hit]
+        return out
+
+
+class GmshGeometry(_Geometry):
+    """Domain read from a gmsh ``.geo`` or ``.msh`` file (see the module docstring)."""
+
+    def __init__(self, path, dim, source=None):
+        self.path = str(path)
+        self.dim = int(dim)
+        self.source = source
+        self._read()
+        self._prepare()
+
+    # ------------------------------------------------------------------ reading
+    def _fail(self, message):
+        _fail_file(self.path, message, self.source)
+
+    def _read(self):
+        with open_gmsh_file(self.path, self.dim, self.source) as gmsh:
+            try:
+                self._extract(gmsh)
+            except SceneError:
+                raise
+            except Exception as exc:
+                self._fail(f"gmsh failed on the file: {exc}")
+
+    def _extract(self, gmsh):
+        dim = self.dim
+        tags, coords, _ = gmsh.model.mesh.getNodes()
+        if not len(tags):
+            self._fail("the file has no mesh nodes")
+        coords = np.asarray(coords, dtype=float).reshape(-1, 3)
+        if dim == 2 and np.any(np.abs(coords[:, 2]) > 1e-12 * (1 + np.abs(coords).max())):
+            self._fail("a 2D gmsh geometry must lie in the plane z = 0")
+        index = np.full(int(np.max(tags)) + 1, -1, dtype=np.int64)
+        index[np.asarray(tags, dtype=np.int64)] = np.arange(len(tags))
+
+        def elements(d, entity=-1):
+            etypes, _, enodes = gmsh.model.mesh.getElements(d, entity)
+            want = _SIMPLEX_TYPES[dim] if d == dim else _FACET_TYPES[dim]
+            out = []
+            for t, nodes in zip(etypes, enodes):
+                if t != want:
+                    name = gmsh.model.mesh.getElementProperties(t)[0]
+                    self._fail(f"only linear simplices are supported, found {name!r} elements of dimension {d}")
+                out.append(index[np.asarray(nodes, dtype=np.int64)].reshape(-1, d + 1))
+            return np.concatenate(out) if out else np.zeros((0, d + 1), dtype=np.int64)
+
+        cells = elements(dim)
+        if not len(cells):
+            self._fail(f"the file has no {dim}D elements (is dim = {dim} right?)")
+        groups_b, groups_r = {}, {}
+        for d, target in ((dim - 1, groups_b), (dim, groups_r)):
+            for _, ptag in gmsh.model.getPhysicalGroups(d):
+                name = gmsh.model.getPhysicalName(d, ptag) or str(ptag)
+                ents = gmsh.model.getEntitiesForPhysicalGroup(d, ptag)
+                items = [elements(d, int(e)) for e in ents]
+                arr = np.concatenate(items) if items else np.zeros((0, d + 1), dtype=np.int64)
+                if name in target:
+                    arr = np.concatenate([target[name], arr])
+                target[name] = arr
+        if not groups_b:
+            self._fail(f"no physical groups of dimension {dim - 1} (named boundaries) in the file")
+        for name, arr in groups_b.items():
+            if not len(arr):
+                self._fail(f"physical group {name!r} has no mesh elements")
+        # compact the vertex numbering to the vertices used by the cells
+        used = np.unique(cells)
+        remap = np.full(len(coords), -1, dtype=np.int64)
+        remap[used] = np.arange(len(used))
+        self.vertices = coords[used, :dim].copy()
+        self.cells = remap[cells]
+        self.facets = {}
+        for name, arr in groups_b.items():
+            f = remap[arr]
+            if np.any(f < 0):
+                self._fail(f"boundary group {name!r} has nodes that belong to no {dim}D element")
+            self.facets[name] = f
+        self.region_cells = {}
+        cell_key = {tuple(sorted(c)): i for i, c in enumerate(self.cells.tolist())}
+        for name, arr in groups_r.items():
+            ids = [cell_key.get(tuple(sorted(c)), -1) for c in remap[arr].tolist()]
+            self.region_cells[name] = np.array(sorted(i for i in ids if i >= 0), dtype=np.int64)
+        self.boundary_names = tuple(self.facets)
+        self.region_names = tuple(self.region_cells)
+
+    def _prepare(self):
+        dim = self.dim
+        self._locator = _SimplexLocator(self.vertices, self.cells)
+        self._cell_volume = self._locator.abs_det / math.factorial(dim)
+        lo, hi = self.vertices.min(0), self.vertices.max(0)
+        self._lo, self._hi = lo, hi
+        self._tol = 1e-9 * float(np.linalg.norm(hi - lo))
+        # facet -> (cell, opposite vertex) for outward normals
+        self._facet_owner = {}
+        for c, cell in enumerate(self.cells.tolist()):
+            for i, loc in enumerate(simplex_facets(dim)):
+                key = tuple(sorted(cell[j] for j in loc))
+                self._facet_owner.setdefault(key, (c, cell[i]))
+        self._region_locators = {}
+
+    # ------------------------------------------------------------------ geometry interface
+    @property
+    def bbox(self):
+        return self._lo.copy(), self._hi.copy()
+
+    @property
+    def measure(self):
+        return float(np.sum(self._cell_volume))
+
+    def contains(self, points):
+        p = np.atleast_2d(np.asarray(points, dtype=float))
+        return self._locator.locate(p) >= 0
+
+    def locate(self, points):
+        """Index of a mesh cell containing each point, -1 outside."""
+        return self._locator.locate(np.atleast_2d(np.asarray(points, dtype=float)))
+
+    def in_region(self, points, name):
+        if name not in self.region_cells:
+            raise SceneError(f"gmsh geometry has no region (physical group of dimension {self.dim}) {name!r}; "
+                             f"known: {', '.join(self.region_names) or 'none'}", key="regions", source=self.source)
+        if name not in self._region_locators:
+            self._region_locators[name] = _SimplexLocator(self.vertices, self.cells[self.region_cells[name]])
+        return self._region_locators[name].locate(np.atleast_2d(np.asarray(points, dtype=float))) >= 0
+
+    def _check_name(self, name):
+        if name not in self.facets:
+            raise SceneError(f"gmsh geometry has no boundary {name!r}; known: {', '.join(self.boundary_names)}",
+                             key="geometry.file", source=self.source)
+
+    def on_boundary(self, points, name):
+        """Points within 1e-9 x (bbox diagonal) of a facet of the boundary group."""
+        self._check_name(name)
+        p = np.atleast_2d(np.asarray(points, dtype=float))
+        fv = self.vertices[self.facets[name]]                  # (nf, dim, dim)
+        out = np.zeros(len(p), dtype=bool)
+        tol = self._tol
+        chunk = max(1, 2_000_000 // max(len(fv), 1))
+        for s in range(0, len(p), chunk):
+            q = p[s:s + chunk, None, :]                         # (m, 1, dim)
+            a = fv[None, :, 0, :]
+            if self.dim == 2:
+                e = fv[None, :, 1, :] - a
+                t = np.clip(np.sum((q - a) * e, -1) / np.maximum(np.sum(e * e, -1), 1e-300), 0.0, 1.0)
+                dist = np.linalg.norm(q - a - t[..., None] * e, axis=-1)
+                out[s:s + chunk] = np.any(dist <= tol, axis=1)
+            else:
+                e1, e2 = fv[None, :, 1, :] - a, fv[None, :, 2, :] - a
+                nrm = np.cross(e1, e2)
+                area2 = np.linalg.norm(nrm, axis=-1)
+                n = nrm / np.maximum(area2, 1e-300)[..., None]
+                r = q - a
+                off_plane = np.abs(np.sum(r * n, -1))
+                # barycentric coordinates of the projection
+                d11, d12, d22 = np.sum(e1 * e1, -1), np.sum(e1 * e2, -1), np.sum(e2 * e2, -1)
+                r1, r2 = np.sum(r * e1, -1), np.sum(r * e2, -1)
+                den = np.maximum(d11 * d22 - d12 * d12, 1e-300)
+                u = (d22 * r1 - d12 * r2) / den
+                v = (d11 * r2 - d12 * r1) / den
+                lt = tol / np.maximum(np.sqrt(np.maximum(d11, d22)), 1e-300)
+                inside = (u >= -lt) & (v >= -lt) & (u + v <= 1 + lt)
+                out[s:s + chunk] = np.any((off_plane <= tol) & inside, axis=1)
+        return out
+
+    def grid_nodes(self, h):
+        """The mesh vertices (n, dim); ``h`` is ignored: the node density is that of the gmsh mesh."""
+        return self.vertices.copy()
+
+    def facet_normals(self, name):
+        """Unit normals (nf, dim) and measures (nf,) of the facets of a boundary group, pointing away
+        from the adjacent cell (outward on the domain boundary)."""
+        self._check_name(name)
+        f = self.facets[name]
+        fv = self.vertices[f]
+        if self.dim == 2:
+            e = fv[:, 1] - fv[:, 0]
+            nrm = np.stack([e[:, 1], -e[:, 0]], 1)
+            size = np.linalg.norm(nrm, axis=1)
+        else:
+            nrm = np.cross(fv[:, 1] - fv[:, 0], fv[:, 2] - fv[:, 0])
+            size = 0.5 * np.linalg.norm(nrm, axis=1)
+        n = nrm / np.maximum(np.linalg.norm(nrm, axis=1), 1e-300)[:, None]
+        for k, facet in enumerate(f.tolist()):
+            owner = self._facet_owner.get(tuple(sorted(facet)))
+            if owner is None:
+                raise SceneError(f"boundary group {name!r} has a facet that is not a face of any cell",
+                                 key="geometry.file", source=self.source)
+            opposite = self.vertices[owner[1]]
+            if np.dot(n[k], opposite - fv[k, 0]) > 0:
+                n[k] = -n[k]
+        return n, size
+
+    def boundary_quadrature(self, name, h, order):
+        """Gauss points on the facets of a boundary group: points, weights, outward normals, facet index.
+        ``h`` is ignored (one segment per mesh facet)."""
+        normals, size = self.facet_normals(name)
+        fv = self.vertices[self.facets[name]]
+        nf = len(fv)
+        if self.dim == 2:
+            t, w = gauss_legendre(order)
+            pts = fv[:, None, 0, :] + t[None, :, None] * (fv[:, None, 1, :] - fv[:, None, 0, :])
+            weights = w[None, :] * size[:, None]
+        else:
+            ref, w = simplex_rule(order, 2)
+            pts = (fv[:, None, 0, :] + ref[None, :, 0, None] * (fv[:, None, 1, :] - fv[:, None, 0, :])
+                   + ref[None, :, 1, None] * (fv[:, None, 2, :] - fv[:, None, 0, :]))
+            weights = 2.0 * w[None, :] * size[:, None]
+        nq = weights.shape[1]
+        return (pts.reshape(-1, self.dim), weights.reshape(-1), np.repeat(normals, nq, axis=0),
+                np.repeat(np.arange(nf), nq))
+
+    def cell_quadrature(self, order):
+        """Collapsed Gauss rule with ``order`` points per direction on every mesh simplex: (points, weights)."""
+        ref, w = simplex_rule(order, self.dim)
+        loc = self._locator
+        pts = loc.v0[:, None, :] + np.einsum("cij,qj->cqi", loc.J, ref)
+        weights = w[None, :] * loc.abs_det[:, None]
+        return pts.reshape(-1, self.dim), weights.reshape(-1)
+
+    def conforming_quadrature(self, h, order):
+        """Same as :meth:`cell_quadrature` (the mesh is the exact geometry); ``h`` is ignored."""
+        return self.cell_quadrature(order)
