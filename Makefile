@@ -9,7 +9,7 @@ DEB_PACKAGES := python3-dolfinx python3-gmsh python3-meshio python3-scipy python
   python3-mpmath python3-skimage
 STAMP := $(VENV)/.installed
 
-.PHONY: install test reproduce bench clean-venv
+.PHONY: install test reproduce bench clean-venv test-debian13
 
 install: $(STAMP)
 
@@ -31,3 +31,7 @@ bench: install
 
 clean-venv:
 	rm -rf $(VENV)
+
+# FEM test subset on Debian 13 (dolfinx 0.9, numpy 2) in a debootstrap chroot (as root; ~3 GB).
+test-debian13:
+	bash scripts/debian13.sh

@@ -30,39 +30,34 @@ def load_config(path=HERE / "config.toml"):
     return tomllib.loads(Path(path).read_text())
 
 
-def fitting_scene(cfg, nodes, visibility):
-    """A scene with the plate, the two materials split at the interface and the given nodes."""
+def fem_scene(cfg, nodes):
+    """The plate with the given nodes, for the FEM backend's triangulation of exactly those nodes."""
     Lx, Ly = cfg["domain"]["size"]
-    xi = cfg["domain"]["interface_x"]
     return meshfree.Scene.from_dict({
         "name": "fiber_fitting", "dim": 2,
         "geometry": {"kind": "rectangle", "origin": [0.0, 0.0], "size": [Lx, Ly]},
-        "regions": [{"name": "left", "box": [[0.0, xi], [0.0, Ly]]}],
-        "materials": [{"region": "left", "model": "isotropic", "E": 1.0, "nu": 0.3},
-                      {"model": "isotropic", "E": 1.0, "nu": 0.3}],
+        "materials": [{"model": "isotropic", "E": 1.0, "nu": 0.3}],
         "discretization": {"spacing": Lx / (len(np.unique(nodes[:, 0])) - 1), "nodes": nodes.tolist(),
-                           "efgm": {"visibility": visibility, "dilation": cfg["efgm"]["dilation"],
-                                    "basis": cfg["efgm"]["basis"], "max_growth_steps": 40},
-                           "fem": {"mesh": "nodes"}}})
+                           "fem": {"mesh": "nodes", "degree": 1}}})
 
 
-def true_angles(cfg, field, points):
-    xi = cfg["domain"]["interface_x"]
+def material_label(cfg, interface, points):
+    """0 left of the interface curve x = g(y) (inclusive), 1 right of it."""
+    g = Expression(cfg["interfaces"][interface])(points)
+    return (points[:, 0] > g).astype(int)
+
+
+def true_angles(cfg, interface, field, points):
     f = cfg["fields"][field]
     left = Expression(f["left"])(points)
     right = Expression(f["right"])(points)
-    return np.where(points[:, 0] <= xi, left, right)
+    return np.where(material_label(cfg, interface, points) == 0, left, right)
 
 
 def node_grid(cfg, nx, ny):
     Lx, Ly = cfg["domain"]["size"]
     x, y = np.meshgrid(np.linspace(0, Lx, nx), np.linspace(0, Ly, ny), indexing="ij")
-    nodes = np.column_stack([x.ravel(), y.ravel()])
-    # keep nodes off the interface so every node has one material (the paper's set-up)
-    xi = cfg["domain"]["interface_x"]
-    on = np.abs(nodes[:, 0] - xi) < 1e-12
-    nodes[on, 0] -= 1e-3 * Lx / (nx - 1)
-    return nodes
+    return np.column_stack([x.ravel(), y.ravel()])
 
 
 def eval_grid(cfg, quick):
@@ -74,24 +69,36 @@ def eval_grid(cfg, quick):
     return np.column_stack([X.ravel(), Y.ravel()])
 
 
-def interpolation(method, cfg, nodes, points):
-    """(Phi (m, n_model_nodes), model_nodes) for a method, through the backends' Model contract."""
+def interpolation(method, cfg, interface, nodes, points):
+    """(Phi (m, n_model_nodes), model_nodes) for a method: the FEM backend's P1 interpolation over a
+    triangulation of exactly these nodes, or EFGM (MLS) shape functions with or without visibility."""
     if method == "fem_p1":
         import fem_reference
-        model = fem_reference.discretize(fitting_scene(cfg, nodes, False))
-    else:
-        model = meshfree.discretize(fitting_scene(cfg, nodes, method == "efgm"))
-    return model.interpolation(points), np.asarray(model.nodes)
+        model = fem_reference.discretize(fem_scene(cfg, nodes))
+        return model.interpolation(points), np.asarray(model.nodes)
+    labels = {}
+    if method == "efgm":
+        labels = {"node_labels": material_label(cfg, interface, nodes),
+                  "point_labels": material_label(cfg, interface, points)}
+    Phi = fibers.efgm_fibre_interpolation(nodes, points, dilation=cfg["efgm"]["dilation"],
+                                          basis=cfg["efgm"]["basis"], **labels)
+    return Phi, nodes
 
 
-def run_case(cfg, field, method, nx, ny, points, truth):
+def fit(Phi, nodal_angles, representation):
+    if representation == "doubled":
+        return fibers.fit_orientations(Phi, nodal_angles)
+    return Phi @ nodal_angles
+
+
+def run_case(cfg, interface, field, method, representation, nx, ny, points, truth):
     nodes = node_grid(cfg, nx, ny)
-    Phi, model_nodes = interpolation(method, cfg, nodes, points)
-    fit = fibers.fit_orientations(Phi, true_angles(cfg, field, model_nodes))
-    err = fibers.axial_difference(fit, truth)
+    Phi, model_nodes = interpolation(method, cfg, interface, nodes, points)
+    fitted = fit(Phi, true_angles(cfg, interface, field, model_nodes), representation)
+    err = fibers.axial_difference(fitted, truth)
     undetermined = ~np.isfinite(err)
     err = np.where(undetermined, 90.0, err)      # a vanishing doubled-angle vector: no orientation at all
-    return fit, err, undetermined
+    return fitted, err, undetermined
 
 
 def summarise(err, mask):
@@ -99,13 +106,14 @@ def summarise(err, mask):
     return {"mean_deg": float(np.mean(e)), "sd_deg": float(np.std(e)), "max_deg": float(np.max(e))}
 
 
-def figure_fig2(cfg, points, shape, fits, truth, nodes, node_angles, out):
+def figure_fig2(cfg, interface, points, shape, fits, truth, nodes, node_angles, out, representation):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from scipy.spatial import Delaunay
     Lx, Ly = cfg["domain"]["size"]
-    xi = cfg["domain"]["interface_x"]
+    ys = np.linspace(0, Ly, 100)
+    xs = Expression(cfg["interfaces"][interface])(np.column_stack([np.zeros_like(ys), ys]))
     stride = max(1, shape[0] // 20)
     X = points[:, 0].reshape(shape)[::stride, ::stride]
     Y = points[:, 1].reshape(shape)[::stride, ::stride]
@@ -116,14 +124,15 @@ def figure_fig2(cfg, points, shape, fits, truth, nodes, node_angles, out):
                   headaxislength=0, scale=30, width=0.004)
 
     fig, axes = plt.subplots(2, 2, figsize=(10, 5.6))
-    panels = [("ground truth (interface in blue)", truth), ("8 nodes with their fibres", None),
-              ("EFGM (visibility), 8 nodes", fits["efgm"]), ("linear FEM, same 8 nodes", fits["fem_p1"])]
+    n = len(nodes)
+    panels = [("ground truth (interface in blue)", truth), (f"{n} nodes with their fibres", None),
+              (f"EFGM (visibility), {n} nodes", fits["efgm"]), (f"linear FEM, same {n} nodes", fits["fem_p1"])]
     for ax, (title, ang) in zip(axes.ravel(), panels):
         ax.set_xlim(0, Lx)
         ax.set_ylim(0, Ly)
         ax.set_aspect("equal")
         ax.set_title(title, fontsize=10)
-        ax.axvline(xi, color="tab:blue", lw=1.5)
+        ax.plot(xs, ys, color="tab:blue", lw=1.5)
         if ang is not None:
             fibres(ax, ang, "k")
         else:
@@ -134,6 +143,7 @@ def figure_fig2(cfg, points, shape, fits, truth, nodes, node_angles, out):
         if title.startswith("linear FEM"):
             tri = Delaunay(nodes)
             ax.triplot(nodes[:, 0], nodes[:, 1], tri.simplices, color="r", lw=0.8)
+    fig.suptitle(f"Fig. 2 analogue: {interface} interface, fits of the {representation} angle", fontsize=10)
     save_figure(fig, out)
 
 
@@ -141,53 +151,63 @@ def figure_sweep(df, out):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), sharey=True)
-    for ax, field in zip(axes, sorted(df.field.unique())):
+    combos = sorted({(i, f) for i, f in zip(df.interface, df.field)})
+    fig, axes = plt.subplots(1, len(combos), figsize=(4 * len(combos), 3.8), sharey=True, squeeze=False)
+    for ax, (interface, field) in zip(axes[0], combos):
         for method, style in zip(METHODS, ("o-", "s--", "^-")):
             for zone, alpha in (("all", 1.0), ("band", 0.5)):
-                d = df[(df.field == field) & (df.method == method) & (df.zone == zone)]
-                ax.loglog(d.n_nodes, d.mean_deg.clip(lower=1e-6), style, alpha=alpha,
+                d = df[(df.interface == interface) & (df.field == field) & (df.method == method)
+                       & (df.zone == zone) & (df.representation == "doubled")]
+                ax.loglog(d.n_nodes, d.mean_deg.clip(lower=1e-3), style, alpha=alpha,
                           label=f"{method} ({zone})")
-        ax.set_title(f"{field} fibre field")
+        ax.set_title(f"{interface} interface, {field} field", fontsize=9)
         ax.set_xlabel("nodes")
         ax.grid(True, which="both", alpha=0.3)
-    axes[0].set_ylabel("mean axial angle error (deg)")
-    axes[1].legend(fontsize=7)
+    axes[0, 0].set_ylabel("mean axial angle error (deg), floor 1e-3")
+    axes[0, -1].legend(fontsize=7)
     save_figure(fig, out)
 
 
 def write_readme(df, out, quick):
-    def val(field, method, n, zone="all", col="mean_deg"):
-        d = df[(df.field == field) & (df.method == method) & (df.n_nodes == n) & (df.zone == zone)]
+    def val(method, n, interface="straight", field="constant", rep="doubled", zone="all", col="mean_deg"):
+        d = df[(df.interface == interface) & (df.field == field) & (df.method == method) & (df.n_nodes == n)
+               & (df.zone == zone) & (df.representation == rep)]
         return float(d[col].iloc[0])
     n8 = int(df.n_nodes.min())
-    e, f, nv = val("constant", "efgm", n8), val("constant", "fem_p1", n8), val("constant", "efgm_no_visibility", n8)
+    e, f, nv = val("efgm", n8), val("fem_p1", n8), val("efgm_no_visibility", n8)
+    fr = val("fem_p1", n8, rep="raw")
+    ec, fc = val("efgm", n8, "curved", "smooth"), val("fem_p1", n8, "curved", "smooth")
     lines = [
         "# Fibre fitting (paper Fig. 2) — generated by `python -m studies.fiber_fitting`" + (" --quick" if quick else ""),
         "",
         f"**With the paper's {n8} nodes and -45/+45 deg fibres, the mean axial angle error is {e:.3g} deg for EFGM "
         f"with visibility, {f:.3g} deg for linear FEM over the same nodes and {nv:.3g} deg for EFGM without "
-        "visibility.**",
+        f"visibility (doubled-angle fit). Interpolating the raw angle instead, FEM's error is {fr:.3g} deg. "
+        f"Curved interface with smoothly varying fibres: EFGM {ec:.3g} deg, FEM {fc:.3g} deg.**",
         "",
         "The paper's claim (meshfree fits the discontinuous fibre field well with 8 nodes, FEM does not) "
         + ("holds here: " if e < f else "does not hold here: ")
-        + f"EFGM/FEM mean-error ratio {e / max(f, 1e-300):.3g} at {n8} nodes. The advantage comes from visibility "
+        + f"EFGM/FEM mean-error ratio {e / max(f, 1e-300):.3g} at {n8} nodes (curved/smooth case "
+        f"{ec / max(fc, 1e-300):.3g}). The advantage comes from visibility "
         "(a point uses only nodes of its own material), not from the MLS approximation itself: without visibility "
         "EFGM blends the two materials like FEM does.",
         "",
         "Angles are axial; they are fitted through the doubled-angle vector (cos 2t, sin 2t). For the paper's "
         "orthogonal fibres (-45/+45) the doubled vectors are antiparallel, so any blend flips between the two "
         "angles: errors are 0 or 90 deg, and the mean error is 90 deg times the fraction of the plate that flips "
-        "(a vanishing vector, i.e. no orientation, also counts 90 deg).",
+        "(a vanishing vector, i.e. no orientation, also counts 90 deg). On the paper's symmetric grid the flip "
+        "falls exactly on the straight interface, so FEM looks perfect with the doubled angle and poor with the "
+        "raw angle: much of the deviation in the paper's Fig. 2 is a property of the angle representation.",
         "",
-        "| field | method | nodes | mean (deg) | sd | max | band mean |",
-        "|---|---|---|---|---|---|---|",
+        "| interface | field | representation | method | nodes | mean (deg) | sd | max | band mean |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
-    for (field, method, n), d in df.groupby(["field", "method", "n_nodes"], sort=True):
+    for (interface, field, rep, method, n), d in df.groupby(["interface", "field", "representation", "method",
+                                                            "n_nodes"], sort=True):
         a = d[d.zone == "all"].iloc[0]
         b = d[d.zone == "band"].iloc[0]
-        lines.append(f"| {field} | {method} | {n} | {a.mean_deg:.3g} | {a.sd_deg:.3g} | {a.max_deg:.3g} | "
-                     f"{b.mean_deg:.3g} |")
+        lines.append(f"| {interface} | {field} | {rep} | {method} | {n} | {a.mean_deg:.3g} | {a.sd_deg:.3g} | "
+                     f"{a.max_deg:.3g} | {b.mean_deg:.3g} |")
     lines += ["", "Figures: `fig2.png` (Fig. 2 analogue), `error_vs_nodes.png`. Table: `errors.csv`. "
               "Parameters: `config.toml` (copied in `provenance.json`)."]
     atomic_write_text(out / "README.md", "\n".join(lines) + "\n")
@@ -202,28 +222,35 @@ def main(argv=None):
     out = results_dir("fiber_fitting", args.quick)
     points = eval_grid(cfg, args.quick)
     shape = tuple(cfg["evaluation"]["quick_grid" if args.quick else "grid"])
-    band = np.abs(points[:, 0] - cfg["domain"]["interface_x"]) <= cfg["evaluation"]["band"]
     grids = cfg["sweep"]["quick_node_grids" if args.quick else "node_grids"]
     rows, timings, fig_fits = [], {}, {}
-    cases = [(f, m, g) for f in sorted(cfg["fields"]) for g in grids for m in METHODS]
-    for field, method, (nx, ny) in tqdm(cases, desc="fiber_fitting", disable=None):
-        truth = true_angles(cfg, field, points)
+    cases = [(i, f, r, m, g) for i in cfg["interfaces"] for f in sorted(cfg["fields"])
+             for r in cfg["representation"]["names"] for g in grids for m in METHODS]
+    for interface, field, rep, method, (nx, ny) in tqdm(cases, desc="fiber_fitting", disable=None):
+        xi = Expression(cfg["interfaces"][interface])(points)
+        band = np.abs(points[:, 0] - xi) <= cfg["evaluation"]["band"]
+        truth = true_angles(cfg, interface, field, points)
         start = time.perf_counter()
-        fit, err, undetermined = run_case(cfg, field, method, nx, ny, points, truth)
-        timings[f"{field}/{method}/{nx}x{ny}"] = time.perf_counter() - start
+        fitted, err, undetermined = run_case(cfg, interface, field, method, rep, nx, ny, points, truth)
+        timings[f"{interface}/{field}/{rep}/{method}/{nx}x{ny}"] = time.perf_counter() - start
         for zone, mask in (("all", np.ones(len(points), bool)), ("band", band)):
-            rows.append({"field": field, "method": method, "n_nodes": nx * ny, "zone": zone,
-                         **summarise(err, mask), "undetermined_fraction": float(np.mean(undetermined[mask]))})
-        if field == "constant" and (nx, ny) == tuple(grids[0]):
-            fig_fits[method] = fit
+            rows.append({"interface": interface, "field": field, "representation": rep, "method": method,
+                         "n_nodes": nx * ny, "zone": zone, **summarise(err, mask),
+                         "undetermined_fraction": float(np.mean(undetermined[mask]))})
+        if (interface, field, rep) in (("straight", "constant", "raw"), ("curved", "smooth", "doubled")) \
+                and (nx, ny) == tuple(grids[0]):
+            fig_fits[(interface, field, rep, method)] = fitted
     df = pd.DataFrame(rows)
     if not np.all(np.isfinite(df[["mean_deg", "sd_deg", "max_deg"]].to_numpy())):
         print("error: non-finite error statistics", file=sys.stderr)
         return 1
     write_csv(df, out / "errors.csv")
     nodes8 = node_grid(cfg, *grids[0])
-    figure_fig2(cfg, points, shape, fig_fits, true_angles(cfg, "constant", points), nodes8,
-                true_angles(cfg, "constant", nodes8), out / "fig2")
+    for (interface, field, rep), name in ((("straight", "constant", "raw"), "fig2"),
+                                          (("curved", "smooth", "doubled"), "fig2_curved")):
+        fits = {m: fig_fits[(interface, field, rep, m)] for m in METHODS}
+        figure_fig2(cfg, interface, points, shape, fits, true_angles(cfg, interface, field, points), nodes8,
+                    true_angles(cfg, interface, field, nodes8), out / name, rep)
     figure_sweep(df, out / "error_vs_nodes")
     write_json(provenance(seed=cfg.get("seed"), parameters=cfg, timestamp=False), out / "provenance.json")
     write_json({"seconds": timings}, out / "timings.json")
