@@ -191,8 +191,8 @@ class FilterModel:
         self.model = model
         n = model.K.shape[0]
         Kt = (model.K + model.Kb).tocsr()
-        self.system = statespace.discretize(model.M, model.C, Kt, float(frame_times(cfg)[1]),
-                                            process_noise=cfg["filter"]["process_noise"])
+        # W = q I enters Q_d linearly, so Q_d is computed once for q = 1 and scaled per run
+        self.system = statespace.discretize(model.M, model.C, Kt, float(frame_times(cfg)[1]), process_noise=1.0)
         Phi_e = model.interpolation(nodes[edge])
         Hu = sp.kron(Phi_e, sp.identity(2)).toarray()
         self.H = np.hstack([Hu, np.zeros_like(Hu)])
@@ -217,17 +217,32 @@ class FilterModel:
                     cols.append(be.discretize(model_scene(cfg, anisotropic, {e: value})).Rb)
         return np.column_stack(cols)
 
-    def run(self, y, cfg, sigma2):
-        """Filtered and RTS-smoothed nodal displacements (frames, 66, 2) for measurements y (frames, 24)."""
-        from meshfree.kalman import kalman_filter, rts_smoother
-        A, B, Q = self.system
+    def _args(self, y, cfg, sigma2, q):
+        A, B, Q1 = self.system
         u = None
         if cfg["filter"]["input"] == "measurements":
             u = (B @ (self.L @ y[:-1].T)).T
         R = sigma2 * np.eye(y.shape[1])
         x0 = np.zeros(2 * self.n)
         P0 = cfg["filter"]["initial_variance"] * np.eye(2 * self.n)
-        xf, _ = kalman_filter(y, A, self.H, Q, R, x0, P0, u)
-        xs, _ = rts_smoother(y, A, self.H, Q, R, x0, P0, u)
+        return (y, A, self.H, q * Q1, R, x0, P0, u)
+
+    def log_likelihood(self, y, cfg, sigma2, q):
+        """Innovation log-likelihood of measurements y under process-noise level q."""
+        from meshfree.kalman import kalman_filter
+        return kalman_filter(*self._args(y, cfg, sigma2, q), return_loglik=True)[2]
+
+    def calibrate(self, y, cfg, sigma2):
+        """Process-noise level q maximising the likelihood of a calibration sequence over cfg's grid."""
+        grid = cfg["filter"]["calibration_grid"]
+        ll = [self.log_likelihood(y, cfg, sigma2, q) for q in grid]
+        return float(grid[int(np.argmax(ll))]), ll
+
+    def run(self, y, cfg, sigma2, q):
+        """Filtered and RTS-smoothed nodal displacements (frames, 66, 2) for measurements y (frames, 24)."""
+        from meshfree.kalman import kalman_filter, rts_smoother
+        args = self._args(y, cfg, sigma2, q)
+        xf, _ = kalman_filter(*args)
+        xs, _ = rts_smoother(*args)
         to_nodes = lambda X: np.stack([self.Phi_nodes @ x[:self.n].reshape(-1, 2) for x in X])
         return to_nodes(xf), to_nodes(xs)

@@ -122,7 +122,33 @@ def figure_fig7(cfg, truth_nodes, y_noisy, edge, out):
         save_figure(fig, out / f"fig7{tag}")
 
 
-def write_readme(out, tables, mc, cfg, n_seeds, quick, truth_stats):
+def figure_sensitivity(sens, q_used, out):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for table in sorted(sens.table.unique()):
+        d = sens[sens.table == table]
+        e = d[d.method == "efgm"].set_index("q").total_mean
+        f = d[d.method == "fem"].set_index("q").total_mean
+        label = f"Table {table} ({'anisotropic' if TABLES[table] else 'isotropic'})"
+        axes[0].loglog(e.index, e, "o-", label=f"EFGM, {label}")
+        axes[0].loglog(f.index, f, "s--", label=f"FEM, {label}")
+        axes[1].semilogx(e.index, e / f, "o-", label=label)
+        for m, mk in (("efgm", "o"), ("fem", "s")):
+            axes[0].axvline(q_used[(table, m)], color="0.8", lw=0.8)
+    axes[1].axhline(1.0, color="k", lw=0.8)
+    axes[1].axhline(0.66, color="0.55", ls=":", label="paper, anisotropic")
+    axes[0].set_xlabel("process-noise level q")
+    axes[1].set_xlabel("process-noise level q")
+    axes[0].set_ylabel("total mean error")
+    axes[1].set_ylabel("EFGM / FEM")
+    axes[0].legend(fontsize=6)
+    axes[1].legend(fontsize=7)
+    save_figure(fig, out)
+
+
+def write_readme(out, tables, mc, cfg, n_seeds, quick, truth_stats, q_used, sens):
     def total(t, m):
         d = tables[t]
         return float(d[d.frame == "total"][f"{m}_mean"].iloc[0])
@@ -162,6 +188,24 @@ def write_readme(out, tables, mc, cfg, n_seeds, quick, truth_stats):
         "Errors are nodal position differences to the ground truth in the plate's length unit (node spacing "
         "h = 1/7); the paper does not state its unit, so absolute values are not comparable, ratios are.",
         "",
+        "The ranking depends on the process-noise level q more than on anything else (`sensitivity_q.png`): "
+        "EFGM/FEM ratio of total mean errors (filtered, first seeds) per q:",
+        "",
+        "| q | " + " | ".join(f"Table {t}" for t in sorted(TABLES)) + " |",
+        "|---|" + "---|" * len(TABLES),
+    ]
+    for q, d in sens.groupby("q"):
+        cells = []
+        for t in sorted(TABLES):
+            dt = d[d.table == t].set_index("method").total_mean
+            cells.append(f"{dt['efgm'] / dt['fem']:.3f}")
+        lines.append(f"| {q:g} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "Process-noise levels used (likelihood-calibrated on seed "
+        f"{cfg['seed'] - 1} unless fixed in config.toml): "
+        + ", ".join(f"Table {t} {m.upper()} q = {q:g}" for (t, m), q in sorted(q_used.items())) + ".",
+        "",
         "| table | method | estimate | mean total error over seeds | 95 % half-width |",
         "|---|---|---|---|---|",
     ]
@@ -186,7 +230,7 @@ def write_readme(out, tables, mc, cfg, n_seeds, quick, truth_stats):
         "R^b = alpha int Phi^T ubar (ubar piecewise linear between edge nodes) held over each frame interval, and "
         "are also the filter's measurements (D = edge-node rows of the interpolation matrix).",
         f"- State space: exact zero-order-hold discretisation (meshfree.statespace) of M, C, K + K^b; white force "
-        f"noise W = {cfg['filter']['process_noise']:g} I; prior x0 = 0, P0 = {cfg['filter']['initial_variance']:g} I.",
+        f"noise W = q I (q above); prior x0 = 0, P0 = {cfg['filter']['initial_variance']:g} I.",
         "",
         "Files: `table1.csv`, `table2.csv` (paper layout with published values and ratios), `montecarlo.csv`, "
         "`errors_per_frame.png`, `fig7a.png`, `fig7b.png`, `provenance.json`; timings in `timings.json`.",
@@ -224,6 +268,12 @@ def main(argv=None):
             L = fm.L                                  # R^b does not depend on the material
             filters[(table, method)] = fm
     timings["models"] = time.perf_counter() - t1
+    # process-noise level per model: calibrated by likelihood on a separate noise realisation, or fixed
+    y_cal = measurements(truth, edge, sigma2, np.random.default_rng(cfg["seed"] - 1))
+    q_used = {}
+    for key, fm in filters.items():
+        qn = cfg["filter"]["process_noise"]
+        q_used[key] = fm.calibrate(y_cal, cfg, sigma2)[0] if qn == "calibrate" else float(qn)
     t2 = time.perf_counter()
     per_seed = []
     tables = {}
@@ -234,7 +284,7 @@ def main(argv=None):
         if k == 0:
             first["y"] = y
         for (table, method), fm in filters.items():
-            filt, smooth = fm.run(y, cfg, sigma2)
+            filt, smooth = fm.run(y, cfg, sigma2, q_used[(table, method)])
             for kind, est in (("filtered", filt), ("smoothed", smooth)):
                 err = nodal_errors(est, truth)
                 per_seed.append({"seed": cfg["seed"] + k, "table": table, "method": method, "estimate": kind,
@@ -242,6 +292,19 @@ def main(argv=None):
                 if k == 0 and kind == "filtered":
                     first[(table, method)] = err
     timings["filters"] = time.perf_counter() - t2
+    t3 = time.perf_counter()
+    sens = []
+    n_sens = min(n_seeds, cfg["montecarlo"]["sensitivity_seeds"])
+    for q in cfg["filter"]["calibration_grid"]:
+        for k in range(n_sens):
+            y = measurements(truth, edge, sigma2, np.random.default_rng(cfg["seed"] + k))
+            for (table, method), fm in filters.items():
+                filt, _ = fm.run(y, cfg, sigma2, q)
+                sens.append({"q": q, "seed": cfg["seed"] + k, "table": table, "method": method,
+                             "total_mean": float(nodal_errors(filt, truth).mean())})
+    sens = pd.DataFrame(sens).groupby(["q", "table", "method"], as_index=False).total_mean.mean()
+    write_csv(sens, out / "sensitivity_q.csv")
+    timings["sensitivity"] = time.perf_counter() - t3
     for table in TABLES:
         errs = {m: first[(table, m)] for m in args.backend if (table, m) in first}
         tables[table] = frame_table(errs, published, table)
@@ -265,9 +328,12 @@ def main(argv=None):
         print("error: non-finite errors in the Kalman study", file=sys.stderr)
         return 1
     figure_errors(tables, published, out / "errors_per_frame")
+    figure_sensitivity(sens, q_used, out / "sensitivity_q")
+    write_csv(pd.DataFrame([{"table": t, "method": m, "q": q} for (t, m), q in sorted(q_used.items())]),
+              out / "process_noise.csv")
     figure_fig7(cfg, truth, first["y"], edge, out)
     if set(args.backend) == {"efgm", "fem"}:
-        write_readme(out, tables, mc, cfg, n_seeds, args.quick, truth_stats)
+        write_readme(out, tables, mc, cfg, n_seeds, args.quick, truth_stats, q_used, sens)
     write_json(provenance(seed=cfg["seed"], parameters=cfg | {"seeds": n_seeds, "backends": args.backend},
                           timestamp=False), out / "provenance.json")
     timings["total"] = time.perf_counter() - t0
