@@ -77,3 +77,25 @@ class Result:
     def strain_energy(self):
         """U^T K U / 2 with the bulk stiffness only (no boundary-condition terms)."""
         return 0.5 * float(self.U @ (self.model.K @ self.U))
+
+
+def reset_rss_high_water():
+    """Reset the kernel's peak-RSS counter of this process (Linux /proc/self/clear_refs); False if unsupported."""
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def rss_high_water_mb():
+    """Peak RSS since the last :func:`reset_rss_high_water` (VmHWM, MiB); falls back to :func:`peak_rss_mb`."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return peak_rss_mb()

@@ -1,4 +1,7 @@
-"""Quick modes of the studies run in the test suite; their tables are checked for shape and ceilings."""
+"""``make reproduce QUICK=1`` runs in the test suite: every study at small sizes, then the report.
+
+Each study's tables are checked for their shape, for finite values and against ceilings.
+"""
 
 import numpy as np
 import pandas as pd
@@ -10,17 +13,37 @@ QUICK = REPO / "results" / "_quick"
 
 
 @pytest.fixture(scope="module")
-def fiber():
-    from studies import fiber_fitting
-    assert fiber_fitting.main(["--quick"]) == 0
-    return pd.read_csv(QUICK / "fiber_fitting" / "errors.csv")
+def reproduced():
+    from studies import reproduce
+    assert reproduce.main(["--quick"]) == 0
+    return QUICK
 
 
-def test_fiber_fitting_quick(fiber):
+def finite(df, cols):
+    return np.all(np.isfinite(df[cols].to_numpy(dtype=float)))
+
+
+def test_report_is_complete(reproduced):
+    text = (reproduced / "REPORT.md").read_text()
+    for title in ("Where the paper's claims hold", "Modelling choices", "Provenance", "Kalman", "Fibre", "snake",
+                  "trade-off", "extremes"):
+        assert title in text, title
+    assert "| kalman |" in text and "| fiber_fitting |" in text and "| snake |" in text and "| tradeoff |" in text
+    html = (reproduced / "REPORT.html").read_text()
+    assert "<table>" in html and "<img" in html
+    for csv in reproduced.glob("*/*.csv"):
+        df = pd.read_csv(csv)
+        num = df.select_dtypes("number")
+        if csv.name in ("table1.csv", "table2.csv", "time_to_accuracy.csv"):
+            continue             # published values are missing where the paper has none; inf = not reached
+        assert np.all(np.isfinite(num.to_numpy(dtype=float))), csv
+
+
+def test_fiber_fitting_quick(reproduced):
+    fiber = pd.read_csv(reproduced / "fiber_fitting" / "errors.csv")
     assert set(fiber.method) == {"efgm", "efgm_no_visibility", "fem_p1"}
     assert set(fiber.interface) == {"straight", "curved"}
-    assert np.all(np.isfinite(fiber[["mean_deg", "sd_deg", "max_deg"]].to_numpy()))
-    assert fiber.max_deg.max() <= 90.0
+    assert finite(fiber, ["mean_deg", "sd_deg", "max_deg"]) and fiber.max_deg.max() <= 90.0
     d = fiber[(fiber.zone == "all") & (fiber.representation == "doubled")]
     efgm = d[d.method == "efgm"].set_index(["interface", "field", "n_nodes"]).mean_deg
     fem = d[d.method == "fem_p1"].set_index(["interface", "field", "n_nodes"]).mean_deg
@@ -29,41 +52,46 @@ def test_fiber_fitting_quick(fiber):
     assert efgm.max() < 1.0
     assert (efgm.loc["curved"] < fem.loc["curved"]).all()
     for name in ("README.md", "fig2.png", "fig2.pdf", "fig2_curved.png", "error_vs_nodes.png", "provenance.json"):
-        assert (QUICK / "fiber_fitting" / name).exists()
+        assert (reproduced / "fiber_fitting" / name).exists()
 
 
-def test_fiber_fitting_tables_are_reproducible(fiber):
+def test_fiber_fitting_tables_are_reproducible(reproduced):
     from studies import fiber_fitting
-    first = (QUICK / "fiber_fitting" / "errors.csv").read_bytes()
+    first = (reproduced / "fiber_fitting" / "errors.csv").read_bytes()
     assert fiber_fitting.main(["--quick"]) == 0
-    assert (QUICK / "fiber_fitting" / "errors.csv").read_bytes() == first
+    assert (reproduced / "fiber_fitting" / "errors.csv").read_bytes() == first
 
 
-def test_snake_quick():
-    from studies import snake
-    assert snake.main(["--quick"]) == 0
-    df = pd.read_csv(QUICK / "snake" / "results.csv")
+def test_snake_quick(reproduced):
+    df = pd.read_csv(reproduced / "snake" / "results.csv")
     assert set(df.method) == {"efgm", "fem_p1", "skimage_outer"}
     body = df[df.method != "skimage_outer"]
-    assert np.all(np.isfinite(body[["mean_dist", "sd_dist", "max_dist"]].to_numpy()))
+    assert finite(body, ["mean_dist", "sd_dist", "max_dist"])
     # both elastic snakes reach the ring: mean distance below 1.5 px in every quick case
     assert body.mean_dist.max() < 1.5
     assert (body.dice.dropna() > 0.9).all()
     for name in ("README.md", "fig3.png", "error_vs_deformation.png", "timings.csv", "provenance.json"):
-        assert (QUICK / "snake" / name).exists()
+        assert (reproduced / "snake" / name).exists()
 
 
-def test_kalman_quick():
-    from studies import kalman
-    assert kalman.main(["--quick"]) == 0
+def test_kalman_quick(reproduced):
     for t in (1, 2):
-        df = pd.read_csv(QUICK / "kalman" / f"table{t}.csv", dtype={"frame": str})
+        df = pd.read_csv(reproduced / "kalman" / f"table{t}.csv", dtype={"frame": str})
         assert list(df.frame) == [str(k) for k in range(1, 17)] + ["total"]
         cols = ["efgm_mean", "efgm_sd", "fem_mean", "fem_sd", "published_efgm_mean", "ratio_efgm_mean"]
-        assert np.all(np.isfinite(df[cols].to_numpy()))
+        assert finite(df, cols)
         # errors in plate units stay well below the node spacing h = 1/7 and the peak displacement ~0.04
         assert df.efgm_mean.max() < 0.05 and df.fem_mean.max() < 0.05
-    mc = pd.read_csv(QUICK / "kalman" / "montecarlo.csv")
-    assert set(mc.method) == {"efgm", "fem", "efgm/fem"} and np.all(np.isfinite(mc["mean"]))
-    text = (QUICK / "kalman" / "README.md").read_text()
+    mc = pd.read_csv(reproduced / "kalman" / "montecarlo.csv")
+    assert set(mc.method) == {"efgm", "fem", "efgm/fem"} and finite(mc, ["mean"])
+    text = (reproduced / "kalman" / "README.md").read_text()
     assert "EFGM/FEM ratio" in text and "Table 2" in text
+
+
+def test_tradeoff_quick(reproduced):
+    runs = pd.read_csv(reproduced / "tradeoff" / "runs.csv")
+    assert set(runs.problem) == {"cantilever", "kirsch", "annulus", "sphere"}
+    assert not runs.failed.any()
+    assert finite(runs, ["l2", "energy", "dofs"])
+    # coarse levels, still well inside 100 %: every run is a real solution
+    assert runs.energy.max() < 1.0 and runs.l2.max() < 0.5

@@ -211,6 +211,11 @@ def write_readme(df, out, quick):
     lines += ["", "Figures: `fig2.png` (Fig. 2 analogue), `error_vs_nodes.png`. Table: `errors.csv`. "
               "Parameters: `config.toml` (copied in `provenance.json`)."]
     atomic_write_text(out / "README.md", "\n".join(lines) + "\n")
+    write_json([{"study": "fiber_fitting", "claim": "With 8 nodes, meshfree (EFGM) fits a two-material fibre field "
+                 "much better than linear FEM over the same nodes (Fig. 2)", "paper": "qualitative (figure)",
+                 "ours": f"mean axial error EFGM {e:.3g} deg vs FEM {f:.3g} deg (doubled angle), FEM {fr:.3g} deg "
+                         f"(raw angle); curved interface, smooth field: EFGM {ec:.3g} vs FEM {fc:.3g} deg",
+                 "verdict": "holds" if (e <= f and ec < fc) else "does not hold"}], out / "claims.json")
 
 
 def main(argv=None):

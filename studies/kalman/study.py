@@ -236,6 +236,15 @@ def write_readme(out, tables, mc, cfg, n_seeds, quick, truth_stats, q_used, sens
         "`errors_per_frame.png`, `fig7a.png`, `fig7b.png`, `provenance.json`; timings in `timings.json`.",
     ]
     atomic_write_text(out / "README.md", "\n".join(lines) + "\n")
+    write_json([
+        {"study": "kalman", "claim": "Under anisotropy EFGM recovers the motion better than linear FEM (Table 2)",
+         "paper": "EFGM/FEM total mean 0.1189/0.1793 = 0.66",
+         "ours": f"seed {cfg['seed']}: {r2:.2f}; {n_seeds} seeds: {rr2:.3f} +/- {rc2:.3f}",
+         "verdict": verdict(rr2, rc2, "better")},
+        {"study": "kalman", "claim": "Under isotropy EFGM and FEM are equal (Table 1)",
+         "paper": "EFGM/FEM total mean 0.2298/0.2279 = 1.01",
+         "ours": f"seed {cfg['seed']}: {r1:.2f}; {n_seeds} seeds: {rr1:.3f} +/- {rc1:.3f}",
+         "verdict": verdict(rr1, rc1, "equal")}], out / "claims.json")
 
 
 def main(argv=None):
@@ -294,7 +303,7 @@ def main(argv=None):
     timings["filters"] = time.perf_counter() - t2
     t3 = time.perf_counter()
     sens = []
-    n_sens = min(n_seeds, cfg["montecarlo"]["sensitivity_seeds"])
+    n_sens = min(n_seeds, cfg["montecarlo"]["quick_sensitivity_seeds" if args.quick else "sensitivity_seeds"])
     for q in cfg["filter"]["calibration_grid"]:
         for k in range(n_sens):
             y = measurements(truth, edge, sigma2, np.random.default_rng(cfg["seed"] + k))

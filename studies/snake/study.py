@@ -265,6 +265,11 @@ def write_readme(df, out, quick, noise_ref):
     lines += ["", "Files: `results.csv`, `fig3.png`, `error_vs_deformation.png`, `timings.csv` (wall time per run), "
               "`provenance.json`. Parameters: `config.toml`."]
     atomic_write_text(out / "README.md", "\n".join(lines) + "\n")
+    write_json([{"study": "snake", "claim": "Meshfree (EFGM) handles the large deformation of an annulus snake better "
+                 "than linear FEM without remeshing (Fig. 3)", "paper": "qualitative (figure)",
+                 "ours": f"{noise_ref} dB: mean distance EFGM {e[0]:.3g} px ({e[1]}/{e[2]} failed) vs FEM {f[0]:.3g} px "
+                         f"({f[1]}/{f[2]} failed)",
+                 "verdict": "holds" if holds else "does not hold"}], out / "claims.json")
 
 
 def main(argv=None):
