@@ -75,7 +75,8 @@ def fitted_rates(runs):
                      "rate_energy": np.polyfit(np.log(hh), np.log(d.energy), 1)[0],
                      "rate_l2": np.polyfit(np.log(hh), np.log(d.l2), 1)[0],
                      "finest_energy": float(d.energy.iloc[-1]), "finest_l2": float(d.l2.iloc[-1])})
-    return pd.DataFrame(rows)
+    return pd.DataFrame(rows, columns=["problem", "config", "levels", "rate_energy", "rate_l2", "finest_energy",
+                                       "finest_l2"])
 
 
 def time_to_error(times, errors, eps):
