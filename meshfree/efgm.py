@@ -27,24 +27,74 @@ def component_selector(n_nodes, dim, k):
                          shape=(n_nodes, n_nodes * dim))
 
 
+def _same_pattern(mats):
+    """True if the CSR matrices share one sparsity pattern (indptr and indices)."""
+    a = mats[0]
+    return all(m.shape == a.shape and np.array_equal(m.indptr, a.indptr) and np.array_equal(m.indices, a.indices)
+               for m in mats[1:])
+
+
+def _stack_rows(blocks, shape):
+    """CSR from row blocks given as (indptr, indices, data) with local indptr, stacked vertically."""
+    indptr = [np.zeros(1, dtype=np.int64)]
+    offset = 0
+    for ip, _, _ in blocks:
+        indptr.append(np.asarray(ip[1:], dtype=np.int64) + offset)
+        offset += int(ip[-1])
+    M = sp.csr_matrix((np.concatenate([b[2] for b in blocks]), np.concatenate([b[1] for b in blocks]),
+                       np.concatenate(indptr)), shape=shape)
+    M.eliminate_zeros()          # as the sparse products of the reference construction do
+    return M
+
+
 def vector_operator(Phi, dim):
     """Phi (q, n) -> (dim*q, dim*n) CSR, rows component-major (component k, point q)."""
-    n = Phi.shape[1]
-    return sp.vstack([Phi @ component_selector(n, dim, k) for k in range(dim)], format="csr")
+    Phi = sp.csr_matrix(Phi)
+    q, n = Phi.shape
+    return _stack_rows([(Phi.indptr, Phi.indices.astype(np.int64) * dim + k, Phi.data) for k in range(dim)],
+                       (dim * q, dim * n))
+
+
+def voigt_pairs(dim):
+    """Strain components in Voigt order as (i, j) pairs: normal (i, i), engineering shear (i, j)."""
+    return [(i, i) for i in range(dim)] + ([(0, 1)] if dim == 2 else [(0, 1), (1, 2), (2, 0)])
 
 
 def strain_operator(grads):
     """B of Eq. 15/17: (n_voigt*q, dim*n) CSR, rows Voigt-major, engineering shear."""
     dim = len(grads)
-    n = grads[0].shape[1]
-    S = [component_selector(n, dim, k) for k in range(dim)]
-    g = grads
-    if dim == 2:
-        rows = [g[0] @ S[0], g[1] @ S[1], g[1] @ S[0] + g[0] @ S[1]]
-    else:
-        rows = [g[0] @ S[0], g[1] @ S[1], g[2] @ S[2],
-                g[1] @ S[0] + g[0] @ S[1], g[2] @ S[1] + g[1] @ S[2], g[2] @ S[0] + g[0] @ S[2]]
-    return sp.vstack(rows, format="csr")
+    q, n = grads[0].shape
+    grads = [sp.csr_matrix(g) for g in grads]
+    if not _same_pattern(grads):
+        grads = _common_pattern(grads)
+    ip, cols = grads[0].indptr, grads[0].indices.astype(np.int64) * dim
+    g = [x.data for x in grads]
+    blocks = []
+    for i, j in voigt_pairs(dim):
+        if i == j:               # eps_ii = du_i/dx_i
+            blocks.append((ip, cols + i, g[i]))
+        else:                    # gamma_ij = du_i/dx_j + du_j/dx_i: two columns per node, in column order
+            lo, hi = min(i, j), max(i, j)
+            value = {i: g[j], j: g[i]}                 # column of component i holds du_i/dx_j's factor
+            c2 = np.stack([cols + lo, cols + hi], 1).ravel()
+            v2 = np.stack([value[lo], value[hi]], 1).ravel()
+            blocks.append((2 * np.asarray(ip), c2, v2))
+    return _stack_rows(blocks, (len(blocks) * q, dim * n))
+
+
+def _common_pattern(grads):
+    """Gradient matrices on the union of their patterns (explicit zeros where one is structurally zero)."""
+    pattern = abs(grads[0])
+    for g in grads[1:]:
+        pattern = pattern + abs(g)
+    pattern = pattern.tocsr()
+    pattern.sort_indices()
+    out = []
+    for g in grads:
+        m = pattern.copy()
+        m.data = np.asarray(g[m.nonzero()]).ravel() if m.nnz else m.data
+        out.append(m)
+    return out
 
 
 def material_operator(c, weights):
@@ -52,9 +102,101 @@ def material_operator(c, weights):
     q = len(weights)
     c = np.asarray(c)
     nv = c.shape[-1]
+    if not q:
+        return sp.csr_matrix((0, 0))
     blocks = [[sp.diags(weights * (c[a, b] if c.ndim == 2 else c[:, a, b])) for b in range(nv)]
               for a in range(nv)]
-    return sp.bmat(blocks, format="csr") if q else sp.csr_matrix((0, 0))
+    return sp.bmat(blocks, format="csr")
+
+
+def stiffness_matrix(grads, c, weights, block=1 << 17):
+    """K = sum_q w_q B_q^T C_q B_q (dofs, dofs) CSR, dof = node * dim + component.
+
+    grads: dim CSR (q, n) shape-function gradients at the quadrature points, c (nv, nv) or (q, nv, nv),
+    weights (q,). Equal to the symmetrised (B^T D B + (B^T D B)^T) / 2 of :func:`strain_operator` and
+    :func:`material_operator`, computed without them: with C_q = L_q L_q^T (Cholesky) each quadrature
+    point contributes blocks S_qI = sqrt(w_q) L_q^T B_qI (nv x dim, one per neighbour I), and K = S^T S
+    is one block-sparse (BSR) product in which K_IJ and K_JI are the same sums of the same products,
+    so K is exactly symmetric. Quadrature points are taken in blocks of ``block`` to bound memory.
+    Falls back to the product with D and explicit symmetrisation if some C_q is not positive definite.
+    """
+    dim = len(grads)
+    q, n = grads[0].shape
+    grads = [sp.csr_matrix(g) for g in grads]
+    if not _same_pattern(grads):
+        grads = _common_pattern(grads)
+    c = np.asarray(c, dtype=float)
+    weights = np.asarray(weights, dtype=float)
+    try:
+        L = np.linalg.cholesky(c)
+        symmetric = bool(np.all(np.isfinite(L))) and bool(np.all(weights >= 0))
+    except np.linalg.LinAlgError:
+        symmetric = False
+    ip, ix = grads[0].indptr, grads[0].indices
+    parts = []
+    for start in range(0, q, block):
+        stop = min(q, start + block)
+        lo, hi = ip[start], ip[stop]
+        rows = np.repeat(np.arange(start, stop), np.diff(ip[start:stop + 1]))
+        g = [x.data[lo:hi] for x in grads]
+        if symmetric:
+            root_w = np.sqrt(weights[rows])
+            left = right = _strain_blocks([gk * root_w for gk in g], dim, L if c.ndim == 2 else L[rows])
+        else:
+            left = _strain_blocks(g, dim)
+            right = _full_times(c if c.ndim == 2 else c[rows], left) * weights[rows][:, None, None]
+        shape = ((stop - start) * left.shape[1], n * dim)
+        local = ip[start:stop + 1] - lo
+        SL = sp.bsr_matrix((left, ix[lo:hi], local), shape=shape)
+        SR = SL if right is left else sp.bsr_matrix((right, ix[lo:hi], local), shape=shape)
+        parts.append((SL.T @ SR).tocsr())
+    while len(parts) > 1:                                                  # pairwise: O(nnz log blocks)
+        parts = [parts[i] + parts[i + 1] if i + 1 < len(parts) else parts[i] for i in range(0, len(parts), 2)]
+    K = parts[0] if parts else sp.csr_matrix((n * dim, n * dim))
+    if not symmetric:
+        K = 0.5 * (K + K.T)
+    return K.tocsr()
+
+
+def _strain_blocks(g, dim, L=None):
+    """Blocks (e, nv, dim) at the pattern entries from gradient values g[k] (e,): the strain-displacement
+    blocks B_qI, or with L (nv, nv) or (e, nv, nv) lower triangular, L^T B_qI (sums over the small axes
+    skip the structural zeros of B)."""
+    pairs = voigt_pairs(dim)
+    nv = len(pairs)
+    entry = {}                                             # (voigt row b, component j) -> gradient index
+    for b, (i, j) in enumerate(pairs):
+        entry[b, i] = j
+        entry[b, j] = i
+    out = np.zeros((len(g[0]), nv, dim))
+    for a in range(nv):
+        for j in range(dim):
+            if L is None:
+                if (a, j) in entry:
+                    out[:, a, j] = g[entry[a, j]]
+                continue
+            acc = None
+            for b in range(a, nv):
+                if (b, j) not in entry or (L.ndim == 2 and L[b, a] == 0.0):
+                    continue
+                term = (L[b, a] if L.ndim == 2 else L[:, b, a]) * g[entry[b, j]]
+                acc = term if acc is None else acc + term
+            if acc is not None:
+                out[:, a, j] = acc
+    return out
+
+
+def _full_times(c, B):
+    """c B for c (nv, nv) or (e, nv, nv) and B (e, nv, dim)."""
+    nv = B.shape[1]
+    out = np.zeros_like(B)
+    for a in range(nv):
+        for b in range(nv):
+            cab = c[a, b] if c.ndim == 2 else c[:, a, b, None]
+            if c.ndim == 2 and cab == 0.0:
+                continue
+            out[:, a, :] += cab * B[:, b, :]
+    return out
 
 
 def traction_operator(normals, dim):
@@ -298,10 +440,7 @@ def discretize(scene, **overrides):
         model.quadrature = (qpts, qw)
         Phi, grads = model.shape(qpts, derivatives=True)
     with timer.phase("assemble"):
-        B = strain_operator(grads)
-        D = material_operator(stiffness_at(scene, qpts), qw)
-        model.K = (B.T @ D @ B).tocsr()
-        model.K = (0.5 * (model.K + model.K.T)).tocsr()
+        model.K = stiffness_matrix(grads, stiffness_at(scene, qpts), qw)
         model.f = assemble_loads(scene, model)
         model.Kb, model.Rb, model.G, model.g = assemble_constraints(scene, model)
         if scene.is_dynamic:

@@ -7,10 +7,24 @@ p(y) = p((y - x) / s), so the moment matrix stays well conditioned at any coordi
 Because the shift is a fixed linear change of basis, derivatives are taken with the centre frozen and
 then evaluated at y = x, where p(0) = e_0 and dp/dx_k = e_{k+1} / s.
 
-All evaluation is batched: neighbours are padded to a fixed width ``n_neighbours`` with a mask and the
-moment matrices are solved as one (n_points, n_basis, n_basis) stack; there is no Python loop over
-points. Array axes are always (n_points, n_neighbours, ...).
+All evaluation is batched: neighbours are padded to a fixed width with a mask, array axes are always
+(n_points, n_neighbours). Implementation notes (the performance study, ``studies/performance``,
+measures each choice):
+
+* neighbour search bins the nodes on a uniform cell grid (cell = a third of the largest support); the
+  candidates of a point are a few contiguous runs of cell-sorted nodes, filtered by each node's own
+  support and sorted by node index, all in whole-array operations;
+* the small symmetric moment matrices are stored entry-wise, ``A[a][b]`` an (n_points,) array, and
+  factorised by an unrolled Cholesky over the basis axis (n_basis <= 10), which also gives the cheap
+  bound cond_2(A) <= tr(A) tr(A^-1) (at most n_basis^2 times too large); only points whose bound
+  exceeds the limit get the exact SVD condition number, so the accept/reject decisions and the
+  error messages are those of an SVD of every matrix;
+* points are processed in blocks that keep the temporaries in cache (a loop over blocks of
+  thousands of points, not over points), and the CSR matrices are built directly from the padded
+  arrays, sharing one sparsity pattern.
 """
+
+import itertools
 
 import numpy as np
 import scipy.sparse as sp
@@ -22,6 +36,14 @@ BASES = ("linear", "quadratic")
 WEIGHTS = ("cubic", "quartic")
 SUPPORTS = ("circle", "rectangle")
 
+# points x candidates handled per block; ~0.5 MB temporaries keep a block in cache
+BLOCK_ENTRIES = 1 << 16
+FIRST_BLOCK = 2048
+# points whose bound tr(A) tr(A^-1) exceeds SAFETY x condition_limit get the exact SVD check (the
+# bound itself carries a rounding error ~ cond x eps)
+SAFETY = 1e-2
+CELLS_PER_REACH = 3
+
 
 def n_basis(dim, basis):
     return dim + 1 if basis == "linear" else (dim + 1) * (dim + 2) // 2
@@ -30,23 +52,37 @@ def n_basis(dim, basis):
 def weight_function(r, kind="cubic"):
     """Weight w(r) and dw/dr for normalised distance r >= 0 (zero for r >= 1)."""
     r = np.asarray(r, dtype=float)
-    w = np.zeros_like(r)
-    dw = np.zeros_like(r)
-    if kind == "cubic":
-        a = r <= 0.5
-        b = (r > 0.5) & (r < 1.0)
-        ra, rb = r[a], r[b]
-        w[a] = 2 / 3 - 4 * ra ** 2 + 4 * ra ** 3
-        dw[a] = -8 * ra + 12 * ra ** 2
-        w[b] = 4 / 3 - 4 * rb + 4 * rb ** 2 - 4 / 3 * rb ** 3
-        dw[b] = -4 + 8 * rb - 4 * rb ** 2
-    elif kind == "quartic":
-        a = r < 1.0
-        ra = r[a]
-        w[a] = 1 - 6 * ra ** 2 + 8 * ra ** 3 - 3 * ra ** 4
-        dw[a] = -12 * ra + 24 * ra ** 2 - 12 * ra ** 3
-    else:
+    if kind not in WEIGHTS:
         raise SceneError(f"unknown weight {kind!r}", key="discretization.efgm.weight")
+    w, dw = _weight(r, kind)
+    nan = np.isnan(r)
+    if np.any(nan):
+        w, dw = np.where(nan, 0.0, w), np.where(nan, 0.0, dw)
+    return w, dw
+
+
+def _weight(r, kind):
+    """Piecewise polynomials without branches: the cubic spline is 4/3 [(1-r)_+^3 - 4 (1/2-r)_+^3]
+    (= 2/3 - 4r^2 + 4r^3 for r <= 1/2), the quartic (1-r)_+^3 (1+3r)."""
+    q = np.maximum(1.0 - r, 0.0)
+    q2 = q * q
+    if kind == "cubic":
+        h = np.maximum(0.5 - r, 0.0)
+        h2 = h * h
+        dw = 4.0 * h2
+        dw -= q2
+        dw *= 4.0                                     # -4 [(1-r)_+^2 - 4 (1/2-r)_+^2]
+        h2 *= h
+        h2 *= 4.0
+        w = q2 * q
+        w -= h2
+        w *= 4.0 / 3.0
+    else:
+        rc = np.fmin(r, 1.0)
+        w = q2 * q
+        w *= 1.0 + 3.0 * rc
+        dw = q2 * rc
+        dw *= -12.0
     return w, dw
 
 
@@ -63,12 +99,442 @@ class Neighbours:
     """Padded neighbour lists of evaluation points.
 
     index (n_points, n_neighbours) node indices (0 where padded), mask (n_points, n_neighbours) bool,
-    count (n_points,).
+    count (n_points,). Rows from :func:`find_neighbours` are sorted by node index, padding last.
     """
 
     def __init__(self, index, mask):
         self.index, self.mask = index, mask
         self.count = mask.sum(axis=1)
+
+
+# ----------------------------------------------------------------------------- neighbour search
+class _NodeGrid:
+    """Nodes binned on a uniform grid (C order, last axis fastest) for fixed-reach candidate search.
+
+    The nodes of consecutive cells along the last axis are contiguous in ``order``, so the candidates
+    of a point are prod(span of the other axes) runs of cell-sorted nodes.
+    """
+
+    def __init__(self, nodes, reach, cells_per_reach=CELLS_PER_REACH):
+        n, dim = nodes.shape
+        self.lo = nodes.min(axis=0) if n else np.zeros(dim)
+        extent = (nodes.max(axis=0) - self.lo) if n else np.zeros(dim)
+        cell = np.asarray(reach, dtype=float) / cells_per_reach
+        shape = np.floor(extent / cell).astype(np.int64) + 1
+        while np.prod(shape.astype(float)) > max(4 * n, 4096):      # sparse nodes, small supports
+            cell = cell * 2
+            shape = np.floor(extent / cell).astype(np.int64) + 1
+        self.cell, self.shape = cell, shape
+        coords = np.clip(np.floor((nodes - self.lo) / cell).astype(np.int64), 0, shape - 1)
+        cid = np.ravel_multi_index(coords.T, shape) if n else np.zeros(0, dtype=np.int64)
+        self.order = np.argsort(cid, kind="stable")
+        self.start = np.zeros(int(np.prod(shape)) + 1, dtype=np.int64)
+        np.cumsum(np.bincount(cid, minlength=int(np.prod(shape))), out=self.start[1:])
+
+    def candidates(self, points, reach):
+        """Every node within ``reach`` per axis of each point, as flat arrays (row-major, no padding):
+        the point (row) and the cell-sorted node position of each candidate."""
+        m, dim = points.shape
+        slack = reach * (1 + 1e-9)
+        lo = np.floor((points - slack - self.lo) / self.cell)
+        hi = np.floor((points + slack - self.lo) / self.cell)
+        empty = np.any((hi < 0) | (lo > self.shape - 1), axis=1)
+        top = (self.shape - 1).astype(float)
+        lo = np.clip(lo, 0, top).astype(np.int64)
+        hi = np.clip(hi, 0, top).astype(np.int64)
+        span = np.where(empty[:, None], 0, hi - lo + 1).max(axis=0) if m else np.zeros(dim, dtype=np.int64)
+        strides = np.cumprod(np.concatenate([self.shape[1:], [1]])[::-1])[::-1]
+        offsets = list(itertools.product(*(range(int(s)) for s in span[:-1])))
+        first = np.zeros((m, len(offsets)), dtype=np.int64)
+        length = np.zeros((m, len(offsets)), dtype=np.int64)
+        for r, offset in enumerate(offsets):             # runs of consecutive cells along the last axis
+            outer = lo[:, :-1] + np.asarray(offset, dtype=np.int64)
+            ok = ~empty & np.all(outer <= hi[:, :-1], axis=1)
+            base = np.minimum(outer, self.shape[:-1] - 1) @ strides[:-1]
+            first[:, r] = self.start[base + lo[:, -1]]
+            length[:, r] = np.where(ok, self.start[base + hi[:, -1] + 1] - first[:, r], 0)
+        total = length.sum(axis=1)
+        length = length.ravel()
+        shift = first.ravel() - (np.cumsum(length) - length)      # position - flat slot, per run
+        position = np.repeat(shift, length)
+        position += np.arange(len(position))
+        return np.repeat(np.arange(m), total), position
+
+
+def _segment_arange(length):
+    """Concatenation of arange(l) for l in length."""
+    total = int(length.sum())
+    ends = np.cumsum(length)
+    return np.arange(total) - np.repeat(ends - length, length)
+
+
+class _Support:
+    """Node data for repeated neighbour searches and weight evaluations with fixed supports."""
+
+    def __init__(self, nodes, rad, support, node_bits=None):
+        self.nodes, self.rad, self.support = nodes, rad, support
+        self.n, self.dim = nodes.shape
+        self.coords = [np.ascontiguousarray(nodes[:, d]) for d in range(self.dim)]
+        self.node_bits = node_bits
+        self.reach = np.full(self.dim, rad.max()) if support == "circle" else rad.max(axis=0)
+        self.uniform = bool(rad.min() == rad.max())
+        self.node_scale = rad.max(axis=1)                           # support size used for the basis scaling
+        self._grid = None
+
+    @property
+    def grid(self):
+        if self._grid is None:
+            g = _NodeGrid(self.nodes, self.reach)
+            key_type = np.int32 if self.n < np.iinfo(np.int32).max else np.int64
+            g.sorted_index = g.order.astype(key_type)
+            g.sorted_coords = [c[g.order] for c in self.coords]
+            g.sorted_rad = self.rad[g.order]
+            g.sorted_rad2 = g.sorted_rad[:, 0] ** 2
+            g.sorted_bits = None if self.node_bits is None else self.node_bits[g.order]
+            self._grid = g
+        return self._grid
+
+    def neighbours(self, points, labels=None):
+        """index (m, width) node indices sorted per row (padding last, 0), mask, count, and the mean
+        number of candidates per point (to size the next block)."""
+        g = self.grid
+        m = len(points)
+        row, pos = g.candidates(points, self.reach)
+        if self.support == "circle":
+            d2 = 0.0
+            for d in range(self.dim):
+                diff = points[:, d][row] - g.sorted_coords[d][pos]
+                d2 = d2 + diff * diff
+            keep = d2 < g.sorted_rad2[pos]
+        else:
+            keep = np.ones(len(pos), dtype=bool)
+            for d in range(self.dim):
+                keep &= np.abs(points[:, d][row] - g.sorted_coords[d][pos]) < g.sorted_rad[pos, d]
+        if labels is not None:
+            keep &= ((g.sorted_bits[pos] >> labels[row]) & 1).astype(bool)
+        row, node = row[keep], g.sorted_index[pos[keep]]
+        count = np.bincount(row, minlength=m)
+        width = max(int(count.max()) if m else 0, 1)
+        key = np.full((m, width), self.n, dtype=node.dtype)
+        key[row, _segment_arange(count)] = node
+        key.sort(axis=1)
+        index = key.astype(np.intp)
+        mask = index < self.n
+        index[~mask] = 0
+        return index, mask, count, len(pos) / max(m, 1)
+
+    def weights(self, points, index, mask, weight, derivatives):
+        """Weights w (m, k), their x-derivatives [dim x (m, k)] (or None), x - x_I [dim x (m, k)]."""
+        dim = self.dim
+        diff = [points[:, d, None] - self.coords[d][index] for d in range(dim)]
+        maskf = mask.astype(float)
+        if self.support == "circle":
+            rad = self.rad[0, 0] if self.uniform else self.rad[index, 0]
+            d2 = diff[0] * diff[0]
+            for d in range(1, dim):
+                d2 = d2 + diff[d] * diff[d]
+            dist = np.sqrt(d2)
+            w, dw = _weight(dist / rad, weight)
+            w *= maskf
+            if not derivatives:
+                return w, None, diff
+            with np.errstate(invalid="ignore", divide="ignore"):
+                factor = np.where(dist > 0, dw / (dist * rad), 0.0)
+            factor *= maskf
+            return w, [factor * diff[d] for d in range(dim)], diff
+        rad = [self.rad[index, d] for d in range(dim)]
+        wk, dwk = zip(*(_weight(np.abs(diff[d]) / rad[d], weight) for d in range(dim)))
+        w = maskf
+        for d in range(dim):
+            w = w * wk[d]
+        if not derivatives:
+            return w, None, diff
+        dws = []
+        for d in range(dim):
+            g = dwk[d] * np.sign(diff[d]) / rad[d] * maskf
+            for e in range(dim):
+                if e != d:
+                    g = g * wk[e]
+            dws.append(g)
+        return w, dws, diff
+
+    def scale(self, index, mask, count):
+        """Local support size s (m,) scaling the basis: the largest support among the neighbours."""
+        if self.uniform:
+            return np.where(count > 0, self.node_scale[0], 1.0)
+        s = np.where(mask, self.node_scale[index], 0.0).max(axis=1)
+        return np.where(s > 0, s, 1.0)
+
+
+# ----------------------------------------------------------------------------- small dense algebra
+def _basis_list(diff, scale, basis):
+    """Shifted, scaled basis at the neighbours as a list of (m, k) arrays; None stands for the constant 1."""
+    xi = [(-d) / scale[:, None] for d in diff]                           # (x_I - x) / s
+    P = [None] + xi
+    if basis == "quadratic":
+        P += [xi[j] * xi[k] for j in range(len(xi)) for k in range(j, len(xi))]
+    return P
+
+
+def _dot(u, p):
+    """sum_k u[m, k] p[m, k] (p None: the constant 1)."""
+    return u.sum(axis=1) if p is None else np.einsum("mk,mk->m", u, p)
+
+
+def _combine(P, c):
+    """sum_a P_a c_a[:, None] (m, k) for coefficients c (list of (m,))."""
+    out = P[1] * c[1][:, None]
+    for a in range(2, len(P)):
+        out += P[a] * c[a][:, None]
+    out += c[0][:, None]
+    return out
+
+
+def _times(u, p):
+    return u if p is None else u * p
+
+
+def _moment_matrix(w, P):
+    """Entry-wise symmetric moment matrix A[a][b] (m,) = sum_k w P_a P_b."""
+    nb = len(P)
+    wP = [_times(w, p) for p in P]
+    A = [[None] * nb for _ in range(nb)]
+    for a in range(nb):
+        for b in range(a, nb):
+            A[a][b] = A[b][a] = _dot(wP[a], P[b])
+    return A
+
+
+def _cholesky(A):
+    """Unrolled Cholesky A = L L^T over the small basis axis. Returns L (lower, entry-wise), the
+    reciprocal diagonal and ok (m,) (False where a pivot is not positive; those rows use pivot 1)."""
+    nb = len(A)
+    L = [[None] * nb for _ in range(nb)]
+    inv = [None] * nb
+    ok = np.ones(A[0][0].shape, dtype=bool)
+    for j in range(nb):
+        d = A[j][j]
+        for p in range(j):
+            d = d - L[j][p] * L[j][p]
+        good = d > 0
+        ok &= good
+        L[j][j] = np.sqrt(np.where(good, d, 1.0))
+        inv[j] = 1.0 / L[j][j]
+        for i in range(j + 1, nb):
+            s = A[i][j]
+            for p in range(j):
+                s = s - L[i][p] * L[j][p]
+            L[i][j] = s * inv[j]
+    return L, inv, ok
+
+
+def _forward(L, inv, b):
+    """Solve L y = b (b a list of (m,) arrays or None for zero)."""
+    y = []
+    for i in range(len(L)):
+        s = b[i] if b[i] is not None else 0.0
+        for p in range(i):
+            s = s - L[i][p] * y[p]
+        y.append(s * inv[i])
+    return y
+
+
+def _backward(L, inv, y):
+    """Solve L^T x = y."""
+    nb = len(L)
+    x = [None] * nb
+    for i in reversed(range(nb)):
+        s = y[i]
+        for p in range(i + 1, nb):
+            s = s - L[p][i] * x[p]
+        x[i] = s * inv[i]
+    return x
+
+
+def _cond_bound(A, L, inv):
+    """Upper bound tr(A) tr(A^-1) >= cond_2(A) (tr(A^-1) = |L^-1|_F^2), at most n_basis^2 cond_2."""
+    nb = len(A)
+    trace = A[0][0]
+    for a in range(1, nb):
+        trace = trace + A[a][a]
+    frob = 0.0
+    for j in range(nb):                       # column j of L^-1: forward solve with e_j, zero above j
+        y = {j: inv[j]}
+        frob = frob + inv[j] * inv[j]
+        for i in range(j + 1, nb):
+            s = L[i][j] * y[j]
+            for p in range(j + 1, i):
+                s = s + L[i][p] * y[p]
+            y[i] = -s * inv[i]
+            frob = frob + y[i] * y[i]
+    return trace * frob
+
+
+def _stack(A, rows):
+    nb = len(A)
+    return np.stack([np.stack([A[a][b][rows] for b in range(nb)], -1) for a in range(nb)], -2)
+
+
+def _svd_condition(A, rows):
+    """Exact 2-norm condition numbers of the moment matrices at ``rows`` (inf if singular)."""
+    if not len(rows):
+        return np.zeros(0)
+    with np.errstate(all="ignore"):
+        s = np.linalg.svd(_stack(A, rows), compute_uv=False)
+        return np.where(s[:, -1] > 0, s[:, 0] / np.where(s[:, -1] > 0, s[:, -1], 1), np.inf)
+
+
+# ----------------------------------------------------------------------------- evaluation in blocks
+class _Blocks:
+    """(start, stop) ranges of points; set ``width`` (mean candidates per point) to size later blocks."""
+
+    def __init__(self, n_points):
+        self.n_points, self.width = n_points, 0
+
+    def __iter__(self):
+        start, size = 0, FIRST_BLOCK
+        while start < self.n_points:
+            stop = min(self.n_points, start + size)
+            yield start, stop
+            if self.width:
+                size = int(np.clip(BLOCK_ENTRIES / self.width, 256, 1 << 16))
+            start = stop
+
+
+def _canonical(index, mask):
+    """True if every row is left-packed and strictly increasing (a canonical CSR row)."""
+    packed = np.all(mask[:, 1:] <= mask[:, :-1])
+    increasing = np.all((index[:, 1:] > index[:, :-1]) | ~mask[:, 1:])
+    return bool(packed and increasing)
+
+
+def _evaluate_blocks(nodes, points, rad, basis, weight, support, derivatives, condition_limit,
+                     neighbours, point_labels, node_bits):
+    """Generator over point blocks: yields (start, stop, index, mask, count, phi, dphi) with padded
+    (m, k) arrays (dphi a list of dim arrays or None). Raises SingularMomentError after the last block
+    if any point failed (the message counts all failing points, as a whole-array check would)."""
+    dim = nodes.shape[1]
+    nbas = n_basis(dim, basis)
+    sup = _Support(nodes, rad, support, node_bits)
+    bad_rows, bad_cond, bad_count = [], [], []
+    blocks = _Blocks(len(points))
+    for start, stop in blocks:
+        x = points[start:stop]
+        if neighbours is None:
+            labels = None if point_labels is None else point_labels[start:stop]
+            index, mask, count, blocks.width = sup.neighbours(x, labels)
+        else:
+            index, mask = neighbours.index[start:stop], neighbours.mask[start:stop]
+            count = neighbours.count[start:stop]
+            blocks.width = index.shape[1]
+        w, dw, diff = sup.weights(x, index, mask, weight, derivatives)
+        scale = sup.scale(index, mask, count)
+        P = _basis_list(diff, scale, basis)
+        A = _moment_matrix(w, P)
+        L, inv, ok = _cholesky(A)
+        with np.errstate(all="ignore"):
+            bound = _cond_bound(A, L, inv)
+        check = np.nonzero(~ok | ~(bound <= SAFETY * condition_limit) | (count < nbas))[0]
+        if len(check):
+            cond = _svd_condition(A, check)
+            fail = ~np.isfinite(cond) | (cond > condition_limit) | (count[check] < nbas) | ~ok[check]
+            bad_rows.append(start + check[fail])
+            bad_cond.append(cond[fail])
+            bad_count.append(count[check][fail])
+        # gamma = A^-1 e_0: the first column of L^-1 is the forward solve of e_0
+        gamma = _backward(L, inv, _forward(L, inv, [np.ones(len(x))] + [None] * (nbas - 1)))
+        Pg = _combine(P, gamma)
+        phi = w * Pg
+        dphi = None
+        if derivatives:
+            dphi = []
+            for k in range(dim):
+                u = dw[k] * Pg                                  # dA_k gamma = sum_j dw_kj Pg_j p_j
+                rhs = [-_dot(u, P[a]) for a in range(nbas)]
+                rhs[1 + k] = rhs[1 + k] + 1.0 / scale
+                dg = _backward(L, inv, _forward(L, inv, rhs))
+                Pdg = _combine(P, dg)
+                Pdg *= w
+                Pdg += u
+                dphi.append(Pdg)
+        yield start, stop, index, mask, count, phi, dphi
+    if bad_rows:
+        rows = np.concatenate(bad_rows)
+        cond, counts = np.concatenate(bad_cond), np.concatenate(bad_count)
+        i = int(rows[0])
+        raise SingularMomentError(
+            f"moment matrix singular or ill-conditioned (cond={cond[0]:.3g}) at point {i} "
+            f"{np.array2string(points[i], precision=6)} with {int(counts[0])} neighbours "
+            f"(basis needs {nbas}; {len(rows)} such points): enlarge the support (dilation) or enable adaptive",
+            point=points[i], n_neighbours=int(counts[0]))
+
+
+def _csr(data, indices, indptr, shape, canonical):
+    M = sp.csr_matrix((data, indices, indptr), shape=shape)
+    if canonical:
+        M.has_sorted_indices = True
+        M.has_canonical_format = True
+    return M
+
+
+def _check_inputs(basis, support):
+    if basis not in BASES:
+        raise SceneError(f"unknown basis {basis!r}", key="discretization.efgm.basis")
+    if support not in SUPPORTS:
+        raise SceneError(f"unknown support {support!r}", key="discretization.efgm.support")
+
+
+def shape_blocks(nodes, points, radius, basis="linear", weight="cubic", support="circle", *,
+                 derivatives=True, condition_limit=1e12, neighbours=None, point_labels=None, node_bits=None):
+    """Padded-array form of :func:`shape_functions` for assembly code: an iterator over point blocks
+    yielding (start, stop, index, mask, count, phi, dphi) (see :func:`_evaluate_blocks`)."""
+    _check_inputs(basis, support)
+    nodes = np.asarray(nodes, dtype=float)
+    points = np.asarray(points, dtype=float)
+    rad = _radius_array(radius, len(nodes), nodes.shape[1], support)
+    return _evaluate_blocks(nodes, points, rad, basis, weight, support, derivatives, condition_limit,
+                            neighbours, point_labels, node_bits)
+
+
+def shape_functions(nodes, points, radius, basis="linear", weight="cubic", support="circle", *,
+                    derivatives=True, condition_limit=1e12, neighbours=None, point_labels=None,
+                    node_bits=None, tree=None):
+    """MLS shape functions and gradients at ``points``.
+
+    nodes (n_nodes, dim), points (n_points, dim); radius scalar or (n_nodes,) (circle) or
+    (n_nodes, dim) (rectangle, half-widths). Returns ``(Phi, [dPhi_dx, dPhi_dy(, dPhi_dz)])`` as
+    scipy.sparse CSR of shape (n_points, n_nodes) (the list is None when derivatives=False).
+    Raises SingularMomentError naming the first point whose moment matrix has fewer neighbours than
+    basis terms or a condition number above ``condition_limit``. ``tree`` is accepted for
+    compatibility (the neighbour search uses its own cell grid).
+    """
+    nodes = np.asarray(nodes, dtype=float)
+    points = np.asarray(points, dtype=float)
+    dim = nodes.shape[1]
+    blocks = shape_blocks(nodes, points, radius, basis, weight, support, derivatives=derivatives,
+                          condition_limit=condition_limit, neighbours=neighbours,
+                          point_labels=point_labels, node_bits=node_bits)
+    counts, cols, values = [], [], [[] for _ in range(1 + dim * derivatives)]
+    canonical = True
+    for _, _, index, mask, count, phi, dphi in blocks:
+        pos = np.flatnonzero(mask)
+        counts.append(count)
+        cols.append(index.ravel()[pos].astype(np.int32 if len(nodes) < 2 ** 31 else np.int64))
+        values[0].append(phi.ravel()[pos])
+        for k in range(dim if derivatives else 0):
+            values[1 + k].append(dphi[k].ravel()[pos])
+        if neighbours is not None:
+            canonical = canonical and _canonical(index, mask)
+    shape = (len(points), len(nodes))
+    indices = np.concatenate(cols) if cols else np.zeros(0, dtype=np.int32)
+    indptr = np.zeros(len(points) + 1, dtype=np.int64 if len(indices) >= 2 ** 31 else indices.dtype)
+    if counts:
+        np.cumsum(np.concatenate(counts), out=indptr[1:])
+    data = [np.concatenate(v) if v else np.zeros(0) for v in values]
+    Phi = _csr(data[0], indices, indptr, shape, canonical)
+    if not derivatives:
+        return Phi, None
+    return Phi, [_csr(d, indices.copy(), indptr.copy(), shape, canonical) for d in data[1:]]
 
 
 def find_neighbours(nodes, points, radius, support="circle", tree=None, point_labels=None, node_bits=None):
@@ -78,32 +544,22 @@ def find_neighbours(nodes, points, radius, support="circle", tree=None, point_la
     """
     nodes = np.asarray(nodes, dtype=float)
     points = np.asarray(points, dtype=float)
-    dim = nodes.shape[1]
-    radius = _radius_array(radius, len(nodes), dim, support)
-    reach = radius.max() * (np.sqrt(dim) if support == "rectangle" else 1.0)
-    tree = cKDTree(nodes) if tree is None else tree
-    lists = tree.query_ball_point(points, reach * (1 + 1e-12))
-    counts = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(points))
-    cols = np.fromiter((i for x in lists for i in x), dtype=np.int64, count=int(counts.sum()))
-    rows = np.repeat(np.arange(len(points)), counts)
-    diff = points[rows] - nodes[cols]
-    if support == "circle":
-        keep = np.einsum("ij,ij->i", diff, diff) < radius[cols, 0] ** 2
-    else:
-        keep = np.all(np.abs(diff) < radius[cols], axis=1)
-    if point_labels is not None:
-        keep &= ((node_bits[cols] >> point_labels[rows]) & 1).astype(bool)
-    rows, cols = rows[keep], cols[keep]
-    order = np.lexsort((cols, rows))
-    rows, cols = rows[order], cols[order]
-    counts = np.bincount(rows, minlength=len(points))
-    width = max(int(counts.max()) if len(counts) else 0, 1)
-    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    slot = np.arange(len(rows)) - start[rows]
+    rad = _radius_array(radius, len(nodes), nodes.shape[1], support)
+    sup = _Support(nodes, rad, support, node_bits)
+    parts = []
+    blocks = _Blocks(len(points))
+    for start, stop in blocks:
+        labels = None if point_labels is None else point_labels[start:stop]
+        index, mask, _, blocks.width = sup.neighbours(points[start:stop], labels)
+        parts.append((index, mask))
+    width = max([p[0].shape[1] for p in parts], default=1)
     index = np.zeros((len(points), width), dtype=np.int64)
     mask = np.zeros((len(points), width), dtype=bool)
-    index[rows, slot] = cols
-    mask[rows, slot] = True
+    row = 0
+    for ix, mk in parts:
+        index[row:row + len(ix), :ix.shape[1]] = ix
+        mask[row:row + len(ix), :ix.shape[1]] = mk
+        row += len(ix)
     return Neighbours(index, mask)
 
 
@@ -123,34 +579,6 @@ def _radius_array(radius, n, dim, support):
     return r
 
 
-def _weights(nodes, points, nb, radius, weight, support, derivatives):
-    """Weights (n_points, n_nbr) and their x-derivatives (dim, n_points, n_nbr)."""
-    dim = nodes.shape[1]
-    diff = points[:, None, :] - nodes[nb.index]            # x - x_I, (m, k, dim)
-    rad = radius[nb.index]                                 # (m, k, 1 or dim)
-    if support == "circle":
-        dist = np.sqrt(np.einsum("mkd,mkd->mk", diff, diff))
-        r = dist / rad[..., 0]
-        w, dw = weight_function(r, weight)
-        w = np.where(nb.mask, w, 0.0)
-        if not derivatives:
-            return w, None
-        with np.errstate(invalid="ignore", divide="ignore"):
-            factor = np.where(dist > 0, dw / (dist * rad[..., 0]), 0.0)
-        factor = np.where(nb.mask, factor, 0.0)
-        return w, np.moveaxis(factor[..., None] * diff, -1, 0)
-    r = np.abs(diff) / rad
-    wk, dwk = weight_function(r, weight)                   # (m, k, dim)
-    w = np.where(nb.mask, np.prod(wk, axis=-1), 0.0)
-    if not derivatives:
-        return w, None
-    dws = []
-    for k in range(dim):
-        others = np.prod(np.delete(wk, k, axis=-1), axis=-1) if dim > 1 else 1.0
-        dws.append(np.where(nb.mask, dwk[..., k] * np.sign(diff[..., k]) / rad[..., k] * others, 0.0))
-    return w, np.stack(dws)
-
-
 def moment_condition(nodes, points, radius, basis="linear", weight="cubic", support="circle",
                      neighbours=None, **nbkw):
     """Condition number (n_points,) of the scaled moment matrix at each point (inf if singular)."""
@@ -159,78 +587,41 @@ def moment_condition(nodes, points, radius, basis="linear", weight="cubic", supp
     dim = nodes.shape[1]
     rad = _radius_array(radius, len(nodes), dim, support)
     nb = neighbours or find_neighbours(nodes, points, rad, support, **nbkw)
-    A, _, _, _ = _moments(nodes, points, nb, rad, basis, weight, support, derivatives=False)
-    with np.errstate(all="ignore"):
-        s = np.linalg.svd(A, compute_uv=False)
-        cond = np.where(s[:, -1] > 0, s[:, 0] / np.where(s[:, -1] > 0, s[:, -1], 1), np.inf)
+    sup = _Support(nodes, rad, support)
+    w, _, diff = sup.weights(points, nb.index, nb.mask, weight, False)
+    A = _moment_matrix(w, _basis_list(diff, sup.scale(nb.index, nb.mask, nb.count), basis))
+    cond = _svd_condition(A, np.arange(len(points)))
     cond[nb.count < n_basis(dim, basis)] = np.inf
     return cond, nb
 
 
-def _moments(nodes, points, nb, rad, basis, weight, support, derivatives):
-    scale = np.where(nb.mask, rad[nb.index].max(axis=-1), 0).max(axis=1)   # (m,) local support size
-    scale = np.where(scale > 0, scale, 1.0)
-    xi = (nodes[nb.index] - points[:, None, :]) / scale[:, None, None]
-    P = _basis_values(xi, basis)                                             # (m, k, nb)
-    w, dw = _weights(nodes, points, nb, rad, weight, support, derivatives)
-    A = np.einsum("mk,mka,mkb->mab", w, P, P)
-    return A, P, (w, dw), scale
-
-
-def shape_functions(nodes, points, radius, basis="linear", weight="cubic", support="circle", *,
-                    derivatives=True, condition_limit=1e12, neighbours=None, point_labels=None,
-                    node_bits=None, tree=None):
-    """MLS shape functions and gradients at ``points``.
-
-    nodes (n_nodes, dim), points (n_points, dim); radius scalar or (n_nodes,) (circle) or
-    (n_nodes, dim) (rectangle, half-widths). Returns ``(Phi, [dPhi_dx, dPhi_dy(, dPhi_dz)])`` as
-    scipy.sparse CSR of shape (n_points, n_nodes) (the list is None when derivatives=False).
-    Raises SingularMomentError naming the first point whose moment matrix has fewer neighbours than
-    basis terms or a condition number above ``condition_limit``.
-    """
-    if basis not in BASES:
-        raise SceneError(f"unknown basis {basis!r}", key="discretization.efgm.basis")
-    if support not in SUPPORTS:
-        raise SceneError(f"unknown support {support!r}", key="discretization.efgm.support")
-    nodes = np.asarray(nodes, dtype=float)
-    points = np.asarray(points, dtype=float)
-    dim = nodes.shape[1]
-    rad = _radius_array(radius, len(nodes), dim, support)
-    nb = neighbours or find_neighbours(nodes, points, rad, support, tree=tree,
-                                       point_labels=point_labels, node_bits=node_bits)
-    A, P, (w, dw), scale = _moments(nodes, points, nb, rad, basis, weight, support, derivatives)
-    nbas = P.shape[-1]
-    with np.errstate(all="ignore"):
-        sv = np.linalg.svd(A, compute_uv=False)
-        cond = sv[:, 0] / sv[:, -1]
-    bad = ~np.isfinite(cond) | (cond > condition_limit) | (nb.count < nbas)
-    if np.any(bad):
-        i = int(np.nonzero(bad)[0][0])
-        raise SingularMomentError(
-            f"moment matrix singular or ill-conditioned (cond={cond[i]:.3g}) at point {i} "
-            f"{np.array2string(points[i], precision=6)} with {int(nb.count[i])} neighbours "
-            f"(basis needs {nbas}; {int(bad.sum())} such points): enlarge the support (dilation) or enable adaptive",
-            point=points[i], n_neighbours=int(nb.count[i]))
-    e0 = np.zeros((len(points), nbas, 1))
-    e0[:, 0] = 1.0
-    gamma = np.linalg.solve(A, e0)[..., 0]                                   # (m, nb)
-    Pg = np.einsum("mka,ma->mk", P, gamma)
-    phi = w * Pg
-    rows = np.broadcast_to(np.arange(len(points))[:, None], nb.index.shape)[nb.mask]
-    cols = nb.index[nb.mask]
-    shape = (len(points), len(nodes))
-    Phi = sp.csr_matrix((phi[nb.mask], (rows, cols)), shape=shape)
-    if not derivatives:
-        return Phi, None
-    grads = []
-    for k in range(dim):
-        dA = np.einsum("mk,mka,mkb->mab", dw[k], P, P)
-        rhs = -np.einsum("mab,mb->ma", dA, gamma)
-        rhs[:, 1 + k] += 1.0 / scale
-        dgamma = np.linalg.solve(A, rhs[..., None])[..., 0]
-        dphi = dw[k] * Pg + w * np.einsum("mka,ma->mk", P, dgamma)
-        grads.append(sp.csr_matrix((dphi[nb.mask], (rows, cols)), shape=shape))
-    return Phi, grads
+def _failing_points(sup, points, basis, weight, need, condition_limit, point_labels):
+    """Points (indices) whose moment matrix is ill-conditioned (cond > limit, or singular: cond = inf)
+    or that have fewer than ``need`` neighbours, with their exact condition numbers and counts."""
+    nbas = n_basis(sup.dim, basis)
+    rows, conds, counts = [], [], []
+    blocks = _Blocks(len(points))
+    for start, stop in blocks:
+        x = points[start:stop]
+        labels = None if point_labels is None else point_labels[start:stop]
+        index, mask, count, blocks.width = sup.neighbours(x, labels)
+        w, _, diff = sup.weights(x, index, mask, weight, False)
+        A = _moment_matrix(w, _basis_list(diff, sup.scale(index, mask, count), basis))
+        L, inv, ok = _cholesky(A)
+        with np.errstate(all="ignore"):
+            bound = _cond_bound(A, L, inv)
+        check = np.nonzero(~ok | ~(bound <= SAFETY * condition_limit) | (count < need))[0]
+        if not len(check):
+            continue
+        cond = _svd_condition(A, check)
+        cond[count[check] < nbas] = np.inf
+        fail = (cond > condition_limit) | (count[check] < need)
+        rows.append(start + check[fail])
+        conds.append(cond[fail])
+        counts.append(count[check][fail])
+    if not rows:
+        return np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0, dtype=np.int64)
+    return np.concatenate(rows), np.concatenate(conds), np.concatenate(counts)
 
 
 def local_spacing(nodes):
@@ -261,20 +652,22 @@ def adaptive_radii(nodes, points, radius, basis="linear", weight="cubic", suppor
     if support == "rectangle" and radius.ndim == 1:
         radius = np.repeat(radius[:, None], dim, axis=1)
     need = max(n_basis(dim, basis), min_neighbours)
-    tree = cKDTree(nodes)
+    tree = None
     for step in range(max_growth_steps + 1):
-        cond, nb = moment_condition(nodes, points, radius, basis, weight, support, tree=tree,
-                                    point_labels=point_labels, node_bits=node_bits)
-        bad = (cond > condition_limit) | (nb.count < need)
-        if not np.any(bad):
+        sup = _Support(nodes, _radius_array(radius, len(nodes), dim, support), support, node_bits)
+        rows, cond, count = _failing_points(sup, points, basis, weight, need, condition_limit, point_labels)
+        if not len(rows):
             return radius
-        i = int(np.nonzero(bad)[0][0])
+        i = int(rows[0])
         if not adaptive or step == max_growth_steps:
             why = "adaptive growth exhausted" if adaptive else "adaptive = false"
             raise SingularMomentError(
-                f"support too small: moment matrix singular or cond={cond[i]:.3g} > condition_limit at point "
-                f"{i} {np.array2string(points[i], precision=6)} with {int(nb.count[i])} neighbours "
-                f"(needs {need}; {why}); increase dilation", point=points[i], n_neighbours=int(nb.count[i]))
+                f"support too small: moment matrix singular or cond={cond[0]:.3g} > condition_limit at point "
+                f"{i} {np.array2string(points[i], precision=6)} with {int(count[0])} neighbours "
+                f"(needs {need}; {why}); increase dilation", point=points[i], n_neighbours=int(count[0]))
+        bad = np.zeros(len(points), dtype=bool)
+        bad[rows] = True
+        tree = cKDTree(nodes) if tree is None else tree
         k = min(len(nodes), 2 * need)
         if point_labels is None:
             _, near = tree.query(points[bad], k=k)

@@ -47,8 +47,8 @@ def test_fiber_fitting_quick(reproduced):
     assert set(fiber.interface) == {"straight", "curved"}
     assert finite(fiber, ["mean_deg", "sd_deg", "max_deg"]) and fiber.max_deg.max() <= 90.0
     d = fiber[(fiber.zone == "all") & (fiber.representation == "doubled")]
-    efgm = d[d.method == "efgm"].set_index(["interface", "field", "n_nodes"]).mean_deg
-    fem = d[d.method == "fem_p1"].set_index(["interface", "field", "n_nodes"]).mean_deg
+    efgm = d[d.method == "efgm"].set_index(["interface", "field", "n_nodes"]).sort_index().mean_deg
+    fem = d[d.method == "fem_p1"].set_index(["interface", "field", "n_nodes"]).sort_index().mean_deg
     # with visibility, EFGM reproduces the piecewise-constant field exactly and is within 1 deg otherwise
     assert efgm.loc[("straight", "constant")].max() < 1e-6
     assert efgm.max() < 1.0
