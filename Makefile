@@ -9,7 +9,7 @@ DEB_PACKAGES := python3-dolfinx python3-gmsh python3-meshio python3-scipy python
   python3-mpmath python3-skimage python3-markdown
 STAMP := $(VENV)/.installed
 
-.PHONY: install test reproduce bench clean-venv test-debian13
+.PHONY: install test reproduce bench clean-venv test-debian13 study-fiber
 
 install: $(STAMP)
 
@@ -22,6 +22,9 @@ test: install
 
 reproduce: install
 	$(PY) -m studies.reproduce $(if $(QUICK),--quick,)
+
+study-fiber: install
+	$(PY) -m studies.fiber_fitting $(ARGS)
 
 study-%: install
 	$(PY) -m studies.$(subst -,_,$*) $(ARGS)

@@ -44,6 +44,8 @@ def _write_vtu(result, path):
     nodes = np.asarray(model.nodes)
     disp = result.displacement(nodes)
     cells = getattr(model, "vtk_cells", None)
+    if cells is None and getattr(model, "degree", None) == 1 and hasattr(model, "cell_dofs"):
+        cells = [("triangle" if nodes.shape[1] == 2 else "tetra", np.asarray(model.cell_dofs))]
     if cells is None:
         cells = [("vertex", np.arange(len(nodes))[:, None])]
     pts = nodes if nodes.shape[1] == 3 else np.column_stack([nodes, np.zeros(len(nodes))])

@@ -113,3 +113,13 @@ def polygons_cross(p, q):
     c, d = q, np.roll(q, -1, axis=0)
 
     return bool(np.any(_segments_cross(a, b, c, d)))
+
+
+def triangle_quality(points, triangles):
+    """Signed quality of triangles (n_tri,): 4 sqrt(3) A / sum of squared edge lengths, 1 for an
+    equilateral triangle, 0 for a degenerate one, negative when the triangle is inverted (A < 0)."""
+    p = np.asarray(points, dtype=float)[np.asarray(triangles)]
+    e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
+    area = 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    edges = (np.sum(e1 ** 2, 1) + np.sum(e2 ** 2, 1) + np.sum((p[:, 2] - p[:, 1]) ** 2, 1))
+    return 4 * np.sqrt(3) * area / edges

@@ -34,7 +34,8 @@ def test_report_is_complete(reproduced):
     for csv in reproduced.glob("*/*.csv"):
         df = pd.read_csv(csv)
         # not-applicable metrics are empty: Dice of a self-intersecting contour, Jacobians of the image baseline
-        num = df.select_dtypes("number").drop(columns=["dice", "min_jacobian", "inverted_fraction"], errors="ignore")
+        num = df.select_dtypes("number").drop(columns=["dice", "min_jacobian", "inverted_fraction", "worst_element_quality", "inverted_elements"],
+                                                errors="ignore")
         num = num.dropna(axis=1, how="all")      # text columns that are empty in every row (no failure reasons)
         if csv.name in ("table1.csv", "table2.csv", "time_to_accuracy.csv"):
             continue             # published values are missing where the paper has none; inf = not reached
@@ -72,6 +73,8 @@ def test_snake_quick(reproduced):
     # both elastic snakes reach the ring: mean distance below 1.5 px in every quick case
     assert body.mean_dist.max() < 1.5
     assert (body.dice.dropna() > 0.9).all()
+    fem = df[df.method == "fem_p1"]
+    assert np.all(np.isfinite(fem.worst_element_quality)) and (fem.inverted_elements >= 0).all()
     for name in ("README.md", "fig3.png", "error_vs_deformation.png", "timings.csv", "provenance.json"):
         assert (reproduced / "snake" / name).exists()
 

@@ -117,7 +117,13 @@ def run_snake(cfg, method, d, fx, fy):
     ref_in, ref_out = reference_contours(cfg, d)
     cin, cout = body.positions(run.U, ref_in), body.positions(run.U, ref_out)
     jac = body.jacobian_determinants(run.U, interior_samples(cfg, d))
-    return run, cin, cout, jac
+    quality = {"worst_element_quality": np.nan, "inverted_elements": np.nan}
+    if getattr(model, "degree", None) == 1 and hasattr(model, "cell_dofs"):   # a mesh: linear triangles
+        tri = np.asarray(model.cell_dofs)
+        q0 = snake.triangle_quality(model.nodes, tri)
+        q = snake.triangle_quality(model.nodes + run.U.reshape(-1, 2), tri) * np.sign(q0)
+        quality = {"worst_element_quality": float(q.min()), "inverted_elements": int(np.sum(q <= 0))}
+    return run, cin, cout, jac, quality
 
 
 def skimage_outer(cfg, image, d):
@@ -155,20 +161,23 @@ def evaluate(cfg, quick):
         truth_mask = clean > 0.5
         for method in METHODS:
             start = time.perf_counter()
-            run, cin, cout, jac = run_snake(cfg, method, d, fx, fy)
+            run, cin, cout, jac, quality = run_snake(cfg, method, d, fx, fy)
             seconds = time.perf_counter() - start
             failure = run.failure
             inverted = float(np.mean(jac <= 0))
             si = snake.polygon_self_intersects(cin) or snake.polygon_self_intersects(cout) \
                 or snake.polygons_cross(cin, cout)
+            if failure is None and quality["inverted_elements"] > 0:
+                failure = f"{quality['inverted_elements']} inverted elements"
             if failure is None and inverted > 0:
                 failure = "inverted region (det(I + grad u) <= 0)"
             if failure is None and si:
                 failure = "self-intersecting contour"
             row = {"target": target, "noise_db": noise, "deformation": d, "method": method,
                    "converged": bool(run.converged), "failed": failure is not None, "failure": failure or "",
-                   "iterations": run.iterations, "min_jacobian": float(jac.min()), "inverted_fraction": inverted}
-            if failure is None or failure.startswith(("inverted", "self")):
+                   "iterations": run.iterations, "min_jacobian": float(jac.min()), "inverted_fraction": inverted,
+                   **quality}
+            if failure is None or "inverted" in failure or failure.startswith("self"):
                 dist = np.concatenate([contour_distances(cin, tin), contour_distances(cout, tout)])
                 row.update(mean_dist=float(dist.mean()), sd_dist=float(dist.std()), max_dist=float(dist.max()),
                            dice=dice(ring_mask(shape, cin, cout), truth_mask) if not si else np.nan)
@@ -252,16 +261,18 @@ def write_readme(df, out, quick, noise_ref):
         + ("holds here" if holds else "does not hold here")
         + f": EFGM/FEM ratio of mean distances {e[0] / max(f[0], 1e-300):.3g}. Both bodies use the same nodes, "
         "the same material, the same GVF force and the same evolution (Eq. 19-20); only the shape functions "
-        "differ. A run is marked failed when it diverges, when det(I + grad u) <= 0 somewhere inside the body "
+        "differ. Element quality is 4 sqrt(3) A / (sum of squared edges) of the deformed triangles (1 = equilateral, "
+        "<= 0 = inverted). A run is marked failed when it diverges, when det(I + grad u) <= 0 somewhere inside the body "
         "(an inverted region), or when a contour self-intersects or the two contours cross; its distances are "
         "still reported.",
         "",
-        "| target | noise (dB) | d (px) | method | mean | sd | max | Dice | iterations | failure |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| target | noise (dB) | d (px) | method | mean | sd | max | Dice | iterations | worst element quality (FEM) | failure |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for _, r in df.iterrows():
         lines.append(f"| {r.target} | {r.noise_db} | {r.deformation:g} | {r.method} | {r.mean_dist:.3g} | "
-                     f"{r.sd_dist:.3g} | {r.max_dist:.3g} | {r.dice:.3g} | {r.iterations} | {r.failure} |")
+                     f"{r.sd_dist:.3g} | {r.max_dist:.3g} | {r.dice:.3g} | {r.iterations} | {r.worst_element_quality:.3g} | "
+                     f"{r.failure} |")
     lines += ["", "Files: `results.csv`, `fig3.png`, `error_vs_deformation.png`, `timings.csv` (wall time per run), "
               "`provenance.json`. Parameters: `config.toml`."]
     atomic_write_text(out / "README.md", "\n".join(lines) + "\n")
