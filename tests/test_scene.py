@@ -152,3 +152,16 @@ def test_cli_solve_writes_vtu_and_summary(tmp_path):
     tip = np.argmax(mesh.points[:, 0] - np.abs(mesh.points[:, 1]))
     # tip deflection of the coarse run within 2 % of the exact 0.00889
     assert abs(mesh.point_data["displacement"][tip, 1] / 0.0088857 - 1) < 0.02
+
+
+def test_cli_fem_backend_writes_xdmf_and_cells(tmp_path):
+    import meshio
+    out = tmp_path / "fem"
+    p = run_cli("solve", "examples/cantilever.toml", "--backend", "fem", "--out", str(out), "--set", "spacing=4.0")
+    assert p.returncode == 0, p.stderr
+    assert (out / "displacement.xdmf").exists() and (out / "summary.json").exists()
+    mesh = meshio.read(out / "displacement.vtu")
+    assert mesh.cells[0].type == "triangle" and len(mesh.cells[0].data) > 0
+    tip = np.argmax(mesh.points[:, 0] - np.abs(mesh.points[:, 1]))
+    # coarse P1 (h = 4, 2 elements through the depth) is stiff: measured 0.73 of the exact 0.00889
+    assert 0.6 < mesh.point_data["displacement"][tip, 1] / 0.0088857 < 0.9
