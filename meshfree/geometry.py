@@ -74,7 +74,10 @@ class Box(_Geometry):
         names3 = ("xmin", "xmax", "ymin", "ymax", "zmin", "zmax")
         self.boundary_names = names2 if self.dim == 2 else names3
         self._faces = {n: (k // 2, k % 2) for k, n in enumerate(self.boundary_names)}  # (axis, side)
-        self._tol = 1e-10 * float(np.max(np.abs(np.concatenate([self.lo, self.hi]))) + np.max(self.size))
+        # relative to the size, plus a few ulps of the coordinates: at an offset of 1e8 and a size of
+        # 1e-2 an offset-relative tolerance would swallow the whole box
+        self._tol = 1e-10 * float(np.max(self.size)) + 16 * float(np.spacing(np.max(np.abs(np.concatenate(
+            [self.lo, self.hi])))))
 
     @property
     def bbox(self):
@@ -92,7 +95,7 @@ class Box(_Geometry):
         axis, side = self._faces[name]
         p = np.asarray(points, dtype=float)
         value = self.hi[axis] if side else self.lo[axis]
-        return np.abs(p[:, axis] - value) <= self._tol * 10 + 1e-12 * np.max(self.size)
+        return np.abs(p[:, axis] - value) <= self._tol * 10
 
     def grid_nodes(self, h):
         axes = [np.linspace(self.lo[k], self.hi[k], _divisions(self.size[k], h) + 1) for k in range(self.dim)]
@@ -136,7 +139,7 @@ class _RadialShell(_Geometry):
     def __init__(self, center, inner_radius, outer_radius):
         self.center = np.asarray(center, dtype=float)
         self.ri, self.ro = float(inner_radius), float(outer_radius)
-        self._tol = 1e-10 * (self.ro + np.max(np.abs(self.center)))
+        self._tol = 1e-10 * self.ro + 16 * float(np.spacing(self.ro + np.max(np.abs(self.center))))
 
     @property
     def bbox(self):
@@ -151,7 +154,7 @@ class _RadialShell(_Geometry):
 
     def on_boundary(self, points, name):
         r = self._radius(points)
-        return np.abs(r - (self.ri if name == "inner" else self.ro)) <= 1e-9 * self.ro
+        return np.abs(r - (self.ri if name == "inner" else self.ro)) <= 1e-9 * self.ro + 10 * self._tol
 
 
 class Annulus(_RadialShell):
