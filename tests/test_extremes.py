@@ -1,0 +1,105 @@
+"""Stability-at-the-extremes study, quick mode: every table exists and is finite, failures carry reasons,
+and the headline numbers (penalty error window, dilation invertibility limit, volumetric locking) hold."""
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from studies.output import REPO
+
+OUT = REPO / "results" / "_quick" / "extremes"
+SWEEPS = ("penalty", "poisson", "dilation", "min_neighbours", "irregularity", "scale_offset", "snake_tau", "kalman")
+TEXT = ["method", "backend", "stage", "failure_kind", "reason", "constraint", "basis", "kind", "problem",
+        "sweep", "condition", "knob", "tolerance", "lo_limited_by", "hi_limited_by", "example"]
+EXPECTED_FAILURES = {"SingularMomentError", "NumericalError", "divergence", "KalmanError"}
+
+
+def read(name):
+    df = pd.read_csv(OUT / f"{name}.csv", keep_default_na=False)
+    for c in set(TEXT) & set(df.columns):
+        df[c] = df[c].astype(str)
+    return df
+
+
+@pytest.fixture(scope="module")
+def tables():
+    from studies import extremes
+    assert extremes.main(["--quick"]) == 0
+    return {name: read(name) for name in SWEEPS + ("ranges", "failures")}
+
+
+def test_every_table_exists_and_is_finite(tables):
+    for name, df in tables.items():
+        assert len(df), name
+        num = df.drop(columns=[c for c in TEXT if c in df.columns]).select_dtypes(exclude=[bool])
+        assert len(num.columns) and all(np.issubdtype(t, np.number) for t in num.dtypes), (name, num.dtypes)
+        assert np.all(np.isfinite(num.to_numpy(dtype=float))), name
+    for name in SWEEPS:
+        assert (OUT / f"{name}.png").exists() and (OUT / f"{name}.pdf").exists()
+    for name in ("README.md", "provenance.json", "timings.json"):
+        assert (OUT / name).exists()
+    text = (OUT / "README.md").read_text()
+    assert "| sweep | method |" in text and "-1 means not applicable" in text
+
+
+def test_failed_rows_have_reasons_and_sentinel_metrics(tables):
+    n_failed = 0
+    for name in SWEEPS:
+        df = tables[name]
+        bad = df[df.failed]
+        n_failed += len(bad)
+        assert (bad.reason.str.len() > 0).all() and (bad.stage.str.len() > 0).all(), name
+        assert set(bad.failure_kind) <= EXPECTED_FAILURES, (name, set(bad.failure_kind))   # no stray bug
+        good = df[~df.failed]
+        assert (good.reason == "").all() and (good.failure_kind == "").all(), name
+        metric = "filtered_error" if name == "kalman" else "mean_dist" if name == "snake_tau" else "energy_error"
+        assert (good[metric] >= 0).all(), name
+        assert (bad[metric] == -1).all(), name
+    assert n_failed > 0
+    assert tables["failures"].runs.sum() == n_failed
+
+
+def test_penalty_has_an_error_window_for_efgm(tables):
+    df = tables["penalty"]
+    e = df[df.method == "efgm_penalty"].set_index("alpha_factor")
+    assert not e.failed.any()
+    for metric in ("l2_error", "bc_error"):
+        assert e.loc[1e3, metric] < e.loc[1e0, metric]
+    assert e.loc[1e3, "l2_error"] < e.loc[1e12, "l2_error"] / 10      # measured 1.2e-4 vs 8.1e-2
+    assert e.loc[1e12, "system_cond"] > 1e3 * e.loc[1e3, "system_cond"]
+    refs = df[df.alpha_factor == -1].set_index("method")
+    assert {"efgm_lagrange", "efgm_nitsche", "fem_p1_dirichlet"} <= set(refs.index)
+    assert (refs.l2_error < 1e-3).loc[["efgm_lagrange", "efgm_nitsche"]].all()
+
+
+def test_dilation_without_adaptivity_fails_below_a_limit(tables):
+    df = tables["dilation"]
+    fixed = df[(df.method == "efgm_linear_fixed")].set_index("dilation")
+    failed = fixed[fixed.failed]
+    assert len(failed) and (failed.failure_kind == "SingularMomentError").all()
+    assert (failed.stage == "discretize").all()
+    assert failed.index.max() < 2.0
+    assert not fixed.loc[2.0, "failed"] and fixed.loc[2.0, "energy_error"] < 0.03      # measured 0.0225
+    adaptive = df[(df.method == "efgm_linear_adaptive")].set_index("dilation")
+    assert not adaptive.loc[failed.index.min(), "failed"]             # adaptive growth rescues the smallest support
+
+
+def test_volumetric_locking_of_p1(tables):
+    df = tables["poisson"]
+    p1 = df[df.method == "fem_p1"].set_index("nu")
+    assert not p1.failed.any()
+    assert p1.loc[0.4999, "energy_error"] > 3 * p1.loc[0.3, "energy_error"]            # measured x4.4
+    p2 = df[df.method == "fem_p2"].set_index("nu")
+    assert p2.loc[0.4999, "energy_error"] < 0.1 * p1.loc[0.4999, "energy_error"]
+
+
+def test_ranges_table(tables):
+    r = tables["ranges"]
+    assert set(r.sweep) == set(SWEEPS)
+    ok = r[r.range_lo != -1]
+    assert (ok.range_lo <= ok.comfortable).all() and (ok.comfortable <= ok.range_hi).all()
+    assert (r.n_within <= r.n_values).all()
+    pen = r[(r.sweep == "penalty") & (r.method == "efgm_penalty")].iloc[0]
+    assert pen.range_hi < 1e12 and pen.hi_limited_by == "tolerance"
+    snake = r[r.sweep == "snake_tau"]
+    assert (snake.range_hi < 1000).all()                               # tau = 1000 diverges
