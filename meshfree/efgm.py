@@ -428,13 +428,14 @@ def discretize(scene, **overrides):
             raise SceneError(f"node {bad} {nodes[bad]} lies outside the domain", key="discretization.nodes",
                              source=scene.source)
         qpts, qw = domain_quadrature(scene, nodes)
+        # every boundary (in a fixed order): the supports must cover where loads, constraints and
+        # evaluations of the solution (contours, edge measurements) happen, not only the cell quadrature
         bpts = [scene.domain.boundary_quadrature(b, scene.discretization["spacing"], boundary_order(scene))[0]
-                for b in {c["boundary"] for c in scene.constraints} | {l["boundary"] for l in scene.loads
-                                                                       if "boundary" in l}]
+                for b in scene.domain.boundary_names]
     with timer.phase("discretize"):
         e = scene.discretization["efgm"]
         node_bits = node_region_bits(scene, nodes) if e["visibility"] else None
-        sample = np.concatenate([qpts] + bpts) if bpts else qpts
+        sample = np.concatenate([qpts, nodes] + bpts)
         radius = support_radii(scene, nodes, sample, node_bits)
         model = EFGMModel(scene, nodes, radius, node_bits, timer)
         model.quadrature = (qpts, qw)
@@ -455,9 +456,17 @@ def discretize(scene, **overrides):
     return model
 
 
+# systems with at least this many unknowns use PETSc/MUMPS for direct solves when available (below it,
+# SuperLU is as fast and avoids initialising MPI); see studies/performance for the measurements
+PETSC_MIN_SIZE = 5000
+
+
 def solve_linear(A, b, G=None, g=None, method="direct", tol=1e-10):
     """Solve A x = b, or the saddle point [[A, G^T], [G, 0]] [x; lam] = [b; g]. Returns (x, lam).
 
+    ``method="direct"``: a sparse direct solve - MUMPS through petsc4py (LDL^T if the matrix is
+    symmetric to rounding, else LU) for systems of PETSC_MIN_SIZE unknowns or more when petsc4py with
+    MUMPS is installed, otherwise SuperLU (scipy splu). ``method="cg"``: conjugate gradients.
     Raises NumericalError if the solution is not finite or the relative residual exceeds 1e-6
     (an ill-conditioned system, e.g. a penalty far too large)."""
     n = A.shape[0]
@@ -471,16 +480,58 @@ def solve_linear(A, b, G=None, g=None, method="direct", tol=1e-10):
         if info != 0:
             raise NumericalError(f"conjugate gradients did not converge (info={info})")
     else:
-        try:
-            x = spla.splu(S).solve(rhs)
-        except RuntimeError as exc:
-            raise NumericalError(f"system matrix is singular ({exc}); check constraints and quadrature") from None
+        x = _mumps_solve(S, rhs) if S.shape[0] >= PETSC_MIN_SIZE else None
+        if x is None:
+            try:
+                x = spla.splu(S).solve(rhs)
+            except RuntimeError as exc:
+                raise NumericalError(f"system matrix is singular ({exc}); check constraints and quadrature") from None
     if not np.all(np.isfinite(x)):
         raise NumericalError("solution contains NaN or inf: the system is singular or ill-conditioned")
     res = np.linalg.norm(S @ x - rhs) / max(np.linalg.norm(rhs), 1e-300)
     if res > 1e-6:
         raise NumericalError(f"relative residual {res:.2e} > 1e-6: the system is ill-conditioned")
     return (x[:n], x[n:]) if G is not None else (x, None)
+
+
+def _is_symmetric(S, rtol=1e-13):
+    D = (S - S.T).tocsr()
+    return D.nnz == 0 or abs(D).max() <= rtol * abs(S).max()
+
+
+def _mumps_solve(S, rhs):
+    """Direct solve with MUMPS via petsc4py (imported here, only when needed). Returns None when
+    petsc4py or MUMPS is unavailable or the factorisation fails (the caller then uses SuperLU)."""
+    try:
+        from petsc4py import PETSc
+    except ImportError:
+        return None
+    A = sp.csr_matrix(S)
+    A.sort_indices()
+    it = PETSc.IntType
+    M = ksp = None
+    try:
+        M = PETSc.Mat().createAIJ(size=A.shape, csr=(A.indptr.astype(it), A.indices.astype(it), A.data),
+                                  comm=PETSc.COMM_SELF)
+        M.assemble()
+        ksp = PETSc.KSP().create(comm=PETSc.COMM_SELF)
+        ksp.setOperators(M)
+        ksp.setType("preonly")
+        pc = ksp.getPC()
+        pc.setType("cholesky" if _is_symmetric(A) else "lu")          # MUMPS LDL^T (with pivoting) or LU
+        pc.setFactorSolverType("mumps")
+        x, b = M.createVecs()
+        b.setArray(np.ascontiguousarray(rhs, dtype=float))
+        ksp.solve(b, x)
+        if ksp.getConvergedReason() < 0:
+            return None
+        return x.getArray().copy()
+    except PETSc.Error:
+        return None
+    finally:
+        for obj in (ksp, M):
+            if obj is not None:
+                obj.destroy()
 
 
 def _cg_has_tol():

@@ -1,0 +1,411 @@
+"""Performance benchmark driver: ``python -m studies.performance [--quick]`` (``make bench``).
+
+Writes ``benchmark.csv`` (tidy: case, backend, n_nodes, dofs, nnz, phase, seconds_median, repeats),
+``summary.json`` (per-point costs, ratios, time to accuracy, cost per DOF) and ``provenance.json`` to
+results/performance (results/_quick/performance with --quick), and prints the ratio table.
+Timings are medians over repeats in one process after a warm-up run; ratios compare numbers
+measured in the same run (the machine is shared and noisy).
+"""
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import scipy.sparse as sp
+from scipy.spatial import cKDTree
+
+import meshfree
+from meshfree import efgm, mls
+from meshfree.exact import error_norms, timoshenko_cantilever
+from meshfree.geometry import Box
+from meshfree.provenance import provenance
+from studies.output import REPO, results_dir, write_csv, write_json
+
+HERE = Path(__file__).resolve().parent
+CANTILEVER = REPO / "examples" / "cantilever.toml"
+COLUMNS = ["case", "backend", "n_nodes", "dofs", "nnz", "phase", "seconds_median", "repeats"]
+
+
+# ----------------------------------------------------------------------------- helpers
+class Bench:
+    """Collects tidy timing rows; ``time`` runs a callable (warm-up + median of repeats)."""
+
+    def __init__(self, repeats, single_above_dofs):
+        self.repeats, self.single_above = repeats, single_above_dofs
+        self.rows = []
+
+    def repeats_for(self, dofs):
+        return 1 if dofs > self.single_above else self.repeats
+
+    def time(self, f, dofs=0, warmup=True):
+        n = self.repeats_for(dofs)
+        out = f() if warmup and n > 1 else None
+        times = []
+        for _ in range(n):
+            t = time.perf_counter()
+            out = f()
+            times.append(time.perf_counter() - t)
+        return float(np.median(times)), n, out
+
+    def add(self, case, backend, n_nodes, dofs, nnz, phase, seconds, repeats):
+        self.rows.append(dict(case=case, backend=backend, n_nodes=int(n_nodes), dofs=int(dofs), nnz=int(nnz),
+                              phase=phase, seconds_median=float(seconds), repeats=int(repeats)))
+
+    def frame(self):
+        return pd.DataFrame(self.rows, columns=COLUMNS)
+
+
+def cantilever(spacing):
+    return meshfree.Scene.from_toml(CANTILEVER).with_overrides(spacing=spacing)
+
+
+def unit_ball(dim):
+    return np.pi if dim == 2 else 4.0 / 3.0 * np.pi
+
+
+# ----------------------------------------------------------------------------- shape functions
+def loop_shape_functions(nodes, points, radius):
+    """Per-point reference implementation (the baseline): for every point, find its neighbours with
+    the k-d tree, build the moment matrix A and B = [w_I p(x_I)], solve, then the gradients. Linear
+    basis, cubic weight, circular supports of one radius - the same MLS formulas as meshfree.mls."""
+    tree = cKDTree(nodes)
+    dim = nodes.shape[1]
+    e0 = np.zeros(dim + 1)
+    e0[0] = 1.0
+    rows, cols, vals = [], [], [[] for _ in range(dim + 1)]
+    for i, x in enumerate(points):
+        idx = np.array(sorted(tree.query_ball_point(x, radius)), dtype=np.int64)
+        d = x - nodes[idx]
+        dist = np.sqrt(np.sum(d * d, axis=1))
+        keep = dist < radius
+        idx, d, dist = idx[keep], d[keep], dist[keep]
+        w, dw_dr = mls.weight_function(dist / radius)
+        dw = (np.where(dist > 0, dw_dr / np.where(dist > 0, dist * radius, 1.0), 0.0))[:, None] * d
+        P = np.hstack([np.ones((len(idx), 1)), (nodes[idx] - x) / radius])
+        B = (w[:, None] * P).T                                   # (n_basis, k)
+        A = B @ P
+        gamma = np.linalg.solve(A, e0)
+        Pg = P @ gamma
+        rows.append(np.full(len(idx), i))
+        cols.append(idx)
+        vals[0].append(w * Pg)
+        for k in range(dim):
+            dA = (dw[:, k, None] * P).T @ P
+            rhs = -dA @ gamma
+            rhs[1 + k] += 1.0 / radius
+            dg = np.linalg.solve(A, rhs)
+            vals[1 + k].append(dw[:, k] * Pg + w * (P @ dg))
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    shape = (len(points), len(nodes))
+    mats = [sp.csr_matrix((np.concatenate(v), (r, c)), shape=shape) for v in vals]
+    return mats[0], mats[1:]
+
+
+def shape_case(case, n_points, rng):
+    dim, n = case["dim"], case["nodes"]
+    if case["layout"] == "grid":
+        side = int(round(n ** (1.0 / dim)))
+        ax = np.linspace(0.0, 1.0, side)
+        nodes = np.stack(np.meshgrid(*([ax] * dim), indexing="ij"), -1).reshape(-1, dim)
+    else:
+        nodes = rng.random((n, dim))
+    radius = (case["neighbours"] / (len(nodes) * unit_ball(dim))) ** (1.0 / dim)
+    margin = 1.05 * radius                                   # every point has a full support
+    points = margin + (1 - 2 * margin) * rng.random((n_points, dim))
+    return nodes, points, radius
+
+
+def bench_shape(cfg, bench, n_points, n_loop, rng):
+    out = {}
+    for case in cfg["shape"]["cases"]:
+        nodes, points, radius = shape_case(case, n_points, rng)
+        name = f"shape_{case['name']}"
+        sec, rep, (Phi, grads) = bench.time(lambda: mls.shape_functions(nodes, points, radius))
+        n, dim = nodes.shape
+        bench.add(name, "efgm", n, n_points, Phi.nnz, "shape_functions", sec, rep)
+        sub = points[:n_loop]
+        lsec, lrep, (lPhi, lgrads) = bench.time(lambda: loop_shape_functions(nodes, sub, radius), warmup=False)
+        bench.add(name, "loop", n, n_loop, lPhi.nnz, "shape_functions", lsec, lrep)
+        Psub, gsub = mls.shape_functions(nodes, sub, radius)
+        diff = max(abs(Psub - lPhi).max(), *(abs(a - b).max() * radius for a, b in zip(gsub, lgrads)))
+        out[case["name"]] = {"us_per_point": 1e6 * sec / n_points, "loop_us_per_point": 1e6 * lsec / n_loop,
+                             "speedup_vs_loop": (lsec / n_loop) / (sec / n_points),
+                             "mean_neighbours": Phi.nnz / n_points, "points": n_points, "nodes": n,
+                             "max_abs_difference_vs_loop": float(diff)}
+    return out
+
+
+# ----------------------------------------------------------------------------- assembly vs dolfinx
+def efgm_model(spacing):
+    return efgm.discretize(cantilever(spacing))
+
+
+def bench_assembly(spacings, bench):
+    import fem_reference
+    from fem_reference import compat
+    out = {}
+    for h in spacings:
+        scene = cantilever(h)
+        m = efgm.discretize(scene)
+        qpts, qw = m.quadrature
+        c = efgm.stiffness_at(scene, qpts)
+        case = f"assembly_h{h:g}"
+        dofs = m.dofs
+        s_shape, r1, (Phi, grads) = bench.time(lambda: m.shape(qpts), dofs)
+        s_k, r2, K = bench.time(lambda: efgm.stiffness_matrix(grads, c, qw), dofs)
+        s_both, r3, _ = bench.time(lambda: efgm.stiffness_matrix(m.shape(qpts)[1], c, qw), dofs)
+        s_all, r4, _ = bench.time(lambda: efgm.discretize(scene), dofs)
+        for phase, sec, rep in (("shape_functions", s_shape, r1), ("stiffness_from_gradients", s_k, r2),
+                                ("stiffness_with_shape", s_both, r3), ("discretize_all", s_all, r4)):
+            bench.add(case, "efgm", m.n_nodes, dofs, K.nnz, phase, sec, rep)
+        fm = fem_reference.discretize(scene)
+        f_k, r5, KF = bench.time(lambda: compat.assemble_matrix(fm.forms["K"]), fm.dofs)
+        f_all, r6, _ = bench.time(lambda: fem_reference.discretize(scene), fm.dofs)
+        bench.add(case, "fem", fm.n_nodes, fm.dofs, KF.nnz, "stiffness", f_k, r5)
+        bench.add(case, "fem", fm.n_nodes, fm.dofs, KF.nnz, "discretize_all", f_all, r6)
+        out[f"h={h:g}"] = {"efgm_dofs": dofs, "fem_dofs": fm.dofs, "efgm_quadrature_points": len(qw),
+                           "fem_cells": fm.n_cells, "efgm_nnz": K.nnz, "fem_nnz": KF.nnz,
+                           "efgm_stiffness_with_shape_s": s_both, "fem_stiffness_s": f_k,
+                           "ratio_stiffness_with_shape": s_both / f_k, "ratio_stiffness_only": s_k / f_k,
+                           "ratio_discretize_all": s_all / f_all}
+    return out
+
+
+# ----------------------------------------------------------------------------- linear solvers
+def petsc_cg_gamg(A, b, rtol=1e-10):
+    """CG + GAMG (PETSc, imported lazily); returns x or None on failure."""
+    from petsc4py import PETSc
+    A = sp.csr_matrix(A)
+    A.sort_indices()
+    it = PETSc.IntType
+    M = PETSc.Mat().createAIJ(size=A.shape, csr=(A.indptr.astype(it), A.indices.astype(it), A.data),
+                              comm=PETSc.COMM_SELF)
+    M.assemble()
+    ksp = PETSc.KSP().create(comm=PETSc.COMM_SELF)
+    ksp.setOperators(M)
+    ksp.setType("cg")
+    ksp.getPC().setType("gamg")
+    ksp.setTolerances(rtol=rtol, atol=0.0, max_it=20000)
+    x, bb = M.createVecs()
+    bb.setArray(b)
+    ksp.solve(bb, x)
+    ok = ksp.getConvergedReason() > 0
+    out = x.getArray().copy() if ok else None
+    ksp.destroy()
+    M.destroy()
+    return out
+
+
+def solver_methods(A, b, splu_max):
+    import scipy.sparse.linalg as spla
+    methods = {"mumps": lambda: efgm._mumps_solve(A, b), "petsc_cg_gamg": lambda: petsc_cg_gamg(A, b)}
+    if A.shape[0] <= splu_max:
+        methods["splu"] = lambda: spla.splu(A.tocsc()).solve(b)
+        methods["splu_mmd_symmetric"] = lambda: spla.splu(
+            A.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options=dict(SymmetricMode=True)).solve(b)
+    return methods
+
+
+def bench_solvers(spacings, bench, splu_max):
+    out = {}
+    for h in spacings:
+        m = efgm_model(h)
+        A, b = m.system()
+        case = f"solver_h{h:g}"
+        res = {}
+        for name, f in solver_methods(A, b, splu_max).items():
+            sec, rep, x = bench.time(f, m.dofs)
+            r = np.inf if x is None else float(np.linalg.norm(A @ x - b) / np.linalg.norm(b))
+            bench.add(case, "efgm", m.n_nodes, m.dofs, A.nnz, f"solve_{name}", sec, rep)
+            res[name] = {"seconds": sec, "relative_residual": r}
+        out[f"h={h:g}"] = res
+    return out
+
+
+# ----------------------------------------------------------------------------- time to accuracy
+class CantileverErrors:
+    def __init__(self):
+        scene = cantilever(1.0)
+        self.u, stress = timoshenko_cantilever()
+        self.c = scene.materials["all"].stiffness(None)
+        S = np.linalg.inv(self.c)
+        self.strain = lambda p: stress(p) @ S.T
+        self.pts, self.w = Box([0.0, -6.0], [48.0, 12.0]).conforming_quadrature(0.5, 5)
+
+    def __call__(self, result):
+        e = error_norms(result, self.u, self.strain, self.c, self.pts, self.w)
+        return e["energy"], e["l2"]
+
+
+def run_efgm(h):
+    return meshfree.solve(cantilever(h))
+
+
+def run_fem_direct(h):
+    import fem_reference
+    return fem_reference.solve(cantilever(h))
+
+
+def run_fem_gamg(h):
+    """FEM with CG + GAMG: the same model and system as fem_reference.solve, iterative solve."""
+    import fem_reference
+    model = fem_reference.discretize(cantilever(h))
+    A, b = model.system()
+    return petsc_cg_gamg(A, b)
+
+
+def bench_accuracy(cfg, bench, efgm_spacings, fem_spacings):
+    errors = CantileverErrors()
+    runs = []
+    for backend, spacings in (("efgm", efgm_spacings), ("fem", fem_spacings)):
+        for h in spacings:
+            case = f"accuracy_h{h:g}"
+            dofs = int(round((48 / h + 1) * (12 / h + 1))) * 2
+            f = (lambda: run_efgm(h)) if backend == "efgm" else (lambda: run_fem_direct(h))
+            sec, rep, result = bench.time(f, dofs)
+            energy, l2 = errors(result)
+            st = result.stats
+            bench.add(case, backend, st["n_nodes"], st["dofs"], st["nnz"], "total_direct", sec, rep)
+            best, solver = sec, "direct"
+            if backend == "fem":
+                gsec, grep, _ = bench.time(lambda: run_fem_gamg(h), dofs)
+                bench.add(case, backend, st["n_nodes"], st["dofs"], st["nnz"], "total_cg_gamg", gsec, grep)
+                if gsec < sec:
+                    best, solver = gsec, "cg_gamg"
+            bench.add(case, backend, st["n_nodes"], st["dofs"], st["nnz"], "total_best", best, rep)
+            runs.append(dict(backend=backend, spacing=h, dofs=st["dofs"], seconds=best, solver=solver,
+                             energy=energy, l2=l2))
+    runs = pd.DataFrame(runs)
+    targets = {"energy": cfg["accuracy"]["energy_target"], "l2": cfg["accuracy"]["l2_target"]}
+    out = {"runs": runs.to_dict(orient="records"), "targets": targets}
+    for norm, target in targets.items():
+        t = {b: time_to(runs[runs.backend == b], norm, target) for b in ("efgm", "fem")}
+        out[f"{norm}_time_to_target"] = t
+        out[f"{norm}_ratio_efgm_over_fem"] = t["efgm"]["seconds"] / t["fem"]["seconds"]
+    return out
+
+
+def time_to(runs, norm, target):
+    """Least time among the runs reaching ``target``; if none does, extrapolate error and time as
+    power laws of the DOFs fitted to the three finest runs (marked ``extrapolated``)."""
+    ok = runs[runs[norm] <= target]
+    if len(ok):
+        best = ok.loc[ok.seconds.idxmin()]
+        return {"seconds": float(best.seconds), "dofs": int(best.dofs), "spacing": float(best.spacing),
+                "extrapolated": False}
+    last = runs.sort_values("dofs").tail(3)
+    ld = np.log(last.dofs.to_numpy(float))
+    pe = np.polyfit(ld, np.log(last[norm].to_numpy(float)), 1)
+    pt = np.polyfit(ld, np.log(last.seconds.to_numpy(float)), 1)
+    dofs = float(np.exp((np.log(target) - pe[1]) / pe[0])) if pe[0] < 0 else np.inf
+    return {"seconds": float(np.exp(np.polyval(pt, np.log(dofs)))), "dofs": dofs, "spacing": None,
+            "extrapolated": True, "error_rate_vs_dofs": float(pe[0]), "time_rate_vs_dofs": float(pt[0])}
+
+
+# ----------------------------------------------------------------------------- cost per DOF
+WORKER = """
+import json, sys, time
+import numpy as np
+import meshfree
+scene = meshfree.Scene.from_toml({path!r}).with_overrides(spacing={h!r})
+reps = {reps}
+runs = []
+for _ in range(reps):
+    t = time.perf_counter()
+    r = meshfree.solve(scene)
+    runs.append(dict(r.stats["timings"], total=time.perf_counter() - t))
+# VmHWM: peak RSS of this process image (ru_maxrss would include the forking parent's peak)
+peak = [int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM")][0] / 1024.0
+print(json.dumps({{"timings": {{k: float(np.median([x[k] for x in runs])) for k in runs[0]}},
+                  "n_nodes": r.stats["n_nodes"], "dofs": r.stats["dofs"], "nnz": r.stats["nnz"],
+                  "n_quadrature": r.stats["n_quadrature"], "peak_rss_mb": peak, "repeats": reps}}))
+"""
+
+
+def bench_scaling(spacings, bench):
+    out = []
+    for h in spacings:
+        dofs = int(round((48 / h + 1) * (12 / h + 1))) * 2
+        reps = bench.repeats_for(dofs) if dofs > 20000 else bench.repeats
+        code = WORKER.format(path=str(CANTILEVER), h=float(h), reps=reps)
+        proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True)
+        if proc.returncode != 0:
+            out.append({"spacing": h, "error": proc.stderr.strip().splitlines()[-1:]})
+            continue
+        rec = json.loads(proc.stdout.strip().splitlines()[-1])
+        case = f"scaling_h{h:g}"
+        for phase, sec in rec["timings"].items():
+            bench.add(case, "efgm", rec["n_nodes"], rec["dofs"], rec["nnz"], phase, sec, rec["repeats"])
+        rec["spacing"] = h
+        rec["us_per_dof"] = {k: 1e6 * v / rec["dofs"] for k, v in rec["timings"].items()}
+        out.append(rec)
+    return out
+
+
+# ----------------------------------------------------------------------------- report
+def ratio_table(summary):
+    lines = ["", "Performance (EFGM vs per-point loop and vs dolfinx P1; same run)", ""]
+    lines.append(f"{'shape functions':<22}{'us/point':>10}{'loop us/pt':>12}{'speed-up':>10}{'nbrs':>7}")
+    for name, s in summary["shape"].items():
+        lines.append(f"{name:<22}{s['us_per_point']:>10.2f}{s['loop_us_per_point']:>12.1f}"
+                     f"{s['speedup_vs_loop']:>9.0f}x{s['mean_neighbours']:>7.1f}")
+    lines += ["", f"{'assembly (EFGM/FEM)':<22}{'dofs':>8}{'K+shape':>10}{'K only':>9}{'discretize':>12}"]
+    for name, a in summary["assembly"].items():
+        lines.append(f"{name:<22}{a['efgm_dofs']:>8}{a['ratio_stiffness_with_shape']:>9.1f}x"
+                     f"{a['ratio_stiffness_only']:>8.1f}x{a['ratio_discretize_all']:>11.1f}x")
+    acc = summary["accuracy"]
+    lines += ["", "time to accuracy (everything included; FEM: best of MUMPS direct and CG+GAMG)"]
+    for norm in ("energy", "l2"):
+        t = acc[f"{norm}_time_to_target"]
+        fmt = lambda d: f"{d['seconds']:.3g} s{' (extrapolated)' if d['extrapolated'] else ''} @ {d['dofs']:.0f} dofs"
+        lines.append(f"  {norm} <= {acc['targets'][norm]:g}: EFGM {fmt(t['efgm'])}, FEM {fmt(t['fem'])}, "
+                     f"ratio {acc[f'{norm}_ratio_efgm_over_fem']:.3g}")
+    lines += ["", f"{'solvers (EFGM K+Kb)':<22}" + "".join(f"{k:>20}" for k in ("mumps", "petsc_cg_gamg", "splu"))]
+    for name, s in summary["solvers"].items():
+        lines.append(f"{name:<22}" + "".join(f"{s[k]['seconds']:>19.3f}s" if k in s else f"{'-':>20}"
+                                             for k in ("mumps", "petsc_cg_gamg", "splu")))
+    lines += ["", f"{'cost per DOF':<14}{'dofs':>9}{'us/dof total':>14}{'discretize':>12}{'assemble':>10}"
+              f"{'solve':>8}{'peak MB':>9}"]
+    for r in summary["scaling"]:
+        if "error" in r:
+            lines.append(f"h={r['spacing']:<12g} failed: {r['error']}")
+            continue
+        u = r["us_per_dof"]
+        lines.append(f"h={r['spacing']:<12g}{r['dofs']:>9}{u['total']:>14.1f}{u['discretize']:>12.1f}"
+                     f"{u['assemble']:>10.1f}{u['solve']:>8.1f}{r['peak_rss_mb']:>9.0f}")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(prog="python -m studies.performance")
+    parser.add_argument("--quick", action="store_true", help="small sizes, written to results/_quick/performance")
+    parser.add_argument("--config", default=str(HERE / "config.toml"))
+    args = parser.parse_args(argv)
+    cfg = tomllib.loads(Path(args.config).read_text())
+    q = cfg["quick"] if args.quick else {}
+    bench = Bench(q.get("repeats", cfg["repeats"]), cfg["single_above_dofs"])
+    rng = np.random.default_rng(cfg["seed"])
+    start = time.perf_counter()
+    summary = {"quick": args.quick}
+    summary["shape"] = bench_shape(cfg, bench, q.get("points", cfg["shape"]["points"]),
+                                   q.get("baseline_points", cfg["shape"]["baseline_points"]), rng)
+    summary["assembly"] = bench_assembly(q.get("assembly_spacings", cfg["assembly"]["spacings"]), bench)
+    summary["solvers"] = bench_solvers(q.get("solver_spacings", cfg["solvers"]["spacings"]), bench,
+                                       cfg["solvers"]["splu_max_dofs"])
+    summary["accuracy"] = bench_accuracy(cfg, bench, q.get("efgm_spacings", cfg["accuracy"]["efgm_spacings"]),
+                                         q.get("fem_spacings", cfg["accuracy"]["fem_spacings"]))
+    summary["scaling"] = bench_scaling(q.get("scaling_spacings", cfg["scaling"]["spacings"]), bench)
+    summary["wall_seconds"] = time.perf_counter() - start
+    out = results_dir("performance", args.quick)
+    write_csv(bench.frame(), out / "benchmark.csv")
+    write_json(summary, out / "summary.json")
+    write_json(provenance(seed=cfg["seed"], parameters=cfg, timestamp=False), out / "provenance.json")
+    print(ratio_table(summary), end="")
+    print(f"wrote {out.relative_to(REPO)} in {summary['wall_seconds']:.0f} s")
+    return 0
