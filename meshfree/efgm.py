@@ -499,6 +499,18 @@ def _is_symmetric(S, rtol=1e-13):
     return D.nnz == 0 or abs(D).max() <= rtol * abs(S).max()
 
 
+def petsc_aij(S):
+    """scipy.sparse matrix -> assembled sequential PETSc AIJ matrix (petsc4py imported by the caller)."""
+    from petsc4py import PETSc
+    A = sp.csr_matrix(S)
+    A.sort_indices()
+    it = PETSc.IntType
+    M = PETSc.Mat().createAIJ(size=A.shape, csr=(A.indptr.astype(it), A.indices.astype(it), A.data),
+                              comm=PETSc.COMM_SELF)
+    M.assemble()
+    return M
+
+
 def _mumps_solve(S, rhs):
     """Direct solve with MUMPS via petsc4py (imported here, only when needed). Returns None when
     petsc4py or MUMPS is unavailable or the factorisation fails (the caller then uses SuperLU)."""
@@ -506,19 +518,14 @@ def _mumps_solve(S, rhs):
         from petsc4py import PETSc
     except ImportError:
         return None
-    A = sp.csr_matrix(S)
-    A.sort_indices()
-    it = PETSc.IntType
     M = ksp = None
     try:
-        M = PETSc.Mat().createAIJ(size=A.shape, csr=(A.indptr.astype(it), A.indices.astype(it), A.data),
-                                  comm=PETSc.COMM_SELF)
-        M.assemble()
+        M = petsc_aij(S)
         ksp = PETSc.KSP().create(comm=PETSc.COMM_SELF)
         ksp.setOperators(M)
         ksp.setType("preonly")
         pc = ksp.getPC()
-        pc.setType("cholesky" if _is_symmetric(A) else "lu")          # MUMPS LDL^T (with pivoting) or LU
+        pc.setType("cholesky" if _is_symmetric(sp.csr_matrix(S)) else "lu")          # MUMPS LDL^T (with pivoting) or LU
         pc.setFactorSolverType("mumps")
         x, b = M.createVecs()
         b.setArray(np.ascontiguousarray(rhs, dtype=float))

@@ -181,12 +181,8 @@ def bench_assembly(spacings, bench):
 def petsc_cg_gamg(A, b, rtol=1e-10):
     """CG + GAMG (PETSc, imported lazily); returns x or None on failure."""
     from petsc4py import PETSc
-    A = sp.csr_matrix(A)
-    A.sort_indices()
-    it = PETSc.IntType
-    M = PETSc.Mat().createAIJ(size=A.shape, csr=(A.indptr.astype(it), A.indices.astype(it), A.data),
-                              comm=PETSc.COMM_SELF)
-    M.assemble()
+    from meshfree.efgm import petsc_aij
+    M = petsc_aij(A)
     ksp = PETSc.KSP().create(comm=PETSc.COMM_SELF)
     ksp.setOperators(M)
     ksp.setType("cg")
