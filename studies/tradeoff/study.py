@@ -46,16 +46,22 @@ def run_case(args):
         scene = prob.scene(h).with_overrides(**cfg["configs"][config])
         if be == "fem":
             import fem_reference
-            result = fem_reference.solve(scene)
+            solve = fem_reference.solve
         else:
-            result = meshfree.solve(scene)
-        wall = time.perf_counter() - start
+            solve = meshfree.solve
+        walls, phases = [], []
+        for _ in range(cfg["timing_repeats"]):          # median over repeats: the machine is shared
+            t0 = time.perf_counter()
+            result = solve(scene)
+            walls.append(time.perf_counter() - t0)
+            phases.append(result.stats["timings"])
         pts, w = prob.quadrature(scene)
         e = error_norms(result, prob.u, prob.strain, prob.c, pts, w)
         st = result.stats
         row.update(n_nodes=st["n_nodes"], dofs=st["dofs"], nnz=st["nnz"], n_quadrature=st["n_quadrature"],
                    l2=e["l2"], energy=e["energy"], failed=False, reason="")
-        timing = {"total": wall, **{f"t_{k}": v for k, v in st["timings"].items()}}
+        timing = {"total": float(np.median(walls)), "repeats": len(walls),
+                  **{f"t_{k}": float(np.median([p[k] for p in phases])) for k in phases[0]}}
     except Exception as exc:  # a failed run is a result: record why, keep the table finite
         row.update(n_nodes=0, dofs=0, nnz=0, n_quadrature=0, l2=1.0, energy=1.0, failed=True,
                    reason=f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}")
@@ -79,8 +85,9 @@ def fitted_rates(runs):
                                        "finest_l2"])
 
 
-def time_to_error(times, errors, eps):
-    """Wall time to reach error eps by log-log interpolation along a refinement curve; inf if never."""
+def cost_to_error(times, errors, eps):
+    """Cost (wall time or DOFs) to reach error eps by log-log interpolation along a refinement curve;
+    inf if never reached."""
     order = np.argsort(times)
     t, e = np.asarray(times)[order], np.asarray(errors)[order]
     best = np.minimum.accumulate(e)
@@ -100,15 +107,24 @@ def accuracy_table(runs, timings, eps_list):
     for prob, d in m.groupby("problem", sort=True):
         per = {c: dd.sort_values("level") for c, dd in d.groupby("config")}
         for eps in eps_list:
-            t = {c: time_to_error(dd.total, dd.energy, eps) for c, dd in per.items()}
+            t = {c: cost_to_error(dd.total, dd.energy, eps) for c, dd in per.items()}
+            n = {c: cost_to_error(dd.dofs, dd.energy, eps) for c, dd in per.items()}
+            n_efgm = min(v for c, v in n.items() if not c.startswith("fem"))
+            n_fem = min(v for c, v in n.items() if c.startswith("fem"))
             efgm = {c: v for c, v in t.items() if not c.startswith("fem")}
             fem = {c: v for c, v in t.items() if c.startswith("fem")}
             be, bf = min(efgm, key=efgm.get), min(fem, key=fem.get)
-            rows.append({"problem": prob, "epsilon": eps, "efgm_baseline_s": t.get("efgm", np.inf),
-                         "fem_p1_s": t.get("fem_p1", np.inf), "best_efgm": be, "best_efgm_s": efgm[be],
-                         "best_fem": bf, "best_fem_s": fem[bf],
-                         "ratio_baseline_over_p1": t.get("efgm", np.inf) / t.get("fem_p1", np.inf),
-                         "ratio_best_efgm_over_best_fem": efgm[be] / fem[bf]})
+            tb, tp = t.get("efgm", np.inf), t.get("fem_p1", np.inf)
+            # a ratio is only defined when both reach the accuracy; "winner" also covers one reaching it
+            winner = ("efgm" if efgm[be] < fem[bf] else "fem") if np.isfinite(min(efgm[be], fem[bf])) else "neither"
+            rows.append({"problem": prob, "epsilon": eps, "efgm_baseline_s": tb, "fem_p1_s": tp,
+                         "best_efgm": be, "best_efgm_s": efgm[be], "best_fem": bf, "best_fem_s": fem[bf],
+                         "ratio_baseline_over_p1": tb / tp if np.isfinite(tb) and np.isfinite(tp) else np.nan,
+                         "ratio_best_efgm_over_best_fem": efgm[be] / fem[bf]
+                         if np.isfinite(efgm[be]) and np.isfinite(fem[bf]) else np.nan,
+                         "faster": winner, "fewest_dofs_efgm": n_efgm, "fewest_dofs_fem": n_fem,
+                         "fewer_dofs": ("efgm" if n_efgm < n_fem else "fem") if np.isfinite(min(n_efgm, n_fem))
+                         else "neither"})
     return pd.DataFrame(rows)
 
 
@@ -140,29 +156,48 @@ def figure_pareto(runs, timings, out):
 
 
 def write_readme(out, runs, rates, acc, quick):
-    fin = acc[np.isfinite(acc.ratio_best_efgm_over_best_fem)] if len(acc) else acc
-    wins = int((fin.ratio_best_efgm_over_best_fem < 1).sum()) if len(fin) else 0
-    write_json([{"study": "tradeoff", "claim": "Meshfree with fewer nodes reaches the accuracy of FEM with more nodes, "
-                 "so it is more efficient at equal accuracy (Conclusion)", "paper": "stated, not measured",
-                 "ours": f"best EFGM faster than best FEM (P1/P2) to a given energy error in {wins} of {len(fin)} "
-                         "(problem, epsilon) cases both reach",
-                 "verdict": "holds" if len(fin) and wins == len(fin) else
-                            ("partly holds" if wins else "does not hold")}], out / "claims.json")
+    decided = acc[acc.faster != "neither"] if len(acc) else acc
+    wins = int((decided.faster == "efgm").sum()) if len(decided) else 0
+    dec_n = acc[acc.fewer_dofs != "neither"] if len(acc) else acc
+    wins_n = int((dec_n.fewer_dofs == "efgm").sum()) if len(dec_n) else 0
+
+    def verdict(w, n):
+        return "holds" if n and w == n else ("partly holds" if w else "does not hold")
+
+    write_json([{"study": "tradeoff", "claim": "Meshfree with fewer nodes reaches the accuracy of FEM with more nodes "
+                 "(Conclusion)", "paper": "stated, not measured",
+                 "ours": f"fewest DOFs to a given energy error: EFGM (any configuration) in {wins_n} of {len(dec_n)} "
+                         "(problem, epsilon) cases that at least one method reaches, against FEM P1/P2",
+                 "verdict": verdict(wins_n, len(dec_n))}, {"study": "tradeoff", "claim": "Meshfree with fewer nodes reaches the accuracy of FEM with more nodes, "
+                 "so it is more efficient at equal accuracy: wall time (Conclusion)", "paper": "stated, not measured",
+                 "ours": f"best EFGM configuration reaches a given energy error faster than the best FEM degree "
+                         f"(P1/P2) in {wins} of {len(decided)} (problem, epsilon) cases that at least one reaches",
+                 "verdict": verdict(wins, len(decided))}], out / "claims.json")
+    def sec(v):
+        return f"{v:.3g}" if np.isfinite(v) else "not reached"
+
+    def ratio(v):
+        return f"{v:.3g}" if np.isfinite(v) else "n/a"
+
     lines = ["# Speed-accuracy trade-off — generated by `python -m studies.tradeoff`" + (" --quick" if quick else ""), ""]
     if len(acc):
         lines.append("**Time to reach a relative energy-norm error (wall time, everything included; EFGM baseline "
                      "= linear basis, dilation 2, paper quadrature):**")
         lines.append("")
-        lines.append("| problem | epsilon | EFGM baseline (s) | FEM P1 (s) | ratio | best EFGM | best FEM | ratio best/best |")
-        lines.append("|---|---|---|---|---|---|---|---|")
+        lines.append("| problem | epsilon | EFGM baseline (s) | FEM P1 (s) | ratio | best EFGM | best FEM | ratio best/best "
+                     "| fewest DOFs EFGM / FEM |")
+        lines.append("|---|---|---|---|---|---|---|---|---|")
         for _, r in acc.iterrows():
-            lines.append(f"| {r.problem} | {r.epsilon:g} | {r.efgm_baseline_s:.3g} | {r.fem_p1_s:.3g} | "
-                         f"{r.ratio_baseline_over_p1:.3g} | {r.best_efgm} ({r.best_efgm_s:.3g}) | "
-                         f"{r.best_fem} ({r.best_fem_s:.3g}) | {r.ratio_best_efgm_over_best_fem:.3g} |")
-        if len(fin):
-            lines += ["", f"The paper's claim 'meshfree is more efficient at equal accuracy' holds in {wins} of "
-                      f"{len(fin)} (problem, epsilon) cases where both reach the accuracy (best EFGM configuration "
-                      "against the best FEM degree). inf = not reached within the sweep.", ""]
+            lines.append(f"| {r.problem} | {r.epsilon:g} | {sec(r.efgm_baseline_s)} | {sec(r.fem_p1_s)} | "
+                         f"{ratio(r.ratio_baseline_over_p1)} | {r.best_efgm} ({sec(r.best_efgm_s)}) | "
+                         f"{r.best_fem} ({sec(r.best_fem_s)}) | {ratio(r.ratio_best_efgm_over_best_fem)} | "
+                         f"{sec(r.fewest_dofs_efgm)} / {sec(r.fewest_dofs_fem)} |")
+        if len(decided):
+            lines += ["", f"The paper's claim 'meshfree is more efficient at equal accuracy': the best EFGM "
+                      f"configuration is faster than the best FEM degree in {wins} of {len(decided)} (problem, "
+                      "epsilon) cases that at least one of them reaches within the sweep. Times are single "
+                      "medians of repeated runs on a shared 2-core machine (timings.csv).",
+                      ""]
     lines += ["Fitted convergence rates (slope of log error against log of DOFs^(-1/dim)):", "",
               "| problem | config | levels | energy rate | L2 rate | finest energy | finest L2 |",
               "|---|---|---|---|---|---|---|"]
