@@ -195,8 +195,10 @@ def write_readme(out, runs, rates, acc, quick):
         if len(decided):
             lines += ["", f"The paper's claim 'meshfree is more efficient at equal accuracy': the best EFGM "
                       f"configuration is faster than the best FEM degree in {wins} of {len(decided)} (problem, "
-                      "epsilon) cases that at least one of them reaches within the sweep. Times are single "
-                      "medians of repeated runs on a shared 2-core machine (timings.csv).",
+                      "epsilon) cases that at least one of them reaches within the sweep. Times are medians of "
+                      "repeated runs on a shared 2-core machine (timings.csv), so dolfinx's one-off form compilation "
+                      "(cached on disk) is excluded. FEM P1 gets extra, finer levels (p1_extra_spacings) so that it "
+                      "can reach the accuracies at all.",
                       ""]
     lines += ["Fitted convergence rates (slope of log error against log of DOFs^(-1/dim)):", "",
               "| problem | config | levels | energy rate | L2 rate | finest energy | finest L2 |",
@@ -227,7 +229,8 @@ def main(argv=None):
         configs = cfg["quick"]["configs"] if args.quick else (cfg["sphere"]["configs"] if prob == "sphere"
                                                               else list(cfg["configs"]))
         for config in configs:
-            for level, h in enumerate(spacings):
+            extra = pc.get("p1_extra_spacings", []) if (config == "fem_p1" and not args.quick) else []
+            for level, h in enumerate(list(spacings) + list(extra)):
                 tasks.append((cfg, prob, config, level, h))
     rows, timing_rows = [], []
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
