@@ -14,7 +14,7 @@ import sys
 import time
 
 from meshfree.provenance import provenance
-from studies.output import REPO, atomic_write_text, results_dir
+from studies.output import REPO, atomic_write_text, results_dir, write_json
 
 STUDIES = ["kalman", "fiber_fitting", "snake", "tradeoff", "extremes"]
 TITLES = {"kalman": "Two-material Kalman motion recovery (Tables 1-2, Fig. 7)",
@@ -49,6 +49,10 @@ def study_section(name, folder, seconds):
 
 
 def write_report(root, ran, quick):
+    for name in STUDIES:                  # run times of studies not run in this call: from their last run
+        path = root / name / "runtime.json"
+        if name not in ran and path.exists():
+            ran[name] = json.loads(path.read_text())["seconds"]
     claims = []
     for name in STUDIES:
         path = root / name / "claims.json"
@@ -74,7 +78,7 @@ def write_report(root, ran, quick):
               f"petsc4py {v.get('petsc4py')}, python {v.get('python')}",
               f"- machine: {prov['machine']['platform']}, {prov['machine']['cpus']} CPUs",
               "- seeds: in each study's `config.toml` and `provenance.json`",
-              "- run time per study: " + ", ".join(f"{k} {s:.1f} s" for k, s in ran.items()), ""]
+              "- run time per study: " + ", ".join(f"{k} {ran[k]:.1f} s" for k in STUDIES if k in ran), ""]
     text = "\n".join(lines) + "\n"
     atomic_write_text(root / "REPORT.md", text)
     import markdown
@@ -107,6 +111,7 @@ def main(argv=None):
         start = time.perf_counter()
         code = module.main(["--quick"] if args.quick else [])
         ran[name] = time.perf_counter() - start
+        write_json({"seconds": ran[name]}, results_dir(name, args.quick) / "runtime.json")
         if code != 0:
             failed.append(name)
     root = results_dir("", args.quick) if args.quick else REPO / "results"

@@ -161,6 +161,10 @@ def write_readme(out, runs, rates, acc, quick):
     dec_n = acc[acc.fewer_dofs != "neither"] if len(acc) else acc
     wins_n = int((dec_n.fewer_dofs == "efgm").sum()) if len(dec_n) else 0
 
+    lin = acc[(np.isfinite(acc.efgm_baseline_s)) | (np.isfinite(acc.fem_p1_s))] if len(acc) else acc
+    wins_lin = int((lin.efgm_baseline_s < lin.fem_p1_s).sum()) if len(lin) else 0
+    lin_ratios = lin.ratio_baseline_over_p1.dropna() if len(lin) else lin
+
     def verdict(w, n):
         return "holds" if n and w == n else ("partly holds" if w else "does not hold")
 
@@ -168,7 +172,13 @@ def write_readme(out, runs, rates, acc, quick):
                  "(Conclusion)", "paper": "stated, not measured",
                  "ours": f"fewest DOFs to a given energy error: EFGM (any configuration) in {wins_n} of {len(dec_n)} "
                          "(problem, epsilon) cases that at least one method reaches, against FEM P1/P2",
-                 "verdict": verdict(wins_n, len(dec_n))}, {"study": "tradeoff", "claim": "Meshfree with fewer nodes reaches the accuracy of FEM with more nodes, "
+                 "verdict": verdict(wins_n, len(dec_n))},
+                {"study": "tradeoff", "claim": "Linear-basis EFGM is more efficient than linear FEM at equal accuracy "
+                 "(the paper's comparison, Conclusion)", "paper": "stated, not measured",
+                 "ours": f"EFGM (linear basis, paper defaults) reaches the energy error first in {wins_lin} of {len(lin)} "
+                         "(problem, epsilon) cases that either reaches; time ratios EFGM/FEM P1 where both do: "
+                         + (", ".join(f"{v:.3g}" for v in lin_ratios) if len(lin_ratios) else "none"),
+                 "verdict": verdict(wins_lin, len(lin))}, {"study": "tradeoff", "claim": "Meshfree with fewer nodes reaches the accuracy of FEM with more nodes, "
                  "so it is more efficient at equal accuracy: wall time (Conclusion)", "paper": "stated, not measured",
                  "ours": f"best EFGM configuration reaches a given energy error faster than the best FEM degree "
                          f"(P1/P2) in {wins} of {len(decided)} (problem, epsilon) cases that at least one reaches",
