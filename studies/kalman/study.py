@@ -65,24 +65,32 @@ def ci95(values):
 
 
 def figure_errors(tables, published, out):
+    """Per-frame errors: ours (colour, right axis) and the paper's (grey, left axis). The paper's length
+    unit is unknown, so each set has its own axis; the shapes and the EFGM/FEM ordering are comparable."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), sharey=True)
+    fig, axes = plt.subplots(1, 2, figsize=(12, 3.9))
     for ax, (table, df) in zip(axes, sorted(tables.items())):
         d = df[df.frame != "total"]
         fr = d.frame.astype(int)
+        ours = ax.twinx()
         for method, color in (("efgm", "tab:blue"), ("fem", "tab:red")):
-            ax.errorbar(fr, d[f"{method}_mean"], yerr=d[f"{method}_sd"], color=color, marker="o", ms=4,
-                        capsize=2, label=f"{method.upper()} (ours)")
+            ours.errorbar(fr, d[f"{method}_mean"], yerr=d[f"{method}_sd"], color=color, marker="o", ms=4,
+                          capsize=2, label=f"{method.upper()} (ours, right axis)")
             p = published[(published.table == table) & (published.method == method) & (published.frame != "total")]
             ax.plot(p.frame.astype(int), p["mean"], color="0.55", ls="--" if method == "fem" else ":",
                     marker="s" if method == "fem" else "o", mfc="none", label=f"{method.upper()} (published)")
         ax.set_title(f"Table {table}: {'anisotropic' if TABLES[table] else 'isotropic'} model constraint")
         ax.set_xlabel("frame")
+        ax.set_ylabel("published error (paper's unit)", color="0.4")
+        ours.set_ylabel("our error (plate length unit)")
+        ax.set_ylim(bottom=0)
+        ours.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
-    axes[0].set_ylabel("nodal position error (plate length unit)")
-    axes[0].legend(fontsize=7)
+    axes[0].legend(fontsize=7, loc="upper left")
+    ours.legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
     save_figure(fig, out)
 
 
