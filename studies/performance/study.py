@@ -344,6 +344,33 @@ def bench_scaling(spacings, bench):
     return out
 
 
+# ----------------------------------------------------------------------------- Kalman scene
+def bench_kalman(bench):
+    """State-space build (Eq. 21-25) and one filter + RTS pass of the 66-node Kalman scene, per backend."""
+    import tomllib as _toml
+    from meshfree import statespace
+    from studies.kalman import model as km
+    from studies.kalman import study as ks
+    kcfg = _toml.loads((REPO / "studies" / "kalman" / "config.toml").read_text())
+    truth, _, _ = km.ground_truth(kcfg, REPO / "results" / "_cache", np.zeros((1, 2)))
+    nodes = km.plate_nodes(kcfg)
+    edge = km.edge_node_index(kcfg, nodes)
+    sigma2 = ks.noise_variance(truth[:, edge, :], kcfg["measurement"]["snr_db"])
+    y = ks.measurements(truth, edge, sigma2, np.random.default_rng(kcfg["seed"]))
+    dt = float(km.frame_times(kcfg)[1])
+    out = {}
+    for method in ("efgm", "fem"):
+        fm = km.FilterModel(kcfg, method, True)
+        m = fm.model
+        Kt = (m.K + m.Kb).tocsr()
+        s_ss, rep, _ = bench.time(lambda: statespace.discretize(m.M, m.C, Kt, dt, process_noise=1.0))
+        s_f, rep_f, _ = bench.time(lambda: fm.run(y, kcfg, sigma2, 1e-3))
+        bench.add("kalman_66_nodes", method, len(m.nodes), m.K.shape[0], m.K.nnz, "statespace", s_ss, rep)
+        bench.add("kalman_66_nodes", method, len(m.nodes), m.K.shape[0], m.K.nnz, "filter_and_smoother", s_f, rep_f)
+        out[method] = {"statespace_s": s_ss, "filter_and_smoother_s": s_f, "dofs": int(m.K.shape[0])}
+    return out
+
+
 # ----------------------------------------------------------------------------- report
 def ratio_table(summary):
     lines = ["", "Performance (EFGM vs per-point loop and vs dolfinx P1; same run)", ""]
@@ -375,6 +402,9 @@ def ratio_table(summary):
         u = r["us_per_dof"]
         lines.append(f"h={r['spacing']:<12g}{r['dofs']:>9}{u['total']:>14.1f}{u['discretize']:>12.1f}"
                      f"{u['assemble']:>10.1f}{u['solve']:>8.1f}{r['peak_rss_mb']:>9.0f}")
+    lines += ["", "Kalman 66-node scene: state-space build / one filter + RTS pass"]
+    for method, k in summary.get("kalman", {}).items():
+        lines.append(f"  {method:<6}{k['statespace_s']:.3f} s / {k['filter_and_smoother_s']:.3f} s ({k['dofs']} dofs)")
     return "\n".join(lines) + "\n"
 
 
@@ -397,6 +427,7 @@ def main(argv=None):
     summary["accuracy"] = bench_accuracy(cfg, bench, q.get("efgm_spacings", cfg["accuracy"]["efgm_spacings"]),
                                          q.get("fem_spacings", cfg["accuracy"]["fem_spacings"]))
     summary["scaling"] = bench_scaling(q.get("scaling_spacings", cfg["scaling"]["spacings"]), bench)
+    summary["kalman"] = bench_kalman(bench)
     summary["wall_seconds"] = time.perf_counter() - start
     out = results_dir("performance", args.quick)
     write_csv(bench.frame(), out / "benchmark.csv")
