@@ -383,7 +383,8 @@ def solve(scene, **overrides):
     timer = model.timer
     with timer.phase("solve"):
         A, b = model.system()
-        U, _ = solve_linear(A, b, None, None, model.scene.solver["method"], model.scene.solver["tolerance"])
+        U, _ = solve_linear(A, b, None, None, model.scene.solver["method"], model.scene.solver["tolerance"],
+                            nodes=model.nodes)
     with timer.phase("post"):
         stats = dict(model.stats)
         stats["solution_norm"] = float(np.linalg.norm(U))

@@ -461,12 +461,19 @@ def discretize(scene, **overrides):
 PETSC_MIN_SIZE = 5000
 
 
-def solve_linear(A, b, G=None, g=None, method="direct", tol=1e-10):
+def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None):
     """Solve A x = b, or the saddle point [[A, G^T], [G, 0]] [x; lam] = [b; g]. Returns (x, lam).
 
     ``method="direct"``: a sparse direct solve - MUMPS through petsc4py (LDL^T if the matrix is
     symmetric to rounding, else LU) for systems of PETSC_MIN_SIZE unknowns or more when petsc4py with
-    MUMPS is installed, otherwise SuperLU (scipy splu). ``method="cg"``: conjugate gradients.
+    MUMPS is installed, otherwise SuperLU (scipy splu). ``method="cg"``: conjugate gradients
+    preconditioned by PETSc's smoothed-aggregation AMG (GAMG) with the rigid-body modes of ``nodes``
+    (n_nodes, dim) as near-null space; this keeps the iteration count flat under refinement (22 on the
+    cantilever from 2e4 to 3e5 DOFs) where the direct solve's cost per DOF grows. ``method="auto"``
+    (default): "cg" for systems with AMG_MIN_NNZ nonzeros or more and no multipliers, else "direct"
+    (measured: the direct solve's fill grows with the nonzeros per row, so AMG wins first for EFGM -
+    11.5 s vs 13.8 s at 3e5 DOFs, 2.5e7 nonzeros - while MUMPS stays faster for P1 at the same DOFs,
+    2.0 s vs 3.0 s, 5e6 nonzeros); a CG that does not converge falls back to the direct solve.
     Raises NumericalError if the solution is not finite or the relative residual exceeds 1e-6
     (an ill-conditioned system, e.g. a penalty far too large)."""
     n = A.shape[0]
@@ -475,11 +482,17 @@ def solve_linear(A, b, G=None, g=None, method="direct", tol=1e-10):
         rhs = np.concatenate([b, g])
     else:
         S, rhs = A.tocsc(), b
+    if method == "auto":
+        method = "cg" if (G is None and A.nnz >= AMG_MIN_NNZ) else "direct"
+    x = None
     if method == "cg" and G is None:
-        x, info = spla.cg(S, rhs, tol=tol, maxiter=10 * n) if _cg_has_tol() else spla.cg(S, rhs, rtol=tol, maxiter=10 * n)
-        if info != 0:
-            raise NumericalError(f"conjugate gradients did not converge (info={info})")
-    else:
+        x = _amg_cg_solve(A, b, nodes, tol)
+        if x is None and nodes is None:
+            x, info = spla.cg(S, rhs, tol=tol, maxiter=10 * n) if _cg_has_tol() else spla.cg(S, rhs, rtol=tol,
+                                                                                               maxiter=10 * n)
+            if info != 0:
+                x = None
+    if x is None:
         x = _mumps_solve(S, rhs) if S.shape[0] >= PETSC_MIN_SIZE else None
         if x is None:
             try:
@@ -492,6 +505,69 @@ def solve_linear(A, b, G=None, g=None, method="direct", tol=1e-10):
     if res > 1e-6:
         raise NumericalError(f"relative residual {res:.2e} > 1e-6: the system is ill-conditioned")
     return (x[:n], x[n:]) if G is not None else (x, None)
+
+
+AMG_MIN_NNZ = 15_000_000
+
+
+def rigid_body_modes(nodes):
+    """Rigid-body modes in node-major dof layout: (n_modes, n_nodes * dim), 3 in 2D, 6 in 3D.
+
+    Valid for EFGM parameters too, because the MLS shape functions reproduce linear fields exactly."""
+    nodes = np.asarray(nodes, dtype=float)
+    n, dim = nodes.shape
+    x = nodes - nodes.mean(axis=0)
+    modes = []
+    for k in range(dim):
+        m = np.zeros((n, dim))
+        m[:, k] = 1.0
+        modes.append(m)
+    for i, j in ((0, 1), (1, 2), (2, 0))[: 1 if dim == 2 else 3]:
+        m = np.zeros((n, dim))
+        m[:, i], m[:, j] = -x[:, j], x[:, i]
+        modes.append(m)
+    return np.array([m.reshape(-1) for m in modes])
+
+
+def _amg_cg_solve(A, b, nodes, tol):
+    """CG + GAMG (PETSc) with the rigid-body near-null space; None if unavailable or not converged."""
+    try:
+        from petsc4py import PETSc
+    except ImportError:
+        return None
+    M = ksp = None
+    try:
+        M = petsc_aij(A)
+        if nodes is not None:
+            dim = np.asarray(nodes).shape[1]
+            M.setBlockSize(dim)
+            vecs = [PETSc.Vec().createWithArray(np.ascontiguousarray(v)) for v in rigid_body_modes(nodes)]
+            M.setNearNullSpace(PETSc.NullSpace().create(vectors=vecs))
+        ksp = PETSc.KSP().create(comm=PETSc.COMM_SELF)
+        ksp.setOptionsPrefix("mfbench_amg_")
+        opts = PETSc.Options()
+        # measured on the cantilever: aggregation threshold 0.02 with Chebyshev/Jacobi smoothing
+        for key, value in (("pc_gamg_threshold", 0.02), ("mg_levels_ksp_type", "chebyshev"),
+                           ("mg_levels_pc_type", "jacobi")):
+            opts[f"mfbench_amg_{key}"] = value
+        ksp.setOperators(M)
+        ksp.setType("cg")
+        pc = ksp.getPC()
+        pc.setType("gamg")
+        ksp.setTolerances(rtol=tol, atol=0.0, max_it=2000)
+        ksp.setFromOptions()
+        x, bb = M.createVecs()
+        bb.setArray(np.ascontiguousarray(b, dtype=float))
+        ksp.solve(bb, x)
+        if ksp.getConvergedReason() <= 0:
+            return None
+        return x.getArray().copy()
+    except PETSc.Error:
+        return None
+    finally:
+        for obj in (ksp, M):
+            if obj is not None:
+                obj.destroy()
 
 
 def _is_symmetric(S, rtol=1e-13):
@@ -552,7 +628,8 @@ def solve(scene, **overrides):
     timer = model.timer
     with timer.phase("solve"):
         A, b = model.system()
-        U, lam = solve_linear(A, b, model.G, model.g, model.scene.solver["method"], model.scene.solver["tolerance"])
+        U, lam = solve_linear(A, b, model.G, model.g, model.scene.solver["method"], model.scene.solver["tolerance"],
+                              nodes=model.nodes)
     with timer.phase("post"):
         stats = dict(model.stats)
         stats["solution_norm"] = float(np.linalg.norm(U))

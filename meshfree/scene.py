@@ -181,8 +181,8 @@ class Scene:
         self._parse_discretization(rd, raw)
         solver = rd.table(raw, "solver", "solver")
         rd.no_unknown(solver, {"method", "tolerance"}, "solver")
-        self.solver = {"method": rd.get(solver, "method", "solver", "string", default="direct",
-                                        choices=("direct", "cg")),
+        self.solver = {"method": rd.get(solver, "method", "solver", "string", default="auto",
+                                        choices=("auto", "direct", "cg")),
                        "tolerance": rd.get(solver, "tolerance", "solver", "positive", default=1e-10)}
 
     def _parse_geometry(self, rd, raw):

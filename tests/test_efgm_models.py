@@ -127,3 +127,17 @@ def test_spherical_shell_under_pressure_3d():
     rate = np.log(errs[0]["energy"] / errs[1]["energy"]) / np.log(hs[0] / hs[1])
     assert rate > 0.5, (rate, errs)          # coarse, irregular (Fibonacci) 3D node layers: pre-asymptotic
     assert errs[-1]["energy"] < 0.2 and errs[-1]["l2"] < 0.03, errs[-1]   # measured 0.151 and 0.021
+
+
+def test_amg_cg_solver_matches_direct_and_rigid_modes_are_null():
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).parent))
+    from scenes import cantilever
+    from meshfree.efgm import rigid_body_modes
+    direct = meshfree.solve(cantilever(spacing=1.0).with_overrides(solver__method="direct"))
+    cg = meshfree.solve(cantilever(spacing=1.0).with_overrides(solver__method="cg"))
+    assert np.linalg.norm(cg.U - direct.U) < 1e-8 * np.linalg.norm(direct.U)
+    K = direct.model.K
+    for mode in rigid_body_modes(direct.model.nodes):
+        assert np.abs(K @ mode).max() < 1e-9 * abs(K).max() * np.abs(mode).max()
