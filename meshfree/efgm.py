@@ -529,37 +529,23 @@ def rigid_body_modes(nodes):
     return np.array([m.reshape(-1) for m in modes])
 
 
-def _amg_cg_solve(A, b, nodes, tol):
-    """CG + GAMG (PETSc) with the rigid-body near-null space; None if unavailable or not converged."""
+def _petsc_solve(S, rhs, configure, accept=lambda reason: reason >= 0):
+    """Solve S x = rhs with a PETSc KSP set up by ``configure(ksp, M, PETSc)``; petsc4py is imported
+    here, only when needed. Returns None when petsc4py is unavailable, PETSc fails, or ``accept`` rejects
+    the converged reason (the caller then falls back)."""
     try:
         from petsc4py import PETSc
     except ImportError:
         return None
     M = ksp = None
     try:
-        M = petsc_aij(A)
-        if nodes is not None:
-            dim = np.asarray(nodes).shape[1]
-            M.setBlockSize(dim)
-            vecs = [PETSc.Vec().createWithArray(np.ascontiguousarray(v)) for v in rigid_body_modes(nodes)]
-            M.setNearNullSpace(PETSc.NullSpace().create(vectors=vecs))
+        M = petsc_aij(S)
         ksp = PETSc.KSP().create(comm=PETSc.COMM_SELF)
-        ksp.setOptionsPrefix("mfbench_amg_")
-        opts = PETSc.Options()
-        # measured on the cantilever: aggregation threshold 0.02 with Chebyshev/Jacobi smoothing
-        for key, value in (("pc_gamg_threshold", 0.02), ("mg_levels_ksp_type", "chebyshev"),
-                           ("mg_levels_pc_type", "jacobi")):
-            opts[f"mfbench_amg_{key}"] = value
-        ksp.setOperators(M)
-        ksp.setType("cg")
-        pc = ksp.getPC()
-        pc.setType("gamg")
-        ksp.setTolerances(rtol=tol, atol=0.0, max_it=2000)
-        ksp.setFromOptions()
-        x, bb = M.createVecs()
-        bb.setArray(np.ascontiguousarray(b, dtype=float))
-        ksp.solve(bb, x)
-        if ksp.getConvergedReason() <= 0:
+        configure(ksp, M, PETSc)
+        x, b = M.createVecs()
+        b.setArray(np.ascontiguousarray(rhs, dtype=float))
+        ksp.solve(b, x)
+        if not accept(ksp.getConvergedReason()):
             return None
         return x.getArray().copy()
     except PETSc.Error:
@@ -568,6 +554,28 @@ def _amg_cg_solve(A, b, nodes, tol):
         for obj in (ksp, M):
             if obj is not None:
                 obj.destroy()
+
+
+def _amg_cg_solve(A, b, nodes, tol):
+    """CG + GAMG (PETSc) with the rigid-body near-null space; None if unavailable or not converged."""
+    def configure(ksp, M, PETSc):
+        if nodes is not None:
+            M.setBlockSize(np.asarray(nodes).shape[1])
+            vecs = [PETSc.Vec().createWithArray(np.ascontiguousarray(v)) for v in rigid_body_modes(nodes)]
+            M.setNearNullSpace(PETSc.NullSpace().create(vectors=vecs))
+        ksp.setOptionsPrefix("mfbench_amg_")
+        opts = PETSc.Options()
+        # measured on the cantilever: aggregation threshold 0.02 with Chebyshev/Jacobi smoothing
+        for key, value in (("pc_gamg_threshold", 0.02), ("mg_levels_ksp_type", "chebyshev"),
+                           ("mg_levels_pc_type", "jacobi")):
+            opts[f"mfbench_amg_{key}"] = value
+        ksp.setOperators(M)
+        ksp.setType("cg")
+        ksp.getPC().setType("gamg")
+        ksp.setTolerances(rtol=tol, atol=0.0, max_it=2000)
+        ksp.setFromOptions()
+
+    return _petsc_solve(A, b, configure, accept=lambda reason: reason > 0)
 
 
 def _is_symmetric(S, rtol=1e-13):
@@ -588,33 +596,17 @@ def petsc_aij(S):
 
 
 def _mumps_solve(S, rhs):
-    """Direct solve with MUMPS via petsc4py (imported here, only when needed). Returns None when
-    petsc4py or MUMPS is unavailable or the factorisation fails (the caller then uses SuperLU)."""
-    try:
-        from petsc4py import PETSc
-    except ImportError:
-        return None
-    M = ksp = None
-    try:
-        M = petsc_aij(S)
-        ksp = PETSc.KSP().create(comm=PETSc.COMM_SELF)
+    """Direct solve with MUMPS via petsc4py: LDL^T (with pivoting) if S is symmetric to rounding, else
+    LU. Returns None when petsc4py or MUMPS is unavailable or the factorisation fails (the caller then
+    uses SuperLU)."""
+    def configure(ksp, M, PETSc):
         ksp.setOperators(M)
         ksp.setType("preonly")
         pc = ksp.getPC()
-        pc.setType("cholesky" if _is_symmetric(sp.csr_matrix(S)) else "lu")          # MUMPS LDL^T (with pivoting) or LU
+        pc.setType("cholesky" if _is_symmetric(S) else "lu")
         pc.setFactorSolverType("mumps")
-        x, b = M.createVecs()
-        b.setArray(np.ascontiguousarray(rhs, dtype=float))
-        ksp.solve(b, x)
-        if ksp.getConvergedReason() < 0:
-            return None
-        return x.getArray().copy()
-    except PETSc.Error:
-        return None
-    finally:
-        for obj in (ksp, M):
-            if obj is not None:
-                obj.destroy()
+
+    return _petsc_solve(S, rhs, configure)
 
 
 def _cg_has_tol():
