@@ -477,11 +477,12 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None):
     Raises NumericalError if the solution is not finite or the relative residual exceeds 1e-6
     (an ill-conditioned system, e.g. a penalty far too large)."""
     n = A.shape[0]
+    # kept in CSR: PETSc takes CSR, and only the SuperLU fallback needs a CSC copy
     if G is not None:
-        S = sp.bmat([[A, G.T], [G, None]], format="csc")
+        S = sp.bmat([[A, G.T], [G, None]], format="csr")
         rhs = np.concatenate([b, g])
     else:
-        S, rhs = A.tocsc(), b
+        S, rhs = A.tocsr(), b
     if method == "auto":
         method = "cg" if (G is None and A.nnz >= AMG_MIN_NNZ) else "direct"
     x = None
@@ -496,7 +497,7 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None):
         x = _mumps_solve(S, rhs) if S.shape[0] >= PETSC_MIN_SIZE else None
         if x is None:
             try:
-                x = spla.splu(S).solve(rhs)
+                x = spla.splu(S.tocsc()).solve(rhs)
             except RuntimeError as exc:
                 raise NumericalError(f"system matrix is singular ({exc}); check constraints and quadrature") from None
     if not np.all(np.isfinite(x)):
