@@ -179,23 +179,16 @@ def bench_assembly(spacings, bench):
 
 # ----------------------------------------------------------------------------- linear solvers
 def petsc_cg_gamg(A, b, rtol=1e-10):
-    """CG + GAMG (PETSc, imported lazily); returns x or None on failure."""
-    from petsc4py import PETSc
-    from meshfree.efgm import petsc_aij
-    M = petsc_aij(A)
-    ksp = PETSc.KSP().create(comm=PETSc.COMM_SELF)
-    ksp.setOperators(M)
-    ksp.setType("cg")
-    ksp.getPC().setType("gamg")
-    ksp.setTolerances(rtol=rtol, atol=0.0, max_it=20000)
-    x, bb = M.createVecs()
-    bb.setArray(b)
-    ksp.solve(bb, x)
-    ok = ksp.getConvergedReason() > 0
-    out = x.getArray().copy() if ok else None
-    ksp.destroy()
-    M.destroy()
-    return out
+    """Plain CG + GAMG (PETSc defaults, no near-null space); returns x or None on failure."""
+    from meshfree.efgm import _petsc_solve
+
+    def configure(ksp, M, PETSc):
+        ksp.setOperators(M)
+        ksp.setType("cg")
+        ksp.getPC().setType("gamg")
+        ksp.setTolerances(rtol=rtol, atol=0.0, max_it=20000)
+
+    return _petsc_solve(A, b, configure, accept=lambda reason: reason > 0)
 
 
 def solver_methods(A, b, splu_max):
