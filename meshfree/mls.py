@@ -12,16 +12,19 @@ All evaluation is batched: neighbours are padded to a fixed width with a mask, a
 measures each choice):
 
 * neighbour search bins the nodes on a uniform cell grid (cell = a third of the largest support); the
-  candidates of a point are a few contiguous runs of cell-sorted nodes, filtered by each node's own
-  support and sorted by node index, all in whole-array operations;
+  candidates of a point are contiguous runs of cell-sorted nodes, one per cell of the leading axes,
+  cut to the chord of the largest support ball (circles: about 2/3 fewer candidates than the
+  enclosing box in 3D), filtered by each node's own support and sorted by node index, all in
+  whole-array operations;
 * the small symmetric moment matrices are stored entry-wise, ``A[a][b]`` an (n_points,) array, and
   factorised by an unrolled Cholesky over the basis axis (n_basis <= 10), which also gives the cheap
   bound cond_2(A) <= tr(A) tr(A^-1) (at most n_basis^2 times too large); only points whose bound
   exceeds the limit get the exact SVD condition number, so the accept/reject decisions and the
   error messages are those of an SVD of every matrix;
-* points are processed in blocks that keep the temporaries in cache (a loop over blocks of
-  thousands of points, not over points), and the CSR matrices are built directly from the padded
-  arrays, sharing one sparsity pattern.
+* points are processed in blocks (a loop over blocks of thousands of points, not over points); the
+  rows of a block are evaluated in chunks grouped by neighbour count, so a chunk is padded to its own
+  widest row (scattered nodes: the block's widest row is ~1.5-2x the mean), and the entries are
+  written straight into CSR order; the value and gradient matrices share one sparsity pattern.
 """
 
 import itertools
@@ -36,8 +39,11 @@ BASES = ("linear", "quadratic")
 WEIGHTS = ("cubic", "quartic")
 SUPPORTS = ("circle", "rectangle")
 
-# points x candidates handled per block; ~0.5 MB temporaries keep a block in cache
-BLOCK_ENTRIES = 1 << 16
+# points x candidates handled per neighbour-search block (~1 MB temporaries)
+BLOCK_ENTRIES = 1 << 17
+# padded entries per evaluation chunk (rows grouped by neighbour count), and the fewest rows per chunk
+EVAL_ENTRIES = 1 << 15
+MIN_CHUNK = 512
 FIRST_BLOCK = 2048
 # points whose bound tr(A) tr(A^-1) exceeds SAFETY x condition_limit get the exact SVD check (the
 # bound itself carries a rounding error ~ cond x eps)
@@ -131,9 +137,12 @@ class _NodeGrid:
         self.start = np.zeros(int(np.prod(shape)) + 1, dtype=np.int64)
         np.cumsum(np.bincount(cid, minlength=int(np.prod(shape))), out=self.start[1:])
 
-    def candidates(self, points, reach):
+    def candidates(self, points, reach, ball=None):
         """Every node within ``reach`` per axis of each point, as flat arrays (row-major, no padding):
-        the point (row) and the cell-sorted node position of each candidate."""
+        the point (row) and the cell-sorted node position of each candidate. Candidates are runs of
+        consecutive cells along the last axis, one run per cell of the leading axes. With ``ball`` (a
+        radius; circle supports), runs whose cells lie farther than ``ball`` from the point are dropped
+        and each run is cut to the ball's chord. Positions increase along each row."""
         m, dim = points.shape
         slack = reach * (1 + 1e-9)
         lo = np.floor((points - slack - self.lo) / self.cell)
@@ -144,15 +153,35 @@ class _NodeGrid:
         hi = np.clip(hi, 0, top).astype(np.int64)
         span = np.where(empty[:, None], 0, hi - lo + 1).max(axis=0) if m else np.zeros(dim, dtype=np.int64)
         strides = np.cumprod(np.concatenate([self.shape[1:], [1]])[::-1])[::-1]
-        offsets = list(itertools.product(*(range(int(s)) for s in span[:-1])))
-        first = np.zeros((m, len(offsets)), dtype=np.int64)
-        length = np.zeros((m, len(offsets)), dtype=np.int64)
-        for r, offset in enumerate(offsets):             # runs of consecutive cells along the last axis
-            outer = lo[:, :-1] + np.asarray(offset, dtype=np.int64)
-            ok = ~empty & np.all(outer <= hi[:, :-1], axis=1)
-            base = np.minimum(outer, self.shape[:-1] - 1) @ strides[:-1]
-            first[:, r] = self.start[base + lo[:, -1]]
-            length[:, r] = np.where(ok, self.start[base + hi[:, -1] + 1] - first[:, r], 0)
+        # per leading axis d: cell coordinates (m, span_d), in range, offset into the grid, gap^2 to x
+        base, ok, g2 = 0, ~empty, 0.0
+        r2 = None if ball is None else (ball * (1 + 1e-9)) ** 2
+        for d in range(dim - 1):
+            c = lo[:, d, None] + np.arange(span[d])
+            expand = (slice(None),) + tuple(slice(None) if e == d else None for e in range(dim - 1))
+            ok = ok[..., None] & (c <= hi[:, d, None])[expand] if d else ok[:, None] & (c <= hi[:, d, None])
+            base = base + (np.minimum(c, self.shape[d] - 1) * strides[d])[expand]
+            if r2 is not None:
+                a = self.lo[d] + c * self.cell[d]
+                x = points[:, d, None]
+                gap = np.maximum(np.maximum(a - x, x - a - self.cell[d]), 0.0)
+                g2 = g2 + (gap * gap)[expand]
+        ok, base = ok.reshape(m, -1), np.broadcast_to(base, (m,) + tuple(span[:-1])).reshape(m, -1)
+        if r2 is None:
+            first_cell, last_cell = lo[:, -1:], hi[:, -1:]
+        else:                                       # cut each run to the chord of the ball
+            g2 = np.broadcast_to(g2, (m,) + tuple(span[:-1])).reshape(m, -1)
+            ok &= g2 < r2
+            chord = np.sqrt(np.maximum(r2 - g2, 0.0))
+            chord *= 1.0 / self.cell[-1]
+            xl = (points[:, -1:] - self.lo[-1]) / self.cell[-1]
+            first_cell = np.clip(np.floor(xl - chord).astype(np.int64), lo[:, -1:], hi[:, -1:])
+            last_cell = np.clip(np.floor(xl + chord).astype(np.int64), lo[:, -1:], hi[:, -1:])
+        first = self.start[base + first_cell]
+        length = self.start[base + last_cell + 1]
+        length -= first
+        np.maximum(length, 0, out=length)           # an empty cut run (first cell past the last)
+        length *= ok
         total = length.sum(axis=1)
         length = length.ravel()
         shift = first.ravel() - (np.cumsum(length) - length)      # position - flat slot, per run
@@ -199,7 +228,7 @@ class _Support:
         number of candidates per point (to size the next block)."""
         g = self.grid
         m = len(points)
-        row, pos = g.candidates(points, self.reach)
+        row, pos = g.candidates(points, self.reach, self.reach[0] if self.support == "circle" else None)
         if self.support == "circle":
             d2 = 0.0
             for d in range(self.dim):
@@ -408,16 +437,58 @@ def _canonical(index, mask):
     return bool(packed and increasing)
 
 
+def _evaluate(sup, x, index, mask, count, basis, weight, derivatives):
+    """Shape functions at the points ``x`` with padded neighbours (index, mask, count): returns
+    (phi (m, k), dphi (dim x (m, k)) or None, A, L, inv, ok) - the last four for the condition check."""
+    dim = sup.dim
+    nbas = n_basis(dim, basis)
+    w, dw, diff = sup.weights(x, index, mask, weight, derivatives)
+    scale = sup.scale(index, mask, count)
+    P = _basis_list(diff, scale, basis)
+    A = _moment_matrix(w, P)
+    L, inv, ok = _cholesky(A)
+    # gamma = A^-1 e_0: the first column of L^-1 is the forward solve of e_0
+    gamma = _backward(L, inv, _forward(L, inv, [np.ones(len(x))] + [None] * (nbas - 1)))
+    Pg = _combine(P, gamma)
+    phi = w * Pg
+    dphi = None
+    if derivatives:
+        dphi = []
+        for k in range(dim):
+            u = dw[k] * Pg                                  # dA_k gamma = sum_j dw_kj Pg_j p_j
+            rhs = [-_dot(u, P[a]) for a in range(nbas)]
+            rhs[1 + k] = rhs[1 + k] + 1.0 / scale
+            dg = _backward(L, inv, _forward(L, inv, rhs))
+            Pdg = _combine(P, dg)
+            Pdg *= w
+            Pdg += u
+            dphi.append(Pdg)
+    return phi, dphi, A, L, inv, ok
+
+
+def _chunks(count):
+    """Rows of a block grouped by neighbour count (ascending), in pieces of about EVAL_ENTRIES padded
+    entries, so each piece is padded to its own largest count rather than the block's."""
+    m = len(count)
+    per = max(int(EVAL_ENTRIES // max(float(count.mean()) if m else 1.0, 1.0)), MIN_CHUNK)
+    if m <= per:
+        return [None]
+    order = np.argsort(count, kind="stable")
+    return [order[i:i + per] for i in range(0, m, per)]
+
+
 def _evaluate_blocks(nodes, points, rad, basis, weight, support, derivatives, condition_limit,
                      neighbours, point_labels, node_bits):
-    """Generator over point blocks: yields (start, stop, index, mask, count, phi, dphi) with padded
-    (m, k) arrays (dphi a list of dim arrays or None). Raises SingularMomentError after the last block
-    if any point failed (the message counts all failing points, as a whole-array check would)."""
+    """Generator over point blocks: yields (start, stop, index, mask, count, cols, values) - the padded
+    neighbours (index, mask (m, k), count (m,)) and the entries in CSR order: cols the node of each
+    entry (row by row, ascending), values [phi, dphi_dx, ...] of the same length. Raises SingularMomentError after the last block if any point
+    failed (the message counts all failing points, as a whole-array check would)."""
     dim = nodes.shape[1]
     nbas = n_basis(dim, basis)
     sup = _Support(nodes, rad, support, node_bits)
     bad_rows, bad_cond, bad_count = [], [], []
     blocks = _Blocks(len(points))
+    n_values = 1 + dim * bool(derivatives)
     for start, stop in blocks:
         x = points[start:stop]
         if neighbours is None:
@@ -427,46 +498,46 @@ def _evaluate_blocks(nodes, points, rad, basis, weight, support, derivatives, co
             index, mask = neighbours.index[start:stop], neighbours.mask[start:stop]
             count = neighbours.count[start:stop]
             blocks.width = index.shape[1]
-        w, dw, diff = sup.weights(x, index, mask, weight, derivatives)
-        scale = sup.scale(index, mask, count)
-        P = _basis_list(diff, scale, basis)
-        A = _moment_matrix(w, P)
-        L, inv, ok = _cholesky(A)
-        with np.errstate(all="ignore"):
-            bound = _cond_bound(A, L, inv)
-        check = np.nonzero(~ok | ~(bound <= SAFETY * condition_limit) | (count < nbas))[0]
-        if len(check):
-            cond = _svd_condition(A, check)
-            fail = ~np.isfinite(cond) | (cond > condition_limit) | (count[check] < nbas) | ~ok[check]
-            bad_rows.append(start + check[fail])
-            bad_cond.append(cond[fail])
-            bad_count.append(count[check][fail])
-        # gamma = A^-1 e_0: the first column of L^-1 is the forward solve of e_0
-        gamma = _backward(L, inv, _forward(L, inv, [np.ones(len(x))] + [None] * (nbas - 1)))
-        Pg = _combine(P, gamma)
-        phi = w * Pg
-        dphi = None
-        if derivatives:
-            dphi = []
-            for k in range(dim):
-                u = dw[k] * Pg                                  # dA_k gamma = sum_j dw_kj Pg_j p_j
-                rhs = [-_dot(u, P[a]) for a in range(nbas)]
-                rhs[1 + k] = rhs[1 + k] + 1.0 / scale
-                dg = _backward(L, inv, _forward(L, inv, rhs))
-                Pdg = _combine(P, dg)
-                Pdg *= w
-                Pdg += u
-                dphi.append(Pdg)
-        yield start, stop, index, mask, count, phi, dphi
+        flat = np.flatnonzero(mask)
+        cols = index.ravel()[flat]
+        values = [np.empty(len(flat)) for _ in range(n_values)]
+        row_start = np.cumsum(count) - count
+        for rows in _chunks(count):
+            if rows is None:                                    # the whole block at once
+                xi, ix, mk, ct = x, index, mask, count
+            else:
+                width = max(int(count[rows[-1]]), 1)            # rows ascend by count
+                xi, ix, mk, ct = x[rows], index[rows, :width], mask[rows, :width], count[rows]
+            phi, dphi, A, L, inv, ok = _evaluate(sup, xi, ix, mk, ct, basis, weight, derivatives)
+            with np.errstate(all="ignore"):
+                bound = _cond_bound(A, L, inv)
+            check = np.nonzero(~ok | ~(bound <= SAFETY * condition_limit) | (ct < nbas))[0]
+            if len(check):
+                cond = _svd_condition(A, check)
+                fail = ~np.isfinite(cond) | (cond > condition_limit) | (ct[check] < nbas) | ~ok[check]
+                bad_rows.append(start + (check[fail] if rows is None else rows[check[fail]]))
+                bad_cond.append(cond[fail])
+                bad_count.append(ct[check][fail])
+            out = [phi] + (dphi or [])
+            if rows is None:
+                for v, o in zip(values, out):
+                    v[:] = o.ravel()[flat]
+            else:
+                sel = np.flatnonzero(mk)
+                dest = (row_start[rows][:, None] + np.arange(mk.shape[1])).ravel()[sel]
+                for v, o in zip(values, out):
+                    v[dest] = o.ravel()[sel]
+        yield start, stop, index, mask, count, cols, values
     if bad_rows:
         rows = np.concatenate(bad_rows)
+        first = int(np.argmin(rows))
         cond, counts = np.concatenate(bad_cond), np.concatenate(bad_count)
-        i = int(rows[0])
+        i = int(rows[first])
         raise SingularMomentError(
-            f"moment matrix singular or ill-conditioned (cond={cond[0]:.3g}) at point {i} "
-            f"{np.array2string(points[i], precision=6)} with {int(counts[0])} neighbours "
+            f"moment matrix singular or ill-conditioned (cond={cond[first]:.3g}) at point {i} "
+            f"{np.array2string(points[i], precision=6)} with {int(counts[first])} neighbours "
             f"(basis needs {nbas}; {len(rows)} such points): enlarge the support (dilation) or enable adaptive",
-            point=points[i], n_neighbours=int(counts[0]))
+            point=points[i], n_neighbours=int(counts[first]))
 
 
 def _csr(data, indices, indptr, shape, canonical):
@@ -486,8 +557,9 @@ def _check_inputs(basis, support):
 
 def shape_blocks(nodes, points, radius, basis="linear", weight="cubic", support="circle", *,
                  derivatives=True, condition_limit=1e12, neighbours=None, point_labels=None, node_bits=None):
-    """Padded-array form of :func:`shape_functions` for assembly code: an iterator over point blocks
-    yielding (start, stop, index, mask, count, phi, dphi) (see :func:`_evaluate_blocks`)."""
+    """Block form of :func:`shape_functions`: an iterator over point blocks yielding (start, stop,
+    index, mask, count, cols, values) - the padded neighbours and the CSR-ordered entries (see
+    :func:`_evaluate_blocks`)."""
     _check_inputs(basis, support)
     nodes = np.asarray(nodes, dtype=float)
     points = np.asarray(points, dtype=float)
@@ -516,13 +588,12 @@ def shape_functions(nodes, points, radius, basis="linear", weight="cubic", suppo
                           point_labels=point_labels, node_bits=node_bits)
     counts, cols, values = [], [], [[] for _ in range(1 + dim * derivatives)]
     canonical = True
-    for _, _, index, mask, count, phi, dphi in blocks:
-        pos = np.flatnonzero(mask)
+    itype = np.int32 if len(nodes) < 2 ** 31 else np.int64
+    for _, _, index, mask, count, c, vals in blocks:
         counts.append(count)
-        cols.append(index.ravel()[pos].astype(np.int32 if len(nodes) < 2 ** 31 else np.int64))
-        values[0].append(phi.ravel()[pos])
-        for k in range(dim if derivatives else 0):
-            values[1 + k].append(dphi[k].ravel()[pos])
+        cols.append(c.astype(itype))
+        for v, part in zip(values, vals):
+            v.append(part)
         if neighbours is not None:
             canonical = canonical and _canonical(index, mask)
     shape = (len(points), len(nodes))
