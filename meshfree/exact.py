@@ -29,7 +29,9 @@ def timoshenko_cantilever(P=1000.0, E=3.0e7, nu=0.3, L=48.0, D=12.0, plane="stre
 def error_norms(result, u_exact, strain_exact_voigt, c, points, weights):
     """Relative L2 displacement error and relative energy-norm error over a quadrature (points, weights).
 
-    strain_exact_voigt(points) -> (q, nv) engineering strains; c the (nv, nv) material matrix.
+    strain_exact_voigt(points) -> (q, nv) engineering strains; c the material matrix: one (nv, nv)
+    matrix, a (q, nv, nv) array (one per quadrature point), or a callable c(points) returning either
+    (piecewise materials, e.g. :func:`bimaterial_disc`).
     Returns dict(l2, energy, l2_abs, energy_abs).
     """
     uh = result.displacement(points)
@@ -37,8 +39,10 @@ def error_norms(result, u_exact, strain_exact_voigt, c, points, weights):
     eps_h = voigt_strain(result.strain(points))
     eps_e = strain_exact_voigt(points)
     de = eps_h - eps_e
-    e_abs = np.sqrt(np.sum(weights * np.einsum("qa,ab,qb->q", de, c, de)))
-    e_ref = np.sqrt(np.sum(weights * np.einsum("qa,ab,qb->q", eps_e, c, eps_e)))
+    c = np.asarray(c(points) if callable(c) else c, dtype=float)
+    form = "qa,ab,qb->q" if c.ndim == 2 else "qa,qab,qb->q"
+    e_abs = np.sqrt(np.sum(weights * np.einsum(form, de, c, de)))
+    e_ref = np.sqrt(np.sum(weights * np.einsum(form, eps_e, c, eps_e)))
     l2_abs = np.sqrt(np.sum(weights * np.sum((uh - ue) ** 2, 1)))
     l2_ref = np.sqrt(np.sum(weights * np.sum(ue ** 2, 1)))
     return {"l2": l2_abs / l2_ref, "energy": e_abs / e_ref, "l2_abs": l2_abs, "energy_abs": e_abs}
@@ -142,3 +146,86 @@ def lame_sphere(p_in, ri, ro, E, nu):
         return np.stack([g[:, 0, 0], g[:, 1, 1], g[:, 2, 2], 2 * g[:, 0, 1], 2 * g[:, 1, 2], 2 * g[:, 2, 0]], 1)
 
     return u, strain
+
+
+def _lame_parameters(E, nu):
+    """(lambda, mu) of an isotropic material (3D / plane strain)."""
+    return E * nu / ((1 + nu) * (1 - 2 * nu)), E / (2 * (1 + nu))
+
+
+def bimaterial_coefficients(a, b, E1, nu1, E2, nu2, delta):
+    """Coefficients (A1, A2, B2) of the plane-strain bimaterial disc of :func:`bimaterial_disc`.
+
+    u_r = A1 r (r <= a), u_r = A2 r + B2 / r (a <= r <= b); plane strain sigma_rr = 2 (lam + mu) A
+    - 2 mu B / r^2. The three conditions, solved as a 3x3 linear system:
+    u_r continuous at r = a:        A1 a - A2 a - B2 / a = 0
+    sigma_rr continuous at r = a:   2 (lam1 + mu1) A1 - 2 (lam2 + mu2) A2 + 2 mu2 B2 / a^2 = 0
+    outer circle:                   A2 b + B2 / b = delta b
+    """
+    lam1, mu1 = _lame_parameters(E1, nu1)
+    lam2, mu2 = _lame_parameters(E2, nu2)
+    m = np.array([[a, -a, -1.0 / a],
+                  [2 * (lam1 + mu1), -2 * (lam2 + mu2), 2 * mu2 / a ** 2],
+                  [0.0, b, 1.0 / b]])
+    A1, A2, B2 = np.linalg.solve(m, np.array([0.0, 0.0, delta * b]))
+    return float(A1), float(A2), float(B2)
+
+
+def bimaterial_disc(a, b, E1, nu1, E2, nu2, delta):
+    """Plane-strain disc r < b centred at 0: material 1 (E1, nu1) for r < a (the inclusion), material 2
+    (E2, nu2) for a < r < b, outer circle displaced by u = delta (x, y). A weak discontinuity: u is
+    continuous at r = a, its gradient jumps.
+
+    u_r = A1 r (r <= a), u_r = A2 r + B2 / r (a <= r <= b), coefficients from
+    :func:`bimaterial_coefficients`. Returns three callables of points (n, 2) and an optional
+    ``phase``: None (by radius: r < a is the inclusion), 0 (the inclusion formula everywhere), 1 (the
+    matrix formula everywhere) or an (n,) array of 0/1 per point (e.g. the region of a mesh whose
+    interface only approximates r = a; each formula is smooth beyond r = a):
+
+    * ``u(points) -> (n, 2)``;
+    * ``strain(points) -> (n, 3)`` Voigt engineering strain [xx, yy, 2 xy] (as :func:`voigt_strain`);
+    * ``stiffness(points) -> (n, 3, 3)`` the plane-strain material matrix of the phase at each point
+      (as ``meshfree.materials.reduce_2d(isotropic_3d(E, nu), "strain")``).
+    """
+    A1, A2, B2 = bimaterial_coefficients(a, b, E1, nu1, E2, nu2, delta)
+    cs = []
+    for E, nu in ((E1, nu1), (E2, nu2)):
+        lam, mu = _lame_parameters(E, nu)
+        cs.append(np.array([[lam + 2 * mu, lam, 0.0], [lam, lam + 2 * mu, 0.0], [0.0, 0.0, mu]]))
+
+    def phase_of(pts, phase):
+        pts = np.asarray(pts, dtype=float)
+        r2 = np.sum(pts ** 2, axis=1)
+        if phase is None:
+            ph = (r2 >= a * a).astype(np.int64)
+        else:
+            ph = np.broadcast_to(np.asarray(phase, dtype=np.int64), r2.shape)
+            if np.any((ph != 0) & (ph != 1)):
+                raise ValueError("phase must be 0 (inclusion) or 1 (matrix)")
+        return pts, r2, ph
+
+    def coefficients(r2, ph):
+        A = np.where(ph == 0, A1, A2)
+        B = np.where(ph == 0, 0.0, B2)
+        safe = np.where(r2 > 0, r2, 1.0)                  # r = 0 lies in the inclusion, where B = 0
+        return A, B, safe
+
+    def u(pts, phase=None):
+        pts, r2, ph = phase_of(pts, phase)
+        A, B, safe = coefficients(r2, ph)
+        return pts * (A + B / safe)[:, None]
+
+    def strain(pts, phase=None):
+        pts, r2, ph = phase_of(pts, phase)
+        A, B, safe = coefficients(r2, ph)
+        x, y = pts[:, 0], pts[:, 1]
+        exx = A + B * (safe - 2 * x * x) / safe ** 2
+        eyy = A + B * (safe - 2 * y * y) / safe ** 2
+        gxy = -4 * B * x * y / safe ** 2
+        return np.stack([exx, eyy, gxy], 1)
+
+    def stiffness(pts, phase=None):
+        _, _, ph = phase_of(pts, phase)
+        return np.stack(cs)[ph]
+
+    return u, strain, stiffness

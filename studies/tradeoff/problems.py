@@ -1,8 +1,9 @@
 """Verification problems with exact solutions, as scenes for both backends.
 
 Each problem builder returns a :class:`Problem`: ``scene(h)`` for a target spacing, the exact
-displacement ``u(points)`` and Voigt strain ``strain(points)``, the material matrix ``c`` and an
-error quadrature ``quadrature(scene)`` -> (points, weights) independent of the discretisation.
+displacement ``u(points)`` and Voigt strain ``strain(points)``, the material matrix ``c`` (one
+matrix, or a callable ``c(points)`` for piecewise materials) and an error quadrature
+``quadrature(scene)`` -> (points, weights) independent of the discretisation.
 """
 
 from dataclasses import dataclass
@@ -13,7 +14,8 @@ import numpy as np
 
 import meshfree
 from meshfree import exact
-from meshfree.geometry import Annulus, Box, SphericalShell
+from meshfree.geometry import Annulus, Box, SphericalShell, _divisions
+from meshfree.quadrature import tensor_rule
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -25,7 +27,7 @@ class Problem:
     scene: Callable
     u: Callable
     strain: Callable
-    c: np.ndarray
+    c: np.ndarray | Callable
     quadrature: Callable
 
 
@@ -124,6 +126,104 @@ def annulus(cfg):
     return Problem("annulus", 2, scene, u, strain, c, lambda sc: (pts, w))
 
 
+def bimaterial_geo(h, a, b, cache):
+    """A .geo file of the quarter disc r < b (x, y >= 0) with the quarter inclusion r < a as its own
+    surface (the interface r = a is a mesh curve, so every mesh conforms to it); physical curves
+    bottom (y = 0), left (x = 0), outer (r = b); physical surfaces inclusion and matrix."""
+    path = Path(cache) / f"bimaterial_a{a:g}_b{b:g}_h{h:.6g}.geo"
+    if not path.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        text = f"""// quarter disc r < {b}, x, y >= 0, with the inclusion r < {a}, mesh size {h}
+h = {h!r};
+Point(1) = {{0, 0, 0, h}};
+Point(2) = {{{a}, 0, 0, h}};
+Point(3) = {{{b}, 0, 0, h}};
+Point(4) = {{0, {b}, 0, h}};
+Point(5) = {{0, {a}, 0, h}};
+Line(1) = {{1, 2}};
+Line(2) = {{2, 3}};
+Circle(3) = {{3, 1, 4}};
+Line(4) = {{4, 5}};
+Line(5) = {{5, 1}};
+Circle(6) = {{2, 1, 5}};
+Curve Loop(1) = {{1, 6, 5}};
+Plane Surface(1) = {{1}};
+Curve Loop(2) = {{2, 3, 4, -6}};
+Plane Surface(2) = {{2}};
+Physical Curve("bottom") = {{1, 2}};
+Physical Curve("left") = {{4, 5}};
+Physical Curve("outer") = {{3}};
+Physical Surface("inclusion") = {{1}};
+Physical Surface("matrix") = {{2}};
+"""
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(text)
+        tmp.replace(path)
+    return path
+
+
+def quarter_disc_quadrature(a, b, h, order):
+    """Polar Gauss rule on the exact quarter disc r < b, x, y >= 0, with cells split at r = a (the
+    exact strain jumps there): (points, weights), independent of any mesh."""
+    ref, rw = tensor_rule(order, 2)
+    pts, wts = [], []
+    for r0, r1 in ((0.0, a), (a, b)):
+        nr = _divisions(r1 - r0, h)
+        nt = max(4, _divisions(0.5 * np.pi * r1, h))
+        ir, it = np.meshgrid(np.arange(nr), np.arange(nt), indexing="ij")
+        dr, dt = (r1 - r0) / nr, 0.5 * np.pi / nt
+        r = (r0 + (ir.ravel()[:, None] + ref[None, :, 0]) * dr).ravel()
+        t = ((it.ravel()[:, None] + ref[None, :, 1]) * dt).ravel()
+        pts.append(r[:, None] * np.stack([np.cos(t), np.sin(t)], 1))
+        wts.append(np.tile(rw, nr * nt) * dr * dt * r)
+    return np.concatenate(pts), np.concatenate(wts)
+
+
+def bimaterial(cfg, cache):
+    """Plane-strain bimaterial disc (weak discontinuity at r = a), quarter with symmetry conditions:
+    u_y = 0 on y = 0, u_x = 0 on x = 0, the exact u on r = b. Materials by gmsh region; both backends
+    run on the same conforming gmsh mesh (EFGM: its vertices as nodes, its cells for quadrature,
+    default settings, no visibility criterion).
+
+    The error is integrated on the cells of the scene's mesh (order 5), and at each of those points
+    the exact solution's formula and material are those of the mesh region holding it (the
+    materials the backends use). The mesh interface is a polygon inscribed in r = a: judged by
+    radius, the thin slivers between the chords and the circle (matrix cells, inclusion in the
+    exact problem, strain jump of O(1)) would add an O(h) geometric error that dominates P1 and
+    that no fixed quadrature resolves. Each formula extends smoothly past r = a, and the extension
+    jumps by only O(h^2) across the chords. Off the stored quadrature points, e.g.
+    ``u(points)`` elsewhere, the formula is chosen by radius. Measured at h = 0.2, 0.1, 0.05 (relative
+    energy error, by mesh region / by radius with an order-12 rule on the cells): FEM P1 0.041 / 0.146,
+    0.020 / 0.075, 0.010 / 0.041; EFGM 0.178 / 0.180, 0.128 / 0.129, 0.091 / 0.091."""
+    p = cfg["problems"]["bimaterial"]
+    a, b = p["a"], p["b"]
+    u, strain, stiffness = exact.bimaterial_disc(a, b, p["E1"], p["nu1"], p["E2"], p["nu2"], p["delta"])
+    last = {}
+
+    def quadrature(sc):
+        pts, w = sc.domain.cell_quadrature(5)
+        labels = sc.region_index(pts)                       # 0 inclusion, 1 matrix (scene.region_names)
+        last.update(points=pts, phase=labels)
+        return pts, w
+
+    def phase(q):
+        return last["phase"] if q is last.get("points") else None
+
+    def scene(h):
+        return meshfree.Scene.from_dict({
+            "name": "bimaterial", "dim": 2, "plane": "strain",
+            "geometry": {"kind": "gmsh", "file": str(bimaterial_geo(h, a, b, cache))},
+            "regions": [{"name": "inclusion"}, {"name": "matrix"}],
+            "materials": [{"region": "inclusion", "model": "isotropic", "E": p["E1"], "nu": p["nu1"]},
+                          {"region": "matrix", "model": "isotropic", "E": p["E2"], "nu": p["nu2"]}],
+            "constraints": [{"boundary": "bottom", "components": [1]}, {"boundary": "left", "components": [0]},
+                            {"boundary": "outer", "value": [_component(u, 0), _component(u, 1)]}],
+            "discretization": {"spacing": h}})
+
+    return Problem("bimaterial", 2, scene, lambda q: u(q, phase(q)), lambda q: strain(q, phase(q)),
+                   lambda q: stiffness(q, phase(q)), quadrature)
+
+
 def sphere(cfg):
     p = cfg["problems"]["sphere"]
     u, strain = exact.lame_sphere(p["p"], p["ri"], p["ro"], p["E"], p["nu"])
@@ -150,4 +250,6 @@ def build(name, cfg, cache):
         return kirsch(cfg, cache)
     if name == "annulus":
         return annulus(cfg)
+    if name == "bimaterial":
+        return bimaterial(cfg, cache)
     return sphere(cfg)
