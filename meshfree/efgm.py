@@ -30,8 +30,9 @@ def component_selector(n_nodes, dim, k):
 def _same_pattern(mats):
     """True if the CSR matrices share one sparsity pattern (indptr and indices)."""
     a = mats[0]
-    return all(m.shape == a.shape and np.array_equal(m.indptr, a.indptr) and np.array_equal(m.indices, a.indices)
-               for m in mats[1:])
+    def same(x, y):
+        return x is y or np.array_equal(x, y)
+    return all(m.shape == a.shape and same(m.indptr, a.indptr) and same(m.indices, a.indices) for m in mats[1:])
 
 
 def _stack_rows(blocks, shape):
@@ -457,8 +458,10 @@ def discretize(scene, **overrides):
 
 
 # systems with at least this many unknowns use PETSc/MUMPS for direct solves when available (below it,
-# SuperLU is as fast and avoids initialising MPI); see studies/performance for the measurements
-PETSC_MIN_SIZE = 5000
+# SuperLU is as fast and avoids initialising PETSc/MPI, ~0.5 s once per process). Measured on the EFGM
+# cantilever, median of 7: 594 unknowns 3.1 ms MUMPS vs 3.2 ms SuperLU, 1274: 6.3 vs 11.2 ms,
+# 4850: 41 vs 102 ms
+PETSC_MIN_SIZE = 1000
 
 
 def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None):
@@ -470,7 +473,8 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None):
     preconditioned by PETSc's smoothed-aggregation AMG (GAMG) with the rigid-body modes of ``nodes``
     (n_nodes, dim) as near-null space; this keeps the iteration count flat under refinement (22 on the
     cantilever from 2e4 to 3e5 DOFs) where the direct solve's cost per DOF grows. ``method="auto"``
-    (default): "cg" for systems with AMG_MIN_NNZ nonzeros or more and no multipliers, else "direct"
+    (default): "cg" for systems with AMG_MIN_NNZ (3D: AMG_MIN_NNZ_3D) nonzeros or more and no
+    multipliers, else "direct"
     (measured: the direct solve's fill grows with the nonzeros per row, so AMG wins first for EFGM -
     11.5 s vs 13.8 s at 3e5 DOFs, 2.5e7 nonzeros - while MUMPS stays faster for P1 at the same DOFs,
     2.0 s vs 3.0 s, 5e6 nonzeros); a CG that does not converge falls back to the direct solve.
@@ -484,7 +488,8 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None):
     else:
         S, rhs = A.tocsr(), b
     if method == "auto":
-        method = "cg" if (G is None and A.nnz >= AMG_MIN_NNZ) else "direct"
+        dim = 2 if nodes is None else np.asarray(nodes).shape[1]
+        method = "cg" if (G is None and A.nnz >= (AMG_MIN_NNZ if dim < 3 else AMG_MIN_NNZ_3D)) else "direct"
     x = None
     if method == "cg" and G is None:
         x = _amg_cg_solve(A, b, nodes, tol)
@@ -509,6 +514,10 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None):
 
 
 AMG_MIN_NNZ = 15_000_000
+# 3D EFGM (dilation 2: ~580 nonzeros per row) converges slowly under GAMG with a penalty constraint
+# (spherical shell, 3.6e4 DOFs, 2.1e7 nonzeros: MUMPS 34 s, CG + GAMG >100 s, 300+ iterations; the
+# iterations drop 4x with alpha_factor 10 instead of 1e3), so 3D stays direct up to this size
+AMG_MIN_NNZ_3D = 60_000_000
 
 
 def rigid_body_modes(nodes):

@@ -575,7 +575,8 @@ def shape_functions(nodes, points, radius, basis="linear", weight="cubic", suppo
 
     nodes (n_nodes, dim), points (n_points, dim); radius scalar or (n_nodes,) (circle) or
     (n_nodes, dim) (rectangle, half-widths). Returns ``(Phi, [dPhi_dx, dPhi_dy(, dPhi_dz)])`` as
-    scipy.sparse CSR of shape (n_points, n_nodes) (the list is None when derivatives=False).
+    scipy.sparse CSR of shape (n_points, n_nodes) (the list is None when derivatives=False); the
+    matrices share their index arrays, so do not change one's sparsity pattern in place.
     Raises SingularMomentError naming the first point whose moment matrix has fewer neighbours than
     basis terms or a condition number above ``condition_limit``. ``tree`` is accepted for
     compatibility (the neighbour search uses its own cell grid).
@@ -605,7 +606,8 @@ def shape_functions(nodes, points, radius, basis="linear", weight="cubic", suppo
     Phi = _csr(data[0], indices, indptr, shape, canonical)
     if not derivatives:
         return Phi, None
-    return Phi, [_csr(d, indices.copy(), indptr.copy(), shape, canonical) for d in data[1:]]
+    # one sparsity pattern, shared (not copied: at 1e6 nodes each copy is ~0.5 GB of fresh memory)
+    return Phi, [_csr(d, indices, indptr, shape, canonical) for d in data[1:]]
 
 
 def find_neighbours(nodes, points, radius, support="circle", tree=None, point_labels=None, node_bits=None):

@@ -24,3 +24,17 @@ def test_benchmark_quick_runs_and_fast_path_matches_loop():
     assert (df.seconds_median > 0).all()
     for method in ("efgm", "fem"):
         assert summary["kalman"][method]["dofs"] == 132
+    # same-run time to accuracy on another problem (quick: the annulus, two levels per backend):
+    # errors fall with refinement, and the ratios are finite positive numbers
+    ann = summary["problems"]["annulus"]
+    runs = pd.DataFrame(ann["runs"])
+    for backend in ("efgm", "fem"):
+        r = runs[runs.backend == backend].sort_values("dofs")
+        assert len(r) == 2 and (r.energy.diff().dropna() < 0).all() and (r.l2.diff().dropna() < 0).all()
+        # measured at h = 0.28: EFGM 0.039, P1 0.21 (relative energy error)
+        assert r.energy.iloc[-1] < {"efgm": 0.05, "fem": 0.25}[backend], backend
+    assert 0 < ann["energy_ratio_efgm_over_fem"] < 1e3
+    # cost per DOF in 2D and 3D: every size ran, in its own process
+    for key in ("scaling", "scaling_3d"):
+        assert all("error" not in r and r["dofs"] > 0 for r in summary[key]), key
+        assert summary[f"{key}_flatness"]["max_over_min"] >= 1.0

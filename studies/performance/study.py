@@ -241,12 +241,18 @@ def run_fem_direct(h):
     return fem_reference.solve(cantilever(h))
 
 
-def run_fem_gamg(h):
-    """FEM with CG + GAMG: the same model and system as fem_reference.solve, iterative solve."""
+def fem_amg_solve(scene):
+    """FEM with CG + GAMG: the same model and system as fem_reference.solve, solved iteratively with the
+    rigid-body modes as near-null space (plain GAMG if that does not converge); the FEM's multigrid path."""
     import fem_reference
-    model = fem_reference.discretize(cantilever(h))
+    model = fem_reference.discretize(scene)
     A, b = model.system()
-    return petsc_cg_gamg(A, b)
+    x = efgm._amg_cg_solve(A, b, model.nodes, 1e-10)
+    return petsc_cg_gamg(A, b) if x is None else x
+
+
+def run_fem_gamg(h):
+    return fem_amg_solve(cantilever(h))
 
 
 def bench_accuracy(cfg, bench, efgm_spacings, fem_spacings):
@@ -276,7 +282,7 @@ def bench_accuracy(cfg, bench, efgm_spacings, fem_spacings):
     for norm, target in targets.items():
         t = {b: time_to(runs[runs.backend == b], norm, target) for b in ("efgm", "fem")}
         out[f"{norm}_time_to_target"] = t
-        out[f"{norm}_ratio_efgm_over_fem"] = t["efgm"]["seconds"] / t["fem"]["seconds"]
+        out[f"{norm}_ratio_efgm_over_fem"] = time_ratio(t)
     return out
 
 
@@ -292,23 +298,95 @@ def time_to(runs, norm, target):
     ld = np.log(last.dofs.to_numpy(float))
     pe = np.polyfit(ld, np.log(last[norm].to_numpy(float)), 1)
     pt = np.polyfit(ld, np.log(last.seconds.to_numpy(float)), 1)
-    dofs = float(np.exp((np.log(target) - pe[1]) / pe[0])) if pe[0] < 0 else np.inf
+    if pe[0] >= 0:                                              # not converging: no estimate
+        return {"seconds": None, "dofs": None, "spacing": None, "extrapolated": True,
+                "error_rate_vs_dofs": float(pe[0]), "time_rate_vs_dofs": float(pt[0])}
+    dofs = float(np.exp((np.log(target) - pe[1]) / pe[0]))
     return {"seconds": float(np.exp(np.polyval(pt, np.log(dofs)))), "dofs": dofs, "spacing": None,
             "extrapolated": True, "error_rate_vs_dofs": float(pe[0]), "time_rate_vs_dofs": float(pt[0])}
 
 
+def time_ratio(t):
+    """EFGM / FEM time to a target (None if either has no estimate)."""
+    a, b = t["efgm"]["seconds"], t["fem"]["seconds"]
+    return None if a is None or b is None else a / b
+
+
+# ----------------------------------------------------------------------------- other problems
+def bench_problems(pcfg, bench, quick):
+    """Time to accuracy, everything included, on the trade-off study's problems with exact solutions
+    (studies/tradeoff: Kirsch plate, pressurised annulus, bimaterial disc, 3D spherical shell), measured
+    in this run: EFGM in its default configuration against dolfinx P1 on its fastest path (best of MUMPS
+    and CG + GAMG with the rigid-body near-null space) at the same targets as the cantilever."""
+    import fem_reference
+    from studies.tradeoff import problems as tp
+    tcfg = tomllib.loads((REPO / "studies" / "tradeoff" / "config.toml").read_text())
+    cache = REPO / "results" / "_cache" / "tradeoff"
+    targets = {"energy": pcfg["energy_target"], "l2": pcfg["l2_target"]}
+    saved = bench.repeats
+    bench.repeats = pcfg["repeats"]
+    out = {}
+    names = pcfg["quick_names"] if quick else pcfg["names"]
+    for name in names:
+        prob = tp.build(name, tcfg, cache)
+        p = tcfg["problems"][name]
+        efgm_h = p["spacings"][:2] if quick else p["spacings"]
+        fem_h = p["spacings"][:2] if quick else p["spacings"] + p.get("p1_extra_spacings", [])
+        runs = []
+        for backend, spacings in (("efgm", efgm_h), ("fem", fem_h)):
+            for h in spacings:
+                scene = prob.scene(h)
+                if backend == "fem":
+                    scene = scene.with_overrides(degree=1)
+                solve = meshfree.solve if backend == "efgm" else fem_reference.solve
+                result = solve(scene)                                    # warm-up; gives dofs and errors
+                e = error_norms(result, prob.u, prob.strain, prob.c, *prob.quadrature(scene))
+                st = result.stats
+                case = f"{name}_h{h:g}"
+                sec, rep, _ = bench.time(lambda: solve(scene), st["dofs"], warmup=False)
+                bench.add(case, backend, st["n_nodes"], st["dofs"], st["nnz"], "total_direct", sec, rep)
+                best, solver = sec, "direct"
+                if backend == "fem":
+                    gsec, grep, _ = bench.time(lambda: fem_amg_solve(scene), st["dofs"], warmup=False)
+                    bench.add(case, backend, st["n_nodes"], st["dofs"], st["nnz"], "total_cg_gamg", gsec, grep)
+                    if gsec < sec:
+                        best, solver = gsec, "cg_gamg"
+                bench.add(case, backend, st["n_nodes"], st["dofs"], st["nnz"], "total_best", best, rep)
+                runs.append(dict(backend=backend, spacing=h, dofs=st["dofs"], seconds=best, solver=solver,
+                                 energy=e["energy"], l2=e["l2"]))
+        runs = pd.DataFrame(runs)
+        res = {"runs": runs.to_dict(orient="records"), "targets": targets, "dim": prob.dim}
+        for norm, target in targets.items():
+            t = {b: time_to(runs[runs.backend == b], norm, target) for b in ("efgm", "fem")}
+            res[f"{norm}_time_to_target"] = t
+            res[f"{norm}_ratio_efgm_over_fem"] = time_ratio(t)
+        out[name] = res
+    bench.repeats = saved
+    return out
+
+
 # ----------------------------------------------------------------------------- cost per DOF
 WORKER = """
-import json, sys, time
+import json, sys, time, tomllib
 import numpy as np
 import meshfree
-scene = meshfree.Scene.from_toml({path!r}).with_overrides(spacing={h!r})
+from meshfree.results import reset_rss_high_water
+if {problem!r} == "cantilever":
+    scene = meshfree.Scene.from_toml({path!r}).with_overrides(spacing={h!r})
+else:
+    from studies.tradeoff import problems
+    tcfg = tomllib.loads(open({tradeoff!r}).read())
+    scene = problems.build({problem!r}, tcfg, {cache!r}).scene({h!r})
 reps = {reps}
 runs = []
+reset_rss_high_water()
 for _ in range(reps):
     t = time.perf_counter()
     r = meshfree.solve(scene)
     runs.append(dict(r.stats["timings"], total=time.perf_counter() - t))
+    if runs[0]["total"] > {budget!r}:          # a long solve is timed once
+        break
+reps = len(runs)
 # VmHWM: peak RSS of this process image (ru_maxrss would include the forking parent's peak)
 peak = [int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM")][0] / 1024.0
 print(json.dumps({{"timings": {{k: float(np.median([x[k] for x in runs])) for k in runs[0]}},
@@ -317,24 +395,37 @@ print(json.dumps({{"timings": {{k: float(np.median([x[k] for x in runs])) for k 
 """
 
 
-def bench_scaling(spacings, bench):
+def bench_scaling(spacings, bench, problem="cantilever", max_repeated_dofs=20000):
+    """Cost per DOF of one EFGM solve, everything included, each size in its own process."""
     out = []
     for h in spacings:
-        dofs = int(round((48 / h + 1) * (12 / h + 1))) * 2
-        reps = bench.repeats_for(dofs) if dofs > 20000 else bench.repeats
-        code = WORKER.format(path=str(CANTILEVER), h=float(h), reps=reps)
+        dofs = int(round((48 / h + 1) * (12 / h + 1))) * 2 if problem == "cantilever" else 0
+        reps = bench.repeats_for(dofs) if dofs > max_repeated_dofs else bench.repeats
+        code = WORKER.format(path=str(CANTILEVER), h=float(h), reps=reps, problem=problem, budget=20.0,
+                             tradeoff=str(REPO / "studies" / "tradeoff" / "config.toml"),
+                             cache=str(REPO / "results" / "_cache" / "tradeoff"))
         proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True)
         if proc.returncode != 0:
             out.append({"spacing": h, "error": proc.stderr.strip().splitlines()[-1:]})
             continue
         rec = json.loads(proc.stdout.strip().splitlines()[-1])
-        case = f"scaling_h{h:g}"
+        case = f"scaling_{problem}_h{h:g}"
         for phase, sec in rec["timings"].items():
             bench.add(case, "efgm", rec["n_nodes"], rec["dofs"], rec["nnz"], phase, sec, rec["repeats"])
         rec["spacing"] = h
         rec["us_per_dof"] = {k: 1e6 * v / rec["dofs"] for k, v in rec["timings"].items()}
         out.append(rec)
     return out
+
+
+def flatness(scaling):
+    """Spread of the total cost per DOF over the sizes: max / min and the +-% about their mid-range."""
+    v = [r["us_per_dof"]["total"] for r in scaling if "error" not in r]
+    if not v:
+        return None
+    lo, hi = min(v), max(v)
+    return {"min_us_per_dof": lo, "max_us_per_dof": hi, "max_over_min": hi / lo,
+            "plus_minus_percent": 100 * (hi - lo) / (hi + lo)}
 
 
 # ----------------------------------------------------------------------------- Kalman scene
@@ -382,19 +473,36 @@ def ratio_table(summary):
         fmt = lambda d: f"{d['seconds']:.3g} s{' (extrapolated)' if d['extrapolated'] else ''} @ {d['dofs']:.0f} dofs"
         lines.append(f"  {norm} <= {acc['targets'][norm]:g}: EFGM {fmt(t['efgm'])}, FEM {fmt(t['fem'])}, "
                      f"ratio {acc[f'{norm}_ratio_efgm_over_fem']:.3g}")
+    lines += ["", "other problems, time to accuracy (EFGM default vs dolfinx P1, best solver; * extrapolated)"]
+    for name, pr in summary.get("problems", {}).items():
+        cells = []
+        for norm in ("energy", "l2"):
+            t, r = pr[f"{norm}_time_to_target"], pr[f"{norm}_ratio_efgm_over_fem"]
+            star = lambda d: "*" if d["extrapolated"] else ""
+            sec = lambda d: "n/a" if d["seconds"] is None else f"{d['seconds']:.3g} s{star(d)}"
+            cells.append(f"{norm} <= {pr['targets'][norm]:g}: EFGM {sec(t['efgm'])} / FEM {sec(t['fem'])} = "
+                         + ("n/a" if r is None else f"{r:.3g}"))
+        lines.append(f"  {name:<11}" + "; ".join(cells))
     lines += ["", f"{'solvers (EFGM K+Kb)':<22}" + "".join(f"{k:>20}" for k in ("mumps", "petsc_cg_gamg", "splu"))]
     for name, s in summary["solvers"].items():
         lines.append(f"{name:<22}" + "".join(f"{s[k]['seconds']:>19.3f}s" if k in s else f"{'-':>20}"
                                              for k in ("mumps", "petsc_cg_gamg", "splu")))
-    lines += ["", f"{'cost per DOF':<14}{'dofs':>9}{'us/dof total':>14}{'discretize':>12}{'assemble':>10}"
-              f"{'solve':>8}{'peak MB':>9}"]
-    for r in summary["scaling"]:
-        if "error" in r:
-            lines.append(f"h={r['spacing']:<12g} failed: {r['error']}")
+    for key, title in (("scaling", "cost per DOF, 2D cantilever"), ("scaling_3d", "cost per DOF, 3D shell")):
+        if key not in summary:
             continue
-        u = r["us_per_dof"]
-        lines.append(f"h={r['spacing']:<12g}{r['dofs']:>9}{u['total']:>14.1f}{u['discretize']:>12.1f}"
-                     f"{u['assemble']:>10.1f}{u['solve']:>8.1f}{r['peak_rss_mb']:>9.0f}")
+        lines += ["", f"{title:<28}{'nodes':>9}{'dofs':>9}{'us/dof total':>14}{'discretize':>12}{'assemble':>10}"
+                  f"{'solve':>8}{'peak MB':>9}"]
+        for r in summary[key]:
+            if "error" in r:
+                lines.append(f"  h={r['spacing']:<24g} failed: {r['error']}")
+                continue
+            u = r["us_per_dof"]
+            lines.append(f"  h={r['spacing']:<24g}{r['n_nodes']:>9}{r['dofs']:>9}{u['total']:>14.1f}"
+                         f"{u['discretize']:>12.1f}{u['assemble']:>10.1f}{u['solve']:>8.1f}{r['peak_rss_mb']:>9.0f}")
+        f = summary.get(f"{key}_flatness")
+        if f:
+            lines.append(f"  spread: {f['min_us_per_dof']:.1f} to {f['max_us_per_dof']:.1f} us/dof, "
+                         f"max/min {f['max_over_min']:.2f} (+-{f['plus_minus_percent']:.0f} %)")
     lines += ["", "Kalman 66-node scene: state-space build / one filter + RTS pass"]
     for method, k in summary.get("kalman", {}).items():
         lines.append(f"  {method:<6}{k['statespace_s']:.3f} s / {k['filter_and_smoother_s']:.3f} s ({k['dofs']} dofs)")
@@ -419,7 +527,12 @@ def main(argv=None):
                                        cfg["solvers"]["splu_max_dofs"])
     summary["accuracy"] = bench_accuracy(cfg, bench, q.get("efgm_spacings", cfg["accuracy"]["efgm_spacings"]),
                                          q.get("fem_spacings", cfg["accuracy"]["fem_spacings"]))
+    summary["problems"] = bench_problems(cfg["problems"], bench, args.quick)
     summary["scaling"] = bench_scaling(q.get("scaling_spacings", cfg["scaling"]["spacings"]), bench)
+    summary["scaling_flatness"] = flatness(summary["scaling"])
+    summary["scaling_3d"] = bench_scaling(q.get("scaling_3d_spacings", cfg["scaling_3d"]["spacings"]), bench,
+                                          problem=cfg["scaling_3d"]["problem"])
+    summary["scaling_3d_flatness"] = flatness(summary["scaling_3d"])
     summary["kalman"] = bench_kalman(bench)
     summary["wall_seconds"] = time.perf_counter() - start
     out = results_dir("performance", args.quick)
