@@ -21,7 +21,8 @@ TITLES = {"kalman": "Two-material Kalman motion recovery (Tables 1-2, Fig. 7)",
           "fiber_fitting": "Fibre-orientation fitting (Fig. 2)",
           "snake": "Annulus GVF-snake segmentation (Fig. 3)",
           "tradeoff": "Speed-accuracy trade-off",
-          "extremes": "Stability at the extremes"}
+          "extremes": "Stability at the extremes",
+          "performance": "Performance benchmark (make bench; its last run)"}
 
 
 def modelling_choices():
@@ -71,6 +72,8 @@ def write_report(root, ran, quick):
               "Each study's own choices are listed in its section below and in its `config.toml`.", ""]
     for name in STUDIES:
         lines += study_section(name, root / name, ran.get(name))
+    if (root / "performance" / "README.md").exists():        # written by make bench, not by make reproduce
+        lines += study_section("performance", root / "performance", None)
     v = prov["versions"]
     lines += ["## Provenance", "",
               f"- commit `{prov['commit']}`",

@@ -19,13 +19,14 @@ import numpy as np
 import pandas as pd
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
+from tqdm import tqdm
 
 import meshfree
 from meshfree import efgm, mls
 from meshfree.exact import error_norms, timoshenko_cantilever
 from meshfree.geometry import Box
 from meshfree.provenance import provenance
-from studies.output import REPO, results_dir, write_csv, write_json
+from studies.output import REPO, atomic_write_text, results_dir, save_figure, write_csv, write_json
 
 HERE = Path(__file__).resolve().parent
 CANTILEVER = REPO / "examples" / "cantilever.toml"
@@ -380,6 +381,8 @@ else:
 reps = {reps}
 runs = []
 reset_rss_high_water()
+if reps > 1:                                   # warm-up: imports, PETSc initialisation
+    meshfree.solve(scene)
 for _ in range(reps):
     t = time.perf_counter()
     r = meshfree.solve(scene)
@@ -509,36 +512,184 @@ def ratio_table(summary):
     return "\n".join(lines) + "\n"
 
 
+def targets(summary):
+    """The issue's targets against this run: rows (target, measured, met)."""
+    rows = []
+    shape = summary["shape"]
+    for dim, limit in ((2, 3.0), (3, 15.0)):
+        cases = {k: v for k, v in shape.items() if k.startswith(f"{dim}d")}
+        worst = max(v["us_per_point"] for v in cases.values())
+        rows.append((f"shape functions + gradients {dim}D <= {limit:g} us/point",
+                     ", ".join(f"{k}: {v['us_per_point']:.2f}" for k, v in cases.items()), worst <= limit))
+    low = min(v["speedup_vs_loop"] for v in shape.values())
+    rows.append(("speed-up over the per-point loop >= 40x",
+                 ", ".join(f"{k}: {v['speedup_vs_loop']:.0f}x" for k, v in shape.items()), low >= 40))
+    asm = summary["assembly"]
+    worst = max(a["ratio_stiffness_with_shape"] for a in asm.values())
+    rows.append(("K assembly (shape functions included) <= 50x dolfinx P1 at equal DOFs",
+                 ", ".join(f"{k}: {a['ratio_stiffness_with_shape']:.1f}x" for k, a in asm.items()), worst <= 50))
+    acc = summary["accuracy"]
+    for norm, limit in (("energy", 0.02), ("l2", 0.05)):
+        r = acc[f"{norm}_ratio_efgm_over_fem"]
+        rows.append((f"cantilever time to {norm} error {acc['targets'][norm]:g}, EFGM/FEM <= {limit:g}",
+                     "n/a" if r is None else f"{r:.3g}", r is not None and r <= limit))
+    for name, pr in summary.get("problems", {}).items():
+        vals = [pr[f"{n}_ratio_efgm_over_fem"] for n in ("energy", "l2")]
+        ext = any(pr[f"{n}_time_to_target"][b]["extrapolated"] for n in ("energy", "l2") for b in ("efgm", "fem"))
+        rows.append((f"{name}: time to energy {pr['targets']['energy']:g} / L2 {pr['targets']['l2']:g}, EFGM/FEM "
+                     "(reported)", " / ".join("n/a" if v is None else f"{v:.3g}" for v in vals)
+                     + (" (some extrapolated)" if ext else ""), None))
+    for key, label, top in (("scaling", "2D", 1e6), ("scaling_3d", "3D", 1e5)):
+        f = summary.get(f"{key}_flatness")
+        if f:
+            ok = [r for r in summary[key] if "error" not in r]
+            lo, hi = ok[0]["n_nodes"], ok[-1]["n_nodes"]
+            covered = lo <= 1.5e3 and hi >= 0.9 * top          # the target's range, 1e3 to `top` nodes
+            rows.append((f"cost per DOF flat within +-30 % ({label}, 1e3 to 1e{int(np.log10(top))} nodes)",
+                         f"{f['min_us_per_dof']:.0f} to {f['max_us_per_dof']:.0f} us/DOF (+-{f['plus_minus_percent']:.0f} %) "
+                         f"over {lo} to {hi} nodes" + ("" if covered else ", short of the target's range"),
+                         (f["plus_minus_percent"] <= 30) if covered else (False if f["plus_minus_percent"] > 30 else None)))
+    big = [r for r in summary.get("scaling", []) if "error" not in r and r["n_nodes"] >= 900_000]
+    if big:
+        rows.append(("1e6-node 2D solve fits in 16 GB", f"{big[-1]['n_nodes']} nodes: {big[-1]['peak_rss_mb'] / 1024:.1f} GB peak",
+                     big[-1]["peak_rss_mb"] <= 16 * 1024))
+    k = summary.get("kalman", {})
+    if k:
+        worst = max(v["statespace_s"] + v["filter_and_smoother_s"] for v in k.values())
+        rows.append(("Kalman 66-node scene: state space + one filter pass well under 1 s",
+                     ", ".join(f"{m}: {v['statespace_s']:.2f} + {v['filter_and_smoother_s']:.2f} s" for m, v in k.items()),
+                     worst < 0.5))
+    return rows
+
+
+def figure(summary, out):
+    """Cost per DOF by phase against DOFs (2D, 3D) and error against wall time on every problem."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    for ax, key, title in ((axes[0], "scaling", "2D cantilever"), (axes[1], "scaling_3d", "3D spherical shell")):
+        ok = [r for r in summary.get(key, []) if "error" not in r]
+        if not ok:
+            continue
+        d = np.array([r["dofs"] for r in ok], float)
+        for phase, style in (("total", "k-o"), ("discretize", "C0--"), ("assemble", "C1--"), ("solve", "C2--")):
+            ax.loglog(d, [r["us_per_dof"][phase] for r in ok], style, label=phase)
+        ax.set(xlabel="DOFs", ylabel="wall time per DOF (us)", title=f"EFGM cost per DOF, {title}")
+        ax.legend(fontsize=8)
+    ax = axes[2]
+    allp = {"cantilever": summary["accuracy"], **summary.get("problems", {})}
+    for i, (name, pr) in enumerate(allp.items()):
+        runs = pd.DataFrame(pr["runs"])
+        for backend, marker in (("efgm", "o-"), ("fem", "s--")):
+            r = runs[runs.backend == backend].sort_values("seconds")
+            ax.loglog(r.seconds, r.energy, marker, color=f"C{i}", ms=4,
+                      label=f"{name} {'EFGM' if backend == 'efgm' else 'P1'}")
+    ax.axhline(summary["accuracy"]["targets"]["energy"], color="0.5", lw=0.8)
+    ax.set(xlabel="wall time, everything included (s)", ylabel="relative energy error",
+           title="error against time (EFGM solid, dolfinx P1 dashed)")
+    ax.legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    save_figure(fig, out / "performance")
+
+
+def write_readme(out, summary, cfg):
+    rows = targets(summary)
+    mark = {True: "yes", False: "no", None: "-"}
+    table = "\n".join(f"| {t} | {m} | {mark[ok]} |" for t, m, ok in rows)
+    quick = " (quick mode: small sizes, not the targets' sizes)" if summary["quick"] else ""
+    text = f"""# Performance benchmark (issue 4){quick}
+
+Generated by `python -m studies.performance` (`make bench`); configuration `studies/performance/config.toml`.
+Every timing is the median over repeats in one process after a warm-up (runs above
+{cfg['single_above_dofs']} DOFs, and scaling runs over 20 s, are timed once); ratios compare numbers measured in this
+run. The machine is shared: absolute times move by tens of percent between runs, ratios much less.
+
+| Target | This run | Met |
+|---|---|---|
+{table}
+
+Files: `benchmark.csv` (tidy: case, backend, n_nodes, dofs, nnz, phase, seconds_median, repeats), `summary.json`
+(everything above, with every run's errors), `performance.png/pdf` (cost per DOF by phase; error against time),
+`provenance.json`.
+
+What is measured:
+- **Shape functions**: `meshfree.mls.shape_functions` (values and gradients, linear basis, cubic weight, circles)
+  against `loop_shape_functions` in `study.py`, a per-point Python loop with the same formulas (k-d tree query,
+  moment matrix, solves); the maximum difference between the two is in `summary.json`.
+- **Assembly**: K of the cantilever with shape functions included, against dolfinx P1 `assemble_matrix` at equal DOFs.
+- **Time to accuracy**: everything included (nodes or meshing, shape functions, assembly, solve). dolfinx P1 on
+  its fastest path: best of MUMPS and CG + GAMG (rigid-body near-null space). A target no run reaches is
+  extrapolated from power-law fits of error and time against DOFs over the three finest runs (marked).
+  The other problems are those of `studies/tradeoff` (its spacings; P1 also its `p1_extra_spacings`).
+- **Cost per DOF**: one EFGM solve per size in its own process (peak RSS of that size).
+
+Where the cost per DOF grows (phases in the cost-per-DOF table of `summary.json` and the figure):
+- **Solve.** Direct (MUMPS) below 1.5e7 nonzeros: its fill grows with size (2D: ~8 us/DOF at 2e3 DOFs,
+  ~25 at 7.5e4). Above, CG + GAMG with the rigid-body near-null space: 22 iterations at every size, ~35-42
+  us/DOF, flat from 3e5 to 2e6 DOFs. EFGM rows hold ~90 nonzeros in 2D (P1: ~14), so each iteration costs ~6x
+  a P1 iteration.
+- **Discretize and assemble** (shape functions, support check, K) are flat at ~27 us/DOF up to 7.5e4 DOFs,
+  then ~46-52 us/DOF. These phases stream large arrays: on this virtual machine, memory a process has not touched
+  before costs ~2.5 s/GB on first touch (filling a fresh 800 MB array: 0.4 GB/s; the same array again: 3-4 GB/s),
+  and from ~1e5 nodes the arrays exceed what the allocator reuses.
+- **3D.** The EFGM matrix has ~580 nonzeros per row (dilation 2), assembly dominates (~270-530 us/DOF) and the
+  penalty-constrained system defeats GAMG (300+ iterations; 4x fewer with a penalty factor 10 instead of 1e3),
+  so 3D solves stay direct and the sizes stop at 1.2e4 nodes (3.6e4 DOFs: direct solve 34 s).
+"""
+    atomic_write_text(out / "README.md", text)
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="python -m studies.performance")
     parser.add_argument("--quick", action="store_true", help="small sizes, written to results/_quick/performance")
     parser.add_argument("--config", default=str(HERE / "config.toml"))
+    parser.add_argument("--report", action="store_true",
+                        help="only rewrite README.md and the figure from the existing summary.json")
     args = parser.parse_args(argv)
     cfg = tomllib.loads(Path(args.config).read_text())
+    if args.report:
+        out = results_dir("performance", args.quick)
+        summary = json.loads((out / "summary.json").read_text())
+        figure(summary, out)
+        write_readme(out, summary, cfg)
+        print(f"wrote {(out / 'README.md').relative_to(REPO)}")
+        return 0
     q = cfg["quick"] if args.quick else {}
     bench = Bench(q.get("repeats", cfg["repeats"]), cfg["single_above_dofs"])
     rng = np.random.default_rng(cfg["seed"])
     start = time.perf_counter()
     summary = {"quick": args.quick}
-    summary["shape"] = bench_shape(cfg, bench, q.get("points", cfg["shape"]["points"]),
-                                   q.get("baseline_points", cfg["shape"]["baseline_points"]), rng)
-    summary["assembly"] = bench_assembly(q.get("assembly_spacings", cfg["assembly"]["spacings"]), bench)
-    summary["solvers"] = bench_solvers(q.get("solver_spacings", cfg["solvers"]["spacings"]), bench,
-                                       cfg["solvers"]["splu_max_dofs"])
-    summary["accuracy"] = bench_accuracy(cfg, bench, q.get("efgm_spacings", cfg["accuracy"]["efgm_spacings"]),
-                                         q.get("fem_spacings", cfg["accuracy"]["fem_spacings"]))
-    summary["problems"] = bench_problems(cfg["problems"], bench, args.quick)
-    summary["scaling"] = bench_scaling(q.get("scaling_spacings", cfg["scaling"]["spacings"]), bench)
-    summary["scaling_flatness"] = flatness(summary["scaling"])
-    summary["scaling_3d"] = bench_scaling(q.get("scaling_3d_spacings", cfg["scaling_3d"]["spacings"]), bench,
-                                          problem=cfg["scaling_3d"]["problem"])
-    summary["scaling_3d_flatness"] = flatness(summary["scaling_3d"])
-    summary["kalman"] = bench_kalman(bench)
+    sections = [
+        ("shape", lambda: bench_shape(cfg, bench, q.get("points", cfg["shape"]["points"]),
+                                      q.get("baseline_points", cfg["shape"]["baseline_points"]), rng)),
+        ("assembly", lambda: bench_assembly(q.get("assembly_spacings", cfg["assembly"]["spacings"]), bench)),
+        ("solvers", lambda: bench_solvers(q.get("solver_spacings", cfg["solvers"]["spacings"]), bench,
+                                          cfg["solvers"]["splu_max_dofs"])),
+        ("accuracy", lambda: bench_accuracy(cfg, bench, q.get("efgm_spacings", cfg["accuracy"]["efgm_spacings"]),
+                                            q.get("fem_spacings", cfg["accuracy"]["fem_spacings"]))),
+        ("problems", lambda: bench_problems(cfg["problems"], bench, args.quick)),
+        ("scaling", lambda: bench_scaling(q.get("scaling_spacings", cfg["scaling"]["spacings"]), bench)),
+        ("scaling_3d", lambda: bench_scaling(q.get("scaling_3d_spacings", cfg["scaling_3d"]["spacings"]), bench,
+                                             problem=cfg["scaling_3d"]["problem"])),
+        ("kalman", lambda: bench_kalman(bench)),
+    ]
+    progress = tqdm(sections, desc="performance", unit="section", file=sys.stderr)
+    for name, run in progress:
+        progress.set_postfix_str(name)
+        summary[name] = run()
+        if name.startswith("scaling"):
+            summary[f"{name}_flatness"] = flatness(summary[name])
     summary["wall_seconds"] = time.perf_counter() - start
     out = results_dir("performance", args.quick)
     write_csv(bench.frame(), out / "benchmark.csv")
     write_json(summary, out / "summary.json")
     write_json(provenance(seed=cfg["seed"], parameters=cfg, timestamp=False), out / "provenance.json")
+    figure(summary, out)
+    write_readme(out, summary, cfg)
     print(ratio_table(summary), end="")
+    print("\ntargets:")
+    for t, m, ok in targets(summary):
+        print(f"  [{'-' if ok is None else ('x' if ok else ' ')}] {t}: {m}")
     print(f"wrote {out.relative_to(REPO)} in {summary['wall_seconds']:.0f} s")
     return 0
