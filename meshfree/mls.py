@@ -247,10 +247,9 @@ class _Support:
         key = np.full((m, width), self.n, dtype=node.dtype)
         key[row, _segment_arange(count)] = node
         key.sort(axis=1)
-        index = key.astype(np.intp)
-        mask = index < self.n
-        index[~mask] = 0
-        return index, mask, count, len(pos) / max(m, 1)
+        mask = key < self.n
+        key *= mask                                   # padding -> node 0 (kept in the node index dtype)
+        return key, mask, count, len(pos) / max(m, 1)
 
     def weights(self, points, index, mask, weight, derivatives):
         """Weights w (m, k), their x-derivatives [dim x (m, k)] (or None), x - x_I [dim x (m, k)]."""
@@ -592,7 +591,7 @@ def shape_functions(nodes, points, radius, basis="linear", weight="cubic", suppo
     itype = np.int32 if len(nodes) < 2 ** 31 else np.int64
     for _, _, index, mask, count, c, vals in blocks:
         counts.append(count)
-        cols.append(c.astype(itype))
+        cols.append(c.astype(itype, copy=False))
         for v, part in zip(values, vals):
             v.append(part)
         if neighbours is not None:
