@@ -41,11 +41,11 @@ class Bench:
         self.repeats, self.single_above = repeats, single_above_dofs
         self.rows = []
 
-    def repeats_for(self, dofs):
-        return 1 if dofs > self.single_above else self.repeats
+    def repeats_for(self, dofs, repeats=None):
+        return 1 if dofs > self.single_above else (self.repeats if repeats is None else repeats)
 
-    def time(self, f, dofs=0, warmup=True):
-        n = self.repeats_for(dofs)
+    def time(self, f, dofs=0, warmup=True, repeats=None):
+        n = self.repeats_for(dofs, repeats)
         out = f() if warmup and n > 1 else None
         times = []
         for _ in range(n):
@@ -53,6 +53,18 @@ class Bench:
             out = f()
             times.append(time.perf_counter() - t)
         return float(np.median(times)), n, out
+
+    def time_solve(self, solve, repeats=None):
+        """Time a solve whose size is known only from its Result: the first run is the warm-up (or the
+        single timing, above ``single_above`` DOFs), then the median of repeats."""
+        t = time.perf_counter()
+        result = solve()
+        first = time.perf_counter() - t
+        dofs = result.stats["dofs"]
+        if self.repeats_for(dofs, repeats) == 1:
+            return first, 1, result
+        sec, n, _ = self.time(solve, dofs, warmup=False, repeats=repeats)
+        return sec, n, result
 
     def add(self, case, backend, n_nodes, dofs, nnz, phase, seconds, repeats):
         self.rows.append(dict(case=case, backend=backend, n_nodes=int(n_nodes), dofs=int(dofs), nnz=int(nnz),
@@ -228,18 +240,9 @@ class CantileverErrors:
         self.strain = lambda p: stress(p) @ S.T
         self.pts, self.w = Box([0.0, -6.0], [48.0, 12.0]).conforming_quadrature(0.5, 5)
 
-    def __call__(self, result):
+    def __call__(self, result, scene=None):
         e = error_norms(result, self.u, self.strain, self.c, self.pts, self.w)
         return e["energy"], e["l2"]
-
-
-def run_efgm(h):
-    return meshfree.solve(cantilever(h))
-
-
-def run_fem_direct(h):
-    import fem_reference
-    return fem_reference.solve(cantilever(h))
 
 
 def fem_amg_solve(scene):
@@ -252,39 +255,41 @@ def fem_amg_solve(scene):
     return petsc_cg_gamg(A, b) if x is None else x
 
 
-def run_fem_gamg(h):
-    return fem_amg_solve(cantilever(h))
-
-
-def bench_accuracy(cfg, bench, efgm_spacings, fem_spacings):
-    errors = CantileverErrors()
+def accuracy_sweep(bench, name, scenes, errors, targets, repeats=None):
+    """Time to accuracy, everything included: every (backend, spacing, scene) solved and timed, errors
+    from ``errors(result, scene) -> (energy, l2)``; FEM also timed with CG + GAMG and its best solver
+    kept. Returns the runs and, per norm, each backend's time to the target and their ratio."""
+    import fem_reference
     runs = []
-    for backend, spacings in (("efgm", efgm_spacings), ("fem", fem_spacings)):
-        for h in spacings:
-            case = f"accuracy_h{h:g}"
-            dofs = int(round((48 / h + 1) * (12 / h + 1))) * 2
-            f = (lambda: run_efgm(h)) if backend == "efgm" else (lambda: run_fem_direct(h))
-            sec, rep, result = bench.time(f, dofs)
-            energy, l2 = errors(result)
-            st = result.stats
-            bench.add(case, backend, st["n_nodes"], st["dofs"], st["nnz"], "total_direct", sec, rep)
-            best, solver = sec, "direct"
-            if backend == "fem":
-                gsec, grep, _ = bench.time(lambda: run_fem_gamg(h), dofs)
-                bench.add(case, backend, st["n_nodes"], st["dofs"], st["nnz"], "total_cg_gamg", gsec, grep)
-                if gsec < sec:
-                    best, solver = gsec, "cg_gamg"
-            bench.add(case, backend, st["n_nodes"], st["dofs"], st["nnz"], "total_best", best, rep)
-            runs.append(dict(backend=backend, spacing=h, dofs=st["dofs"], seconds=best, solver=solver,
-                             energy=energy, l2=l2))
+    for backend, h, scene in scenes:
+        solve = meshfree.solve if backend == "efgm" else fem_reference.solve
+        sec, rep, result = bench.time_solve(lambda: solve(scene), repeats)
+        energy, l2 = errors(result, scene)
+        st = result.stats
+        row = (f"{name}_h{h:g}", backend, st["n_nodes"], st["dofs"], st["nnz"])
+        bench.add(*row, "total_direct", sec, rep)
+        best, solver = sec, "direct"
+        if backend == "fem":
+            gsec, grep, _ = bench.time(lambda: fem_amg_solve(scene), st["dofs"], repeats=repeats)
+            bench.add(*row, "total_cg_gamg", gsec, grep)
+            if gsec < sec:
+                best, solver = gsec, "cg_gamg"
+        bench.add(*row, "total_best", best, rep)
+        runs.append(dict(backend=backend, spacing=h, dofs=st["dofs"], seconds=best, solver=solver,
+                         energy=energy, l2=l2))
     runs = pd.DataFrame(runs)
-    targets = {"energy": cfg["accuracy"]["energy_target"], "l2": cfg["accuracy"]["l2_target"]}
     out = {"runs": runs.to_dict(orient="records"), "targets": targets}
     for norm, target in targets.items():
         t = {b: time_to(runs[runs.backend == b], norm, target) for b in ("efgm", "fem")}
         out[f"{norm}_time_to_target"] = t
         out[f"{norm}_ratio_efgm_over_fem"] = time_ratio(t)
     return out
+
+
+def bench_accuracy(cfg, bench, efgm_spacings, fem_spacings):
+    scenes = [(b, h, cantilever(h)) for b, hs in (("efgm", efgm_spacings), ("fem", fem_spacings)) for h in hs]
+    targets = {"energy": cfg["accuracy"]["energy_target"], "l2": cfg["accuracy"]["l2_target"]}
+    return accuracy_sweep(bench, "accuracy", scenes, CantileverErrors(), targets)
 
 
 def time_to(runs, norm, target):
@@ -319,50 +324,24 @@ def bench_problems(pcfg, bench, quick):
     (studies/tradeoff: Kirsch plate, pressurised annulus, bimaterial disc, 3D spherical shell), measured
     in this run: EFGM in its default configuration against dolfinx P1 on its fastest path (best of MUMPS
     and CG + GAMG with the rigid-body near-null space) at the same targets as the cantilever."""
-    import fem_reference
     from studies.tradeoff import problems as tp
     tcfg = tomllib.loads((REPO / "studies" / "tradeoff" / "config.toml").read_text())
     cache = REPO / "results" / "_cache" / "tradeoff"
     targets = {"energy": pcfg["energy_target"], "l2": pcfg["l2_target"]}
-    saved = bench.repeats
-    bench.repeats = pcfg["repeats"]
     out = {}
-    names = pcfg["quick_names"] if quick else pcfg["names"]
-    for name in names:
+    for name in pcfg["quick_names"] if quick else pcfg["names"]:
         prob = tp.build(name, tcfg, cache)
         p = tcfg["problems"][name]
         efgm_h = p["spacings"][:2] if quick else p["spacings"]
         fem_h = p["spacings"][:2] if quick else p["spacings"] + p.get("p1_extra_spacings", [])
-        runs = []
-        for backend, spacings in (("efgm", efgm_h), ("fem", fem_h)):
-            for h in spacings:
-                scene = prob.scene(h)
-                if backend == "fem":
-                    scene = scene.with_overrides(degree=1)
-                solve = meshfree.solve if backend == "efgm" else fem_reference.solve
-                result = solve(scene)                                    # warm-up; gives dofs and errors
-                e = error_norms(result, prob.u, prob.strain, prob.c, *prob.quadrature(scene))
-                st = result.stats
-                case = f"{name}_h{h:g}"
-                sec, rep, _ = bench.time(lambda: solve(scene), st["dofs"], warmup=False)
-                bench.add(case, backend, st["n_nodes"], st["dofs"], st["nnz"], "total_direct", sec, rep)
-                best, solver = sec, "direct"
-                if backend == "fem":
-                    gsec, grep, _ = bench.time(lambda: fem_amg_solve(scene), st["dofs"], warmup=False)
-                    bench.add(case, backend, st["n_nodes"], st["dofs"], st["nnz"], "total_cg_gamg", gsec, grep)
-                    if gsec < sec:
-                        best, solver = gsec, "cg_gamg"
-                bench.add(case, backend, st["n_nodes"], st["dofs"], st["nnz"], "total_best", best, rep)
-                runs.append(dict(backend=backend, spacing=h, dofs=st["dofs"], seconds=best, solver=solver,
-                                 energy=e["energy"], l2=e["l2"]))
-        runs = pd.DataFrame(runs)
-        res = {"runs": runs.to_dict(orient="records"), "targets": targets, "dim": prob.dim}
-        for norm, target in targets.items():
-            t = {b: time_to(runs[runs.backend == b], norm, target) for b in ("efgm", "fem")}
-            res[f"{norm}_time_to_target"] = t
-            res[f"{norm}_ratio_efgm_over_fem"] = time_ratio(t)
-        out[name] = res
-    bench.repeats = saved
+        scenes = ([("efgm", h, prob.scene(h)) for h in efgm_h]
+                  + [("fem", h, prob.scene(h).with_overrides(degree=1)) for h in fem_h])
+
+        def errors(result, scene, prob=prob):
+            e = error_norms(result, prob.u, prob.strain, prob.c, *prob.quadrature(scene))
+            return e["energy"], e["l2"]
+
+        out[name] = dict(accuracy_sweep(bench, name, scenes, errors, targets, pcfg["repeats"]), dim=prob.dim)
     return out
 
 
