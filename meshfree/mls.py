@@ -27,8 +27,6 @@ measures each choice):
   written straight into CSR order; the value and gradient matrices share one sparsity pattern.
 """
 
-import itertools
-
 import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
@@ -153,24 +151,25 @@ class _NodeGrid:
         hi = np.clip(hi, 0, top).astype(np.int64)
         span = np.where(empty[:, None], 0, hi - lo + 1).max(axis=0) if m else np.zeros(dim, dtype=np.int64)
         strides = np.cumprod(np.concatenate([self.shape[1:], [1]])[::-1])[::-1]
-        # per leading axis d: cell coordinates (m, span_d), in range, offset into the grid, gap^2 to x
-        base, ok, g2 = 0, ~empty, 0.0
+        # per leading axis d: cell coordinates (m, span_d), broadcast over the run grid (m, span_0, ...):
+        # in range, offset into the grid, squared gap to the point
+        ok, base, g2 = ~empty.reshape((m,) + (1,) * (dim - 1)), 0, 0.0
         r2 = None if ball is None else (ball * (1 + 1e-9)) ** 2
         for d in range(dim - 1):
             c = lo[:, d, None] + np.arange(span[d])
             expand = (slice(None),) + tuple(slice(None) if e == d else None for e in range(dim - 1))
-            ok = ok[..., None] & (c <= hi[:, d, None])[expand] if d else ok[:, None] & (c <= hi[:, d, None])
+            ok = ok & (c <= hi[:, d, None])[expand]
             base = base + (np.minimum(c, self.shape[d] - 1) * strides[d])[expand]
             if r2 is not None:
                 a = self.lo[d] + c * self.cell[d]
                 x = points[:, d, None]
                 gap = np.maximum(np.maximum(a - x, x - a - self.cell[d]), 0.0)
                 g2 = g2 + (gap * gap)[expand]
-        ok, base = ok.reshape(m, -1), np.broadcast_to(base, (m,) + tuple(span[:-1])).reshape(m, -1)
+        ok, base = ok.reshape(m, -1), base.reshape(m, -1)
         if r2 is None:
             first_cell, last_cell = lo[:, -1:], hi[:, -1:]
         else:                                       # cut each run to the chord of the ball
-            g2 = np.broadcast_to(g2, (m,) + tuple(span[:-1])).reshape(m, -1)
+            g2 = g2.reshape(m, -1)
             ok &= g2 < r2
             chord = np.sqrt(np.maximum(r2 - g2, 0.0))
             chord *= 1.0 / self.cell[-1]
