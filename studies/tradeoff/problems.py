@@ -16,8 +16,7 @@ import meshfree
 from meshfree import exact
 from meshfree.geometry import Annulus, Box, SphericalShell, _divisions
 from meshfree.quadrature import tensor_rule
-
-REPO = Path(__file__).resolve().parents[2]
+from studies.output import REPO, atomic_write_text
 
 
 @dataclass
@@ -72,9 +71,7 @@ Physical Curve("left") = {{4}};
 Physical Curve("hole") = {{5}};
 Physical Surface("plate") = {{1}};
 """
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(text)
-        tmp.replace(path)
+        atomic_write_text(path, text)
     return path
 
 
@@ -156,9 +153,7 @@ Physical Curve("outer") = {{3}};
 Physical Surface("inclusion") = {{1}};
 Physical Surface("matrix") = {{2}};
 """
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(text)
-        tmp.replace(path)
+        atomic_write_text(path, text)
     return path
 
 
