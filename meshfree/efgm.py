@@ -118,7 +118,9 @@ def stiffness_matrix(grads, c, weights, block=1 << 17):
     :func:`material_operator`, computed without them: with C_q = L_q L_q^T (Cholesky) each quadrature
     point contributes blocks S_qI = sqrt(w_q) L_q^T B_qI (nv x dim, one per neighbour I), and K = S^T S
     is one block-sparse (BSR) product in which K_IJ and K_JI are the same sums of the same products,
-    so K is exactly symmetric. Quadrature points are taken in blocks of ``block`` to bound memory.
+    so K is exactly symmetric. Quadrature points are taken in blocks of ``block`` to bound memory; each
+    block's product covers only the rows of the nodes it touches, and the blocks are summed row window
+    by row window (:func:`_sum_row_windows`).
     Falls back to the product with D and explicit symmetrisation if some C_q is not positive definite.
     """
     dim = len(grads)
@@ -134,29 +136,89 @@ def stiffness_matrix(grads, c, weights, block=1 << 17):
     except np.linalg.LinAlgError:
         symmetric = False
     ip, ix = grads[0].indptr, grads[0].indices
-    parts = []
-    for start in range(0, q, block):
-        stop = min(q, start + block)
-        lo, hi = ip[start], ip[stop]
-        rows = np.repeat(np.arange(start, stop), np.diff(ip[start:stop + 1]))
-        g = [x.data[lo:hi] for x in grads]
-        if symmetric:
-            root_w = np.sqrt(weights[rows])
-            left = right = _strain_blocks([gk * root_w for gk in g], dim, L if c.ndim == 2 else L[rows])
-        else:
-            left = _strain_blocks(g, dim)
-            right = _full_times(c if c.ndim == 2 else c[rows], left) * weights[rows][:, None, None]
-        shape = ((stop - start) * left.shape[1], n * dim)
-        local = ip[start:stop + 1] - lo
-        SL = sp.bsr_matrix((left, ix[lo:hi], local), shape=shape)
-        SR = SL if right is left else sp.bsr_matrix((right, ix[lo:hi], local), shape=shape)
-        parts.append((SL.T @ SR).tocsr())
-    while len(parts) > 1:                                                  # pairwise: O(nnz log blocks)
-        parts = [parts[i] + parts[i + 1] if i + 1 < len(parts) else parts[i] for i in range(0, len(parts), 2)]
-    K = parts[0] if parts else sp.csr_matrix((n * dim, n * dim))
+    count = np.diff(ip)
+    # points in the order of their first neighbour (rows are sorted), so that consecutive blocks touch
+    # advancing windows of nodes whatever the quadrature's own order
+    key = np.where(count > 0, ix[np.minimum(ip[:-1], max(len(ix) - 1, 0))], n) if len(ix) else np.full(q, n)
+    order = None if np.all(key[1:] >= key[:-1]) else np.argsort(key, kind="stable")
+    ranges = [(start, min(q, start + block)) for start in range(0, q, block)]
+    first_node = [int(key[a] if order is None else key[order[a]]) for a, _ in ranges]
+
+    def parts():
+        for start, stop in ranges:
+            if order is None:
+                rows = np.arange(start, stop)
+                pos = slice(ip[start], ip[stop])
+                local = ip[start:stop + 1] - ip[start]
+            else:
+                rows = order[start:stop]
+                local = np.concatenate([[0], np.cumsum(count[rows])])
+                pos = np.repeat(ip[rows] - local[:-1], count[rows]) + np.arange(local[-1])
+            cols = ix[pos]
+            if not len(cols):
+                continue
+            rows = np.repeat(rows, count[rows])
+            g = [x.data[pos] for x in grads]
+            if symmetric:
+                root_w = np.sqrt(weights[rows])
+                left = right = _strain_blocks([gk * root_w for gk in g], dim, L if c.ndim == 2 else L[rows])
+            else:
+                left = _strain_blocks(g, dim)
+                right = _full_times(c if c.ndim == 2 else c[rows], left) * weights[rows][:, None, None]
+            n0, n1 = int(cols.min()), int(cols.max()) + 1            # the nodes (rows of K) this block touches
+            SL = sp.bsr_matrix((left, cols - n0, local), shape=((len(local) - 1) * left.shape[1], (n1 - n0) * dim))
+            SR = sp.bsr_matrix((right, cols, local), shape=SL.shape[:1] + (n * dim,))
+            yield n0 * dim, (SL.T @ SR).tocsr()
+
+    K = _sum_row_windows(parts(), [f * dim for f in first_node], n * dim)
     if not symmetric:
         K = 0.5 * (K + K.T)
     return K.tocsr()
+
+
+def _sum_row_windows(parts, starts, n_rows):
+    """Sum of CSR row windows: ``parts`` yields (r0, P) - P holds rows r0 .. r0 + P.shape[0] of an
+    (n_rows, n_rows) matrix - and ``starts`` lists every part's r0 in advance. Rows below every later
+    part's start are final and leave the running sum, so each entry is added about once when the windows
+    advance with the parts (quadrature blocks and nodes both in spatial order); O(nnz * parts) if not."""
+    later = np.minimum.accumulate(np.asarray(starts, dtype=np.int64)[::-1])[::-1]    # later[i] = min(starts[i:])
+    done = []                                      # final rows: (first row, row counts, indices, data)
+    acc, a0 = None, 0                              # running sum over rows a0 .. a0 + acc.shape[0]
+    for i, (r0, P) in enumerate(parts):
+        if acc is not None and later[i] > a0:      # rows a0 .. later[i] receive nothing more
+            k = min(int(later[i]) - a0, acc.shape[0])
+            e = acc.indptr[k]
+            done.append((a0, np.diff(acc.indptr[:k + 1]), acc.indices[:e].copy(), acc.data[:e].copy()))
+            acc, a0 = acc[k:], a0 + k
+        if acc is None or acc.shape[0] == 0:
+            acc, a0 = P, r0
+            continue
+        w0, w1 = min(a0, r0), max(a0 + acc.shape[0], r0 + P.shape[0])
+        acc = _pad_rows(acc, a0 - w0, w1 - a0 - acc.shape[0]) + _pad_rows(P, r0 - w0, w1 - r0 - P.shape[0])
+        a0 = w0
+    if acc is not None:
+        done.append((a0, np.diff(acc.indptr), acc.indices, acc.data))
+    counts = np.zeros(n_rows, dtype=np.int64)
+    for row, cnt, _, _ in done:
+        counts[row:row + len(cnt)] = cnt
+    nnz = int(counts.sum())
+    itype = np.int32 if max(nnz, n_rows) < np.iinfo(np.int32).max else np.int64
+    indptr = np.zeros(n_rows + 1, dtype=itype)
+    np.cumsum(counts, out=indptr[1:])
+    if not done:
+        return sp.csr_matrix((n_rows, n_rows))
+    return sp.csr_matrix((np.concatenate([d[3] for d in done]),
+                          np.concatenate([d[2] for d in done]).astype(itype, copy=False), indptr),
+                         shape=(n_rows, n_rows))
+
+
+def _pad_rows(M, top, bottom):
+    """CSR M with ``top`` empty rows above and ``bottom`` below (no copy of the entries)."""
+    if not top and not bottom:
+        return M
+    ip = np.concatenate([np.zeros(top, dtype=M.indptr.dtype), M.indptr,
+                         np.full(bottom, M.indptr[-1], dtype=M.indptr.dtype)])
+    return sp.csr_matrix((M.data, M.indices, ip), shape=(M.shape[0] + top + bottom, M.shape[1]))
 
 
 def _strain_blocks(g, dim, L=None):

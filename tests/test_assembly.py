@@ -1,0 +1,69 @@
+"""EFGM stiffness assembly (meshfree.efgm.stiffness_matrix) against the reference construction B^T D B."""
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from meshfree import mls
+from meshfree.efgm import _sum_row_windows, material_operator, stiffness_matrix, strain_operator
+
+
+def gradients(dim, seed=0, n_side=7, n_points=400):
+    rng = np.random.default_rng(seed)
+    g = np.linspace(0.0, 1.0, n_side)
+    nodes = np.stack(np.meshgrid(*[g] * dim, indexing="ij"), -1).reshape(-1, dim)
+    nodes[:, :] += rng.uniform(-0.02, 0.02, nodes.shape)
+    points = rng.uniform(0.0, 1.0, (n_points, dim))          # random order: blocks touch scattered nodes
+    _, grads = mls.shape_functions(nodes, points, 2.2 / (n_side - 1))
+    return grads, rng.uniform(0.1, 1.0, n_points), rng
+
+
+def reference(grads, c, w):
+    B = strain_operator(grads)
+    K = B.T @ material_operator(c, w) @ B
+    return (0.5 * (K + K.T)).toarray()
+
+
+def isotropic(dim, E=2.0, nu=0.3):
+    lam, mu = E * nu / ((1 + nu) * (1 - 2 * nu)), E / (2 * (1 + nu))
+    nv = 3 if dim == 2 else 6
+    c = np.zeros((nv, nv))
+    c[:dim, :dim] = lam
+    c[np.arange(dim), np.arange(dim)] += 2 * mu
+    c[np.arange(dim, nv), np.arange(dim, nv)] = mu
+    return c
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("block", [1 << 17, 37])
+def test_stiffness_matches_reference_and_is_exactly_symmetric(dim, block):
+    grads, w, rng = gradients(dim)
+    c = isotropic(dim)
+    per_point = c[None] * rng.uniform(0.5, 2.0, len(w))[:, None, None]
+    for cc in (c, per_point):
+        K = stiffness_matrix(grads, cc, w, block=block)
+        R = reference(grads, cc, w)
+        assert np.abs(K.toarray() - R).max() <= 1e-13 * np.abs(R).max()
+        assert (K - K.T).nnz == 0 or np.abs((K - K.T).data).max() == 0.0      # bit-for-bit symmetric
+
+
+def test_stiffness_indefinite_material_falls_back_to_symmetrised_product():
+    grads, w, _ = gradients(2, seed=1)
+    c = isotropic(2) - 3.0 * np.eye(3)                        # not positive definite: no Cholesky factor
+    K = stiffness_matrix(grads, c, w, block=50)
+    R = reference(grads, c, w)
+    assert np.abs(K.toarray() - R).max() <= 1e-13 * np.abs(R).max()
+
+
+def test_row_window_sum_equals_dense_sum_for_any_window_order():
+    rng = np.random.default_rng(3)
+    n = 60
+    for starts in ([0, 5, 12, 30, 41], [30, 0, 45, 10, 10], [0, 0, 0, 0, 0]):
+        parts, dense = [], np.zeros((n, n))
+        for r0 in starts:
+            rows = int(rng.integers(1, n - r0 + 1))
+            P = sp.random(rows, n, density=0.2, random_state=rng, format="csr")
+            parts.append((r0, P))
+            dense[r0:r0 + rows] += P.toarray()
+        S = _sum_row_windows(iter(parts), list(starts), n)
+        assert S.shape == (n, n)
+        assert np.abs(S.toarray() - dense).max() <= 1e-15
