@@ -11,7 +11,6 @@ Degrees of freedom are node-major: dof = node * dim + component, so U.reshape(n_
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
-from scipy.spatial import cKDTree
 
 from . import mls
 from .errors import NumericalError, SceneError, SingularMomentError
@@ -311,7 +310,6 @@ class EFGMModel:
         self.radius = radius
         self.node_bits = node_bits
         self.timer = timer
-        self._tree = cKDTree(nodes)
         e = scene.discretization["efgm"]
         self._sf = dict(basis=e["basis"], weight=e["weight"], support=e["support"],
                         condition_limit=max(e["condition_limit"], 1e12))
@@ -333,7 +331,7 @@ class EFGMModel:
     def shape(self, points, derivatives=True):
         """(Phi, grads) at points; see :func:`meshfree.mls.shape_functions`."""
         points = np.asarray(points, dtype=float)
-        return mls.shape_functions(self.nodes, points, self.radius, derivatives=derivatives, tree=self._tree,
+        return mls.shape_functions(self.nodes, points, self.radius, derivatives=derivatives,
                                    **self._sf, **self._labels(points))
 
     def interpolation(self, points):
@@ -353,10 +351,12 @@ class EFGMModel:
         return assemble_loads(self.scene, self, t)
 
 
-def support_radii(scene, nodes, sample_points, node_bits=None):
+def support_radii(scene, nodes, sample_points, node_bits=None, n_shape=0):
     """Node support sizes for a scene: dilation x local node spacing (the scene spacing for generated
     node sets, the distance to the (2 dim)-th nearest node for explicit ones), grown adaptively by
-    :func:`meshfree.mls.adaptive_radii` (the paper's adaptive influence domain)."""
+    :func:`meshfree.mls.adaptive_radii` (the paper's adaptive influence domain). With ``n_shape`` > 0,
+    returns (radius, Phi, grads): the shape functions at the first n_shape sample points, or None (see
+    :func:`meshfree.mls.adaptive_shape_functions`)."""
     e = scene.discretization["efgm"]
     dim = scene.dim
     if isinstance(scene.discretization["nodes"], np.ndarray):
@@ -365,11 +365,12 @@ def support_radii(scene, nodes, sample_points, node_bits=None):
         spacing = np.full(len(nodes), scene.discretization["spacing"])
     labels = {} if node_bits is None else {"point_labels": scene.region_index(sample_points), "node_bits": node_bits}
     try:
-        return mls.adaptive_radii(nodes, sample_points, e["dilation"] * spacing, basis=e["basis"],
-                                  weight=e["weight"], support=e["support"], adaptive=e["adaptive"],
-                                  min_neighbours=e["min_neighbours"], condition_limit=e["condition_limit"],
-                                  growth_factor=e["growth_factor"], max_growth_steps=e["max_growth_steps"],
-                                  **labels)
+        out = mls.adaptive_shape_functions(nodes, sample_points, e["dilation"] * spacing, n_shape, basis=e["basis"],
+                                           weight=e["weight"], support=e["support"], adaptive=e["adaptive"],
+                                           min_neighbours=e["min_neighbours"], condition_limit=e["condition_limit"],
+                                           growth_factor=e["growth_factor"], max_growth_steps=e["max_growth_steps"],
+                                           **labels)
+        return out if n_shape else out[0]
     except SingularMomentError as exc:
         raise SingularMomentError(str(exc), point=exc.point, n_neighbours=exc.n_neighbours,
                                   key="discretization.efgm.dilation", source=scene.source) from None
@@ -499,10 +500,12 @@ def discretize(scene, **overrides):
         e = scene.discretization["efgm"]
         node_bits = node_region_bits(scene, nodes) if e["visibility"] else None
         sample = np.concatenate([qpts, nodes] + bpts)
-        radius = support_radii(scene, nodes, sample, node_bits)
+        # the first check of the supports evaluates the shape functions at the quadrature points
+        radius, Phi, grads = support_radii(scene, nodes, sample, node_bits, n_shape=len(qpts))
         model = EFGMModel(scene, nodes, radius, node_bits, timer)
         model.quadrature = (qpts, qw)
-        Phi, grads = model.shape(qpts, derivatives=True)
+        if Phi is None:                                   # the supports grew: evaluate with the final ones
+            Phi, grads = model.shape(qpts, derivatives=True)
     with timer.phase("assemble"):
         model.K = stiffness_matrix(grads, stiffness_at(scene, qpts), qw)
         model.f = assemble_loads(scene, model)

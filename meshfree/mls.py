@@ -476,13 +476,16 @@ def _chunks(count):
 
 
 def _evaluate_blocks(nodes, points, rad, basis, weight, support, derivatives, condition_limit,
-                     neighbours, point_labels, node_bits):
+                     neighbours, point_labels, node_bits, need=None, failures=None):
     """Generator over point blocks: yields (start, stop, index, mask, count, cols, values) - the padded
     neighbours (index, mask (m, k), count (m,)) and the entries in CSR order: cols the node of each
     entry (row by row, ascending), values [phi, dphi_dx, ...] of the same length. Raises SingularMomentError after the last block if any point
-    failed (the message counts all failing points, as a whole-array check would)."""
+    failed (the message counts all failing points, as a whole-array check would). A point fails with fewer
+    than ``need`` (default: n_basis) neighbours; with a list ``failures``, the failing points are appended
+    to it as (rows, condition numbers, counts) instead."""
     dim = nodes.shape[1]
     nbas = n_basis(dim, basis)
+    need = nbas if need is None else need
     sup = _Support(nodes, rad, support, node_bits)
     bad_rows, bad_cond, bad_count = [], [], []
     blocks = _Blocks(len(points))
@@ -509,10 +512,11 @@ def _evaluate_blocks(nodes, points, rad, basis, weight, support, derivatives, co
             phi, dphi, A, L, inv, ok = _evaluate(sup, xi, ix, mk, ct, basis, weight, derivatives)
             with np.errstate(all="ignore"):
                 bound = _cond_bound(A, L, inv)
-            check = np.nonzero(~ok | ~(bound <= SAFETY * condition_limit) | (ct < nbas))[0]
+            check = np.nonzero(~ok | ~(bound <= SAFETY * condition_limit) | (ct < need))[0]
             if len(check):
                 cond = _svd_condition(A, check)
-                fail = ~np.isfinite(cond) | (cond > condition_limit) | (ct[check] < nbas) | ~ok[check]
+                cond[ct[check] < nbas] = np.inf
+                fail = ~np.isfinite(cond) | (cond > condition_limit) | (ct[check] < need) | ~ok[check]
                 bad_rows.append(start + (check[fail] if rows is None else rows[check[fail]]))
                 bad_cond.append(cond[fail])
                 bad_count.append(ct[check][fail])
@@ -526,6 +530,10 @@ def _evaluate_blocks(nodes, points, rad, basis, weight, support, derivatives, co
                 for v, o in zip(values, out):
                     v[dest] = o.ravel()[sel]
         yield start, stop, index, mask, count, cols, values
+    if failures is not None:
+        if bad_rows:
+            failures.append((np.concatenate(bad_rows), np.concatenate(bad_cond), np.concatenate(bad_count)))
+        return
     if bad_rows:
         rows = np.concatenate(bad_rows)
         first = int(np.argmin(rows))
@@ -581,23 +589,27 @@ def shape_functions(nodes, points, radius, basis="linear", weight="cubic", suppo
     """
     nodes = np.asarray(nodes, dtype=float)
     points = np.asarray(points, dtype=float)
-    dim = nodes.shape[1]
     blocks = shape_blocks(nodes, points, radius, basis, weight, support, derivatives=derivatives,
                           condition_limit=condition_limit, neighbours=neighbours,
                           point_labels=point_labels, node_bits=node_bits)
+    return _shape_csr(blocks, len(points), len(nodes), nodes.shape[1], derivatives, neighbours is not None)
+
+
+def _shape_csr(blocks, n_points, n_nodes, dim, derivatives, check_canonical):
+    """(Phi, grads) CSR from the blocks of :func:`_evaluate_blocks` (see :func:`shape_functions`)."""
     counts, cols, values = [], [], [[] for _ in range(1 + dim * derivatives)]
     canonical = True
-    itype = np.int32 if len(nodes) < 2 ** 31 else np.int64
+    itype = np.int32 if n_nodes < 2 ** 31 else np.int64
     for _, _, index, mask, count, c, vals in blocks:
         counts.append(count)
         cols.append(c.astype(itype, copy=False))
         for v, part in zip(values, vals):
             v.append(part)
-        if neighbours is not None:
+        if check_canonical:
             canonical = canonical and _canonical(index, mask)
-    shape = (len(points), len(nodes))
+    shape = (n_points, n_nodes)
     indices = np.concatenate(cols) if cols else np.zeros(0, dtype=np.int32)
-    indptr = np.zeros(len(points) + 1, dtype=np.int64 if len(indices) >= 2 ** 31 else indices.dtype)
+    indptr = np.zeros(n_points + 1, dtype=np.int64 if len(indices) >= 2 ** 31 else indices.dtype)
     if counts:
         np.cumsum(np.concatenate(counts), out=indptr[1:])
     data = [np.concatenate(v) if v else np.zeros(0) for v in values]
@@ -714,6 +726,19 @@ def adaptive_radii(nodes, points, radius, basis="linear", weight="cubic", suppor
     SingularMomentError naming the first failing point when ``adaptive`` is False or the growth is
     exhausted.
     """
+    return adaptive_shape_functions(nodes, points, radius, 0, basis, weight, support, adaptive=adaptive,
+                                    min_neighbours=min_neighbours, condition_limit=condition_limit,
+                                    growth_factor=growth_factor, max_growth_steps=max_growth_steps,
+                                    point_labels=point_labels, node_bits=node_bits)[0]
+
+
+def adaptive_shape_functions(nodes, points, radius, n_shape, basis="linear", weight="cubic", support="circle", *,
+                             adaptive=True, min_neighbours=0, condition_limit=1e10, growth_factor=1.2,
+                             max_growth_steps=12, point_labels=None, node_bits=None):
+    """:func:`adaptive_radii` that also returns the shape functions and gradients at the first ``n_shape``
+    points: (radius, Phi, grads). The first check evaluates them in full (one pass over those points
+    instead of a check and then the evaluation); if any point fails, the growth rounds check moment
+    matrices only and (Phi, grads) are (None, None), to be evaluated with the returned radius."""
     nodes = np.asarray(nodes, dtype=float)
     points = np.asarray(points, dtype=float)
     dim = nodes.shape[1]
@@ -725,10 +750,25 @@ def adaptive_radii(nodes, points, radius, basis="linear", weight="cubic", suppor
     need = max(n_basis(dim, basis), min_neighbours)
     tree = None
     for step in range(max_growth_steps + 1):
-        sup = _Support(nodes, _radius_array(radius, len(nodes), dim, support), support, node_bits)
-        rows, cond, count = _failing_points(sup, points, basis, weight, need, condition_limit, point_labels)
+        rad = _radius_array(radius, len(nodes), dim, support)
+        sup = _Support(nodes, rad, support, node_bits)
+        shapes, full = (None, None), step == 0 and n_shape > 0
+        start = n_shape if full else 0
+        rows, cond, count = _failing_points(sup, points[start:], basis, weight, need, condition_limit,
+                                            None if point_labels is None else point_labels[start:])
+        rows = rows + start
+        if full:
+            failures = []
+            blocks = _evaluate_blocks(nodes, points[:n_shape], rad, basis, weight, support, True, condition_limit,
+                                      None, None if point_labels is None else point_labels[:n_shape], node_bits,
+                                      need=need, failures=failures)
+            shapes = _shape_csr(blocks, n_shape, len(nodes), dim, True, False)
+            if failures:
+                shapes = (None, None)
+                order = np.argsort(np.concatenate([failures[0][0], rows]), kind="stable")
+                rows, cond, count = (np.concatenate([f, r])[order] for f, r in zip(failures[0], (rows, cond, count)))
         if not len(rows):
-            return radius
+            return (radius,) + tuple(shapes)
         i = int(rows[0])
         if not adaptive or step == max_growth_steps:
             why = "adaptive growth exhausted" if adaptive else "adaptive = false"

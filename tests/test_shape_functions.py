@@ -99,3 +99,23 @@ def test_collinear_neighbours_are_detected():
     nodes = np.column_stack([np.linspace(0, 1, 20), np.zeros(20)])
     with pytest.raises(meshfree.SingularMomentError):
         shape_functions(nodes, np.array([[0.5, 0.0]]), 0.3)
+
+
+@pytest.mark.parametrize("dilation", [2.0, 0.7])
+def test_adaptive_shape_functions_equal_radii_then_evaluation(dilation):
+    """The fused first check returns the same supports as adaptive_radii and, when no support had to
+    grow, exactly the shape functions evaluated afterwards with them; after growth it returns none."""
+    from meshfree.mls import adaptive_radii, adaptive_shape_functions
+    nodes, points, h = scattered(2, 400, seed=3)
+    extra = np.random.default_rng(4).random((50, 2))                # sample points checked, not evaluated
+    sample = np.concatenate([points, extra])
+    r0 = np.full(len(nodes), dilation * h)
+    radius, Phi, grads = adaptive_shape_functions(nodes, sample, r0, len(points))
+    assert np.array_equal(radius, adaptive_radii(nodes, sample, r0))
+    if dilation < 1:                                                 # too small: supports grew
+        assert Phi is None and grads is None and radius.max() > r0.max()
+        return
+    ref, ref_grads = shape_functions(nodes, points, radius)
+    assert (Phi != ref).nnz == 0 and all((a != b).nnz == 0 for a, b in zip(grads, ref_grads))
+    with pytest.raises(meshfree.SingularMomentError):
+        adaptive_shape_functions(nodes, sample, np.full(len(nodes), 0.7 * h), len(points), adaptive=False)
