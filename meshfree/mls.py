@@ -137,7 +137,7 @@ class _NodeGrid:
 
     def candidates(self, points, reach, ball=None):
         """Every node within ``reach`` per axis of each point, as flat arrays (row-major, no padding):
-        the point (row) and the cell-sorted node position of each candidate. Candidates are runs of
+        the number of candidates of each point and the cell-sorted node position of each candidate. Candidates are runs of
         consecutive cells along the last axis, one run per cell of the leading axes. With ``ball`` (a
         radius; circle supports), runs whose cells lie farther than ``ball`` from the point are dropped
         and each run is cut to the ball's chord. Positions increase along each row."""
@@ -186,7 +186,7 @@ class _NodeGrid:
         shift = first.ravel() - (np.cumsum(length) - length)      # position - flat slot, per run
         position = np.repeat(shift, length)
         position += np.arange(len(position))
-        return np.repeat(np.arange(m), total), position
+        return total, position
 
 
 def _segment_arange(length):
@@ -227,17 +227,20 @@ class _Support:
         number of candidates per point (to size the next block)."""
         g = self.grid
         m = len(points)
-        row, pos = g.candidates(points, self.reach, self.reach[0] if self.support == "circle" else None)
+        total, pos = g.candidates(points, self.reach, self.reach[0] if self.support == "circle" else None)
+        row = np.repeat(np.arange(m), total)
         if self.support == "circle":
             d2 = 0.0
             for d in range(self.dim):
-                diff = points[:, d][row] - g.sorted_coords[d][pos]
-                d2 = d2 + diff * diff
-            keep = d2 < g.sorted_rad2[pos]
+                diff = np.repeat(points[:, d], total)
+                diff -= g.sorted_coords[d][pos]
+                diff *= diff
+                d2 = d2 + diff
+            keep = d2 < (self.rad[0, 0] ** 2 if self.uniform else g.sorted_rad2[pos])
         else:
             keep = np.ones(len(pos), dtype=bool)
             for d in range(self.dim):
-                keep &= np.abs(points[:, d][row] - g.sorted_coords[d][pos]) < g.sorted_rad[pos, d]
+                keep &= np.abs(np.repeat(points[:, d], total) - g.sorted_coords[d][pos]) < g.sorted_rad[pos, d]
         if labels is not None:
             keep &= ((g.sorted_bits[pos] >> labels[row]) & 1).astype(bool)
         row, node = row[keep], g.sorted_index[pos[keep]]
