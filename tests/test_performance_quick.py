@@ -5,6 +5,7 @@ Speed targets are not asserted here (they belong to `make bench` on a quiet mach
 
 import json
 
+import numpy as np
 import pandas as pd
 
 from studies.output import REPO
@@ -38,3 +39,17 @@ def test_benchmark_quick_runs_and_fast_path_matches_loop():
     for key in ("scaling", "scaling_3d"):
         assert all("error" not in r and r["dofs"] > 0 for r in summary[key]), key
         assert summary[f"{key}_flatness"]["max_over_min"] >= 1.0
+
+
+def test_solver_3d_diagnostic_agrees_with_direct_and_finds_oscillatory_low_modes():
+    """The 3D solver diagnostic (studies/performance/solver_3d.py) on a coarse shell: every CG variant
+    converges to the direct solution; the field/nodal ratio measures a rigid translation as sqrt(3)
+    (MLS reproduces constants), and the lowest modes of the Jacobi-scaled matrix are far from smooth
+    (measured 0.54 at h = 0.7, 0.22 at h = 0.3)."""
+    from studies.performance import solver_3d
+    out = solver_3d.main(["--spacing", "0.7", "--eigen-spacing", "0.7"])
+    for label, run in out["cg"].items():
+        assert run["reason"] > 0 and run["difference"] < 1e-6, (label, run)
+    eig = out["eigen"]
+    assert abs(eig["translation_ratio"] - np.sqrt(3)) < 1e-9
+    assert eig["median_low_ratio"] < 0.4 * np.sqrt(3), eig
