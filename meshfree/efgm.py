@@ -580,9 +580,9 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None):
 
 AMG_MIN_NNZ = 15_000_000
 # 3D EFGM (dilation 2: ~580 nonzeros per row) converges slowly under GAMG with a penalty constraint
-# (studies/performance/solver_3d.py compares GAMG, BoomerAMG, Jacobi and SSOR with MUMPS)
 # (spherical shell, 3.6e4 DOFs, 2.1e7 nonzeros: MUMPS 34 s, CG + GAMG >100 s, 300+ iterations; the
-# iterations drop 4x with alpha_factor 10 instead of 1e3), so 3D stays direct up to this size
+# iterations drop 4x with alpha_factor 10 instead of 1e3), so 3D stays direct up to this size;
+# studies/performance/solver_3d.py compares GAMG, BoomerAMG, Jacobi and SSOR with MUMPS
 AMG_MIN_NNZ_3D = 60_000_000
 
 
