@@ -136,9 +136,9 @@ class _NodeGrid:
         np.cumsum(np.bincount(cid, minlength=int(np.prod(shape))), out=self.start[1:])
 
     def candidates(self, points, reach, ball=None):
-        """Every node within ``reach`` per axis of each point, as flat arrays (row-major, no padding):
-        the number of candidates of each point and the cell-sorted node position of each candidate. Candidates are runs of
-        consecutive cells along the last axis, one run per cell of the leading axes. With ``ball`` (a
+        """Every node within ``reach`` per axis of each point: the number of candidates of each point and,
+        as one flat array (row-major, no padding), the cell-sorted node position of each candidate.
+        Candidates are runs of consecutive cells along the last axis, one run per cell of the leading axes. With ``ball`` (a
         radius; circle supports), runs whose cells lie farther than ``ball`` from the point are dropped
         and each run is cut to the ball's chord. Positions increase along each row."""
         m, dim = points.shape
