@@ -604,26 +604,26 @@ What is measured:
 - **Cost per DOF**: one EFGM solve per size in its own process (peak RSS of that size).
 
 Where the cost per DOF grows (phases in the cost-per-DOF table of `summary.json` and the figure; the
-figures quoted here are from the run of 2026-12-12):
+figures quoted here are from the two runs of 2026-12-12):
 - **Solve.** Direct (MUMPS) below 1.5e7 nonzeros: its fill grows with size (2D: ~7 us/DOF at 2e3 DOFs,
-  ~25 at 7.5e4). Above, CG + GAMG with the rigid-body near-null space: 22 iterations at every size, ~37-43
+  ~19-25 at 7.5e4). Above, CG + GAMG with the rigid-body near-null space: 22 iterations at every size, ~34-43
   us/DOF from 3e5 to 2e6 DOFs (setup about a third). EFGM rows hold ~90 nonzeros in 2D (P1: ~14) and an
   iteration costs ~6 matrix-vector products. Each solver is flat on its own; the spread is the step from
   a direct solve at ~7 us/DOF to AMG at ~40. Tried at 3e5 DOFs without gain: MUMPS orderings (METIS, SCOTCH,
   PORD, AMD) and block low-rank factorisation (13-17 s against 10 s for CG + GAMG), other GAMG thresholds and
   smoothers, and GAMG built on K with weak entries dropped (132+ iterations instead of 22).
-- **Discretize and assemble** (shape functions with the support check, K) cost ~22-28 us/DOF up to 7.5e4
-  DOFs and ~39-45 at the sizes timed once, each in a fresh process. Part of that is first touch of fresh
-  memory, which depends on the machine's state: at 3e5 DOFs the whole solve took 24 s in this run and 20 s
-  in each of four fresh processes started after it.
-- **3D.** ~540-580 nonzeros per row (dilation 2); assembly dominates up to 1.3e4 DOFs (~260-430 us/DOF). No
+- **Discretize and assemble** (shape functions with the support check, K) cost ~19-28 us/DOF up to 7.5e4
+  DOFs and ~31-45 at the sizes timed once, each in a fresh process. Part of that is first touch of fresh
+  memory, which depends on the machine's state: at 3e5 DOFs the whole solve took 24 s in one run of
+  `make bench` and 20 s in the next, and in each of four fresh processes started in between.
+- **3D.** ~540-580 nonzeros per row (dilation 2); assembly dominates up to 1.3e4 DOFs (~210-430 us/DOF). No
   iterative solver beats MUMPS on the penalty-constrained shell (`python -m studies.performance.solver_3d`,
   1.3e4 DOFs: MUMPS 4.6 s; CG + GAMG 319 iterations, 35 s; GAMG with a wide Chebyshev interval 110, 31 s;
   BoomerAMG 274, 30 s; SSOR 385, 14 s; Jacobi 887, 21 s). The lowest modes of the Jacobi-scaled matrix are not
   smooth: the MLS field of the lowest eigenvectors has 0.2-0.3 times the RMS of their nodal values (a rigid
   translation: 1.73), i.e. nodal oscillations that the MLS approximation averages away cost little energy,
   and multigrid coarse spaces built from smooth modes do not represent them. So 3D solves stay direct, the
-  sizes stop at 1.2e4 nodes (3.6e4 DOFs: direct solve 27 s), and 1e5 nodes would need a solver for those modes.
+  sizes stop at 1.2e4 nodes (3.6e4 DOFs: direct solve 21-27 s), and 1e5 nodes would need a solver for those modes.
 """
     atomic_write_text(out / "README.md", text)
 
