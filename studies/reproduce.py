@@ -100,7 +100,10 @@ def main(argv=None):
     args = parser.parse_args(argv)
     if args.bench:
         module = importlib.import_module("studies.performance")
-        return module.main(["--quick"] if args.quick else [])
+        code = module.main(["--quick"] if args.quick else [])
+        if not args.quick:                    # the report quotes the benchmark's README: keep it current
+            write_report(REPO / "results", {}, False)
+        return code
     ran, missing, failed = {}, [], []
     for name in args.only or STUDIES:
         try:
