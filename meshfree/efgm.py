@@ -632,18 +632,26 @@ def _petsc_solve(S, rhs, configure, accept=lambda reason: reason >= 0):
                 obj.destroy()
 
 
+# GAMG options of the CG solve, measured on the cantilever: aggregation threshold 0.02 with
+# Chebyshev/Jacobi smoothing
+AMG_OPTIONS = {"pc_gamg_threshold": 0.02, "mg_levels_ksp_type": "chebyshev", "mg_levels_pc_type": "jacobi"}
+
+
+def set_rigid_body_near_null_space(M, nodes, PETSc):
+    """Block size dim and the rigid-body modes of ``nodes`` as near-null space of the PETSc matrix M."""
+    M.setBlockSize(np.asarray(nodes).shape[1])
+    vecs = [PETSc.Vec().createWithArray(np.ascontiguousarray(v)) for v in rigid_body_modes(nodes)]
+    M.setNearNullSpace(PETSc.NullSpace().create(vectors=vecs))
+
+
 def _amg_cg_solve(A, b, nodes, tol):
     """CG + GAMG (PETSc) with the rigid-body near-null space; None if unavailable or not converged."""
     def configure(ksp, M, PETSc):
         if nodes is not None:
-            M.setBlockSize(np.asarray(nodes).shape[1])
-            vecs = [PETSc.Vec().createWithArray(np.ascontiguousarray(v)) for v in rigid_body_modes(nodes)]
-            M.setNearNullSpace(PETSc.NullSpace().create(vectors=vecs))
+            set_rigid_body_near_null_space(M, nodes, PETSc)
         ksp.setOptionsPrefix("mfbench_amg_")
         opts = PETSc.Options()
-        # measured on the cantilever: aggregation threshold 0.02 with Chebyshev/Jacobi smoothing
-        for key, value in (("pc_gamg_threshold", 0.02), ("mg_levels_ksp_type", "chebyshev"),
-                           ("mg_levels_pc_type", "jacobi")):
+        for key, value in AMG_OPTIONS.items():
             opts[f"mfbench_amg_{key}"] = value
         ksp.setOperators(M)
         ksp.setType("cg")

@@ -25,10 +25,8 @@ from studies.tradeoff import problems
 from .study import REPO
 
 VARIANTS = {                                   # label: (PETSc PC type, options)
-    "gamg": ("gamg", {"pc_gamg_threshold": 0.02, "mg_levels_ksp_type": "chebyshev",
-                      "mg_levels_pc_type": "jacobi"}),
-    "gamg_cheb_wide_6": ("gamg", {"pc_gamg_threshold": 0.02, "mg_levels_ksp_type": "chebyshev",
-                                  "mg_levels_pc_type": "jacobi", "mg_levels_ksp_max_it": 6,
+    "gamg": ("gamg", efgm.AMG_OPTIONS),
+    "gamg_cheb_wide_6": ("gamg", {**efgm.AMG_OPTIONS, "mg_levels_ksp_max_it": 6,
                                   "mg_levels_ksp_chebyshev_esteig": "0,0.01,0,1.1"}),
     "boomeramg": ("hypre", {"pc_hypre_type": "boomeramg", "pc_hypre_boomeramg_strong_threshold": 0.7}),
     "jacobi": ("jacobi", {}),
@@ -46,9 +44,7 @@ def shell_system(h):
 def cg_run(A, b, nodes, pc_type, options, tol=1e-10, max_it=3000):
     from petsc4py import PETSc
     M = efgm.petsc_aij(A)
-    M.setBlockSize(3)
-    vecs = [PETSc.Vec().createWithArray(np.ascontiguousarray(v)) for v in efgm.rigid_body_modes(nodes)]
-    M.setNearNullSpace(PETSc.NullSpace().create(vectors=vecs))
+    efgm.set_rigid_body_near_null_space(M, nodes, PETSc)
     ksp = PETSc.KSP().create(comm=PETSc.COMM_SELF)
     ksp.setOptionsPrefix("solver3d_")
     opts = PETSc.Options()
