@@ -138,10 +138,13 @@ def stiffness_matrix(grads, c, weights, block=1 << 17):
     count = np.diff(ip)
     # points in the order of their first neighbour (rows are sorted), so that consecutive blocks touch
     # advancing windows of nodes whatever the quadrature's own order
-    key = np.where(count > 0, ix[np.minimum(ip[:-1], max(len(ix) - 1, 0))], n) if len(ix) else np.full(q, n)
+    # (points without neighbours: key n, so they come last and blocks of only them are dropped)
+    key = np.full(q, n, dtype=np.int64)
+    key[count > 0] = ix[ip[:-1][count > 0]]
     order = None if np.all(key[1:] >= key[:-1]) else np.argsort(key, kind="stable")
-    ranges = [(start, min(q, start + block)) for start in range(0, q, block)]
-    first_node = [int(key[a] if order is None else key[order[a]]) for a, _ in ranges]
+    first = [int(key[a] if order is None else key[order[a]]) for a in range(0, q, block)]
+    ranges = [(a, min(q, a + block)) for a, f in zip(range(0, q, block), first) if f < n]
+    first_node = [f for f in first if f < n]
 
     def parts():
         for start, stop in ranges:
@@ -154,8 +157,6 @@ def stiffness_matrix(grads, c, weights, block=1 << 17):
                 local = np.concatenate([[0], np.cumsum(count[rows])])
                 pos = np.repeat(ip[rows] - local[:-1], count[rows]) + np.arange(local[-1])
             cols = ix[pos]
-            if not len(cols):
-                continue
             rows = np.repeat(rows, count[rows])
             g = [x.data[pos] for x in grads]
             if symmetric:

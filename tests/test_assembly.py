@@ -67,3 +67,15 @@ def test_row_window_sum_equals_dense_sum_for_any_window_order():
         S = _sum_row_windows(iter(parts), list(starts), n)
         assert S.shape == (n, n)
         assert np.abs(S.toarray() - dense).max() <= 1e-15
+
+
+def test_stiffness_with_points_without_neighbours():
+    """Quadrature rows with no entries (weight still given) contribute nothing, whatever their position."""
+    grads, w, _ = gradients(2, seed=2, n_points=120)
+    empty = sp.csr_matrix((3, grads[0].shape[1]))
+    padded = [sp.vstack([g[:40], empty[:2], g[40:], empty[2:]], format="csr") for g in grads]
+    wp = np.concatenate([w[:40], [1.0, 1.0], w[40:], [1.0]])
+    c = isotropic(2)
+    K = stiffness_matrix(padded, c, wp, block=16)
+    R = reference(grads, c, w)
+    assert np.abs(K.toarray() - R).max() <= 1e-13 * np.abs(R).max()
