@@ -138,9 +138,9 @@ class _NodeGrid:
     def candidates(self, points, reach, ball=None):
         """Every node within ``reach`` per axis of each point: the number of candidates of each point and,
         as one flat array (row-major, no padding), the cell-sorted node position of each candidate.
-        Candidates are runs of consecutive cells along the last axis, one run per cell of the leading axes. With ``ball`` (a
-        radius; circle supports), runs whose cells lie farther than ``ball`` from the point are dropped
-        and each run is cut to the ball's chord. Positions increase along each row."""
+        Candidates are runs of consecutive cells along the last axis, one run per cell of the leading
+        axes. With ``ball`` (a radius; circle supports), runs whose cells lie farther than ``ball`` from
+        the point are dropped and each run is cut to the ball's chord. Positions increase along each row."""
         m, dim = points.shape
         slack = reach * (1 + 1e-9)
         lo = np.floor((points - slack - self.lo) / self.cell)
@@ -766,10 +766,9 @@ def adaptive_shape_functions(nodes, points, radius, n_shape, basis="linear", wei
                                       None, None if point_labels is None else point_labels[:n_shape], node_bits,
                                       need=need, failures=failures)
             shapes = _shape_csr(blocks, n_shape, len(nodes), dim, True, False)
-            if failures:
+            if failures:                       # its rows (< n_shape) come before the others: still ascending
                 shapes = (None, None)
-                order = np.argsort(np.concatenate([failures[0][0], rows]), kind="stable")
-                rows, cond, count = (np.concatenate([f, r])[order] for f, r in zip(failures[0], (rows, cond, count)))
+                rows, cond, count = (np.concatenate([f, r]) for f, r in zip(failures[0], (rows, cond, count)))
         if not len(rows):
             return (radius,) + tuple(shapes)
         i = int(rows[0])
