@@ -182,13 +182,22 @@ def _sum_row_windows(parts, starts, n_rows):
     part's start are final and leave the running sum, so each entry is added about once when the windows
     advance with the parts (quadrature blocks and nodes both in spatial order); O(nnz * parts) if not."""
     later = np.minimum.accumulate(np.asarray(starts, dtype=np.int64)[::-1])[::-1]    # later[i] = min(starts[i:])
-    done = []                                      # final rows: (first row, row counts, indices, data)
+    counts = np.zeros(n_rows, dtype=np.int64)
+    out = None                                     # final rows' (indices, data), in ascending row order
     acc, a0 = None, 0                              # running sum over rows a0 .. a0 + acc.shape[0]
+
+    def finish(k):
+        nonlocal out
+        e = acc.indptr[k]
+        counts[a0:a0 + k] = np.diff(acc.indptr[:k + 1])
+        if out is None:
+            out = mls.Appender([acc.indices.dtype, acc.data.dtype], n_rows)
+        out.append([acc.indices[:e], acc.data[:e]], a0 + k)
+
     for i, (r0, P) in enumerate(parts):
         if acc is not None and later[i] > a0:      # rows a0 .. later[i] receive nothing more
             k = min(int(later[i]) - a0, acc.shape[0])
-            e = acc.indptr[k]
-            done.append((a0, np.diff(acc.indptr[:k + 1]), acc.indices[:e].copy(), acc.data[:e].copy()))
+            finish(k)
             acc, a0 = acc[k:], a0 + k
         if acc is None or acc.shape[0] == 0:
             acc, a0 = P, r0
@@ -196,20 +205,14 @@ def _sum_row_windows(parts, starts, n_rows):
         w0, w1 = min(a0, r0), max(a0 + acc.shape[0], r0 + P.shape[0])
         acc = _pad_rows(acc, a0 - w0, w1 - a0 - acc.shape[0]) + _pad_rows(P, r0 - w0, w1 - r0 - P.shape[0])
         a0 = w0
-    if acc is not None:
-        done.append((a0, np.diff(acc.indptr), acc.indices, acc.data))
-    counts = np.zeros(n_rows, dtype=np.int64)
-    for row, cnt, _, _ in done:
-        counts[row:row + len(cnt)] = cnt
-    nnz = int(counts.sum())
-    itype = np.int32 if max(nnz, n_rows) < np.iinfo(np.int32).max else np.int64
+    if acc is None:
+        return sp.csr_matrix((n_rows, n_rows))
+    finish(acc.shape[0])
+    indices, data = out.result()
+    itype = np.int32 if max(len(data), n_rows) < np.iinfo(np.int32).max else np.int64
     indptr = np.zeros(n_rows + 1, dtype=itype)
     np.cumsum(counts, out=indptr[1:])
-    if not done:
-        return sp.csr_matrix((n_rows, n_rows))
-    return sp.csr_matrix((np.concatenate([d[3] for d in done]),
-                          np.concatenate([d[2] for d in done]).astype(itype, copy=False), indptr),
-                         shape=(n_rows, n_rows))
+    return sp.csr_matrix((data, indices.astype(itype, copy=False), indptr), shape=(n_rows, n_rows))
 
 
 def _pad_rows(M, top, bottom):
@@ -669,13 +672,18 @@ def _is_symmetric(S, rtol=1e-13):
 
 
 def petsc_aij(S):
-    """scipy.sparse matrix -> assembled sequential PETSc AIJ matrix (petsc4py imported by the caller)."""
+    """scipy.sparse matrix -> assembled sequential PETSc AIJ matrix (petsc4py imported by the caller).
+    A CSR matrix with PETSc's index type is shared, not copied (at 2e6 DOFs a copy is 2 GB and ~2 s);
+    its column indices are sorted in place first if they are not (PETSc needs sorted rows), and PETSc
+    keeps a reference to the arrays for the matrix's lifetime. The solvers here do not change the
+    operator's values."""
     from petsc4py import PETSc
-    A = sp.csr_matrix(S)
+    A = S if sp.isspmatrix_csr(S) else sp.csr_matrix(S)
     A.sort_indices()
     it = PETSc.IntType
-    M = PETSc.Mat().createAIJ(size=A.shape, csr=(A.indptr.astype(it), A.indices.astype(it), A.data),
-                              comm=PETSc.COMM_SELF)
+    csr = (A.indptr.astype(it, copy=False), A.indices.astype(it, copy=False),
+           np.ascontiguousarray(A.data, dtype=PETSc.ScalarType))
+    M = PETSc.Mat().createAIJWithArrays(size=A.shape, csr=csr, comm=PETSc.COMM_SELF)
     M.assemble()
     return M
 

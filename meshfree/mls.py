@@ -598,24 +598,52 @@ def shape_functions(nodes, points, radius, basis="linear", weight="cubic", suppo
     return _shape_csr(blocks, len(points), len(nodes), nodes.shape[1], derivatives, neighbours is not None)
 
 
+class Appender:
+    """Arrays filled block by block up to a length known only at the end. The capacity is estimated from
+    the entries per row seen so far and grows by half when short; capacity never written is only
+    reserved address space, not memory. So each entry is written once, where appending the blocks and
+    concatenating them at the end writes it twice: at 1e6 nodes that concatenation took ~4 s, most of it
+    faulting in fresh pages."""
+
+    def __init__(self, dtypes, n_rows):
+        self.dtypes, self.n_rows = dtypes, n_rows
+        self.arrays, self.size = [np.empty(0, dtype=d) for d in dtypes], 0
+
+    def append(self, parts, rows_done):
+        n = len(parts[0])
+        end = self.size + n
+        if end > len(self.arrays[0]):
+            estimate = int(1.25 * end / max(rows_done, 1) * self.n_rows) + 1024
+            capacity = max(estimate, int(1.5 * len(self.arrays[0])), end)
+            grown = [np.empty(capacity, dtype=d) for d in self.dtypes]
+            for g, a in zip(grown, self.arrays):
+                g[:self.size] = a[:self.size]
+            self.arrays = grown
+        for a, part in zip(self.arrays, parts):
+            a[self.size:end] = part
+        self.size = end
+
+    def result(self):
+        return [a[:self.size] for a in self.arrays]
+
+
 def _shape_csr(blocks, n_points, n_nodes, dim, derivatives, check_canonical):
     """(Phi, grads) CSR from the blocks of :func:`_evaluate_blocks` (see :func:`shape_functions`)."""
-    counts, cols, values = [], [], [[] for _ in range(1 + dim * derivatives)]
-    canonical = True
+    n_values = 1 + dim * bool(derivatives)
     itype = np.int32 if n_nodes < 2 ** 31 else np.int64
-    for _, _, index, mask, count, c, vals in blocks:
-        counts.append(count)
-        cols.append(c.astype(itype, copy=False))
-        for v, part in zip(values, vals):
-            v.append(part)
+    out = Appender([itype] + [np.float64] * n_values, n_points)
+    indptr = np.zeros(n_points + 1, dtype=np.int64)
+    canonical = True
+    for start, stop, index, mask, count, cols, vals in blocks:
+        np.cumsum(count, out=indptr[start + 1:stop + 1])
+        indptr[start + 1:stop + 1] += out.size
+        out.append([cols] + list(vals), stop)
         if check_canonical:
             canonical = canonical and _canonical(index, mask)
+    indices, *data = out.result()
+    if out.size < 2 ** 31:
+        indptr = indptr.astype(indices.dtype)
     shape = (n_points, n_nodes)
-    indices = np.concatenate(cols) if cols else np.zeros(0, dtype=np.int32)
-    indptr = np.zeros(n_points + 1, dtype=np.int64 if len(indices) >= 2 ** 31 else indices.dtype)
-    if counts:
-        np.cumsum(np.concatenate(counts), out=indptr[1:])
-    data = [np.concatenate(v) if v else np.zeros(0) for v in values]
     Phi = _csr(data[0], indices, indptr, shape, canonical)
     if not derivatives:
         return Phi, None

@@ -141,3 +141,29 @@ def test_amg_cg_solver_matches_direct_and_rigid_modes_are_null():
     K = direct.model.K
     for mode in rigid_body_modes(direct.model.nodes):
         assert np.abs(K @ mode).max() < 1e-9 * abs(K).max() * np.abs(mode).max()
+
+
+def test_petsc_matrix_shares_sorted_arrays_and_multiplies_like_scipy():
+    """petsc_aij hands PETSc the CSR arrays without a copy, sorting unsorted rows in place first: the
+    product equals scipy's to rounding for an unsorted input, and a change to the shared values shows."""
+    pytest.importorskip("petsc4py")
+    from petsc4py import PETSc
+    from meshfree.efgm import petsc_aij
+    rng = np.random.default_rng(2)
+    import scipy.sparse as sp
+    A = (sp.random(80, 80, 0.1, format="csr", random_state=3) + sp.eye(80, format="csr")).tocsr()
+    perm = [rng.permutation(np.arange(a, b)) for a, b in zip(A.indptr[:-1], A.indptr[1:])]
+    order = np.concatenate(perm)
+    A = sp.csr_matrix((A.data[order], A.indices[order], A.indptr), shape=A.shape)   # rows shuffled
+    assert not A.has_sorted_indices
+    ref = A.copy()
+    M = petsc_aij(A)
+    x = rng.standard_normal(80)
+    X, Y = M.createVecs()
+    X.setArray(x)
+    M.mult(X, Y)
+    assert np.allclose(Y.getArray(), ref @ x, rtol=0, atol=1e-13 * np.abs(ref @ x).max())
+    A.data *= 2.0                                                   # shared, not copied
+    M.mult(X, Y)
+    assert np.allclose(Y.getArray(), 2 * (ref @ x), rtol=0, atol=1e-13 * np.abs(ref @ x).max())
+    M.destroy()

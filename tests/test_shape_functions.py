@@ -119,3 +119,32 @@ def test_adaptive_shape_functions_equal_radii_then_evaluation(dilation):
     assert (Phi != ref).nnz == 0 and all((a != b).nnz == 0 for a, b in zip(grads, ref_grads))
     with pytest.raises(meshfree.SingularMomentError):
         adaptive_shape_functions(nodes, sample, np.full(len(nodes), 0.7 * h), len(points), adaptive=False)
+
+
+def test_blockwise_csr_equals_one_block_whatever_the_capacity_estimate(monkeypatch):
+    """The CSR arrays are filled block by block into buffers sized from the first blocks' entries per
+    row. Points sorted from the sparse corner (few neighbours) to the dense centre make that estimate
+    too small, so the buffers must grow; the pattern is the same as with large blocks, bit for bit, and
+    the values to rounding (other blocks pad the moment sums to other widths)."""
+    from meshfree import mls
+    rng = np.random.default_rng(7)
+    nodes = np.concatenate([rng.random((600, 2)), 0.4 + 0.2 * rng.random((600, 2))])   # dense centre
+    points = rng.random((3000, 2))
+    points = points[np.argsort(np.abs(points - 0.5).max(axis=1))[::-1]]                 # corner first
+    ref = shape_functions(nodes, points, 0.12)
+    monkeypatch.setattr(mls, "FIRST_BLOCK", 16)
+    monkeypatch.setattr(mls, "BLOCK_ENTRIES", 2000)              # later blocks of 256 points
+    grown = []
+    append = mls.Appender.append
+
+    def spy(self, parts, rows_done):
+        before = len(self.arrays[0])
+        append(self, parts, rows_done)
+        grown.append(len(self.arrays[0]) > before > 0)
+    monkeypatch.setattr(mls.Appender, "append", spy)
+    Phi, grads = shape_functions(nodes, points, 0.12)
+    assert sum(grown) >= 1                                        # the estimate was short at least once
+    for a, b in zip([Phi] + grads, [ref[0]] + ref[1]):
+        assert np.array_equal(a.indptr, b.indptr) and np.array_equal(a.indices, b.indices)
+        assert np.allclose(a.data, b.data, rtol=0, atol=1e-12 * abs(b.data).max())
+    assert Phi.nnz == ref[0].nnz and len(Phi.data) == Phi.nnz
