@@ -351,16 +351,18 @@ import json, sys, time, tomllib
 import numpy as np
 import meshfree
 from meshfree.results import reset_rss_high_water
-if {problem!r} == "cantilever":
-    scene = meshfree.Scene.from_toml({path!r}).with_overrides(spacing={h!r})
-else:
+def scene_at(h):
+    if {problem!r} == "cantilever":
+        return meshfree.Scene.from_toml({path!r}).with_overrides(spacing=h)
     from studies.tradeoff import problems
     tcfg = tomllib.loads(open({tradeoff!r}).read())
-    scene = problems.build({problem!r}, tcfg, {cache!r}).scene({h!r})
+    return problems.build({problem!r}, tcfg, {cache!r}).scene(h)
+scene = scene_at({h!r})
+meshfree.solve(scene_at({warm_h!r}))           # warm-up at a small size: imports, PETSc initialisation
 reps = {reps}
 runs = []
 reset_rss_high_water()
-if reps > 1:                                   # warm-up: imports, PETSc initialisation
+if reps > 1:                                   # and at this size when repeated
     meshfree.solve(scene)
 for _ in range(reps):
     t = time.perf_counter()
@@ -377,13 +379,17 @@ print(json.dumps({{"timings": {{k: float(np.median([x[k] for x in runs])) for k 
 """
 
 
-def bench_scaling(spacings, bench, problem="cantilever", max_repeated_dofs=20000):
-    """Cost per DOF of one EFGM solve, everything included, each size in its own process."""
+def bench_scaling(spacings, bench, problem="cantilever", max_repeated_dofs=20000, warmup_spacing=1.0):
+    """Cost per DOF of one EFGM solve, everything included, each size in its own process. Every process
+    first solves the problem once at ``warmup_spacing`` (small), so that one-time costs (imports, PETSc
+    initialisation, first calls: ~1 s, 2x the discretize phase at 3e5 DOFs when timed cold) are not
+    charged to the sizes timed once; the repeated sizes also get a warm-up at their own size."""
     out = []
     for h in spacings:
         dofs = int(round((48 / h + 1) * (12 / h + 1))) * 2 if problem == "cantilever" else 0
         reps = bench.repeats_for(dofs) if dofs > max_repeated_dofs else bench.repeats
-        code = WORKER.format(path=str(CANTILEVER), h=float(h), reps=reps, problem=problem, budget=20.0,
+        code = WORKER.format(path=str(CANTILEVER), h=float(h), warm_h=float(warmup_spacing), reps=reps,
+                             problem=problem, budget=20.0,
                              tradeoff=str(REPO / "studies" / "tradeoff" / "config.toml"),
                              cache=str(REPO / "results" / "_cache" / "tradeoff"))
         proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True)
@@ -657,9 +663,11 @@ def main(argv=None):
         ("accuracy", lambda: bench_accuracy(cfg, bench, q.get("efgm_spacings", cfg["accuracy"]["efgm_spacings"]),
                                             q.get("fem_spacings", cfg["accuracy"]["fem_spacings"]))),
         ("problems", lambda: bench_problems(cfg["problems"], bench, args.quick)),
-        ("scaling", lambda: bench_scaling(q.get("scaling_spacings", cfg["scaling"]["spacings"]), bench)),
+        ("scaling", lambda: bench_scaling(q.get("scaling_spacings", cfg["scaling"]["spacings"]), bench,
+                                          warmup_spacing=cfg["scaling"]["warmup_spacing"])),
         ("scaling_3d", lambda: bench_scaling(q.get("scaling_3d_spacings", cfg["scaling_3d"]["spacings"]), bench,
-                                             problem=cfg["scaling_3d"]["problem"])),
+                                             problem=cfg["scaling_3d"]["problem"],
+                                             warmup_spacing=cfg["scaling_3d"]["warmup_spacing"])),
         ("kalman", lambda: bench_kalman(bench)),
     ]
     progress = tqdm(sections, desc="performance", unit="section", file=sys.stderr)
