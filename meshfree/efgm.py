@@ -540,8 +540,8 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None):
     symmetric to rounding, else LU) for systems of PETSC_MIN_SIZE unknowns or more when petsc4py with
     MUMPS is installed, otherwise SuperLU (scipy splu). ``method="cg"``: conjugate gradients
     preconditioned by PETSc's smoothed-aggregation AMG (GAMG) with the rigid-body modes of ``nodes``
-    (n_nodes, dim) as near-null space; this keeps the iteration count flat under refinement (22 on the
-    cantilever from 2e4 to 3e5 DOFs) where the direct solve's cost per DOF grows. ``method="auto"``
+    (n_nodes, dim) as near-null space; this keeps the iteration count flat under refinement (16 on the
+    cantilever from 5e3 to 1.2e6 DOFs) where the direct solve's cost per DOF grows. ``method="auto"``
     (default): "cg" for systems with AMG_MIN_NNZ (3D: AMG_MIN_NNZ_3D) nonzeros or more and no
     multipliers, else "direct"
     (measured: the direct solve's fill grows with the nonzeros per row, so AMG wins first for EFGM -
@@ -636,9 +636,23 @@ def _petsc_solve(S, rhs, configure, accept=lambda reason: reason >= 0):
                 obj.destroy()
 
 
-# GAMG options of the CG solve, measured on the cantilever: aggregation threshold 0.02 with
-# Chebyshev/Jacobi smoothing
-AMG_OPTIONS = {"pc_gamg_threshold": 0.02, "mg_levels_ksp_type": "chebyshev", "mg_levels_pc_type": "jacobi"}
+# GAMG options of the CG solve, measured on the cantilever (2e4 to 1.2e6 DOFs): aggregation threshold
+# 0.02; every level smoothed by one symmetric SOR sweep (Richardson, one pre- and one post-smoothing
+# step). That takes 16 CG iterations at every size against 22 with PETSc's Chebyshev/Jacobi smoother, and
+# less time (3e5 DOFs: setup + solve 6.7 s against 8.5 s; 1.2e6 DOFs: 26.5 s against 29.3 s), because it
+# needs no eigenvalue estimate either. Some coarse operators have zero diagonal entries, at which SOR
+# fails with a zero pivot (Jacobi skips them): the levels' diagonal is shifted by AMG_SOR_SHIFT times the
+# mean diagonal of the fine matrix, see amg_options.
+AMG_OPTIONS = {"pc_gamg_threshold": 0.02, "mg_levels_ksp_type": "richardson", "mg_levels_ksp_max_it": 1,
+               "mg_levels_pc_type": "sor", "mg_levels_pc_sor_symmetric": None}
+AMG_SOR_SHIFT = 1e-12
+
+
+def amg_options(A):
+    """AMG_OPTIONS with the SOR diagonal shift scaled to the matrix A (scipy.sparse)."""
+    d = np.abs(A.diagonal())
+    scale = float(d.mean()) if d.size and np.isfinite(d).all() and d.mean() > 0 else 1.0
+    return {**AMG_OPTIONS, "mg_levels_pc_sor_diagonal_shift": AMG_SOR_SHIFT * scale}
 
 
 def set_rigid_body_near_null_space(M, nodes, PETSc):
@@ -649,13 +663,15 @@ def set_rigid_body_near_null_space(M, nodes, PETSc):
 
 
 def _amg_cg_solve(A, b, nodes, tol):
-    """CG + GAMG (PETSc) with the rigid-body near-null space; None if unavailable or not converged."""
+    """CG + GAMG (PETSc) with the rigid-body near-null space; None if unavailable or not converged.
+    The matrix is flagged SPD (CG assumes it anyway), which spares GAMG symmetrising its graph."""
     def configure(ksp, M, PETSc):
+        M.setOption(PETSc.Mat.Option.SPD, True)
         if nodes is not None:
             set_rigid_body_near_null_space(M, nodes, PETSc)
         ksp.setOptionsPrefix("mfbench_amg_")
         opts = PETSc.Options()
-        for key, value in AMG_OPTIONS.items():
+        for key, value in amg_options(A).items():
             opts[f"mfbench_amg_{key}"] = value
         ksp.setOperators(M)
         ksp.setType("cg")

@@ -4,8 +4,8 @@
 
 Builds K + K^b of the shell (penalty on the outer surface, alpha = 1e3 E/h, the scene default) and
 prints, for MUMPS and for CG with several preconditioners (GAMG with the rigid-body near-null space and
-Chebyshev/Jacobi smoothing as in `meshfree.efgm`, the same with a wider Chebyshev interval, hypre
-BoomerAMG, Jacobi, SSOR), the solve time and the iteration count. With ``--eigen-spacing`` it also
+SSOR-smoothed levels as in `meshfree.efgm`, the same with PETSc's Chebyshev/Jacobi smoother and with a
+wider Chebyshev interval, hypre BoomerAMG, Jacobi, SSOR), the solve time and the iteration count. With ``--eigen-spacing`` it also
 computes the spectrum of the Jacobi-scaled matrix at that (coarse) spacing and, for the lowest
 eigenvectors, the ratio of the MLS field's RMS at the quadrature points to the RMS of the nodal vector
 (sqrt(3) for a rigid translation): a small ratio means a nodal oscillation the MLS approximation
@@ -24,9 +24,11 @@ from meshfree import efgm
 from studies.tradeoff import problems
 from .study import REPO
 
+CHEB_JACOBI = {"pc_gamg_threshold": 0.02, "mg_levels_ksp_type": "chebyshev", "mg_levels_pc_type": "jacobi"}
 VARIANTS = {                                   # label: (PETSc PC type, options)
-    "gamg": ("gamg", efgm.AMG_OPTIONS),
-    "gamg_cheb_wide_6": ("gamg", {**efgm.AMG_OPTIONS, "mg_levels_ksp_max_it": 6,
+    "gamg": ("gamg", None),                    # meshfree.efgm.amg_options(A): SSOR-smoothed levels
+    "gamg_cheb_jacobi": ("gamg", CHEB_JACOBI),
+    "gamg_cheb_wide_6": ("gamg", {**CHEB_JACOBI, "mg_levels_ksp_max_it": 6,
                                   "mg_levels_ksp_chebyshev_esteig": "0,0.01,0,1.1"}),
     "boomeramg": ("hypre", {"pc_hypre_type": "boomeramg", "pc_hypre_boomeramg_strong_threshold": 0.7}),
     "jacobi": ("jacobi", {}),
@@ -106,12 +108,12 @@ def main(argv=None):
     t = time.perf_counter()
     x_direct, _ = efgm.solve_linear(A, b, method="direct")
     out = {"dofs": A.shape[0], "nnz": A.nnz, "direct_seconds": time.perf_counter() - t, "cg": {}}
-    print(f"  {'mumps':18s} {out['direct_seconds']:7.2f} s")
+    print(f"  {'mumps':21s} {out['direct_seconds']:7.2f} s")
     for label, (pc_type, options) in VARIANTS.items():
-        x, seconds, its, reason = cg_run(A, b, model.nodes, pc_type, options)
+        x, seconds, its, reason = cg_run(A, b, model.nodes, pc_type, efgm.amg_options(A) if options is None else options)
         diff = np.linalg.norm(x - x_direct) / np.linalg.norm(x_direct) if reason > 0 else float("nan")
         out["cg"][label] = {"seconds": seconds, "iterations": its, "reason": reason, "difference": diff}
-        print(f"  cg + {label:13s} {seconds:7.2f} s  {its:5d} iterations  (reason {reason}, |x - x_direct| / |x| {diff:.1e})")
+        print(f"  cg + {label:16s} {seconds:7.2f} s  {its:5d} iterations  (reason {reason}, |x - x_direct| / |x| {diff:.1e})")
     if args.eigen_spacing > 0:
         out["eigen"] = eigen_diagnosis(args.eigen_spacing)
     return out

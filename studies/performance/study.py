@@ -204,14 +204,20 @@ def petsc_cg_gamg(A, b, rtol=1e-10):
     return _petsc_solve(A, b, configure, accept=lambda reason: reason > 0)
 
 
-def solver_methods(A, b, splu_max):
+def solver_methods(A, b, splu_max, nodes):
+    """The library's two paths (MUMPS; CG + GAMG with the rigid-body modes and SSOR-smoothed levels, as
+    meshfree.efgm uses above AMG_MIN_NNZ), CG + GAMG with PETSc's defaults, and SuperLU when small."""
     import scipy.sparse.linalg as spla
-    methods = {"mumps": lambda: efgm._mumps_solve(A, b), "petsc_cg_gamg": lambda: petsc_cg_gamg(A, b)}
+    methods = {"mumps": lambda: efgm._mumps_solve(A, b), "cg_gamg_rigid": lambda: efgm._amg_cg_solve(A, b, nodes, 1e-10),
+               "petsc_cg_gamg": lambda: petsc_cg_gamg(A, b)}
     if A.shape[0] <= splu_max:
         methods["splu"] = lambda: spla.splu(A.tocsc()).solve(b)
         methods["splu_mmd_symmetric"] = lambda: spla.splu(
             A.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options=dict(SymmetricMode=True)).solve(b)
     return methods
+
+
+SOLVER_COLUMNS = ("mumps", "cg_gamg_rigid", "petsc_cg_gamg", "splu")
 
 
 def bench_solvers(spacings, bench, splu_max):
@@ -221,7 +227,7 @@ def bench_solvers(spacings, bench, splu_max):
         A, b = m.system()
         case = f"solver_h{h:g}"
         res = {}
-        for name, f in solver_methods(A, b, splu_max).items():
+        for name, f in solver_methods(A, b, splu_max, m.nodes).items():
             sec, rep, x = bench.time(f, m.dofs)
             r = np.inf if x is None else float(np.linalg.norm(A @ x - b) / np.linalg.norm(b))
             bench.add(case, "efgm", m.n_nodes, m.dofs, A.nnz, f"solve_{name}", sec, rep)
@@ -471,10 +477,10 @@ def ratio_table(summary):
             cells.append(f"{norm} <= {pr['targets'][norm]:g}: EFGM {sec(t['efgm'])} / FEM {sec(t['fem'])} = "
                          + ("n/a" if r is None else f"{r:.3g}"))
         lines.append(f"  {name:<11}" + "; ".join(cells))
-    lines += ["", f"{'solvers (EFGM K+Kb)':<22}" + "".join(f"{k:>20}" for k in ("mumps", "petsc_cg_gamg", "splu"))]
+    lines += ["", f"{'solvers (EFGM K+Kb)':<22}" + "".join(f"{k:>20}" for k in SOLVER_COLUMNS)]
     for name, s in summary["solvers"].items():
         lines.append(f"{name:<22}" + "".join(f"{s[k]['seconds']:>19.3f}s" if k in s else f"{'-':>20}"
-                                             for k in ("mumps", "petsc_cg_gamg", "splu")))
+                                             for k in SOLVER_COLUMNS))
     for key, title in (("scaling", "cost per DOF, 2D cantilever"), ("scaling_3d", "cost per DOF, 3D shell")):
         if key not in summary:
             continue
