@@ -478,6 +478,22 @@ def _chunks(count):
     return [order[i:i + per] for i in range(0, m, per)]
 
 
+def _check_moments(A, L, inv, ok, count, need, nbas, condition_limit):
+    """The rows of a block that fail the support check, and their condition numbers: fewer than ``need``
+    neighbours, a failed Cholesky factorisation, or a scaled moment matrix whose condition number exceeds
+    ``condition_limit`` (cond = inf with fewer neighbours than the nbas basis terms). The cheap bound of
+    :func:`_cond_bound` picks the rows whose exact (SVD) condition number is computed."""
+    with np.errstate(all="ignore"):
+        bound = _cond_bound(A, L, inv)
+    check = np.nonzero(~ok | ~(bound <= SAFETY * condition_limit) | (count < need))[0]
+    if not len(check):
+        return check, np.zeros(0)
+    cond = _svd_condition(A, check)
+    cond[count[check] < nbas] = np.inf
+    fail = ~np.isfinite(cond) | (cond > condition_limit) | (count[check] < need) | ~ok[check]
+    return check[fail], cond[fail]
+
+
 def _evaluate_blocks(nodes, points, rad, basis, weight, support, derivatives, condition_limit,
                      neighbours, point_labels, node_bits, need=None, failures=None):
     """Generator over point blocks: yields (start, stop, index, mask, count, cols, values) - the padded
@@ -513,16 +529,11 @@ def _evaluate_blocks(nodes, points, rad, basis, weight, support, derivatives, co
                 width = max(int(count[rows[-1]]), 1)            # rows ascend by count
                 xi, ix, mk, ct = x[rows], index[rows, :width], mask[rows, :width], count[rows]
             phi, dphi, A, L, inv, ok = _evaluate(sup, xi, ix, mk, ct, basis, weight, derivatives)
-            with np.errstate(all="ignore"):
-                bound = _cond_bound(A, L, inv)
-            check = np.nonzero(~ok | ~(bound <= SAFETY * condition_limit) | (ct < need))[0]
-            if len(check):
-                cond = _svd_condition(A, check)
-                cond[ct[check] < nbas] = np.inf
-                fail = ~np.isfinite(cond) | (cond > condition_limit) | (ct[check] < need) | ~ok[check]
-                bad_rows.append(start + (check[fail] if rows is None else rows[check[fail]]))
-                bad_cond.append(cond[fail])
-                bad_count.append(ct[check][fail])
+            fail, cond = _check_moments(A, L, inv, ok, ct, need, nbas, condition_limit)
+            if len(fail):
+                bad_rows.append(start + (fail if rows is None else rows[fail]))
+                bad_cond.append(cond)
+                bad_count.append(ct[fail])
             out = [phi] + (dphi or [])
             if rows is None:
                 for v, o in zip(values, out):
@@ -722,17 +733,11 @@ def _failing_points(sup, points, basis, weight, need, condition_limit, point_lab
         w, _, diff = sup.weights(x, index, mask, weight, False)
         A = _moment_matrix(w, _basis_list(diff, sup.scale(index, mask, count), basis))
         L, inv, ok = _cholesky(A)
-        with np.errstate(all="ignore"):
-            bound = _cond_bound(A, L, inv)
-        check = np.nonzero(~ok | ~(bound <= SAFETY * condition_limit) | (count < need))[0]
-        if not len(check):
-            continue
-        cond = _svd_condition(A, check)
-        cond[count[check] < nbas] = np.inf
-        fail = (cond > condition_limit) | (count[check] < need)
-        rows.append(start + check[fail])
-        conds.append(cond[fail])
-        counts.append(count[check][fail])
+        fail, cond = _check_moments(A, L, inv, ok, count, need, nbas, condition_limit)
+        if len(fail):
+            rows.append(start + fail)
+            conds.append(cond)
+            counts.append(count[fail])
     if not rows:
         return np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0, dtype=np.int64)
     return np.concatenate(rows), np.concatenate(conds), np.concatenate(counts)
