@@ -167,3 +167,31 @@ def test_petsc_matrix_shares_sorted_arrays_and_multiplies_like_scipy():
     M.mult(X, Y)
     assert np.allclose(Y.getArray(), 2 * (ref @ x), rtol=0, atol=1e-13 * np.abs(ref @ x).max())
     M.destroy()
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_amg_cg_path_itself_converges(dim):
+    """solve_linear falls back to the direct solve when CG + GAMG fails, so a broken AMG path would hide
+    behind it: call the CG path itself (SSOR-smoothed levels, whose zero coarse diagonals need the shift)
+    and compare with the direct solve."""
+    pytest.importorskip("petsc4py")
+    from meshfree.efgm import _amg_cg_solve, discretize, solve_linear
+    if dim == 2:
+        import sys
+        from pathlib import Path
+        sys.path.insert(0, str(Path(__file__).parent))
+        from scenes import cantilever
+        scene = cantilever(spacing=0.5)                   # 4850 DOFs: fails with a zero pivot unshifted
+    else:
+        scene = meshfree.Scene.from_dict({
+            "name": "box", "dim": 3, "geometry": {"kind": "box", "origin": [0, 0, 0], "size": [2.0, 1.0, 1.0]},
+            "materials": [{"model": "isotropic", "E": 1000.0, "nu": 0.3}],
+            "loads": [{"kind": "traction", "boundary": "xmax", "value": [0.0, 0.0, -1.0]}],
+            "constraints": [{"boundary": "xmin", "value": [0.0, 0.0, 0.0]}],
+            "discretization": {"spacing": 0.34, "efgm": {"quadrature": {"scheme": "conforming", "order": 2}}}})
+    model = discretize(scene)
+    A, b = model.system()
+    x = _amg_cg_solve(A, b, model.nodes, 1e-10)
+    assert x is not None                                  # converged, no fallback
+    ref, _ = solve_linear(A, b, method="direct")
+    assert np.linalg.norm(x - ref) < 1e-7 * np.linalg.norm(ref)
