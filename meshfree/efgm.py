@@ -533,8 +533,10 @@ def discretize(scene, **overrides):
 PETSC_MIN_SIZE = 1000
 
 
-def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None):
+def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None, info=None):
     """Solve A x = b, or the saddle point [[A, G^T], [G, 0]] [x; lam] = [b; g]. Returns (x, lam).
+    With a dict ``info``, records what ran (see :func:`solver_info`): the solver that produced x, its
+    iterations, whether a CG fell back to the direct solve, the relative residual.
 
     ``method="direct"``: a sparse direct solve - MUMPS through petsc4py (LDL^T if the matrix is
     symmetric to rounding, else LU) for systems of PETSC_MIN_SIZE unknowns or more when petsc4py with
@@ -560,16 +562,25 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None):
         dim = 2 if nodes is None else np.asarray(nodes).shape[1]
         method = "cg" if (G is None and A.nnz >= (AMG_MIN_NNZ if dim < 3 else AMG_MIN_NNZ_3D)) else "direct"
     x = None
+    ran = {"requested": method, "solver": None, "iterations": 0, "fallback": False}
     if method == "cg" and G is None:
-        x = _amg_cg_solve(A, b, nodes, tol)
+        petsc = {}
+        x = _amg_cg_solve(A, b, nodes, tol, report=petsc)
+        ran.update(solver="cg_gamg", iterations=petsc.get("iterations", 0))
         if x is None and nodes is None:
-            x, info = spla.cg(S, rhs, tol=tol, maxiter=10 * n) if _cg_has_tol() else spla.cg(S, rhs, rtol=tol,
-                                                                                               maxiter=10 * n)
-            if info != 0:
+            count = [0]
+            callback = lambda xk: count.__setitem__(0, count[0] + 1)
+            x, flag = (spla.cg(S, rhs, tol=tol, maxiter=10 * n, callback=callback) if _cg_has_tol()
+                       else spla.cg(S, rhs, rtol=tol, maxiter=10 * n, callback=callback))
+            ran.update(solver="cg_scipy", iterations=count[0])
+            if flag != 0:
                 x = None
+        ran["fallback"] = x is None
     if x is None:
         x = _mumps_solve(S, rhs) if S.shape[0] >= PETSC_MIN_SIZE else None
+        ran.update(solver="mumps", iterations=0)
         if x is None:
+            ran["solver"] = "superlu"
             try:
                 x = spla.splu(S.tocsc()).solve(rhs)
             except RuntimeError as exc:
@@ -579,7 +590,18 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None):
     res = np.linalg.norm(S @ x - rhs) / max(np.linalg.norm(rhs), 1e-300)
     if res > 1e-6:
         raise NumericalError(f"relative residual {res:.2e} > 1e-6: the system is ill-conditioned")
+    if info is not None:
+        info.update(ran, relative_residual=float(res))
     return (x[:n], x[n:]) if G is not None else (x, None)
+
+
+def solver_info(requested="direct", solver="mumps", iterations=0, fallback=False, relative_residual=0.0):
+    """The ``stats["solver"]`` record of a solve, the same for both backends: the method requested
+    ("auto" resolved to "cg" or "direct"), the solver that produced the solution ("mumps", "superlu",
+    "cg_gamg" or "cg_scipy"), its iterations (0 for direct solves), whether a CG that failed fell back to
+    the direct solve, and the relative residual |S x - rhs| / |rhs|."""
+    return {"requested": requested, "solver": solver, "iterations": int(iterations), "fallback": bool(fallback),
+            "relative_residual": float(relative_residual)}
 
 
 AMG_MIN_NNZ = 15_000_000
@@ -609,10 +631,11 @@ def rigid_body_modes(nodes):
     return np.array([m.reshape(-1) for m in modes])
 
 
-def _petsc_solve(S, rhs, configure, accept=lambda reason: reason >= 0):
+def _petsc_solve(S, rhs, configure, accept=lambda reason: reason >= 0, report=None):
     """Solve S x = rhs with a PETSc KSP set up by ``configure(ksp, M, PETSc)``; petsc4py is imported
     here, only when needed. Returns None when petsc4py is unavailable, PETSc fails, or ``accept`` rejects
-    the converged reason (the caller then falls back)."""
+    the converged reason (the caller then falls back). A dict ``report`` gets the KSP's iterations and
+    converged reason."""
     try:
         from petsc4py import PETSc
     except ImportError:
@@ -625,6 +648,8 @@ def _petsc_solve(S, rhs, configure, accept=lambda reason: reason >= 0):
         x, b = M.createVecs()
         b.setArray(np.ascontiguousarray(rhs, dtype=float))
         ksp.solve(b, x)
+        if report is not None:
+            report.update(iterations=int(ksp.getIterationNumber()), reason=int(ksp.getConvergedReason()))
         if not accept(ksp.getConvergedReason()):
             return None
         return x.getArray().copy()
@@ -662,7 +687,7 @@ def set_rigid_body_near_null_space(M, nodes, PETSc):
     M.setNearNullSpace(PETSc.NullSpace().create(vectors=vecs))
 
 
-def _amg_cg_solve(A, b, nodes, tol):
+def _amg_cg_solve(A, b, nodes, tol, report=None):
     """CG + GAMG (PETSc) with the rigid-body near-null space; None if unavailable or not converged.
     The matrix is flagged SPD (CG assumes it anyway), which spares GAMG symmetrising its graph."""
     def configure(ksp, M, PETSc):
@@ -679,7 +704,7 @@ def _amg_cg_solve(A, b, nodes, tol):
         ksp.setTolerances(rtol=tol, atol=0.0, max_it=2000)
         ksp.setFromOptions()
 
-    return _petsc_solve(A, b, configure, accept=lambda reason: reason > 0)
+    return _petsc_solve(A, b, configure, accept=lambda reason: reason > 0, report=report)
 
 
 def _is_symmetric(S, rtol=1e-13):
@@ -729,10 +754,12 @@ def solve(scene, **overrides):
     timer = model.timer
     with timer.phase("solve"):
         A, b = model.system()
+        ran = {}
         U, lam = solve_linear(A, b, model.G, model.g, model.scene.solver["method"], model.scene.solver["tolerance"],
-                              nodes=model.nodes)
+                              nodes=model.nodes, info=ran)
     with timer.phase("post"):
         stats = dict(model.stats)
         stats["solution_norm"] = float(np.linalg.norm(U))
+        stats["solver"] = solver_info(**ran)
         stats["peak_rss_mb"] = peak_rss_mb()
     return Result(model, U, stats, multipliers=lam)

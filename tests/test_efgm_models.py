@@ -195,3 +195,27 @@ def test_amg_cg_path_itself_converges(dim):
     assert x is not None                                  # converged, no fallback
     ref, _ = solve_linear(A, b, method="direct")
     assert np.linalg.norm(x - ref) < 1e-7 * np.linalg.norm(ref)
+
+
+def test_solver_record_names_what_ran_and_the_fallback():
+    """stats["solver"] says which solver produced the solution: CG + GAMG with its iteration count, the
+    direct solve with none, and a CG that fails (an indefinite matrix) falls back to MUMPS, marked so."""
+    pytest.importorskip("petsc4py")
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).parent))
+    from scenes import cantilever
+    from meshfree.efgm import solve_linear
+    cg = meshfree.solve(cantilever(spacing=1.0).with_overrides(solver__method="cg")).stats["solver"]
+    assert cg["requested"] == "cg" and cg["solver"] == "cg_gamg" and not cg["fallback"]
+    assert 5 <= cg["iterations"] <= 40 and cg["relative_residual"] < 1e-8
+    direct = meshfree.solve(cantilever(spacing=1.0).with_overrides(solver__method="direct"))
+    assert direct.stats["solver"]["solver"] == "mumps" and direct.stats["solver"]["iterations"] == 0
+    A, b = direct.model.system()
+    import scipy.sparse as sp
+    sigma = float(np.median(A.diagonal()))
+    S = (A - sigma * sp.identity(A.shape[0], format="csr")).tocsr()   # symmetric indefinite
+    info = {}
+    x, _ = solve_linear(S, b, method="cg", nodes=direct.model.nodes, info=info)
+    assert info["requested"] == "cg" and info["fallback"] and info["solver"] == "mumps"
+    assert np.linalg.norm(S @ x - b) <= 1e-8 * np.linalg.norm(b)

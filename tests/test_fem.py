@@ -340,9 +340,14 @@ def test_stats_schema_and_system_consistency(tmp_path):
     sc = meshfree.Scene.from_toml(CANTILEVER)
     r = fem_reference.solve(sc, spacing=4.0, constraints=_clamp("dirichlet"))
     s = r.stats
-    for key in ("backend", "n_nodes", "dofs", "n_quadrature", "nnz", "timings", "peak_rss_mb", "solution_norm"):
+    for key in ("backend", "n_nodes", "dofs", "n_quadrature", "nnz", "timings", "peak_rss_mb", "solution_norm",
+                "solver"):
         assert key in s
     assert s["backend"] == "fem" and tuple(s["timings"]) == PHASES
+    e = meshfree.solve(sc, spacing=4.0).stats["solver"]                    # one record for both backends
+    assert set(s["solver"]) == set(e) == {"requested", "solver", "iterations", "fallback", "relative_residual"}
+    assert s["solver"]["requested"] == "direct" and s["solver"]["iterations"] == 0
+    assert s["solver"]["relative_residual"] < 1e-12
     assert s["dofs"] == 2 * s["n_nodes"] == r.U.size
     assert s["n_quadrature"] == s["n_cells"] and s["nnz"] == r.model.K.nnz
     assert s["solution_norm"] == pytest.approx(np.linalg.norm(r.U), rel=1e-15)

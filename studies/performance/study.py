@@ -381,7 +381,8 @@ reps = len(runs)
 peak = [int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM")][0] / 1024.0
 print(json.dumps({{"timings": {{k: float(np.median([x[k] for x in runs])) for k in runs[0]}},
                   "n_nodes": r.stats["n_nodes"], "dofs": r.stats["dofs"], "nnz": r.stats["nnz"],
-                  "n_quadrature": r.stats["n_quadrature"], "peak_rss_mb": peak, "repeats": reps}}))
+                  "n_quadrature": r.stats["n_quadrature"], "peak_rss_mb": peak, "repeats": reps,
+                  "solver": r.stats["solver"]}}))
 """
 
 
@@ -485,14 +486,15 @@ def ratio_table(summary):
         if key not in summary:
             continue
         lines += ["", f"{title:<28}{'nodes':>9}{'dofs':>9}{'us/dof total':>14}{'discretize':>12}{'assemble':>10}"
-                  f"{'solve':>8}{'peak MB':>9}"]
+                  f"{'solve':>8}{'peak MB':>9}  solver"]
         for r in summary[key]:
             if "error" in r:
                 lines.append(f"  h={r['spacing']:<24g} failed: {r['error']}")
                 continue
             u = r["us_per_dof"]
             lines.append(f"  h={r['spacing']:<24g}{r['n_nodes']:>9}{r['dofs']:>9}{u['total']:>14.1f}"
-                         f"{u['discretize']:>12.1f}{u['assemble']:>10.1f}{u['solve']:>8.1f}{r['peak_rss_mb']:>9.0f}")
+                         f"{u['discretize']:>12.1f}{u['assemble']:>10.1f}{u['solve']:>8.1f}{r['peak_rss_mb']:>9.0f}"
+                         f"  {solver_label(r)}")
         f = summary.get(f"{key}_flatness")
         if f:
             lines.append(f"  spread: {f['min_us_per_dof']:.1f} to {f['max_us_per_dof']:.1f} us/dof, "
@@ -584,6 +586,15 @@ def figure(summary, out):
     save_figure(fig, out / "performance")
 
 
+def solver_label(run):
+    """'mumps', or 'cg_gamg, 16 its' (and 'after CG failed' on a fallback), from a scaling run's record."""
+    sv = run.get("solver")
+    if not sv:
+        return "?"
+    text = sv["solver"] + (f", {sv['iterations']} its" if sv["iterations"] else "")
+    return text + (" (CG failed)" if sv["fallback"] else "")
+
+
 def growth_text(summary):
     """The 2D cost-per-DOF phases at the ends of each solver's range, from this run's scaling table."""
     runs = [r for r in summary.get("scaling", []) if "error" not in r]
@@ -598,7 +609,10 @@ def growth_text(summary):
              f"space) above. In us/DOF:"]
     for label, rs in (("direct", direct), ("CG + GAMG", amg)):
         if rs:
-            lines.append(f"  {label}, {dofs(rs)}: solve {rng(rs, 'solve')}, discretize {rng(rs, 'discretize')}, "
+            its = sorted({r["solver"]["iterations"] for r in rs if r.get("solver") and r["solver"]["iterations"]})
+            span = "" if not its else (f" ({its[0]} iterations)" if len(its) == 1
+                                       else f" ({its[0]}-{its[-1]} iterations)")
+            lines.append(f"  {label}{span}, {dofs(rs)}: solve {rng(rs, 'solve')}, discretize {rng(rs, 'discretize')}, "
                          f"assemble {rng(rs, 'assemble')}, total {rng(rs, 'total')}.")
     return "\n".join(lines)
 
@@ -638,8 +652,7 @@ What is measured:
 Where the cost per DOF grows (phases in the cost-per-DOF table above, `summary.json` and the figure):
 {growth_2d}
   EFGM rows hold ~90 nonzeros in 2D (P1: ~14). The solver step is the spread: a direct solve at the small
-  end, AMG at the large. CG + GAMG levels are smoothed by one symmetric SOR sweep (16 iterations at every
-  size); PETSc's default Chebyshev/Jacobi smoother took 22 iterations and 20-30 % more time (3e5 DOFs 8.9 s
+  end, AMG at the large. CG + GAMG levels are smoothed by one symmetric SOR sweep; PETSc's default Chebyshev/Jacobi smoother took 22 iterations and 20-30 % more time (3e5 DOFs 8.9 s
   against 7.0 s, 1.2e6 DOFs 31 s against 28 s, same process, 2026-12-12). Tried at 3e5 DOFs without gain:
   MUMPS orderings (METIS, SCOTCH, PORD, AMD) and block low-rank factorisation (13-17 s against 10 s for the
   Chebyshev-smoothed CG), other GAMG thresholds, Chebyshev degrees and eigenvalue estimates, and GAMG built
