@@ -652,11 +652,13 @@ What is measured:
 Where the cost per DOF grows (phases in the cost-per-DOF table above, `summary.json` and the figure):
 {growth_2d}
   EFGM rows hold ~90 nonzeros in 2D (P1: ~14). The solver step is the spread: a direct solve at the small
-  end, AMG at the large. CG + GAMG levels are smoothed by one symmetric SOR sweep; PETSc's default Chebyshev/Jacobi smoother took 22 iterations and 20-30 % more time (3e5 DOFs 8.9 s
-  against 7.0 s, 1.2e6 DOFs 31 s against 28 s, same process, 2026-12-12). Tried at 3e5 DOFs without gain:
-  MUMPS orderings (METIS, SCOTCH, PORD, AMD) and block low-rank factorisation (13-17 s against 10 s for the
-  Chebyshev-smoothed CG), other GAMG thresholds, Chebyshev degrees and eigenvalue estimates, and GAMG built
-  on K with weak entries dropped (132+ iterations).
+  end, AMG at the large. CG + GAMG levels are smoothed by one symmetric SOR sweep; PETSc's default
+  Chebyshev/Jacobi smoother took 22 iterations and 20-30 % more time (3e5 DOFs 8.9 s against 7.0 s,
+  1.2e6 DOFs 31 s against 28 s, same process, 2026-12-12). Tried at 3e5 DOFs without gain: MUMPS
+  orderings (METIS, SCOTCH, PORD, AMD) and block low-rank factorisation (13-17 s against 10 s for the
+  Chebyshev-smoothed CG), other GAMG thresholds (0, 0.01, 0.05, 0.08), graph squaring, Chebyshev degrees
+  and eigenvalue estimates, two SOR sweeps (14 iterations, slower), and GAMG built on K with weak entries
+  dropped (132+ iterations).
 - **Fresh memory.** Every size runs in a fresh process after a warm-up solve at a small spacing, so one-time
   costs (imports, PETSc initialisation) are not charged to the sizes timed once (discretize at 3e5 DOFs:
   11.9 us/DOF cold, 8.7 after the warm-up). What stays is the first touch of fresh memory, slow on this
