@@ -634,6 +634,12 @@ run. The machine is shared: absolute times move by tens of percent between runs,
 |---|---|---|
 {table}
 
+The table the run prints (per size: cost per DOF by phase, peak memory, the solver that ran):
+
+```text
+{ratio_table(summary).strip()}
+```
+
 Files: `benchmark.csv` (tidy: case, backend, n_nodes, dofs, nnz, phase, seconds_median, repeats), `summary.json`
 (everything above, with every run's errors), `performance.png/pdf` (cost per DOF by phase; error against time),
 `provenance.json`.
@@ -649,7 +655,7 @@ What is measured:
   The other problems are those of `studies/tradeoff` (its spacings; P1 also its `p1_extra_spacings`).
 - **Cost per DOF**: one EFGM solve per size in its own process (peak RSS of that size).
 
-Where the cost per DOF grows (phases in the cost-per-DOF table above, `summary.json` and the figure):
+Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and the figure):
 {growth_2d}
   EFGM rows hold ~90 nonzeros in 2D (P1: ~14). The solver step is the spread: a direct solve at the small
   end, AMG at the large. CG + GAMG levels are smoothed by one symmetric SOR sweep; PETSc's default
