@@ -687,24 +687,32 @@ def set_rigid_body_near_null_space(M, nodes, PETSc):
     M.setNearNullSpace(PETSc.NullSpace().create(vectors=vecs))
 
 
-def _amg_cg_solve(A, b, nodes, tol, report=None):
-    """CG + GAMG (PETSc) with the rigid-body near-null space; None if unavailable or not converged.
-    The matrix is flagged SPD (CG assumes it anyway), which spares GAMG symmetrising its graph."""
+def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max_it=2000):
+    """A ``configure`` for :func:`_petsc_solve`: CG with the PC ``pc_type`` and the PETSc ``options``
+    (keys without prefix) under ``prefix``, the rigid-body near-null space of ``nodes`` (if given),
+    relative tolerance ``tol``. The matrix is flagged SPD (CG assumes it anyway), which spares GAMG
+    symmetrising its graph."""
     def configure(ksp, M, PETSc):
         M.setOption(PETSc.Mat.Option.SPD, True)
         if nodes is not None:
             set_rigid_body_near_null_space(M, nodes, PETSc)
-        ksp.setOptionsPrefix("mfbench_amg_")
+        ksp.setOptionsPrefix(prefix)
         opts = PETSc.Options()
-        for key, value in amg_options(A).items():
-            opts[f"mfbench_amg_{key}"] = value
+        for key, value in options.items():
+            opts[f"{prefix}{key}"] = value
         ksp.setOperators(M)
         ksp.setType("cg")
-        ksp.getPC().setType("gamg")
-        ksp.setTolerances(rtol=tol, atol=0.0, max_it=2000)
+        ksp.getPC().setType(pc_type)
+        ksp.setTolerances(rtol=tol, atol=0.0, max_it=max_it)
         ksp.setFromOptions()
 
-    return _petsc_solve(A, b, configure, accept=lambda reason: reason > 0, report=report)
+    return configure
+
+
+def _amg_cg_solve(A, b, nodes, tol, report=None):
+    """CG + GAMG (PETSc) with the rigid-body near-null space; None if unavailable or not converged."""
+    return _petsc_solve(A, b, cg_configure(nodes, tol, amg_options(A)), accept=lambda reason: reason > 0,
+                        report=report)
 
 
 def _is_symmetric(S, rtol=1e-13):

@@ -44,30 +44,18 @@ def shell_system(h):
 
 
 def cg_run(A, b, nodes, pc_type, options, tol=1e-10, max_it=3000):
+    """CG with one preconditioner variant (meshfree.efgm.cg_configure): (x, seconds, iterations, reason);
+    the options are removed from PETSc's database afterwards, so variants do not leak into each other."""
     from petsc4py import PETSc
-    M = efgm.petsc_aij(A)
-    efgm.set_rigid_body_near_null_space(M, nodes, PETSc)
-    ksp = PETSc.KSP().create(comm=PETSc.COMM_SELF)
-    ksp.setOptionsPrefix("solver3d_")
-    opts = PETSc.Options()
-    for key, value in options.items():
-        opts[f"solver3d_{key}"] = value
-    ksp.setOperators(M)
-    ksp.setType("cg")
-    ksp.getPC().setType(pc_type)
-    ksp.setTolerances(rtol=tol, atol=0.0, max_it=max_it)
-    ksp.setFromOptions()
-    x, rhs = M.createVecs()
-    rhs.setArray(b)
+    report = {}
     t = time.perf_counter()
-    ksp.solve(rhs, x)
+    x = efgm._petsc_solve(A, b, efgm.cg_configure(nodes, tol, options, pc_type, "solver3d_", max_it),
+                          accept=lambda reason: True, report=report)
     seconds = time.perf_counter() - t
-    out = x.getArray().copy(), seconds, ksp.getIterationNumber(), ksp.getConvergedReason()
+    opts = PETSc.Options()
     for key in options:
         opts.delValue(f"solver3d_{key}")
-    ksp.destroy()
-    M.destroy()
-    return out
+    return x, seconds, report["iterations"], report["reason"]
 
 
 def eigen_diagnosis(h, n_low=6):
