@@ -26,7 +26,7 @@ import numpy as np
 import scipy.sparse as sp
 import ufl
 
-from meshfree.efgm import solve_linear, solver_info, stiffness_at
+from meshfree.efgm import solve_linear, stiffness_at
 from meshfree.errors import SceneError
 from meshfree.materials import n_voigt
 from meshfree.results import PhaseTimer, Result, peak_rss_mb
@@ -389,7 +389,7 @@ def solve(scene, **overrides):
     with timer.phase("post"):
         stats = dict(model.stats)
         stats["solution_norm"] = float(np.linalg.norm(U))
-        stats["solver"] = solver_info(**ran)
+        stats["solver"] = ran
         stats["peak_rss_mb"] = peak_rss_mb()
     return Result(model, U, stats)
 

@@ -535,8 +535,8 @@ PETSC_MIN_SIZE = 1000
 
 def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None, info=None):
     """Solve A x = b, or the saddle point [[A, G^T], [G, 0]] [x; lam] = [b; g]. Returns (x, lam).
-    With a dict ``info``, records what ran (see :func:`solver_info`): the solver that produced x, its
-    iterations, whether a CG fell back to the direct solve, the relative residual.
+    With a dict ``info``, fills it with the record of what ran (:func:`solver_info`): the solver that
+    produced x, its iterations, whether a CG fell back to the direct solve, the relative residual.
 
     ``method="direct"``: a sparse direct solve - MUMPS through petsc4py (LDL^T if the matrix is
     symmetric to rounding, else LU) for systems of PETSC_MIN_SIZE unknowns or more when petsc4py with
@@ -591,11 +591,11 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None, inf
     if res > 1e-6:
         raise NumericalError(f"relative residual {res:.2e} > 1e-6: the system is ill-conditioned")
     if info is not None:
-        info.update(ran, relative_residual=float(res))
+        info.update(solver_info(**ran, relative_residual=res))
     return (x[:n], x[n:]) if G is not None else (x, None)
 
 
-def solver_info(requested="direct", solver="mumps", iterations=0, fallback=False, relative_residual=0.0):
+def solver_info(requested, solver, iterations, fallback, relative_residual):
     """The ``stats["solver"]`` record of a solve, the same for both backends: the method requested
     ("auto" resolved to "cg" or "direct"), the solver that produced the solution ("mumps", "superlu",
     "cg_gamg" or "cg_scipy"), its iterations (0 for direct solves), whether a CG that failed fell back to
@@ -768,6 +768,6 @@ def solve(scene, **overrides):
     with timer.phase("post"):
         stats = dict(model.stats)
         stats["solution_norm"] = float(np.linalg.norm(U))
-        stats["solver"] = solver_info(**ran)
+        stats["solver"] = ran
         stats["peak_rss_mb"] = peak_rss_mb()
     return Result(model, U, stats, multipliers=lam)
