@@ -587,10 +587,8 @@ def figure(summary, out):
 
 
 def solver_label(run):
-    """'mumps', or 'cg_gamg, 16 its' (and 'after CG failed' on a fallback), from a scaling run's record."""
-    sv = run.get("solver")
-    if not sv:
-        return "?"
+    """'mumps', or 'cg_gamg, 16 its' (and ' (CG failed)' on a fallback), from a scaling run's record."""
+    sv = run["solver"]
     text = sv["solver"] + (f", {sv['iterations']} its" if sv["iterations"] else "")
     return text + (" (CG failed)" if sv["fallback"] else "")
 
@@ -603,13 +601,14 @@ def growth_text(summary):
     rng = lambda rs, k: (f"{min(r['us_per_dof'][k] for r in rs):.0f}-{max(r['us_per_dof'][k] for r in rs):.0f}"
                          if len(rs) > 1 else f"{rs[0]['us_per_dof'][k]:.0f}")
     dofs = lambda rs: f"{min(r['dofs'] for r in rs):.1e} to {max(r['dofs'] for r in rs):.1e} DOFs"
-    direct = [r for r in runs if r["nnz"] < efgm.AMG_MIN_NNZ]
-    amg = [r for r in runs if r["nnz"] >= efgm.AMG_MIN_NNZ]
+    # grouped by the solver each run recorded (solve_linear's choice, fallbacks included)
+    amg = [r for r in runs if r["solver"]["solver"].startswith("cg")]
+    direct = [r for r in runs if not r["solver"]["solver"].startswith("cg")]
     lines = [f"- **Solve.** Direct (MUMPS) below {efgm.AMG_MIN_NNZ:.1e} nonzeros, CG + GAMG (rigid-body near-null "
              f"space) above. In us/DOF:"]
     for label, rs in (("direct", direct), ("CG + GAMG", amg)):
         if rs:
-            its = sorted({r["solver"]["iterations"] for r in rs if r.get("solver") and r["solver"]["iterations"]})
+            its = sorted({r["solver"]["iterations"] for r in rs if r["solver"]["iterations"]})
             span = "" if not its else (f" ({its[0]} iterations)" if len(its) == 1
                                        else f" ({its[0]}-{its[-1]} iterations)")
             lines.append(f"  {label}{span}, {dofs(rs)}: solve {rng(rs, 'solve')}, discretize {rng(rs, 'discretize')}, "
