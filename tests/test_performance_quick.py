@@ -35,10 +35,21 @@ def test_benchmark_quick_runs_and_fast_path_matches_loop():
         # measured at h = 0.28: EFGM 0.039, P1 0.21 (relative energy error)
         assert r.energy.iloc[-1] < {"efgm": 0.05, "fem": 0.25}[backend], backend
     assert 0 < ann["energy_ratio_efgm_over_fem"] < 1e3
-    # cost per DOF in 2D and 3D: every size ran, in its own process
+    # cost per DOF in 2D and 3D: every size ran, in its own process, with a first solve and at least one
+    # repeated solve, whose phases add up to (at most) the totals
     for key in ("scaling", "scaling_3d"):
-        assert all("error" not in r and r["dofs"] > 0 for r in summary[key]), key
-        assert summary[f"{key}_flatness"]["max_over_min"] >= 1.0
+        for r in summary[key]:
+            assert "error" not in r and r["dofs"] > 0 and r["repeats"] >= 1, (key, r)
+            for timings in (r["timings"], r["timings_first"]):
+                phases = sum(v for k, v in timings.items() if k != "total")
+                assert 0 < phases <= timings["total"] * (1 + 1e-9), (key, timings)
+        for suffix in ("", "_first"):
+            f = summary[f"{key}_flatness{suffix}"]
+            assert f["max_over_min"] >= 1.0 and 0 <= f["plus_minus_percent"] < 100
+    # the machine's memory write rates are measured (finite, positive) and printed in the README
+    m = summary["memory_touch"]
+    assert 0 < m["fresh_gb_per_s"] < 1e3 and 0 < m["recycled_gb_per_s"] < 1e3
+    assert f"{m['fresh_gb_per_s']:.2f} GB/s" in (out / "README.md").read_text()
 
 
 def test_solver_3d_diagnostic_agrees_with_direct_and_finds_oscillatory_low_modes():

@@ -365,24 +365,23 @@ def scene_at(h):
     return problems.build({problem!r}, tcfg, {cache!r}).scene(h)
 scene = scene_at({h!r})
 meshfree.solve(scene_at({warm_h!r}))           # warm-up at a small size: imports, PETSc initialisation
-reps = {reps}
-runs = []
+repeats = {reps}                               # solves after the first one at this size
+runs, peak = [], None
 reset_rss_high_water()
-if reps > 1:                                   # and at this size when repeated
-    meshfree.solve(scene)
-for _ in range(reps):
+for i in range(1 + repeats):
     t = time.perf_counter()
     r = meshfree.solve(scene)
     runs.append(dict(r.stats["timings"], total=time.perf_counter() - t))
-    if runs[0]["total"] > {budget!r}:          # a long solve is timed once
+    stats = {{k: r.stats[k] for k in ("n_nodes", "dofs", "nnz", "n_quadrature", "solver")}}
+    del r                                      # freed before the next solve: one solve's memory at a time
+    if peak is None:
+        # VmHWM: peak RSS of this process image (ru_maxrss would include the forking parent's peak)
+        peak = [int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM")][0] / 1024.0
+    if i >= 1 and runs[0]["total"] > {budget!r}:   # a long solve is repeated once
         break
-reps = len(runs)
-# VmHWM: peak RSS of this process image (ru_maxrss would include the forking parent's peak)
-peak = [int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM")][0] / 1024.0
-print(json.dumps({{"timings": {{k: float(np.median([x[k] for x in runs])) for k in runs[0]}},
-                  "n_nodes": r.stats["n_nodes"], "dofs": r.stats["dofs"], "nnz": r.stats["nnz"],
-                  "n_quadrature": r.stats["n_quadrature"], "peak_rss_mb": peak, "repeats": reps,
-                  "solver": r.stats["solver"]}}))
+median = lambda rs: {{k: float(np.median([x[k] for x in rs])) for k in rs[0]}}
+print(json.dumps({{"timings": median(runs[1:]), "timings_first": runs[0], **stats, "peak_rss_mb": peak,
+                  "repeats": len(runs) - 1}}))
 """
 
 
@@ -390,7 +389,10 @@ def bench_scaling(spacings, bench, problem="cantilever", max_repeated_dofs=20000
     """Cost per DOF of one EFGM solve, everything included, each size in its own process. Every process
     first solves the problem once at ``warmup_spacing`` (small), so that one-time costs (imports, PETSc
     initialisation, first calls: ~1 s, 2x the discretize phase at 3e5 DOFs when timed cold) are not
-    charged to the sizes timed once; the repeated sizes also get a warm-up at their own size."""
+    charged to any size. Then it solves at its size once ("first": a user's single solve, which touches
+    fresh memory) and again, ``bench.repeats`` times up to ``single_above_dofs`` DOFs and once above
+    ("repeated": the median; memory recycled within the process, as in a time loop or a sweep). Both are
+    recorded at every size, so the two flatness figures each compare like with like."""
     out = []
     for h in spacings:
         dofs = int(round((48 / h + 1) * (12 / h + 1))) * 2 if problem == "cantilever" else 0
@@ -405,22 +407,52 @@ def bench_scaling(spacings, bench, problem="cantilever", max_repeated_dofs=20000
             continue
         rec = json.loads(proc.stdout.strip().splitlines()[-1])
         case = f"scaling_{problem}_h{h:g}"
-        for phase, sec in rec["timings"].items():
-            bench.add(case, "efgm", rec["n_nodes"], rec["dofs"], rec["nnz"], phase, sec, rec["repeats"])
+        for suffix, key, n in (("", "timings", rec["repeats"]), ("_first", "timings_first", 1)):
+            for phase, sec in rec[key].items():
+                bench.add(case + suffix, "efgm", rec["n_nodes"], rec["dofs"], rec["nnz"], phase, sec, n)
         rec["spacing"] = h
         rec["us_per_dof"] = {k: 1e6 * v / rec["dofs"] for k, v in rec["timings"].items()}
+        rec["us_per_dof_first"] = {k: 1e6 * v / rec["dofs"] for k, v in rec["timings_first"].items()}
         out.append(rec)
     return out
 
 
-def flatness(scaling):
-    """Spread of the total cost per DOF over the sizes: max / min and the +-% about their mid-range."""
-    v = [r["us_per_dof"]["total"] for r in scaling if "error" not in r]
+def flatness(scaling, key="us_per_dof"):
+    """Spread of the total cost per DOF (``key``: repeated solves, or ``us_per_dof_first``) over the
+    sizes: max / min and the +-% about their mid-range."""
+    v = [r[key]["total"] for r in scaling if "error" not in r]
     if not v:
         return None
     lo, hi = min(v), max(v)
     return {"min_us_per_dof": lo, "max_us_per_dof": hi, "max_over_min": hi / lo,
             "plus_minus_percent": 100 * (hi - lo) / (hi + lo)}
+
+
+MEMORY_PROBE = """
+import json, time, numpy as np
+n = {n}
+def fill():
+    a = np.empty(n)
+    t = time.perf_counter()
+    a.fill(1.0)
+    return a, 8 * n / 1e9 / (time.perf_counter() - t)
+a, f1 = fill()
+b, f2 = fill()                 # more fresh memory while the first block is alive
+del a, b
+c, r1 = fill()                 # memory this process has just freed
+del c
+d, r2 = fill()
+print(json.dumps({{"fresh_gb_per_s": min(f1, f2), "recycled_gb_per_s": float(np.median([r1, r2])), "gb": 8 * n / 1e9}}))
+"""
+
+
+def memory_touch(gib=1.0):
+    """Write rates (GB/s) of this machine for memory new to a process and for memory it has just freed,
+    measured in a fresh process: the cost a solve pays per byte of its peak on first touch. On a VM that
+    hands freed memory back to its host (free page reporting), new memory can be 10x slower."""
+    code = MEMORY_PROBE.format(n=int(gib * (1 << 30)) // 8)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 # ----------------------------------------------------------------------------- Kalman scene
@@ -485,20 +517,25 @@ def ratio_table(summary):
     for key, title in (("scaling", "cost per DOF, 2D cantilever"), ("scaling_3d", "cost per DOF, 3D shell")):
         if key not in summary:
             continue
-        lines += ["", f"{title:<28}{'nodes':>9}{'dofs':>9}{'us/dof total':>14}{'discretize':>12}{'assemble':>10}"
-                  f"{'solve':>8}{'peak MB':>9}  solver"]
+        lines += ["", f"{title:<28}{'nodes':>9}{'dofs':>9}{'us/dof total':>14}{'(first)':>9}{'discretize':>12}"
+                  f"{'assemble':>10}{'solve':>8}{'peak MB':>9}  solver"]
         for r in summary[key]:
             if "error" in r:
                 lines.append(f"  h={r['spacing']:<24g} failed: {r['error']}")
                 continue
             u = r["us_per_dof"]
             lines.append(f"  h={r['spacing']:<24g}{r['n_nodes']:>9}{r['dofs']:>9}{u['total']:>14.1f}"
-                         f"{u['discretize']:>12.1f}{u['assemble']:>10.1f}{u['solve']:>8.1f}{r['peak_rss_mb']:>9.0f}"
-                         f"  {solver_label(r)}")
-        f = summary.get(f"{key}_flatness")
-        if f:
-            lines.append(f"  spread: {f['min_us_per_dof']:.1f} to {f['max_us_per_dof']:.1f} us/dof, "
-                         f"max/min {f['max_over_min']:.2f} (+-{f['plus_minus_percent']:.0f} %)")
+                         f"{r['us_per_dof_first']['total']:>9.1f}{u['discretize']:>12.1f}{u['assemble']:>10.1f}"
+                         f"{u['solve']:>8.1f}{r['peak_rss_mb']:>9.0f}  {solver_label(r)}")
+        for suffix, label in (("", "repeated solves"), ("_first", "first solve")):
+            f = summary.get(f"{key}_flatness{suffix}")
+            if f:
+                lines.append(f"  spread, {label}: {f['min_us_per_dof']:.1f} to {f['max_us_per_dof']:.1f} us/dof, "
+                             f"max/min {f['max_over_min']:.2f} (+-{f['plus_minus_percent']:.0f} %)")
+    m = summary.get("memory_touch")
+    if m:
+        lines += ["", f"memory write rate of this machine: new to a process {m['fresh_gb_per_s']:.2f} GB/s, "
+                      f"just freed by it {m['recycled_gb_per_s']:.2f} GB/s ({m['gb']:.1f} GB blocks)"]
     lines += ["", "Kalman 66-node scene: state-space build / one filter + RTS pass"]
     for method, k in summary.get("kalman", {}).items():
         lines.append(f"  {method:<6}{k['statespace_s']:.3f} s / {k['filter_and_smoother_s']:.3f} s ({k['dofs']} dofs)")
@@ -533,12 +570,14 @@ def targets(summary):
                      "(reported)", " / ".join("n/a" if v is None else f"{v:.3g}" for v in vals)
                      + (" (some extrapolated)" if ext else ""), None))
     for key, label, top in (("scaling", "2D", 1e6), ("scaling_3d", "3D", 1e5)):
-        f = summary.get(f"{key}_flatness")
-        if f:
+        for suffix, how in (("", "repeated solves in one process"), ("_first", "first solve in a fresh process")):
+            f = summary.get(f"{key}_flatness{suffix}")
+            if not f:
+                continue
             ok = [r for r in summary[key] if "error" not in r]
             lo, hi = ok[0]["n_nodes"], ok[-1]["n_nodes"]
             covered = lo <= 1.5e3 and hi >= 0.9 * top          # the target's range, 1e3 to `top` nodes
-            rows.append((f"cost per DOF flat within +-30 % ({label}, 1e3 to 1e{int(np.log10(top))} nodes)",
+            rows.append((f"cost per DOF flat within +-30 % ({label}, 1e3 to 1e{int(np.log10(top))} nodes; {how})",
                          f"{f['min_us_per_dof']:.0f} to {f['max_us_per_dof']:.0f} us/DOF (+-{f['plus_minus_percent']:.0f} %) "
                          f"over {lo} to {hi} nodes" + ("" if covered else ", short of the target's range"),
                          (f["plus_minus_percent"] <= 30) if covered else (False if f["plus_minus_percent"] > 30 else None)))
@@ -568,6 +607,7 @@ def figure(summary, out):
         d = np.array([r["dofs"] for r in ok], float)
         for phase, style in (("total", "k-o"), ("discretize", "C0--"), ("assemble", "C1--"), ("solve", "C2--")):
             ax.loglog(d, [r["us_per_dof"][phase] for r in ok], style, label=phase)
+        ax.loglog(d, [r["us_per_dof_first"]["total"] for r in ok], "k:^", label="total, first solve")
         ax.set(xlabel="DOFs", ylabel="wall time per DOF (us)", title=f"EFGM cost per DOF, {title}")
         ax.legend(fontsize=8)
     ax = axes[2]
@@ -611,8 +651,10 @@ def growth_text(summary):
             its = sorted({r["solver"]["iterations"] for r in rs if r["solver"]["iterations"]})
             span = "" if not its else (f" ({its[0]} iterations)" if len(its) == 1
                                        else f" ({its[0]}-{its[-1]} iterations)")
+            first = [r["us_per_dof_first"]["total"] for r in rs]
             lines.append(f"  {label}{span}, {dofs(rs)}: solve {rng(rs, 'solve')}, discretize {rng(rs, 'discretize')}, "
-                         f"assemble {rng(rs, 'assemble')}, total {rng(rs, 'total')}.")
+                         f"assemble {rng(rs, 'assemble')}, total {rng(rs, 'total')} (first solve "
+                         + (f"{min(first):.0f}-{max(first):.0f})." if len(rs) > 1 else f"{first[0]:.0f})."))
     return "\n".join(lines)
 
 
@@ -622,12 +664,19 @@ def write_readme(out, summary, cfg):
     table = "\n".join(f"| {t} | {m} | {mark[ok]} |" for t, m, ok in rows)
     quick = " (quick mode: small sizes, not the targets' sizes)" if summary["quick"] else ""
     growth_2d = growth_text(summary)
+    m = summary.get("memory_touch")
+    memory_text = ("(not measured in this run)" if not m else
+                   f"This machine writes memory new to a process at {m['fresh_gb_per_s']:.2f} GB/s and memory the "
+                   f"process has just freed at {m['recycled_gb_per_s']:.1f} GB/s (this run, {m['gb']:.1f} GB blocks in a "
+                   "fresh process). It is a Firecracker VM whose kernel hands freed memory back to the host "
+                   "(virtio-balloon free page reporting), so memory a process has not recently used faults in "
+                   "through the hypervisor.")
     text = f"""# Performance benchmark (issue 4){quick}
 
 Generated by `python -m studies.performance` (`make bench`); configuration `studies/performance/config.toml`.
 Every timing is the median over repeats in one process after a warm-up (runs above
-{cfg['single_above_dofs']} DOFs, and scaling runs over 20 s, are timed once); ratios compare numbers measured in this
-run. The machine is shared: absolute times move by tens of percent between runs, ratios much less.
+{cfg['single_above_dofs']} DOFs are timed once; the cost-per-DOF runs are described below); ratios compare numbers
+measured in this run. The machine is shared: absolute times move by tens of percent between runs, ratios much less.
 
 | Target | This run | Met |
 |---|---|---|
@@ -652,7 +701,11 @@ What is measured:
   its fastest path: best of MUMPS and CG + GAMG (rigid-body near-null space). A target no run reaches is
   extrapolated from power-law fits of error and time against DOFs over the three finest runs (marked).
   The other problems are those of `studies/tradeoff` (its spacings; P1 also its `p1_extra_spacings`).
-- **Cost per DOF**: one EFGM solve per size in its own process (peak RSS of that size).
+- **Cost per DOF**: each size in its own process, after a warm-up solve at a small spacing (imports, PETSc
+  initialisation). The process solves at its size once, the **first solve** (what a user's single solve
+  costs; peak RSS is taken after it), and then again: the **repeated solves** (median of
+  {cfg['repeats']} up to {cfg['single_above_dofs']} DOFs, one above), whose memory the process has just freed.
+  Both are reported at every size, and each flatness figure compares like with like.
 
 Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and the figure):
 {growth_2d}
@@ -664,14 +717,17 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   Chebyshev-smoothed CG), other GAMG thresholds (0, 0.01, 0.05, 0.08), graph squaring, Chebyshev degrees
   and eigenvalue estimates, two SOR sweeps (14 iterations, slower), and GAMG built on K with weak entries
   dropped (132+ iterations).
-- **Fresh memory.** Every size runs in a fresh process after a warm-up solve at a small spacing, so one-time
-  costs (imports, PETSc initialisation) are not charged to the sizes timed once (discretize at 3e5 DOFs:
-  11.9 us/DOF cold, 8.7 after the warm-up). What stays is the first touch of fresh memory, slow on this
-  machine (0.4-2.5 GB/s, depending on transparent huge pages), and the sizes timed once pay it in full:
-  K's assembly alone costs ~11.7 us/DOF at 7.5e4 and at 3e5 DOFs when repeated in one process, 14-17 on
-  the first call at 3e5 (2026-12-12). So the shape functions and K are written once, into buffers sized
+- **Fresh memory.** {memory_text}
+  The first solve at a size pays that rate for its whole peak (1.4 GB at 3e5 DOFs, 7 GB at 2e6); the
+  repeated solves reuse what the first one freed. So the gap between the two totals grows with the size,
+  and the repeated solves show the method's own scaling. Measured at 3e5 DOFs (2026-12-12, same process):
+  `scipy`'s BSR transpose inside K's assembly runs at 4.5 ns per entry into recycled memory and 12-48 ns
+  into new memory. To keep the peak low, the shape functions and K are written once, into buffers sized
   from the rows seen so far (`meshfree.mls.Appender`), and the PETSc matrix shares K's arrays: the
-  1e6-node peak fell from 10.8 to 6.7 GB.
+  1e6-node peak fell from 10.8 to 6.7 GB. Tried without gain (same process, first solves at 3e5 and
+  1.2e6 DOFs): numpy without huge pages (`NUMPY_MADVISE_HUGEPAGE=0`: new memory faster, then assembly and
+  solve slower from TLB misses; -19 % at 3e5, +6 % at 1.2e6), glibc without `mmap` (`MALLOC_MMAP_MAX_=0`),
+  smaller quadrature blocks in the assembly (fewer page faults, more window overlap: same time).
 - **3D.** ~540-580 nonzeros per row (dilation 2); assembly dominates up to 1.3e4 DOFs. No iterative solver
   beats MUMPS on the penalty-constrained shell (`python -m studies.performance.solver_3d`, 1.3e4 DOFs,
   2026-12-12: MUMPS 3.7 s; CG + GAMG with SSOR-smoothed levels 270 iterations, 19 s; with Chebyshev/Jacobi
@@ -706,6 +762,7 @@ def main(argv=None):
     start = time.perf_counter()
     summary = {"quick": args.quick}
     sections = [
+        ("memory_touch", memory_touch),
         ("shape", lambda: bench_shape(cfg, bench, q.get("points", cfg["shape"]["points"]),
                                       q.get("baseline_points", cfg["shape"]["baseline_points"]), rng)),
         ("assembly", lambda: bench_assembly(q.get("assembly_spacings", cfg["assembly"]["spacings"]), bench)),
@@ -727,6 +784,7 @@ def main(argv=None):
         summary[name] = run()
         if name.startswith("scaling"):
             summary[f"{name}_flatness"] = flatness(summary[name])
+            summary[f"{name}_flatness_first"] = flatness(summary[name], "us_per_dof_first")
     summary["wall_seconds"] = time.perf_counter() - start
     out = results_dir("performance", args.quick)
     write_csv(bench.frame(), out / "benchmark.csv")
