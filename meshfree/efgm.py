@@ -8,6 +8,8 @@ the scene has ``[dynamics]``. ``solve(scene)`` solves the static problem (K + K^
 Degrees of freedom are node-major: dof = node * dim + component, so U.reshape(n_nodes, dim).
 """
 
+import contextlib
+
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
@@ -215,6 +217,30 @@ def _sum_row_windows(parts, starts, n_rows):
     return sp.csr_matrix((data, indices.astype(itype, copy=False), indptr), shape=(n_rows, n_rows))
 
 
+def _pattern_positions(K, B):
+    """Positions in ``K.data`` of B's entries, in B's order, for CSR K and B of the same shape; None if
+    some entry of B lies outside K's pattern. Sorts K's column indices in place (same matrix) and puts B
+    in canonical form (duplicates summed, sorted)."""
+    if K.shape != B.shape or not sp.isspmatrix_csr(K) or not sp.isspmatrix_csr(B):
+        return None
+    K.sort_indices()
+    B.sum_duplicates()
+    if B.nnz == 0:
+        return np.zeros(0, dtype=np.int64)
+    n = np.int64(K.shape[1])
+    rows_b = np.repeat(np.arange(B.shape[0], dtype=np.int64), np.diff(B.indptr))
+    keys_b = rows_b * n + B.indices                          # ascending: B is canonical
+    rows = np.unique(rows_b)                                 # K's entries in the rows B touches
+    start, length = K.indptr[rows].astype(np.int64), np.diff(K.indptr)[rows].astype(np.int64)
+    offset = np.cumsum(length) - length
+    idx = np.repeat(start - offset, length) + np.arange(int(length.sum()), dtype=np.int64)
+    keys_k = np.repeat(rows, length) * n + K.indices[idx]   # ascending: K's rows are sorted
+    loc = np.searchsorted(keys_k, keys_b)
+    if np.any(loc >= len(keys_k)) or np.any(keys_k[np.minimum(loc, len(keys_k) - 1)] != keys_b):
+        return None
+    return idx[loc]
+
+
 def _pad_rows(M, top, bottom):
     """CSR M with ``top`` empty rows above and ``bottom`` below (no copy of the entries)."""
     if not top and not bottom:
@@ -332,10 +358,10 @@ class EFGMModel:
             return {}
         return {"point_labels": self.scene.region_index(points), "node_bits": self.node_bits}
 
-    def shape(self, points, derivatives=True):
+    def shape(self, points, derivatives=True, values=True):
         """(Phi, grads) at points; see :func:`meshfree.mls.shape_functions`."""
         points = np.asarray(points, dtype=float)
-        return mls.shape_functions(self.nodes, points, self.radius, derivatives=derivatives,
+        return mls.shape_functions(self.nodes, points, self.radius, derivatives=derivatives, values=values,
                                    **self._sf, **self._labels(points))
 
     def interpolation(self, points):
@@ -350,17 +376,36 @@ class EFGMModel:
         """(K + K^b, f + R^b) of Eq. 9 (static part)."""
         return (self.K + self.Kb).tocsr(), self.f + self.Rb
 
+    @contextlib.contextmanager
+    def system_in_place(self):
+        """Context manager giving (K + K^b, f + R^b) as :meth:`system` does, without a copy of K when
+        K^b's pattern lies within K's (penalty and Nitsche terms couple nodes whose supports meet on the
+        boundary, which K couples too): K^b is added into K's own arrays, and the entries it changed are
+        restored bit for bit on exit. At 2e6 DOFs the copy is 2 GB of fresh memory. K's rows are sorted
+        in place first (the PETSc hand-over needs that anyway)."""
+        pos = _pattern_positions(self.K, self.Kb)
+        if pos is None:
+            yield self.system()
+            return
+        Kb = self.Kb
+        saved = self.K.data[pos]                      # fancy indexing: a copy of the changed entries
+        self.K.data[pos] += Kb.data
+        try:
+            yield self.K, self.f + self.Rb
+        finally:
+            self.K.data[pos] = saved
+
     def load_vector(self, t=0.0):
         """External force vector R (dofs,) at time t (loads may depend on t)."""
         return assemble_loads(self.scene, self, t)
 
 
-def support_radii(scene, nodes, sample_points, node_bits=None, n_shape=0):
+def support_radii(scene, nodes, sample_points, node_bits=None, n_shape=0, values=True):
     """Node support sizes for a scene: dilation x local node spacing (the scene spacing for generated
     node sets, the distance to the (2 dim)-th nearest node for explicit ones), grown adaptively by
     :func:`meshfree.mls.adaptive_radii` (the paper's adaptive influence domain). With ``n_shape`` > 0,
     returns (radius, Phi, grads): the shape functions at the first n_shape sample points, or None (see
-    :func:`meshfree.mls.adaptive_shape_functions`)."""
+    :func:`meshfree.mls.adaptive_shape_functions`; Phi None also with ``values=False``)."""
     e = scene.discretization["efgm"]
     dim = scene.dim
     if isinstance(scene.discretization["nodes"], np.ndarray):
@@ -373,7 +418,7 @@ def support_radii(scene, nodes, sample_points, node_bits=None, n_shape=0):
                                            weight=e["weight"], support=e["support"], adaptive=e["adaptive"],
                                            min_neighbours=e["min_neighbours"], condition_limit=e["condition_limit"],
                                            growth_factor=e["growth_factor"], max_growth_steps=e["max_growth_steps"],
-                                           **labels)
+                                           values=values, **labels)
         return out if n_shape else out[0]
     except SingularMomentError as exc:
         raise SingularMomentError(str(exc), point=exc.point, n_neighbours=exc.n_neighbours,
@@ -504,14 +549,18 @@ def discretize(scene, **overrides):
         e = scene.discretization["efgm"]
         node_bits = node_region_bits(scene, nodes) if e["visibility"] else None
         sample = np.concatenate([qpts, nodes] + bpts)
-        # the first check of the supports evaluates the shape functions at the quadrature points
-        radius, Phi, grads = support_radii(scene, nodes, sample, node_bits, n_shape=len(qpts))
+        # the first check of the supports evaluates the shape functions at the quadrature points; their
+        # values only for a mass matrix (body forces evaluate their own), K needs the gradients
+        values = scene.is_dynamic
+        radius, Phi, grads = support_radii(scene, nodes, sample, node_bits, n_shape=len(qpts), values=values)
         model = EFGMModel(scene, nodes, radius, node_bits, timer)
         model.quadrature = (qpts, qw)
-        if Phi is None:                                   # the supports grew: evaluate with the final ones
-            Phi, grads = model.shape(qpts, derivatives=True)
+        if grads is None:                                 # the supports grew: evaluate with the final ones
+            Phi, grads = model.shape(qpts, derivatives=True, values=values)
+        entries = grads[0].nnz
     with timer.phase("assemble"):
         model.K = stiffness_matrix(grads, stiffness_at(scene, qpts), qw)
+        del grads                                         # freed before the loads, constraints and solve
         model.f = assemble_loads(scene, model)
         model.Kb, model.Rb, model.G, model.g = assemble_constraints(scene, model)
         if scene.is_dynamic:
@@ -522,7 +571,7 @@ def discretize(scene, **overrides):
             model.C = (l1 * model.M + l2 * model.K).tocsr()
     model.stats = {"backend": "efgm", "n_nodes": model.n_nodes, "dofs": model.dofs,
                    "n_quadrature": int(len(qw)), "nnz": int(model.K.nnz),
-                   "mean_neighbours": float(Phi.nnz / max(len(qw), 1)), "timings": timer.timings}
+                   "mean_neighbours": float(entries / max(len(qw), 1)), "timings": timer.timings}
     return model
 
 
@@ -760,8 +809,7 @@ def solve(scene, **overrides):
     """Static EFGM solve of ``scene``: returns :class:`meshfree.results.Result`."""
     model = discretize(scene, **overrides)
     timer = model.timer
-    with timer.phase("solve"):
-        A, b = model.system()
+    with timer.phase("solve"), model.system_in_place() as (A, b):
         ran = {}
         U, lam = solve_linear(A, b, model.G, model.g, model.scene.solver["method"], model.scene.solver["tolerance"],
                               nodes=model.nodes, info=ran)

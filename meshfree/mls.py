@@ -495,20 +495,21 @@ def _check_moments(A, L, inv, ok, count, need, nbas, condition_limit):
 
 
 def _evaluate_blocks(nodes, points, rad, basis, weight, support, derivatives, condition_limit,
-                     neighbours, point_labels, node_bits, need=None, failures=None):
-    """Generator over point blocks: yields (start, stop, index, mask, count, cols, values) - the padded
+                     neighbours, point_labels, node_bits, need=None, failures=None, values=True):
+    """Generator over point blocks: yields (start, stop, index, mask, count, cols, entries) - the padded
     neighbours (index, mask (m, k), count (m,)) and the entries in CSR order: cols the node of each
-    entry (row by row, ascending), values [phi, dphi_dx, ...] of the same length. Raises SingularMomentError after the last block if any point
-    failed (the message counts all failing points, as a whole-array check would). A point fails with fewer
-    than ``need`` (default: n_basis) neighbours; with a list ``failures``, the failing points are appended
-    to it as (rows, condition numbers, counts) instead."""
+    entry (row by row, ascending), entries [phi, dphi_dx, ...] of the same length ([dphi_dx, ...] with
+    ``values=False``: the shape function values are not kept). Raises SingularMomentError after the
+    last block if any point failed (the message counts all failing points, as a whole-array check
+    would). A point fails with fewer than ``need`` (default: n_basis) neighbours; with a list
+    ``failures``, the failing points are appended to it as (rows, condition numbers, counts) instead."""
     dim = nodes.shape[1]
     nbas = n_basis(dim, basis)
     need = nbas if need is None else need
     sup = _Support(nodes, rad, support, node_bits)
     bad_rows, bad_cond, bad_count = [], [], []
     blocks = _Blocks(len(points))
-    n_values = 1 + dim * bool(derivatives)
+    n_values = int(values) + dim * bool(derivatives)
     for start, stop in blocks:
         x = points[start:stop]
         if neighbours is None:
@@ -520,7 +521,7 @@ def _evaluate_blocks(nodes, points, rad, basis, weight, support, derivatives, co
             blocks.width = index.shape[1]
         flat = np.flatnonzero(mask)
         cols = index.ravel()[flat]
-        values = [np.empty(len(flat)) for _ in range(n_values)]
+        entries = [np.empty(len(flat)) for _ in range(n_values)]
         row_start = np.cumsum(count) - count
         for rows in _chunks(count):
             if rows is None:                                    # the whole block at once
@@ -534,16 +535,16 @@ def _evaluate_blocks(nodes, points, rad, basis, weight, support, derivatives, co
                 bad_rows.append(start + (fail if rows is None else rows[fail]))
                 bad_cond.append(cond)
                 bad_count.append(ct[fail])
-            out = [phi] + (dphi or [])
+            out = ([phi] if values else []) + (dphi or [])
             if rows is None:
-                for v, o in zip(values, out):
+                for v, o in zip(entries, out):
                     v[:] = o.ravel()[flat]
             else:
                 sel = np.flatnonzero(mk)
                 dest = (row_start[rows][:, None] + np.arange(mk.shape[1])).ravel()[sel]
-                for v, o in zip(values, out):
+                for v, o in zip(entries, out):
                     v[dest] = o.ravel()[sel]
-        yield start, stop, index, mask, count, cols, values
+        yield start, stop, index, mask, count, cols, entries
     if failures is not None:
         if bad_rows:
             failures.append((np.concatenate(bad_rows), np.concatenate(bad_cond), np.concatenate(bad_count)))
@@ -576,7 +577,8 @@ def _check_inputs(basis, support):
 
 
 def shape_blocks(nodes, points, radius, basis="linear", weight="cubic", support="circle", *,
-                 derivatives=True, condition_limit=1e12, neighbours=None, point_labels=None, node_bits=None):
+                 derivatives=True, condition_limit=1e12, neighbours=None, point_labels=None, node_bits=None,
+                 values=True):
     """Block form of :func:`shape_functions`: an iterator over point blocks yielding (start, stop,
     index, mask, count, cols, values) - the padded neighbours and the CSR-ordered entries (see
     :func:`_evaluate_blocks`)."""
@@ -585,28 +587,32 @@ def shape_blocks(nodes, points, radius, basis="linear", weight="cubic", support=
     points = np.asarray(points, dtype=float)
     rad = _radius_array(radius, len(nodes), nodes.shape[1], support)
     return _evaluate_blocks(nodes, points, rad, basis, weight, support, derivatives, condition_limit,
-                            neighbours, point_labels, node_bits)
+                            neighbours, point_labels, node_bits, values=values)
 
 
 def shape_functions(nodes, points, radius, basis="linear", weight="cubic", support="circle", *,
                     derivatives=True, condition_limit=1e12, neighbours=None, point_labels=None,
-                    node_bits=None, tree=None):
+                    node_bits=None, tree=None, values=True):
     """MLS shape functions and gradients at ``points``.
 
     nodes (n_nodes, dim), points (n_points, dim); radius scalar or (n_nodes,) (circle) or
     (n_nodes, dim) (rectangle, half-widths). Returns ``(Phi, [dPhi_dx, dPhi_dy(, dPhi_dz)])`` as
     scipy.sparse CSR of shape (n_points, n_nodes) (the list is None when derivatives=False); the
-    matrices share their index arrays, so do not change one's sparsity pattern in place.
+    matrices share their index arrays, so do not change one's sparsity pattern in place. With
+    ``values=False`` Phi is None: only the gradients are computed and stored.
     Raises SingularMomentError naming the first point whose moment matrix has fewer neighbours than
     basis terms or a condition number above ``condition_limit``. ``tree`` is accepted for
     compatibility (the neighbour search uses its own cell grid).
     """
+    if not (values or derivatives):
+        raise ValueError("shape_functions: values=False needs derivatives=True (nothing to compute)")
     nodes = np.asarray(nodes, dtype=float)
     points = np.asarray(points, dtype=float)
     blocks = shape_blocks(nodes, points, radius, basis, weight, support, derivatives=derivatives,
                           condition_limit=condition_limit, neighbours=neighbours,
-                          point_labels=point_labels, node_bits=node_bits)
-    return _shape_csr(blocks, len(points), len(nodes), nodes.shape[1], derivatives, neighbours is not None)
+                          point_labels=point_labels, node_bits=node_bits, values=values)
+    return _shape_csr(blocks, len(points), len(nodes), nodes.shape[1], derivatives, neighbours is not None,
+                      values=values)
 
 
 class Appender:
@@ -638,9 +644,10 @@ class Appender:
         return [a[:self.size] for a in self.arrays]
 
 
-def _shape_csr(blocks, n_points, n_nodes, dim, derivatives, check_canonical):
-    """(Phi, grads) CSR from the blocks of :func:`_evaluate_blocks` (see :func:`shape_functions`)."""
-    n_values = 1 + dim * bool(derivatives)
+def _shape_csr(blocks, n_points, n_nodes, dim, derivatives, check_canonical, values=True):
+    """(Phi, grads) CSR from the blocks of :func:`_evaluate_blocks` (see :func:`shape_functions`); Phi is
+    None if the blocks carry no values (``values=False``)."""
+    n_values = int(values) + dim * bool(derivatives)
     itype = np.int32 if n_nodes < 2 ** 31 else np.int64
     out = Appender([itype] + [np.float64] * n_values, n_points)
     indptr = np.zeros(n_points + 1, dtype=np.int64)
@@ -655,11 +662,11 @@ def _shape_csr(blocks, n_points, n_nodes, dim, derivatives, check_canonical):
     if out.size < 2 ** 31:
         indptr = indptr.astype(indices.dtype)
     shape = (n_points, n_nodes)
-    Phi = _csr(data[0], indices, indptr, shape, canonical)
+    Phi = _csr(data[0], indices, indptr, shape, canonical) if values else None
     if not derivatives:
         return Phi, None
     # one sparsity pattern, shared (not copied: at 1e6 nodes each copy is ~0.5 GB of fresh memory)
-    return Phi, [_csr(d, indices, indptr, shape, canonical) for d in data[1:]]
+    return Phi, [_csr(d, indices, indptr, shape, canonical) for d in data[int(values):]]
 
 
 def find_neighbours(nodes, points, radius, support="circle", tree=None, point_labels=None, node_bits=None):
@@ -770,11 +777,13 @@ def adaptive_radii(nodes, points, radius, basis="linear", weight="cubic", suppor
 
 def adaptive_shape_functions(nodes, points, radius, n_shape, basis="linear", weight="cubic", support="circle", *,
                              adaptive=True, min_neighbours=0, condition_limit=1e10, growth_factor=1.2,
-                             max_growth_steps=12, point_labels=None, node_bits=None):
+                             max_growth_steps=12, point_labels=None, node_bits=None, values=True):
     """:func:`adaptive_radii` that also returns the shape functions and gradients at the first ``n_shape``
     points: (radius, Phi, grads). The first check evaluates them in full (one pass over those points
     instead of a check and then the evaluation); if any point fails, the growth rounds check moment
-    matrices only and (Phi, grads) are (None, None), to be evaluated with the returned radius."""
+    matrices only and (Phi, grads) are (None, None), to be evaluated with the returned radius. With
+    ``values=False`` only the gradients are kept (Phi is None): a static stiffness needs no more, and at
+    1e6 nodes the values are ~0.9 GB."""
     nodes = np.asarray(nodes, dtype=float)
     points = np.asarray(points, dtype=float)
     dim = nodes.shape[1]
@@ -797,8 +806,8 @@ def adaptive_shape_functions(nodes, points, radius, n_shape, basis="linear", wei
             failures = []
             blocks = _evaluate_blocks(nodes, points[:n_shape], rad, basis, weight, support, True, condition_limit,
                                       None, None if point_labels is None else point_labels[:n_shape], node_bits,
-                                      need=need, failures=failures)
-            shapes = _shape_csr(blocks, n_shape, len(nodes), dim, True, False)
+                                      need=need, failures=failures, values=values)
+            shapes = _shape_csr(blocks, n_shape, len(nodes), dim, True, False, values=values)
             if failures:                       # its rows (< n_shape) come before the others: still ascending
                 shapes = (None, None)
                 rows, cond, count = (np.concatenate([f, r]) for f, r in zip(failures[0], (rows, cond, count)))

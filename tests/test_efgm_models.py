@@ -219,3 +219,35 @@ def test_solver_record_names_what_ran_and_the_fallback():
     x, _ = solve_linear(S, b, method="cg", nodes=direct.model.nodes, info=info)
     assert info["requested"] == "cg" and info["fallback"] and info["solver"] == "mumps"
     assert np.linalg.norm(S @ x - b) <= 1e-8 * np.linalg.norm(b)
+
+
+def test_system_in_place_equals_the_copy_and_restores_k_bit_for_bit():
+    """The static solve adds K^b into K's own arrays (no 2 GB copy at 2e6 DOFs): inside the context the
+    system is exactly K + K^b of system(), afterwards K is exactly what it was; a K^b outside K's
+    pattern falls back to the copy, and the solve is unchanged (cantilever, penalty clamp)."""
+    import sys
+    from pathlib import Path
+    import scipy.sparse as sp
+    sys.path.insert(0, str(Path(__file__).parent))
+    from scenes import cantilever
+    from meshfree.efgm import _pattern_positions, discretize
+    model = discretize(cantilever(spacing=1.0))
+    ref_A, ref_b = model.system()
+    K0 = model.K.copy()
+    K0.sort_indices()
+    with model.system_in_place() as (A, b):
+        assert A is model.K and model.Kb.nnz > 0
+        assert (A != ref_A).nnz == 0 and np.array_equal(b, ref_b)
+    model.K.sort_indices()
+    assert np.array_equal(model.K.indptr, K0.indptr) and np.array_equal(model.K.indices, K0.indices)
+    assert np.array_equal(model.K.data, K0.data)                  # restored exactly, not K + Kb - Kb
+    n = model.K.shape[0]
+    outside = sp.csr_matrix(([1.0], ([0], [n - 1])), shape=(n, n))  # far corner: not coupled in K
+    assert _pattern_positions(model.K, outside) is None
+    model.Kb = model.Kb + outside
+    with model.system_in_place() as (A, b):
+        assert A is not model.K and abs(A[0, n - 1] - 1.0) < 1e-15
+    assert np.array_equal(model.K.data, K0.data)
+    r = meshfree.solve(cantilever(spacing=1.0))
+    U_ref = sp.linalg.spsolve(ref_A.tocsc(), ref_b)
+    assert np.linalg.norm(r.U - U_ref) < 1e-10 * np.linalg.norm(U_ref)

@@ -148,3 +148,20 @@ def test_blockwise_csr_equals_one_block_whatever_the_capacity_estimate(monkeypat
         assert np.array_equal(a.indptr, b.indptr) and np.array_equal(a.indices, b.indices)
         assert np.allclose(a.data, b.data, rtol=0, atol=1e-12 * abs(b.data).max())
     assert Phi.nnz == ref[0].nnz and len(Phi.data) == Phi.nnz
+
+
+def test_gradients_without_values_equal_the_full_evaluation():
+    """values=False (static stiffness: only gradients) gives the same gradients bit for bit, and no
+    values; the adaptive first check does the same."""
+    from meshfree.mls import adaptive_shape_functions
+    nodes, points, h = scattered(2, 400, seed=5)
+    Phi, grads = shape_functions(nodes, points, 2.0 * h)
+    none, only = shape_functions(nodes, points, 2.0 * h, values=False)
+    assert none is None and len(only) == 2
+    assert all((a != b).nnz == 0 and np.array_equal(a.indices, b.indices) for a, b in zip(only, grads))
+    radius, none, only = adaptive_shape_functions(nodes, points, np.full(len(nodes), 2.0 * h), len(points),
+                                                  values=False)
+    ref = shape_functions(nodes, points, radius)[1]
+    assert none is None and all((a != b).nnz == 0 for a, b in zip(only, ref))
+    with pytest.raises(ValueError, match="values=False"):
+        shape_functions(nodes, points, 2.0 * h, values=False, derivatives=False)
