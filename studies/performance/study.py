@@ -716,7 +716,12 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   orderings (METIS, SCOTCH, PORD, AMD) and block low-rank factorisation (13-17 s against 10 s for the
   Chebyshev-smoothed CG), other GAMG thresholds (0, 0.01, 0.05, 0.08), graph squaring, Chebyshev degrees
   and eigenvalue estimates, two SOR sweeps (14 iterations, slower), and GAMG built on K with weak entries
-  dropped (132+ iterations).
+  dropped (132+ iterations). Other AMG packages, CG at 3e5 DOFs (2026-12-13, same process): GAMG 8.8 s,
+  16 iterations; hypre BoomerAMG with HMIS coarsening and ext+i interpolation 9.7 s, 25; ML (smoothed
+  aggregation, rigid-body modes, SSOR levels) 10.6-11.5 s, 29-33; BoomerAMG with nodal coarsening 56 s at
+  7.5e4 DOFs. A forward SOR sweep before and a backward one after (a symmetric V-cycle at half the
+  smoothing cost) takes 21-22 iterations and was within the noise of the symmetric sweeps at 3e5 and
+  1.2e6 DOFs.
 - **Fresh memory.** {memory_text}
   The first solve at a size pays that rate for its whole peak (1.4 GB at 3e5 DOFs, 7 GB at 2e6); the
   repeated solves reuse what the first one freed. So the gap between the two totals grows with the size,
@@ -736,7 +741,12 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   eigenvectors has 0.2-0.3 times the RMS of their nodal values (a rigid translation: 1.73), i.e. nodal
   oscillations that the MLS approximation averages away cost little energy, and multigrid coarse spaces
   built from smooth modes do not represent them. So 3D solves stay direct, the sizes stop at 1.2e4 nodes
-  (3.6e4 DOFs: direct solve 21-27 s), and 1e5 nodes would need a solver for those modes.
+  (3.6e4 DOFs: direct solve 21-27 s), and 1e5 nodes would need a solver for those modes. The penalty
+  makes it worse but is not the whole story (CG + GAMG at 1.3e4 DOFs, 2026-12-13): 270 iterations with
+  the default alpha = 1e3 E/h, 148 with 1e2, 66 with 10, 150 with Nitsche's method instead; the shell
+  without any constraint (rigid-body modes projected out) takes 34 iterations at 4e3 DOFs and 61 at
+  1.3e4, so the count grows with the size even then. GAMG's aggregation (threshold 0.02-0.2, graph
+  squaring off) changes it by less than 20 %.
 """
     atomic_write_text(out / "README.md", text)
 
