@@ -40,12 +40,14 @@ def test_benchmark_quick_runs_and_fast_path_matches_loop():
     for key in ("scaling", "scaling_3d"):
         for r in summary[key]:
             assert "error" not in r and r["dofs"] > 0 and r["repeats"] >= 1, (key, r)
+            assert 0 < r["reference"]["dofs"] and 0 < r["reference_us_per_dof"] < 1e5, (key, r["reference"])
             for timings in (r["timings"], r["timings_first"]):
                 phases = sum(v for k, v in timings.items() if k != "total")
                 assert 0 < phases <= timings["total"] * (1 + 1e-9), (key, timings)
         for suffix in ("", "_first"):
             f = summary[f"{key}_flatness{suffix}"]
             assert f["max_over_min"] >= 1.0 and 0 <= f["plus_minus_percent"] < 100
+            assert f["normalised_max_over_min"] >= 1.0
     # the machine's memory write rates are measured (finite, positive) and printed in the README
     m = summary["memory_touch"]
     assert 0 < m["fresh_gb_per_s"] < 1e3 and 0 < m["recycled_gb_per_s"] < 1e3

@@ -363,8 +363,16 @@ def scene_at(h):
     from studies.tradeoff import problems
     tcfg = tomllib.loads(open({tradeoff!r}).read())
     return problems.build({problem!r}, tcfg, {cache!r}).scene(h)
-scene = scene_at({h!r})
-meshfree.solve(scene_at({warm_h!r}))           # warm-up at a small size: imports, PETSc initialisation
+scene, small = scene_at({h!r}), scene_at({warm_h!r})
+meshfree.solve(small)                          # warm-up at a small size: imports, PETSc initialisation
+def reference(n=3):                            # the small solve again: this process's speed of the moment
+    out = []
+    for _ in range(n):
+        t = time.perf_counter()
+        dofs = meshfree.solve(small).stats["dofs"]
+        out.append(time.perf_counter() - t)
+    return dofs, out
+ref_dofs, ref = reference()
 repeats = {reps}                               # solves after the first one at this size
 runs, peak = [], None
 reset_rss_high_water()
@@ -379,9 +387,10 @@ for i in range(1 + repeats):
         peak = [int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM")][0] / 1024.0
     if i >= 1 and runs[0]["total"] > {budget!r}:   # a long solve is repeated once
         break
+ref += reference()[1]                          # before and after: drift during the runs averages out
 median = lambda rs: {{k: float(np.median([x[k] for x in rs])) for k in rs[0]}}
 print(json.dumps({{"timings": median(runs[1:]), "timings_first": runs[0], **stats, "peak_rss_mb": peak,
-                  "repeats": len(runs) - 1}}))
+                  "repeats": len(runs) - 1, "reference": {{"dofs": ref_dofs, "total": float(np.median(ref))}}}}))
 """
 
 
@@ -392,7 +401,10 @@ def bench_scaling(spacings, bench, problem="cantilever", max_repeated_dofs=20000
     charged to any size. Then it solves at its size once ("first": a user's single solve, which touches
     fresh memory) and again, ``bench.repeats`` times up to ``single_above_dofs`` DOFs and once above
     ("repeated": the median; memory recycled within the process, as in a time loop or a sweep). Both are
-    recorded at every size, so the two flatness figures each compare like with like."""
+    recorded at every size, so the two flatness figures each compare like with like. Each process also
+    times the small solve 3 times before and 3 times after (the reference: median), so that each size's
+    cost can be divided by its own process's reference, a ratio measured in one process, which the
+    host's speed drift between processes (minutes apart) does not move."""
     out = []
     for h in spacings:
         dofs = int(round((48 / h + 1) * (12 / h + 1))) * 2 if problem == "cantilever" else 0
@@ -413,19 +425,25 @@ def bench_scaling(spacings, bench, problem="cantilever", max_repeated_dofs=20000
         rec["spacing"] = h
         rec["us_per_dof"] = {k: 1e6 * v / rec["dofs"] for k, v in rec["timings"].items()}
         rec["us_per_dof_first"] = {k: 1e6 * v / rec["dofs"] for k, v in rec["timings_first"].items()}
+        rec["reference_us_per_dof"] = 1e6 * rec["reference"]["total"] / rec["reference"]["dofs"]
         out.append(rec)
     return out
 
 
 def flatness(scaling, key="us_per_dof"):
     """Spread of the total cost per DOF (``key``: repeated solves, or ``us_per_dof_first``) over the
-    sizes: max / min and the +-% about their mid-range."""
-    v = [r[key]["total"] for r in scaling if "error" not in r]
-    if not v:
+    sizes: max / min and the +-% about their mid-range; the same for the cost per DOF divided by each
+    process's reference cost per DOF (``normalised_*``)."""
+    ok = [r for r in scaling if "error" not in r]
+    if not ok:
         return None
+    v = [r[key]["total"] for r in ok]
+    rel = [r[key]["total"] / r["reference_us_per_dof"] for r in ok]
     lo, hi = min(v), max(v)
     return {"min_us_per_dof": lo, "max_us_per_dof": hi, "max_over_min": hi / lo,
-            "plus_minus_percent": 100 * (hi - lo) / (hi + lo)}
+            "plus_minus_percent": 100 * (hi - lo) / (hi + lo),
+            "normalised_max_over_min": max(rel) / min(rel),
+            "normalised_plus_minus_percent": 100 * (max(rel) - min(rel)) / (max(rel) + min(rel))}
 
 
 MEMORY_PROBE = """
@@ -517,21 +535,24 @@ def ratio_table(summary):
     for key, title in (("scaling", "cost per DOF, 2D cantilever"), ("scaling_3d", "cost per DOF, 3D shell")):
         if key not in summary:
             continue
-        lines += ["", f"{title:<28}{'nodes':>9}{'dofs':>9}{'us/dof total':>14}{'(first)':>9}{'discretize':>12}"
-                  f"{'assemble':>10}{'solve':>8}{'peak MB':>9}  solver"]
+        lines += ["", f"{title:<28}{'nodes':>9}{'dofs':>9}{'us/dof total':>14}{'(first)':>9}{'(ref)':>8}"
+                  f"{'discretize':>12}{'assemble':>10}{'solve':>8}{'peak MB':>9}  solver"]
         for r in summary[key]:
             if "error" in r:
                 lines.append(f"  h={r['spacing']:<24g} failed: {r['error']}")
                 continue
             u = r["us_per_dof"]
             lines.append(f"  h={r['spacing']:<24g}{r['n_nodes']:>9}{r['dofs']:>9}{u['total']:>14.1f}"
-                         f"{r['us_per_dof_first']['total']:>9.1f}{u['discretize']:>12.1f}{u['assemble']:>10.1f}"
+                         f"{r['us_per_dof_first']['total']:>9.1f}{r['reference_us_per_dof']:>8.1f}"
+                         f"{u['discretize']:>12.1f}{u['assemble']:>10.1f}"
                          f"{u['solve']:>8.1f}{r['peak_rss_mb']:>9.0f}  {solver_label(r)}")
         for suffix, label in (("", "repeated solves"), ("_first", "first solve")):
             f = summary.get(f"{key}_flatness{suffix}")
             if f:
                 lines.append(f"  spread, {label}: {f['min_us_per_dof']:.1f} to {f['max_us_per_dof']:.1f} us/dof, "
-                             f"max/min {f['max_over_min']:.2f} (+-{f['plus_minus_percent']:.0f} %)")
+                             f"max/min {f['max_over_min']:.2f} (+-{f['plus_minus_percent']:.0f} %); divided by "
+                             f"the process's reference solve: max/min {f['normalised_max_over_min']:.2f} "
+                             f"(+-{f['normalised_plus_minus_percent']:.0f} %)")
     m = summary.get("memory_touch")
     if m:
         lines += ["", f"memory write rate of this machine: new to a process {m['fresh_gb_per_s']:.2f} GB/s, "
@@ -578,7 +599,8 @@ def targets(summary):
             lo, hi = ok[0]["n_nodes"], ok[-1]["n_nodes"]
             covered = lo <= 1.5e3 and hi >= 0.9 * top          # the target's range, 1e3 to `top` nodes
             rows.append((f"cost per DOF flat within +-30 % ({label}, 1e3 to 1e{int(np.log10(top))} nodes; {how})",
-                         f"{f['min_us_per_dof']:.0f} to {f['max_us_per_dof']:.0f} us/DOF (+-{f['plus_minus_percent']:.0f} %) "
+                         f"{f['min_us_per_dof']:.0f} to {f['max_us_per_dof']:.0f} us/DOF (+-{f['plus_minus_percent']:.0f} %; "
+                         f"+-{f['normalised_plus_minus_percent']:.0f} % relative to each process's reference solve) "
                          f"over {lo} to {hi} nodes" + ("" if covered else ", short of the target's range"),
                          (f["plus_minus_percent"] <= 30) if covered else (False if f["plus_minus_percent"] > 30 else None)))
     big = [r for r in summary.get("scaling", []) if "error" not in r and r["n_nodes"] >= 900_000]
@@ -705,7 +727,10 @@ What is measured:
   initialisation). The process solves at its size once, the **first solve** (what a user's single solve
   costs; peak RSS is taken after it), and then again: the **repeated solves** (median of
   {cfg['repeats']} up to {cfg['single_above_dofs']} DOFs, one above), whose memory the process has just freed.
-  Both are reported at every size, and each flatness figure compares like with like.
+  Both are reported at every size, and each flatness figure compares like with like. The sizes run
+  minutes apart, and this host's speed drifts by tens of percent over that time; so each process also
+  times the small solve (3 times before and 3 after its runs) and the spreads are also given for the cost
+  per DOF divided by that reference, a ratio measured within one process.
 
 Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and the figure):
 {growth_2d}
