@@ -41,6 +41,7 @@ def test_benchmark_quick_runs_and_fast_path_matches_loop():
         for r in summary[key]:
             assert "error" not in r and r["dofs"] > 0 and r["repeats"] >= 1, (key, r)
             assert 0 < r["reference"]["dofs"] and 0 < r["reference_us_per_dof"] < 1e5, (key, r["reference"])
+            assert 0 < r["reference"]["total_after"] < 1e3, (key, r["reference"])
             for timings in (r["timings"], r["timings_first"]):
                 phases = sum(v for k, v in timings.items() if k != "total")
                 assert 0 < phases <= timings["total"] * (1 + 1e-9), (key, timings)

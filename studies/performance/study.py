@@ -387,10 +387,11 @@ for i in range(1 + repeats):
         peak = [int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM")][0] / 1024.0
     if i >= 1 and runs[0]["total"] > {budget!r}:   # a long solve is repeated once
         break
-ref += reference()[1]                          # before and after: drift during the runs averages out
+after = reference()[1]                         # recorded only: after a large solve it can run slower
 median = lambda rs: {{k: float(np.median([x[k] for x in rs])) for k in rs[0]}}
 print(json.dumps({{"timings": median(runs[1:]), "timings_first": runs[0], **stats, "peak_rss_mb": peak,
-                  "repeats": len(runs) - 1, "reference": {{"dofs": ref_dofs, "total": float(np.median(ref))}}}}))
+                  "repeats": len(runs) - 1, "reference": {{"dofs": ref_dofs, "total": float(np.median(ref)),
+                                                         "total_after": float(np.median(after))}}}}))
 """
 
 
@@ -402,9 +403,11 @@ def bench_scaling(spacings, bench, problem="cantilever", max_repeated_dofs=20000
     fresh memory) and again, ``bench.repeats`` times up to ``single_above_dofs`` DOFs and once above
     ("repeated": the median; memory recycled within the process, as in a time loop or a sweep). Both are
     recorded at every size, so the two flatness figures each compare like with like. Each process also
-    times the small solve 3 times before and 3 times after (the reference: median), so that each size's
-    cost can be divided by its own process's reference, a ratio measured in one process, which the
-    host's speed drift between processes (minutes apart) does not move."""
+    times the small solve 3 times before its runs (the reference: median), so that each size's cost can
+    be divided by its own process's reference, a ratio measured in one process, which the host's speed
+    drift between processes (minutes apart) does not move. It times it 3 times after them too
+    (``total_after``, recorded, not used): after a 1.2e6-DOF solve the small one ran up to 30 % slower in
+    the same process, which would flatter the large sizes."""
     out = []
     for h in spacings:
         dofs = int(round((48 / h + 1) * (12 / h + 1))) * 2 if problem == "cantilever" else 0
@@ -729,8 +732,9 @@ What is measured:
   {cfg['repeats']} up to {cfg['single_above_dofs']} DOFs, one above), whose memory the process has just freed.
   Both are reported at every size, and each flatness figure compares like with like. The sizes run
   minutes apart, and this host's speed drifts by tens of percent over that time; so each process also
-  times the small solve (3 times before and 3 after its runs) and the spreads are also given for the cost
-  per DOF divided by that reference, a ratio measured within one process.
+  times the small solve 3 times before its runs, and the spreads are also given for the cost per DOF
+  divided by that reference, a ratio measured within one process. (The same small solve after the runs
+  is recorded as `reference.total_after` but not used: after a large solve it ran up to 30 % slower.)
 
 Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and the figure):
 {growth_2d}
