@@ -736,7 +736,7 @@ What is measured:
   {cfg['repeats']} up to {cfg['single_above_dofs']} DOFs, one above), whose memory the process has just freed.
   Both are reported at every size, and each flatness figure compares like with like; the target is judged
   on the repeated solves (medians), since a first solve is one sample, which one slow moment of this host
-  can double at the small sizes (in the committed run, h = 0.8: 62.7 us/DOF against 34-36 in the
+  can double at the small sizes (2026-12-13, one run: h = 0.8 at 62.7 us/DOF against 34-36 in the
   session's other two runs). The sizes run
   minutes apart, and this host's speed drifts by tens of percent over that time; so each process also
   times the small solve 3 times before its runs, and the spreads are also given for the cost per DOF
