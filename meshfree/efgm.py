@@ -236,7 +236,7 @@ def _pattern_positions(K, B):
     idx = np.repeat(start - offset, length) + np.arange(int(length.sum()), dtype=np.int64)
     keys_k = np.repeat(rows, length) * n + K.indices[idx]   # ascending: K's rows are sorted
     loc = np.searchsorted(keys_k, keys_b)
-    if np.any(loc >= len(keys_k)) or np.any(keys_k[np.minimum(loc, len(keys_k) - 1)] != keys_b):
+    if np.any(loc >= len(keys_k)) or np.any(keys_k[loc] != keys_b):      # the second only when all in range
         return None
     return idx[loc]
 
@@ -387,9 +387,8 @@ class EFGMModel:
         if pos is None:
             yield self.system()
             return
-        Kb = self.Kb
         saved = self.K.data[pos]                      # fancy indexing: a copy of the changed entries
-        self.K.data[pos] += Kb.data
+        self.K.data[pos] += self.Kb.data
         try:
             yield self.K, self.f + self.Rb
         finally:

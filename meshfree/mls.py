@@ -580,8 +580,8 @@ def shape_blocks(nodes, points, radius, basis="linear", weight="cubic", support=
                  derivatives=True, condition_limit=1e12, neighbours=None, point_labels=None, node_bits=None,
                  values=True):
     """Block form of :func:`shape_functions`: an iterator over point blocks yielding (start, stop,
-    index, mask, count, cols, values) - the padded neighbours and the CSR-ordered entries (see
-    :func:`_evaluate_blocks`)."""
+    index, mask, count, cols, entries) - the padded neighbours and the CSR-ordered entries, without the
+    shape function values if ``values=False`` (see :func:`_evaluate_blocks`)."""
     _check_inputs(basis, support)
     nodes = np.asarray(nodes, dtype=float)
     points = np.asarray(points, dtype=float)

@@ -759,9 +759,9 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   smoothing cost) takes 21-22 iterations and was within the noise of the symmetric sweeps at 3e5 and
   1.2e6 DOFs.
 - **Fresh memory.** {memory_text}
-  The first solve at a size pays that rate for its whole peak (1.4 GB at 3e5 DOFs, 7 GB at 2e6); the
-  repeated solves reuse what the first one freed. So the gap between the two totals grows with the size,
-  and the repeated solves show the method's own scaling. Measured at 3e5 DOFs (2026-12-12, same process):
+  The first solve at a size pays that rate for its whole peak (2026-12-13: 1.2 GB at 3e5 DOFs, 5.5 GB at
+  2e6); the repeated solves reuse what the first one freed. So the gap between the two totals grows with
+  the size, and the repeated solves show the method's own scaling. Measured at 3e5 DOFs (2026-12-12, same process):
   `scipy`'s BSR transpose inside K's assembly runs at 4.5 ns per entry into recycled memory and 12-48 ns
   into new memory. To keep the peak low, the shape functions and K are written once, into buffers sized
   from the rows seen so far (`meshfree.mls.Appender`), and the PETSc matrix shares K's arrays: the
