@@ -738,8 +738,11 @@ def set_rigid_body_near_null_space(M, nodes, PETSc):
 def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max_it=2000):
     """A ``configure`` for :func:`_petsc_solve`: CG with the PC ``pc_type`` and the PETSc ``options``
     (keys without prefix) under ``prefix``, the rigid-body near-null space of ``nodes`` (if given),
-    relative tolerance ``tol``. The matrix is flagged SPD (CG assumes it anyway), which spares GAMG
-    symmetrising its graph."""
+    relative tolerance ``tol`` on the true residual |b - A x| / |b| (PETSc's CG default, the preconditioned
+    residual, ran 40 iterations to 9e-8 true residual on the 3D cantilever at 1.5e4 DOFs and reached 6e-7 at
+    3.1e5 DOFs, near solve_linear's 1e-6 rejection: the penalty rows dominate the true residual and the
+    preconditioner hides them; the true residual to 1e-10 took 56 there and 15 instead of 16 in 2D). The
+    matrix is flagged SPD (CG assumes it anyway), which spares GAMG symmetrising its graph."""
     def configure(ksp, M, PETSc):
         M.setOption(PETSc.Mat.Option.SPD, True)
         if nodes is not None:
@@ -752,6 +755,7 @@ def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max
         ksp.setType("cg")
         ksp.getPC().setType(pc_type)
         ksp.setTolerances(rtol=tol, atol=0.0, max_it=max_it)
+        ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
         ksp.setFromOptions()
 
     return configure

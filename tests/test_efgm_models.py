@@ -251,3 +251,33 @@ def test_system_in_place_equals_the_copy_and_restores_k_bit_for_bit():
     r = meshfree.solve(cantilever(spacing=1.0))
     U_ref = sp.linalg.spsolve(ref_A.tocsc(), ref_b)
     assert np.linalg.norm(r.U - U_ref) < 1e-10 * np.linalg.norm(U_ref)
+
+
+def test_cantilever_3d_example_bends_like_a_beam_and_cg_iterations_stay_low():
+    """The 3D scene of the cost-per-DOF benchmark (examples/cantilever_3d.toml, 4 x 1 x 1, total shear
+    load 1 at the free end). Tip deflection against Timoshenko beam theory, P L^3 / (3 E I) + P L / (k G A)
+    = 0.2685 (the clamped face also stops the section's Poisson contraction, so the block is a little
+    stiffer: measured 0.2619 at h = 0.25, 0.2634 at h = 0.125); the 2x2x2 Gauss cells are fine enough
+    (order 4 moves the deflection by 0.2 % at h = 0.25, under half of what refining to 0.125 does); CG + GAMG equals the direct solve, in few
+    iterations that grow slowly with refinement (true residual 1e-10: measured 42 at h = 0.25, 50 at h = 0.125)."""
+    pytest.importorskip("petsc4py")
+    from pathlib import Path
+    path = Path(__file__).parents[1] / "examples" / "cantilever_3d.toml"
+    base = meshfree.Scene.from_toml(path)
+    E, nu, L, I = 1000.0, 0.3, 4.0, 1.0 / 12
+    beam = L ** 3 / (3 * E * I) + L / (5 / 6 * E / (2 * (1 + nu)))
+    tip = np.array([[4.0, 0.5, 0.5]])
+    deflection, iterations = {}, {}
+    for h in (0.25, 0.125):
+        direct = meshfree.solve(base.with_overrides(spacing=h, solver__method="direct"))
+        cg = meshfree.solve(base.with_overrides(spacing=h, solver__method="cg"))
+        assert cg.stats["solver"]["solver"] == "cg_gamg" and not cg.stats["solver"]["fallback"]
+        assert np.linalg.norm(cg.U - direct.U) < 1e-7 * np.linalg.norm(direct.U)
+        deflection[h] = -direct.displacement(tip)[0, 2]
+        iterations[h] = cg.stats["solver"]["iterations"]
+        assert direct.stats["n_quadrature"] <= 8 * direct.stats["n_nodes"]       # 2x2x2 points per cell
+    assert 0.96 * beam < deflection[0.25] < deflection[0.125] < beam
+    assert deflection[0.125] - deflection[0.25] < 0.01 * beam
+    assert iterations[0.125] <= 60 and iterations[0.125] - iterations[0.25] <= 12, iterations
+    order4 = meshfree.solve(base.with_overrides(spacing=0.25, quadrature_order=4))
+    assert abs(-order4.displacement(tip)[0, 2] - deflection[0.25]) < 0.5 * (deflection[0.125] - deflection[0.25])

@@ -353,16 +353,12 @@ def bench_problems(pcfg, bench, quick):
 
 # ----------------------------------------------------------------------------- cost per DOF
 WORKER = """
-import json, sys, time, tomllib
+import json, sys, time
 import numpy as np
 import meshfree
 from meshfree.results import reset_rss_high_water
 def scene_at(h):
-    if {problem!r} == "cantilever":
-        return meshfree.Scene.from_toml({path!r}).with_overrides(spacing=h)
-    from studies.tradeoff import problems
-    tcfg = tomllib.loads(open({tradeoff!r}).read())
-    return problems.build({problem!r}, tcfg, {cache!r}).scene(h)
+    return meshfree.Scene.from_toml({path!r}).with_overrides(spacing=h)
 scene, small = scene_at({h!r}), scene_at({warm_h!r})
 meshfree.solve(small)                          # warm-up at a small size: imports, PETSc initialisation
 def reference(n=3):                            # the small solve again: this process's speed of the moment
@@ -395,8 +391,9 @@ print(json.dumps({{"timings": median(runs[1:]), "timings_first": runs[0], **stat
 """
 
 
-def bench_scaling(spacings, bench, problem="cantilever", max_repeated_dofs=20000, warmup_spacing=1.0):
-    """Cost per DOF of one EFGM solve, everything included, each size in its own process. Every process
+def bench_scaling(spacings, bench, scene=CANTILEVER, max_repeated_dofs=20000, warmup_spacing=1.0):
+    """Cost per DOF of one EFGM solve of the scene file ``scene`` at each spacing, everything included,
+    each size in its own process. Every process
     first solves the problem once at ``warmup_spacing`` (small), so that one-time costs (imports, PETSc
     initialisation, first calls: ~1 s, 2x the discretize phase at 3e5 DOFs when timed cold) are not
     charged to any size. Then it solves at its size once ("first": a user's single solve, which touches
@@ -409,19 +406,19 @@ def bench_scaling(spacings, bench, problem="cantilever", max_repeated_dofs=20000
     (``total_after``, recorded, not used): after a 1.2e6-DOF solve the small one ran up to 30 % slower in
     the same process, which would flatter the large sizes."""
     out = []
+    scene = Path(scene) if Path(scene).is_absolute() else REPO / scene
+    name = meshfree.Scene.from_toml(scene).name
     for h in spacings:
-        dofs = int(round((48 / h + 1) * (12 / h + 1))) * 2 if problem == "cantilever" else 0
+        at = meshfree.Scene.from_toml(scene).with_overrides(spacing=h)
+        dofs = len(at.node_positions()) * at.dim
         reps = bench.repeats_for(dofs) if dofs > max_repeated_dofs else bench.repeats
-        code = WORKER.format(path=str(CANTILEVER), h=float(h), warm_h=float(warmup_spacing), reps=reps,
-                             problem=problem, budget=20.0,
-                             tradeoff=str(REPO / "studies" / "tradeoff" / "config.toml"),
-                             cache=str(REPO / "results" / "_cache" / "tradeoff"))
+        code = WORKER.format(path=str(scene), h=float(h), warm_h=float(warmup_spacing), reps=reps, budget=20.0)
         proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True)
         if proc.returncode != 0:
             out.append({"spacing": h, "error": proc.stderr.strip().splitlines()[-1:]})
             continue
         rec = json.loads(proc.stdout.strip().splitlines()[-1])
-        case = f"scaling_{problem}_h{h:g}"
+        case = f"scaling_{name}_h{h:g}"
         for suffix, key, n in (("", "timings", rec["repeats"]), ("_first", "timings_first", 1)):
             for phase, sec in rec[key].items():
                 bench.add(case + suffix, "efgm", rec["n_nodes"], rec["dofs"], rec["nnz"], phase, sec, n)
@@ -535,7 +532,7 @@ def ratio_table(summary):
     for name, s in summary["solvers"].items():
         lines.append(f"{name:<22}" + "".join(f"{s[k]['seconds']:>19.3f}s" if k in s else f"{'-':>20}"
                                              for k in SOLVER_COLUMNS))
-    for key, title in (("scaling", "cost per DOF, 2D cantilever"), ("scaling_3d", "cost per DOF, 3D shell")):
+    for key, title in (("scaling", "cost per DOF, 2D cantilever"), ("scaling_3d", "cost per DOF, 3D cantilever")):
         if key not in summary:
             continue
         lines += ["", f"{title:<28}{'nodes':>9}{'dofs':>9}{'us/dof total':>14}{'(first)':>9}{'(ref)':>8}"
@@ -629,7 +626,7 @@ def figure(summary, out):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
-    for ax, key, title in ((axes[0], "scaling", "2D cantilever"), (axes[1], "scaling_3d", "3D spherical shell")):
+    for ax, key, title in ((axes[0], "scaling", "2D cantilever"), (axes[1], "scaling_3d", "3D cantilever")):
         ok = [r for r in summary.get(key, []) if "error" not in r]
         if not ok:
             continue
@@ -818,9 +815,9 @@ def main(argv=None):
                                             q.get("fem_spacings", cfg["accuracy"]["fem_spacings"]))),
         ("problems", lambda: bench_problems(cfg["problems"], bench, args.quick)),
         ("scaling", lambda: bench_scaling(q.get("scaling_spacings", cfg["scaling"]["spacings"]), bench,
-                                          warmup_spacing=cfg["scaling"]["warmup_spacing"])),
+                                          cfg["scaling"]["scene"], warmup_spacing=cfg["scaling"]["warmup_spacing"])),
         ("scaling_3d", lambda: bench_scaling(q.get("scaling_3d_spacings", cfg["scaling_3d"]["spacings"]), bench,
-                                             problem=cfg["scaling_3d"]["problem"],
+                                             cfg["scaling_3d"]["scene"],
                                              warmup_spacing=cfg["scaling_3d"]["warmup_spacing"])),
         ("kalman", lambda: bench_kalman(bench)),
     ]
