@@ -653,10 +653,12 @@ def solver_info(requested, solver, iterations, fallback, relative_residual):
 
 
 AMG_MIN_NNZ = 15_000_000
-# 3D EFGM (dilation 2: ~580 nonzeros per row) converges slowly under GAMG with a penalty constraint
-# (spherical shell, 3.6e4 DOFs, 2.1e7 nonzeros: MUMPS 34 s, CG + GAMG >100 s, 300+ iterations; the
-# iterations drop 4x with alpha_factor 10 instead of 1e3), so 3D stays direct up to this size;
-# studies/performance/solver_3d.py compares GAMG, BoomerAMG, Jacobi and SSOR with MUMPS
+# 3D EFGM (dilation 2: ~550-650 nonzeros per row) under GAMG depends on the problem: the penalty-clamped
+# spherical shell converges slowly (3.6e4 DOFs, 2.1e7 nonzeros: MUMPS 34 s, CG + GAMG >100 s, 300+
+# iterations; 4x fewer with alpha_factor 10 instead of 1e3), the clamped cantilever block of
+# examples/cantilever_3d.toml well (5.6e4 DOFs, 3.4e7 nonzeros: MUMPS 31 s, CG + GAMG 22 s, 43 iterations;
+# 46 at 3.1e5 DOFs; MUMPS peak 3.0 GB at 5.6e4 DOFs). So 3D stays direct up to this size;
+# studies/performance/solver_3d.py compares GAMG, BoomerAMG, Jacobi and SSOR with MUMPS on the shell
 AMG_MIN_NNZ_3D = 60_000_000
 
 

@@ -592,7 +592,7 @@ def shape_blocks(nodes, points, radius, basis="linear", weight="cubic", support=
 
 def shape_functions(nodes, points, radius, basis="linear", weight="cubic", support="circle", *,
                     derivatives=True, condition_limit=1e12, neighbours=None, point_labels=None,
-                    node_bits=None, tree=None, values=True):
+                    node_bits=None, values=True):
     """MLS shape functions and gradients at ``points``.
 
     nodes (n_nodes, dim), points (n_points, dim); radius scalar or (n_nodes,) (circle) or
@@ -601,8 +601,7 @@ def shape_functions(nodes, points, radius, basis="linear", weight="cubic", suppo
     matrices share their index arrays, so do not change one's sparsity pattern in place. With
     ``values=False`` Phi is None: only the gradients are computed and stored.
     Raises SingularMomentError naming the first point whose moment matrix has fewer neighbours than
-    basis terms or a condition number above ``condition_limit``. ``tree`` is accepted for
-    compatibility (the neighbour search uses its own cell grid).
+    basis terms or a condition number above ``condition_limit``.
     """
     if not (values or derivatives):
         raise ValueError("shape_functions: values=False needs derivatives=True (nothing to compute)")
@@ -669,7 +668,7 @@ def _shape_csr(blocks, n_points, n_nodes, dim, derivatives, check_canonical, val
     return Phi, [_csr(d, indices, indptr, shape, canonical) for d in data[int(values):]]
 
 
-def find_neighbours(nodes, points, radius, support="circle", tree=None, point_labels=None, node_bits=None):
+def find_neighbours(nodes, points, radius, support="circle", *, point_labels=None, node_bits=None):
     """Nodes whose support covers each point: circle |x - x_I| < d_I or, for rectangles, every
     |x_k - x_Ik| < d_Ik. With ``point_labels`` (n_points,) and ``node_bits`` (n_nodes,) integer bitmasks,
     only nodes visible to the point's material are kept (node_bits >> label & 1) - the paper's visibility.
