@@ -659,19 +659,22 @@ def solver_label(run):
     return text + (" (CG failed)" if sv["fallback"] else "")
 
 
-def growth_text(summary):
-    """The 2D cost-per-DOF phases at the ends of each solver's range, from this run's scaling table."""
-    runs = [r for r in summary.get("scaling", []) if "error" not in r]
+def growth_text(summary, key="scaling"):
+    """The cost-per-DOF phases at the ends of each solver's range, from this run's scaling table
+    (``key`` "scaling": 2D, "scaling_3d": 3D)."""
+    runs = [r for r in summary.get(key, []) if "error" not in r]
+    label3 = key == "scaling_3d"
     if not runs:
-        return "- (no 2D scaling runs)"
+        return f"- (no {'3D' if label3 else '2D'} scaling runs)"
     rng = lambda rs, k: (f"{min(r['us_per_dof'][k] for r in rs):.0f}-{max(r['us_per_dof'][k] for r in rs):.0f}"
                          if len(rs) > 1 else f"{rs[0]['us_per_dof'][k]:.0f}")
     dofs = lambda rs: f"{min(r['dofs'] for r in rs):.1e} to {max(r['dofs'] for r in rs):.1e} DOFs"
     # grouped by the solver each run recorded (solve_linear's choice, fallbacks included)
     amg = [r for r in runs if r["solver"]["solver"].startswith("cg")]
     direct = [r for r in runs if not r["solver"]["solver"].startswith("cg")]
-    lines = [f"- **Solve.** Direct (MUMPS) below {efgm.AMG_MIN_NNZ:.1e} nonzeros, CG + GAMG (rigid-body near-null "
-             f"space) above. In us/DOF:"]
+    threshold = efgm.AMG_MIN_NNZ_3D if label3 else efgm.AMG_MIN_NNZ
+    lines = [f"- **{'3D' if label3 else 'Solve'}.** Direct (MUMPS) below {threshold:.1e} nonzeros, CG + GAMG "
+             f"(rigid-body near-null space) above. In us/DOF:"]
     for label, rs in (("direct", direct), ("CG + GAMG", amg)):
         if rs:
             its = sorted({r["solver"]["iterations"] for r in rs if r["solver"]["iterations"]})
@@ -690,6 +693,7 @@ def write_readme(out, summary, cfg):
     table = "\n".join(f"| {t} | {m} | {mark[ok]} |" for t, m, ok in rows)
     quick = " (quick mode: small sizes, not the targets' sizes)" if summary["quick"] else ""
     growth_2d = growth_text(summary)
+    growth_3d = growth_text(summary, "scaling_3d")
     m = summary.get("memory_touch")
     memory_text = ("(not measured in this run)" if not m else
                    f"This machine writes memory new to a process at {m['fresh_gb_per_s']:.2f} GB/s and memory the "
@@ -766,20 +770,27 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   1.2e6 DOFs): numpy without huge pages (`NUMPY_MADVISE_HUGEPAGE=0`: new memory faster, then assembly and
   solve slower from TLB misses; -19 % at 3e5, +6 % at 1.2e6), glibc without `mmap` (`MALLOC_MMAP_MAX_=0`),
   smaller quadrature blocks in the assembly (fewer page faults, more window overlap: same time).
-- **3D.** ~540-580 nonzeros per row (dilation 2); assembly dominates up to 1.3e4 DOFs. No iterative solver
-  beats MUMPS on the penalty-constrained shell (`python -m studies.performance.solver_3d`, 1.3e4 DOFs,
-  2026-12-12: MUMPS 3.7 s; CG + GAMG with SSOR-smoothed levels 270 iterations, 19 s; with Chebyshev/Jacobi
-  319, 32 s; GAMG with a wide Chebyshev interval 110, 29 s; BoomerAMG 274, 23 s; SSOR 385, 10 s; Jacobi 887,
-  17 s). The lowest modes of the Jacobi-scaled matrix are not smooth: the MLS field of the lowest
-  eigenvectors has 0.2-0.3 times the RMS of their nodal values (a rigid translation: 1.73), i.e. nodal
-  oscillations that the MLS approximation averages away cost little energy, and multigrid coarse spaces
-  built from smooth modes do not represent them. So 3D solves stay direct, the sizes stop at 1.2e4 nodes
-  (3.6e4 DOFs: direct solve 21-27 s), and 1e5 nodes would need a solver for those modes. The penalty
-  makes it worse but is not the whole story (CG + GAMG at 1.3e4 DOFs, 2026-12-13): 270 iterations with
-  the default alpha = 1e3 E/h, 148 with 1e2, 66 with 10, 150 with Nitsche's method instead; the shell
-  without any constraint (rigid-body modes projected out) takes 34 iterations at 4e3 DOFs and 61 at
-  1.3e4, so the count grows with the size even then. GAMG's aggregation (threshold 0.02-0.2, graph
-  squaring off) changes it by less than 20 %.
+{growth_3d}
+  The 3D scene is the cantilever block of `examples/cantilever_3d.toml` (4 x 1 x 1, clamped by the penalty
+  method, end traction), with grid nodes and 2 x 2 x 2 Gauss points on cells of size h (`scheme =
+  "conforming"`): the paper's background cells put O(sqrt(n)) points on each node in 3D (184 per node at
+  425 nodes, 443 at 2673). Dilation 2 gives ~550-650 nonzeros per row, so assembly dominates at the small
+  sizes and the solve at the large ones. CG converges on the true residual (|b - A x| <= 1e-10 |b|).
+  The 3D direct/AMG threshold is set by another scene: on the penalty-constrained spherical shell of
+  `studies/tradeoff` no iterative solver beats MUMPS (`python -m studies.performance.solver_3d`, 1.3e4
+  DOFs, 2026-12-12: MUMPS 3.7 s; CG + GAMG with SSOR-smoothed levels 270 iterations, 19 s; with
+  Chebyshev/Jacobi 319, 32 s; BoomerAMG 274, 23 s; SSOR 385, 10 s; Jacobi 887, 17 s). The lowest modes
+  of its Jacobi-scaled matrix are not smooth: the MLS field of the lowest eigenvectors has 0.2-0.3 times
+  the RMS of their nodal values (a rigid translation: 1.73), i.e. nodal oscillations that the MLS
+  approximation averages away cost little energy, and multigrid coarse spaces built from smooth modes do
+  not represent them. The penalty makes it worse but is not the whole story (2026-12-13): 270 iterations
+  with the default alpha = 1e3 E/h, 148 with 1e2, 66 with 10, 150 with Nitsche's method; the shell with
+  no constraint at all (rigid-body modes projected out) takes 34 iterations at 4e3 DOFs and 61 at 1.3e4.
+  On the block the same CG + GAMG converges: 42 iterations at 1.3e3 DOFs, 50 at 8e3
+  (`tests/test_efgm_models.py`), the counts of the table above at 2e5-3e5 DOFs; it beat MUMPS at 5.6e4
+  DOFs (2026-12-13, same process, 3.4e7 nonzeros: MUMPS 31 s and 3.0 GB peak, CG 22 s with the
+  preconditioned-residual criterion, 43 iterations). Tried on the block without gain (1.5e4 DOFs): GAMG thresholds 0.1-0.3 and no
+  graph squaring (33-94 iterations, setup up to 113 s), Chebyshev/Jacobi levels (117 iterations).
 """
     atomic_write_text(out / "README.md", text)
 
