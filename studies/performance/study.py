@@ -684,6 +684,13 @@ def growth_text(summary, key="scaling"):
             lines.append(f"  {label}{span}, {dofs(rs)}: solve {rng(rs, 'solve')}, discretize {rng(rs, 'discretize')}, "
                          f"assemble {rng(rs, 'assemble')}, total {rng(rs, 'total')} (first solve "
                          + (f"{min(first):.0f}-{max(first):.0f})." if len(rs) > 1 else f"{first[0]:.0f})."))
+    per_row = [r["nnz"] / r["dofs"] for r in runs]
+    build = [1e3 * (r["us_per_dof"]["discretize"] + r["us_per_dof"]["assemble"]) / n for r, n in zip(runs, per_row)]
+    solve = [1e3 * r["us_per_dof"]["solve"] / n for r, n in zip(runs, per_row)]
+    lines.append(f"  Per nonzero of K (rows hold {min(per_row):.0f}-{max(per_row):.0f}, more as the boundary layer "
+                 f"thins): discretize + assemble {min(build):.0f}-{max(build):.0f} ns (max/min "
+                 f"{max(build) / min(build):.2f}), solve {min(solve):.0f}-{max(solve):.0f} ns (max/min "
+                 f"{max(solve) / min(solve):.2f}).")
     return "\n".join(lines)
 
 
@@ -776,6 +783,13 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   "conforming"`): the paper's background cells put O(sqrt(n)) points on each node in 3D (184 per node at
   425 nodes, 443 at 2673). Dilation 2 gives ~550-650 nonzeros per row, so assembly dominates at the small
   sizes and the solve at the large ones. CG converges on the true residual (|b - A x| <= 1e-10 |b|).
+  So the 3D spread has two causes, both visible per nonzero above: a row couples more nodes as h falls
+  (at h = 0.167 the block is 6 nodes thick and the supports reach 2 h), and the solve, whose cost per
+  nonzero grows, as a direct 3D factorisation's does, up to the switch to CG + GAMG, whose iteration
+  count grows slowly. Tried on the block at 5.6e4 DOFs without gain (2026-12-17, same process, setup +
+  solve 19-21 s for every variant): Chebyshev smoothing with SOR (1, 2, 3 steps: 49, 28, 21 iterations
+  against 62), two SOR sweeps (44), GAMG thresholds 0 and -1 (66), a W-cycle (62); tolerance 1e-8
+  instead of 1e-10 takes 50 iterations (-12 %) and moves the solution by 1e-11 relative.
   The 3D direct/AMG threshold is set by another scene: on the penalty-constrained spherical shell of
   `studies/tradeoff` no iterative solver beats MUMPS (`python -m studies.performance.solver_3d`, 1.3e4
   DOFs, 2026-12-12: MUMPS 3.7 s; CG + GAMG with SSOR-smoothed levels 270 iterations, 19 s; with
