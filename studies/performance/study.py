@@ -789,7 +789,12 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   count grows slowly. Tried on the block at 5.6e4 DOFs without gain (2026-12-17, same process, setup +
   solve 19-21 s for every variant): Chebyshev smoothing with SOR (1, 2, 3 steps: 49, 28, 21 iterations
   against 62), two SOR sweeps (44), GAMG thresholds 0 and -1 (66), a W-cycle (62); tolerance 1e-8
-  instead of 1e-10 takes 50 iterations (-12 %) and moves the solution by 1e-11 relative.
+  instead of 1e-10 takes 50 iterations (-12 %) and moves the solution by 1e-11 relative. GAMG coarsens
+  those 56355 DOFs to 648 in one step (aggregates of ~170 nodes: a node couples to ~200 others), but a
+  finer coarse space does not help: threshold 0.1 (first coarse level 2004 DOFs) takes 75 iterations and
+  29 s, threshold 0.2 (8148 DOFs) 92 and 91 s, no graph squaring (4470 DOFs) 60 and 39 s. So the
+  iterations are not limited by the coarse grid's size but, as on the shell, by low-energy modes that
+  neither SOR nor a coarse space of smooth modes reduces.
   The 3D direct/AMG threshold is set by another scene: on the penalty-constrained spherical shell of
   `studies/tradeoff` no iterative solver beats MUMPS (`python -m studies.performance.solver_3d`, 1.3e4
   DOFs, 2026-12-12: MUMPS 3.7 s; CG + GAMG with SSOR-smoothed levels 270 iterations, 19 s; with
