@@ -795,7 +795,7 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   29 s, threshold 0.2 (8148 DOFs) 92 and 91 s, no graph squaring (4470 DOFs) 60 and 39 s. So the
   iterations are not limited by the coarse grid's size; adding 3-12 near-null vectors relaxed from random
   by 10-30 SOR sweeps to the rigid-body modes (adaptive aggregation) takes 51-56 iterations against 56 at
-  1.5e4 DOFs. Incomplete Cholesky helps on the block and hurts on the shell (2026-12-17, same process,
+  1.5e4 DOFs. Incomplete Cholesky helps on the block, not on the shell (2026-12-17, same process,
   setup + solve): ICC(0) as the levels' smoother (Chebyshev) takes 23, 31 and 36 iterations at 1.5e4,
   5.6e4 and 2e5 DOFs, 2.9, 15.4 and 67 s against 4.0, 19.9 and 82 s; CG with ICC(0) alone 67, 121 and
   251 iterations, 1.6, 10.5 and 76 s (and MUMPS 17 s at 5.6e4 in the benchmark run). On the shell at
