@@ -656,9 +656,10 @@ AMG_MIN_NNZ = 15_000_000
 # 3D EFGM (dilation 2: ~550-650 nonzeros per row) under GAMG depends on the problem: the penalty-clamped
 # spherical shell converges slowly (3.6e4 DOFs, 2.1e7 nonzeros: MUMPS 34 s, CG + GAMG >100 s, 300+
 # iterations; 4x fewer with alpha_factor 10 instead of 1e3), the clamped cantilever block of
-# examples/cantilever_3d.toml well (5.6e4 DOFs, 3.4e7 nonzeros: MUMPS 31 s, CG + GAMG 22 s, 43 iterations;
-# 46 at 3.1e5 DOFs; MUMPS peak 3.0 GB at 5.6e4 DOFs). So 3D stays direct up to this size;
-# studies/performance/solver_3d.py compares GAMG, BoomerAMG, Jacobi and SSOR with MUMPS on the shell
+# examples/cantilever_3d.toml well (5.6e4 DOFs, 3.4e7 nonzeros: MUMPS 17-31 s and 3.0 GB peak, CG + GAMG
+# 19-22 s; 62 iterations to a true residual of 1e-10 there, 75 at 3.1e5 DOFs). So 3D stays direct up to
+# this size; studies/performance/solver_3d.py compares GAMG, BoomerAMG, Jacobi and SSOR with MUMPS on the
+# shell, and results/performance/README.md lists the variants measured on the block
 AMG_MIN_NNZ_3D = 60_000_000
 
 
