@@ -189,13 +189,6 @@ class _NodeGrid:
         return total, position
 
 
-def _segment_arange(length):
-    """Concatenation of arange(l) for l in length."""
-    total = int(length.sum())
-    ends = np.cumsum(length)
-    return np.arange(total) - np.repeat(ends - length, length)
-
-
 class _Support:
     """Node data for repeated neighbour searches and weight evaluations with fixed supports."""
 
@@ -228,7 +221,6 @@ class _Support:
         g = self.grid
         m = len(points)
         total, pos = g.candidates(points, self.reach, self.reach[0] if self.support == "circle" else None)
-        row = np.repeat(np.arange(m), total)
         if self.support == "circle":
             d2 = 0.0
             for d in range(self.dim):
@@ -242,16 +234,22 @@ class _Support:
             for d in range(self.dim):
                 keep &= np.abs(np.repeat(points[:, d], total) - g.sorted_coords[d][pos]) < g.sorted_rad[pos, d]
         if labels is not None:
-            keep &= ((g.sorted_bits[pos] >> labels[row]) & 1).astype(bool)
-        row, node = row[keep], g.sorted_index[pos[keep]]
-        count = np.bincount(row, minlength=m)
+            keep &= ((g.sorted_bits[pos] >> np.repeat(labels, total)) & 1).astype(bool)
+        kept = np.concatenate(([0], np.cumsum(keep)))
+        ends = np.cumsum(total)
+        count = kept[ends] - kept[ends - total]
+        # rows are contiguous runs of the flat candidates: with the key row * n + node, one stable sort
+        # of the flat keys sorts the nodes within each row (timsort merges the cell-sorted runs), which
+        # is cheaper than sorting a padded (m, width) array row by row
+        base = np.repeat(np.arange(m, dtype=np.int64) * self.n, count)
+        key = g.sorted_index[pos[keep]] + base
+        key.sort(kind="stable")
+        key -= base
         width = max(int(count.max()) if m else 0, 1)
-        key = np.full((m, width), self.n, dtype=node.dtype)
-        key[row, _segment_arange(count)] = node
-        key.sort(axis=1)
-        mask = key < self.n
-        key *= mask                                   # padding -> node 0 (kept in the node index dtype)
-        return key, mask, count, len(pos) / max(m, 1)
+        mask = np.arange(width) < count[:, None]
+        index = np.zeros((m, width), dtype=g.sorted_index.dtype)
+        index[mask] = key
+        return index, mask, count, len(pos) / max(m, 1)
 
     def weights(self, points, index, mask, weight, derivatives):
         """Weights w (m, k), their x-derivatives [dim x (m, k)] (or None), x - x_I [dim x (m, k)]."""

@@ -165,3 +165,32 @@ def test_gradients_without_values_equal_the_full_evaluation():
     assert none is None and all((a != b).nnz == 0 for a, b in zip(only, ref))
     with pytest.raises(ValueError, match="values=False"):
         shape_functions(nodes, points, 2.0 * h, values=False, derivatives=False)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("support", ["circle", "rectangle"])
+def test_neighbour_lists_equal_a_brute_force_search(dim, support):
+    """find_neighbours (cell grid, ball-chord cut, one flat sort) against every node-point distance:
+    same nodes per point, ascending, padding last and 0; with variable radii and visibility bits."""
+    from meshfree.mls import find_neighbours
+    rng = np.random.default_rng(3 + dim)
+    n = 1500 if dim == 2 else 3000
+    nodes = rng.random((n, dim))
+    points = rng.uniform(-0.1, 1.1, (2500, dim))         # some outside the nodes' box
+    h = n ** (-1.0 / dim)
+    radius = 2.0 * h * rng.uniform(0.7, 1.4, (n, dim) if support == "rectangle" else n)
+    labels = rng.integers(0, 2, len(points))
+    bits = rng.choice([1, 2, 3], n, p=[0.2, 0.2, 0.6])
+    for kw in ({}, {"point_labels": labels, "node_bits": bits}):
+        nb = find_neighbours(nodes, points, radius, support, **kw)
+        diff = points[:, None, :] - nodes[None, :, :]
+        rad = radius[None, :] if support == "circle" else radius[None, :, :]
+        cover = (np.sqrt((diff ** 2).sum(-1)) < rad) if support == "circle" else np.all(np.abs(diff) < rad, -1)
+        if kw:
+            cover &= ((bits[None, :] >> labels[:, None]) & 1).astype(bool)
+        assert np.array_equal(nb.count, cover.sum(1))
+        assert nb.count.min() == 0 and nb.count.max() > 10          # empty rows and full rows both occur
+        for i in range(len(points)):
+            c = nb.count[i]
+            assert np.array_equal(nb.index[i, :c], np.flatnonzero(cover[i]))
+            assert nb.mask[i, :c].all() and not nb.mask[i, c:].any() and not nb.index[i, c:].any()
