@@ -799,8 +799,9 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   setup + solve): ICC(0) as the levels' smoother (Chebyshev) takes 23, 31 and 36 iterations at 1.5e4,
   5.6e4 and 2e5 DOFs, 2.9, 15.4 and 67 s against 4.0, 19.9 and 82 s; CG with ICC(0) alone 67, 121 and
   251 iterations, 1.6, 10.5 and 76 s (and MUMPS 17 s at 5.6e4 in the benchmark run). On the shell at
-  1.3e4 DOFs the same two take 729 and 1370 iterations, 26 and 19 s, against 19 s for the SOR-smoothed
-  GAMG and 4.2 s for MUMPS. The shell is the cardiac-like geometry (a thick-walled closed surface), so
+  1.3e4 DOFs the same two take 729 and 1370 iterations, 26 and 19 s, against 12 s (246 iterations) for
+  the SOR-smoothed GAMG and 4.2 s for MUMPS (same session; without the rigid-body near-null space GAMG
+  takes 241). The shell is the cardiac-like geometry (a thick-walled closed surface), so
   the SOR-smoothed GAMG stays the one iterative method.
   The 3D direct/AMG threshold is set by another scene: on the penalty-constrained spherical shell of
   `studies/tradeoff` no iterative solver beats MUMPS (`python -m studies.performance.solver_3d`, 1.3e4
