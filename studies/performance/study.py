@@ -663,17 +663,17 @@ def growth_text(summary, key="scaling"):
     """The cost-per-DOF phases at the ends of each solver's range, from this run's scaling table
     (``key`` "scaling": 2D, "scaling_3d": 3D)."""
     runs = [r for r in summary.get(key, []) if "error" not in r]
-    label3 = key == "scaling_3d"
+    three_d = key == "scaling_3d"
     if not runs:
-        return f"- (no {'3D' if label3 else '2D'} scaling runs)"
+        return f"- (no {'3D' if three_d else '2D'} scaling runs)"
     rng = lambda rs, k: (f"{min(r['us_per_dof'][k] for r in rs):.0f}-{max(r['us_per_dof'][k] for r in rs):.0f}"
                          if len(rs) > 1 else f"{rs[0]['us_per_dof'][k]:.0f}")
     dofs = lambda rs: f"{min(r['dofs'] for r in rs):.1e} to {max(r['dofs'] for r in rs):.1e} DOFs"
     # grouped by the solver each run recorded (solve_linear's choice, fallbacks included)
     amg = [r for r in runs if r["solver"]["solver"].startswith("cg")]
     direct = [r for r in runs if not r["solver"]["solver"].startswith("cg")]
-    threshold = efgm.AMG_MIN_NNZ_3D if label3 else efgm.AMG_MIN_NNZ
-    lines = [f"- **{'3D' if label3 else 'Solve'}.** Direct (MUMPS) below {threshold:.1e} nonzeros, CG + GAMG "
+    threshold = efgm.AMG_MIN_NNZ_3D if three_d else efgm.AMG_MIN_NNZ
+    lines = [f"- **{'3D' if three_d else 'Solve'}.** Direct (MUMPS) below {threshold:.1e} nonzeros, CG + GAMG "
              f"(rigid-body near-null space) above. In us/DOF:"]
     for label, rs in (("direct", direct), ("CG + GAMG", amg)):
         if rs:
@@ -786,8 +786,12 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   So the 3D spread has two causes, both visible per nonzero above: a row couples more nodes as h falls
   (at h = 0.167 the block is 6 nodes thick and the supports reach 2 h), and the solve, whose cost per
   nonzero grows, as a direct 3D factorisation's does, up to the switch to CG + GAMG, whose iteration
-  count grows slowly. Tried on the block at 5.6e4 DOFs without gain (2026-12-17, same process, setup +
-  solve 19-21 s for every variant): Chebyshev smoothing with SOR (1, 2, 3 steps: 49, 28, 21 iterations
+  count grows slowly. On the block CG + GAMG converges in 42 iterations at 1.3e3 DOFs and 50 at 8e3
+  (`tests/test_efgm_models.py`), the counts of the table above at 2e5-3e5 DOFs; it beat MUMPS at 5.6e4
+  DOFs (2026-12-13, same process, 3.4e7 nonzeros: MUMPS 31 s and 3.0 GB peak, CG 22 s with the
+  preconditioned-residual criterion, 43 iterations; at 1.5e4 DOFs Chebyshev/Jacobi levels took 117).
+  Tried on the block at 5.6e4 DOFs without gain (2026-12-17, same process, setup + solve 19-21 s for
+  every variant): Chebyshev smoothing with SOR (1, 2, 3 steps: 49, 28, 21 iterations
   against 62), two SOR sweeps (44), GAMG thresholds 0 and -1 (66), a W-cycle (62); tolerance 1e-8
   instead of 1e-10 takes 50 iterations (-12 %) and moves the solution by 1e-11 relative. GAMG coarsens
   those 56355 DOFs to 648 in one step (aggregates of ~170 nodes: a node couples to ~200 others), but a
@@ -813,11 +817,6 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   not represent them. The penalty makes it worse but is not the whole story (2026-12-13): 270 iterations
   with the default alpha = 1e3 E/h, 148 with 1e2, 66 with 10, 150 with Nitsche's method; the shell with
   no constraint at all (rigid-body modes projected out) takes 34 iterations at 4e3 DOFs and 61 at 1.3e4.
-  On the block the same CG + GAMG converges: 42 iterations at 1.3e3 DOFs, 50 at 8e3
-  (`tests/test_efgm_models.py`), the counts of the table above at 2e5-3e5 DOFs; it beat MUMPS at 5.6e4
-  DOFs (2026-12-13, same process, 3.4e7 nonzeros: MUMPS 31 s and 3.0 GB peak, CG 22 s with the
-  preconditioned-residual criterion, 43 iterations). Tried on the block without gain (1.5e4 DOFs): GAMG thresholds 0.1-0.3 and no
-  graph squaring (33-94 iterations, setup up to 113 s), Chebyshev/Jacobi levels (117 iterations).
 """
     atomic_write_text(out / "README.md", text)
 
