@@ -657,7 +657,8 @@ AMG_MIN_NNZ = 15_000_000
 # spherical shell converges slowly (3.6e4 DOFs, 2.1e7 nonzeros: MUMPS 34 s, CG + GAMG >100 s, 300+
 # iterations; 4x fewer with alpha_factor 10 instead of 1e3), the clamped cantilever block of
 # examples/cantilever_3d.toml well (5.6e4 DOFs, 3.4e7 nonzeros: MUMPS 17-31 s and 3.0 GB peak, CG + GAMG
-# 19-22 s; 62 iterations to a true residual of 1e-10 there, 75 at 3.1e5 DOFs). So 3D stays direct up to
+# with smoothed aggregation 19-32 s, 62 iterations to a true residual of 1e-10, 75 at 3.1e5 DOFs; with
+# AMG_OPTIONS_3D about 30 % less). So 3D stays direct up to
 # this size; studies/performance/solver_3d.py compares GAMG, BoomerAMG, Jacobi and SSOR with MUMPS on the
 # shell, and results/performance/README.md lists the variants measured on the block
 AMG_MIN_NNZ_3D = 60_000_000
@@ -722,13 +723,23 @@ def _petsc_solve(S, rhs, configure, accept=lambda reason: reason >= 0, report=No
 AMG_OPTIONS = {"pc_gamg_threshold": 0.02, "mg_levels_ksp_type": "richardson", "mg_levels_ksp_max_it": 1,
                "mg_levels_pc_type": "sor", "mg_levels_pc_sor_symmetric": None}
 AMG_SOR_SHIFT = 1e-12
+# 3D: plain (unsmoothed) aggregation on the unsquared matrix graph. EFGM's 3D rows couple ~600
+# nodes, so smoothing the prolongator (one more product with K) makes GAMG's setup cost as much as 35-45 %
+# of setup + solve and buys no iterations. Same process, clamped block of examples/cantilever_3d.toml,
+# setup + solve (iterations), smoothed vs this: 1.5e4 DOFs 6.6 s (56) vs 4.7 s (55); 5.6e4 DOFs 32.2 s
+# (62) vs 22.6 s (61); 2e5 DOFs 135 s (65) vs 92 s (65); the spherical shell at 1.3e4 DOFs 16.4 s (246)
+# vs 14.5 s (218). In 2D it loses (3e5 DOFs: 15 -> 57 iterations, 2.6 s -> 4.9 s), so 2D keeps
+# AMG_OPTIONS. (PETSc >= 3.19 renames pc_gamg_square_graph to pc_gamg_aggressive_coarsening.)
+AMG_OPTIONS_3D = {"pc_gamg_agg_nsmooths": 0, "pc_gamg_square_graph": 0}
 
 
-def amg_options(A):
-    """AMG_OPTIONS with the SOR diagonal shift scaled to the matrix A (scipy.sparse)."""
+def amg_options(A, dim=2):
+    """AMG_OPTIONS (3D: with AMG_OPTIONS_3D) with the SOR diagonal shift scaled to the matrix A
+    (scipy.sparse)."""
     d = np.abs(A.diagonal())
     scale = float(d.mean()) if d.size and np.isfinite(d).all() and d.mean() > 0 else 1.0
-    return {**AMG_OPTIONS, "mg_levels_pc_sor_diagonal_shift": AMG_SOR_SHIFT * scale}
+    extra = AMG_OPTIONS_3D if dim == 3 else {}
+    return {**AMG_OPTIONS, **extra, "mg_levels_pc_sor_diagonal_shift": AMG_SOR_SHIFT * scale}
 
 
 def set_rigid_body_near_null_space(M, nodes, PETSc):
@@ -766,7 +777,8 @@ def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max
 
 def _amg_cg_solve(A, b, nodes, tol, report=None):
     """CG + GAMG (PETSc) with the rigid-body near-null space; None if unavailable or not converged."""
-    return _petsc_solve(A, b, cg_configure(nodes, tol, amg_options(A)), accept=lambda reason: reason > 0,
+    dim = 2 if nodes is None else np.asarray(nodes).shape[1]
+    return _petsc_solve(A, b, cg_configure(nodes, tol, amg_options(A, dim)), accept=lambda reason: reason > 0,
                         report=report)
 
 

@@ -259,7 +259,8 @@ def test_cantilever_3d_example_bends_like_a_beam_and_cg_iterations_stay_low():
     = 0.2685 (the clamped face also stops the section's Poisson contraction, so the block is a little
     stiffer: measured 0.2619 at h = 0.25, 0.2634 at h = 0.125); the 2x2x2 Gauss cells are fine enough
     (order 4 moves the deflection by 0.2 % at h = 0.25, under half of what refining to 0.125 does); CG + GAMG equals the direct solve, in few
-    iterations that grow slowly with refinement (true residual 1e-10: measured 42 at h = 0.25, 50 at h = 0.125)."""
+    iterations that grow slowly with refinement (true residual 1e-10: measured 40 at h = 0.25, 49 at h = 0.125, with the
+    3D options of plain aggregation; 42 and 50 with smoothed aggregation)."""
     pytest.importorskip("petsc4py")
     from pathlib import Path
     path = Path(__file__).parents[1] / "examples" / "cantilever_3d.toml"

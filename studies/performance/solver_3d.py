@@ -26,7 +26,7 @@ from .study import REPO
 
 CHEB_JACOBI = {"pc_gamg_threshold": 0.02, "mg_levels_ksp_type": "chebyshev", "mg_levels_pc_type": "jacobi"}
 VARIANTS = {                                   # label: (PETSc PC type, options)
-    "gamg": ("gamg", None),                    # meshfree.efgm.amg_options(A): SSOR-smoothed levels
+    "gamg": ("gamg", None),                    # meshfree.efgm.amg_options(A, 3): SSOR-smoothed levels, plain aggregation
     "gamg_cheb_jacobi": ("gamg", CHEB_JACOBI),
     "gamg_cheb_wide_6": ("gamg", {**CHEB_JACOBI, "mg_levels_ksp_max_it": 6,
                                   "mg_levels_ksp_chebyshev_esteig": "0,0.01,0,1.1"}),
@@ -98,7 +98,7 @@ def main(argv=None):
     out = {"dofs": A.shape[0], "nnz": A.nnz, "direct_seconds": time.perf_counter() - t, "cg": {}}
     print(f"  {'mumps':21s} {out['direct_seconds']:7.2f} s")
     for label, (pc_type, options) in VARIANTS.items():
-        x, seconds, its, reason = cg_run(A, b, model.nodes, pc_type, efgm.amg_options(A) if options is None else options)
+        x, seconds, its, reason = cg_run(A, b, model.nodes, pc_type, efgm.amg_options(A, 3) if options is None else options)
         diff = np.linalg.norm(x - x_direct) / np.linalg.norm(x_direct) if reason > 0 else float("nan")
         out["cg"][label] = {"seconds": seconds, "iterations": its, "reason": reason, "difference": diff}
         print(f"  cg + {label:16s} {seconds:7.2f} s  {its:5d} iterations  (reason {reason}, |x - x_direct| / |x| {diff:.1e})")
