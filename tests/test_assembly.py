@@ -4,7 +4,7 @@ import pytest
 import scipy.sparse as sp
 
 from meshfree import mls
-from meshfree.efgm import _sum_row_windows, material_operator, stiffness_matrix, strain_operator
+from meshfree.efgm import _isotropic_lame, _sum_row_windows, material_operator, stiffness_matrix, strain_operator
 
 
 def gradients(dim, seed=0, n_side=7, n_points=400):
@@ -33,13 +33,34 @@ def isotropic(dim, E=2.0, nu=0.3):
     return c
 
 
+def anisotropic(dim, rng):
+    """A positive definite, not isotropic material matrix (general Cholesky path)."""
+    nv = 3 if dim == 2 else 6
+    X = rng.uniform(-0.3, 0.3, (nv, nv))
+    return isotropic(dim) + X @ X.T
+
+
 @pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("block", [1 << 17, 37])
 def test_stiffness_matches_reference_and_is_exactly_symmetric(dim, block):
+    """Every path of stiffness_matrix: isotropic uniform (one Gram product), isotropic with Lame
+    parameters varying per point (two), uniform over the points but given per point, and anisotropic
+    (Cholesky factor of C), uniform or per point."""
     grads, w, rng = gradients(dim)
     c = isotropic(dim)
-    per_point = c[None] * rng.uniform(0.5, 2.0, len(w))[:, None, None]
-    for cc in (c, per_point):
+    q = len(w)
+    scale = rng.uniform(0.5, 2.0, q)[:, None, None]
+    nu_varies = np.array([isotropic(dim, nu=v) for v in rng.uniform(0.0, 0.45, q)])
+    aniso = anisotropic(dim, rng)
+    mixed = np.repeat(c[None], q, axis=0)
+    mixed[q // 2] = aniso                                      # one anisotropic point: general path
+    cases = [(c, "uniform"), (c[None] * scale, "varying"), (nu_varies, "varying"),
+             (np.repeat(c[None], q, axis=0), "uniform"), (aniso, None), (aniso[None] * scale, None), (mixed, None)]
+    for cc, lame in cases:
+        found = _isotropic_lame(cc, dim)
+        assert (found is None) == (lame is None)
+        if lame is not None:
+            assert (np.ndim(found[0]) == 0) == (lame == "uniform")
         K = stiffness_matrix(grads, cc, w, block=block)
         R = reference(grads, cc, w)
         assert np.abs(K.toarray() - R).max() <= 1e-13 * np.abs(R).max()
@@ -78,4 +99,17 @@ def test_stiffness_with_points_without_neighbours():
     c = isotropic(2)
     K = stiffness_matrix(padded, c, wp, block=16)
     R = reference(grads, c, w)
+    assert np.abs(K.toarray() - R).max() <= 1e-13 * np.abs(R).max()
+
+
+def test_isotropic_detection_covers_plane_stress_and_rejects_negative_lame_parameters():
+    E, nu = 2.0, 0.3
+    plane_stress = E / (1 - nu ** 2) * np.array([[1, nu, 0], [nu, 1, 0], [0, 0, (1 - nu) / 2]])
+    lam, mu = _isotropic_lame(plane_stress, 2)
+    assert lam == pytest.approx(E * nu / (1 - nu ** 2), rel=1e-14) and mu == pytest.approx(E / (2 * (1 + nu)), rel=1e-14)
+    auxetic = np.array([isotropic(3, nu=-0.2), isotropic(3, nu=0.3)])      # lambda < 0 at the first point
+    assert _isotropic_lame(auxetic, 3) is None                               # no sqrt(w lambda): general path
+    grads, w, _ = gradients(3, n_points=2)
+    K = stiffness_matrix(grads, auxetic, w)
+    R = reference(grads, auxetic, w)
     assert np.abs(K.toarray() - R).max() <= 1e-13 * np.abs(R).max()

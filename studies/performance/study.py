@@ -786,7 +786,17 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   So the 3D spread has two causes, both visible per nonzero above: a row couples more nodes as h falls
   (at h = 0.167 the block is 6 nodes thick and the supports reach 2 h), and the solve, whose cost per
   nonzero grows, as a direct 3D factorisation's does, up to the switch to CG + GAMG, whose iteration
-  count grows slowly. On the block CG + GAMG converges in 42 iterations at 1.3e3 DOFs and 50 at 8e3
+  count grows slowly. 3D GAMG aggregates without smoothing the prolongator and without squaring the graph
+  (`meshfree.efgm.AMG_OPTIONS_3D`): a 3D row already couples ~600 nodes, and the smoothed prolongator's
+  extra product with K made the setup 35-45 % of setup + solve for no fewer iterations (2026-12-17, same
+  process, setup + solve and iterations, smoothed against plain: 1.5e4 DOFs 6.6 s and 56 against 4.7 s and
+  55; 5.6e4 DOFs 32.2 s and 62 against 22.6 s and 61; 2e5 DOFs 135 s and 65 against 92 s and 65; the
+  shell at 1.3e4 DOFs 16.4 s and 246 against 14.5 s and 218). In 2D plain aggregation loses (3e5 DOFs: 57
+  iterations against 15, 4.9 s against 2.6 s), so 2D keeps the smoothed one. The MUMPS orderings in 3D
+  (2026-12-17, same process; this build has no METIS, and its default picks PORD): AMF factors the block
+  18-34 % faster (1.5e4 DOFs 3.3 s against 5.0 s; 5.6e4 DOFs 32 s against 40 s, with 28 % more fill) but
+  the shell 3-4 % slower and the 2D cantilever within the noise, so the default stays. On the block
+  CG + GAMG converges in 40 iterations at 1.3e3 DOFs and 49 at 8e3
   (`tests/test_efgm_models.py`), the counts of the table above at 2e5-3e5 DOFs; it beat MUMPS at 5.6e4
   DOFs (2026-12-13, same process, 3.4e7 nonzeros: MUMPS 31 s and 3.0 GB peak, CG 22 s with the
   preconditioned-residual criterion, 43 iterations; at 1.5e4 DOFs Chebyshev/Jacobi levels took 117).
