@@ -792,7 +792,9 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   process, setup + solve and iterations, smoothed against plain: 1.5e4 DOFs 6.6 s and 56 against 4.7 s and
   55; 5.6e4 DOFs 32.2 s and 62 against 22.6 s and 61; 2e5 DOFs 135 s and 65 against 92 s and 65; the
   shell at 1.3e4 DOFs 16.4 s and 246 against 14.5 s and 218). In 2D plain aggregation loses (3e5 DOFs: 57
-  iterations against 15, 4.9 s against 2.6 s), so 2D keeps the smoothed one. The MUMPS orderings in 3D
+  iterations against 15, 4.9 s against 2.6 s), so 2D keeps the smoothed one. A forward SOR sweep before
+  and a backward one after, instead of symmetric sweeps, takes 77 iterations against 55 on the block at
+  1.5e4 DOFs and 8 % more time. The MUMPS orderings in 3D
   (2026-12-17, same process; this build has no METIS, and its default picks PORD): AMF factors the block
   18-34 % faster (1.5e4 DOFs 3.3 s against 5.0 s; 5.6e4 DOFs 32 s against 40 s, with 28 % more fill) but
   the shell 3-4 % slower and the 2D cantilever within the noise, so the default stays. On the block
