@@ -26,7 +26,7 @@ def test_benchmark_quick_runs_and_fast_path_matches_loop():
     for method in ("efgm", "fem"):
         assert summary["kalman"][method]["dofs"] == 132
     # same-run time to accuracy on another problem (quick: the annulus, two levels per backend):
-    # errors fall with refinement, and the ratios are finite positive numbers
+    # errors fall with refinement, and the ratios (or their bounds) are finite positive numbers
     ann = summary["problems"]["annulus"]
     runs = pd.DataFrame(ann["runs"])
     for backend in ("efgm", "fem"):
@@ -34,7 +34,10 @@ def test_benchmark_quick_runs_and_fast_path_matches_loop():
         assert len(r) == 2 and (r.energy.diff().dropna() < 0).all() and (r.l2.diff().dropna() < 0).all()
         # measured at h = 0.28: EFGM 0.039, P1 0.21 (relative energy error)
         assert r.energy.iloc[-1] < {"efgm": 0.05, "fem": 0.25}[backend], backend
-    assert 0 < ann["energy_ratio_efgm_over_fem"] < 1e3
+    # quick mode's two P1 levels leave its target beyond 10x its finest run: then the ratio is a bound
+    ratio, bound = ann["energy_ratio_efgm_over_fem"], ann["energy_ratio_bound"]
+    assert (ratio is None) != (bound is None)
+    assert 0 < (ratio if ratio is not None else bound[1]) < 1e3
     # cost per DOF in 2D and 3D: every size ran, in its own process, with a first solve and at least one
     # repeated solve, whose phases add up to (at most) the totals
     for key in ("scaling", "scaling_3d"):
@@ -67,3 +70,25 @@ def test_solver_3d_diagnostic_agrees_with_direct_and_finds_oscillatory_low_modes
     eig = out["eigen"]
     assert abs(eig["translation_ratio"] - np.sqrt(3)) < 1e-9
     assert eig["median_low_ratio"] < 0.4 * np.sqrt(3), eig
+
+
+def test_time_to_accuracy_extrapolates_at_most_max_extrapolation_and_bounds_the_ratio_beyond():
+    """Errors e = 10 / dofs (rate -1) and times t = dofs / 1e4 over dofs 100, 200, 400: the target 1e-2
+    needs 1000 DOFs (2.5x the finest run: extrapolated, 0.1 s); 1e-4 needs 1e5 (250x: no estimate, the
+    finest run's 0.04 s bounds it from below); a run that reaches the target is taken as measured."""
+    from studies.performance.study import ratio_bound, ratio_text, time_to
+    dofs = np.array([100.0, 200.0, 400.0])
+    runs = pd.DataFrame({"dofs": dofs, "seconds": dofs / 1e4, "energy": 10 / dofs, "spacing": [1.0, 0.7, 0.5]})
+    near = time_to(runs, "energy", 1e-2, max_extrapolation=10)
+    assert near["extrapolated"] and abs(near["dofs"] - 1000) < 1e-6 and abs(near["seconds"] - 0.1) < 1e-9
+    far = time_to(runs, "energy", 1e-4, max_extrapolation=10)
+    assert far["seconds"] is None and abs(far["dofs_estimate"] - 1e5) < 1e-3 and far["at_least_seconds"] == 0.04
+    assert abs(time_to(runs, "energy", 1e-4, max_extrapolation=1e3)["seconds"] - 10.0) < 1e-6
+    measured = time_to(runs, "energy", 0.05, max_extrapolation=10)
+    assert not measured["extrapolated"] and measured["dofs"] == 200 and measured["seconds"] == 0.02
+    fem = {"seconds": 0.01, "extrapolated": False}
+    assert ratio_bound({"efgm": far, "fem": fem}) == [">", 4.0]
+    assert ratio_bound({"efgm": fem, "fem": far}) == ["<", 0.25]
+    assert ratio_bound({"efgm": near, "fem": fem}) is None
+    pr = {"energy_ratio_efgm_over_fem": None, "energy_ratio_bound": [">", 4.0]}
+    assert ratio_text(pr, "energy") == "> 4"

@@ -31,6 +31,9 @@ from studies.output import REPO, atomic_write_text, results_dir, save_figure, wr
 HERE = Path(__file__).resolve().parent
 CANTILEVER = REPO / "examples" / "cantilever.toml"
 COLUMNS = ["case", "backend", "n_nodes", "dofs", "nnz", "phase", "seconds_median", "repeats"]
+# a time to accuracy is extrapolated to at most this many times the finest run's DOFs (config key
+# max_extrapolation of [accuracy] and [problems]); beyond it only a bound is reported
+MAX_EXTRAPOLATION = 10.0
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -261,7 +264,7 @@ def fem_amg_solve(scene):
     return petsc_cg_gamg(A, b) if x is None else x
 
 
-def accuracy_sweep(bench, name, scenes, errors, targets, repeats=None):
+def accuracy_sweep(bench, name, scenes, errors, targets, repeats=None, max_extrapolation=MAX_EXTRAPOLATION):
     """Time to accuracy, everything included: every (backend, spacing, scene) solved and timed, errors
     from ``errors(result, scene) -> (energy, l2)``; FEM also timed with CG + GAMG and its best solver
     kept. Returns the runs and, per norm, each backend's time to the target and their ratio."""
@@ -286,21 +289,26 @@ def accuracy_sweep(bench, name, scenes, errors, targets, repeats=None):
     runs = pd.DataFrame(runs)
     out = {"runs": runs.to_dict(orient="records"), "targets": targets}
     for norm, target in targets.items():
-        t = {b: time_to(runs[runs.backend == b], norm, target) for b in ("efgm", "fem")}
+        t = {b: time_to(runs[runs.backend == b], norm, target, max_extrapolation) for b in ("efgm", "fem")}
         out[f"{norm}_time_to_target"] = t
         out[f"{norm}_ratio_efgm_over_fem"] = time_ratio(t)
+        out[f"{norm}_ratio_bound"] = ratio_bound(t)
     return out
 
 
 def bench_accuracy(cfg, bench, efgm_spacings, fem_spacings):
     scenes = [(b, h, cantilever(h)) for b, hs in (("efgm", efgm_spacings), ("fem", fem_spacings)) for h in hs]
     targets = {"energy": cfg["accuracy"]["energy_target"], "l2": cfg["accuracy"]["l2_target"]}
-    return accuracy_sweep(bench, "accuracy", scenes, CantileverErrors(), targets)
+    return accuracy_sweep(bench, "accuracy", scenes, CantileverErrors(), targets,
+                          max_extrapolation=cfg["accuracy"].get("max_extrapolation", MAX_EXTRAPOLATION))
 
 
-def time_to(runs, norm, target):
+def time_to(runs, norm, target, max_extrapolation=MAX_EXTRAPOLATION):
     """Least time among the runs reaching ``target``; if none does, extrapolate error and time as
-    power laws of the DOFs fitted to the three finest runs (marked ``extrapolated``)."""
+    power laws of the DOFs fitted to the three finest runs (marked ``extrapolated``), but at most to
+    ``max_extrapolation`` times the finest run's DOFs. Past that (or if the error does not fall) there is
+    no estimate: ``seconds`` is None, and ``at_least_seconds`` (the finest run's time, which did not reach
+    the target) bounds the time from below."""
     ok = runs[runs[norm] <= target]
     if len(ok):
         best = ok.loc[ok.seconds.idxmin()]
@@ -310,18 +318,50 @@ def time_to(runs, norm, target):
     ld = np.log(last.dofs.to_numpy(float))
     pe = np.polyfit(ld, np.log(last[norm].to_numpy(float)), 1)
     pt = np.polyfit(ld, np.log(last.seconds.to_numpy(float)), 1)
+    rec = {"seconds": None, "dofs": None, "spacing": None, "extrapolated": True,
+           "error_rate_vs_dofs": float(pe[0]), "time_rate_vs_dofs": float(pt[0]),
+           "at_least_seconds": float(last.seconds.iloc[-1])}
     if pe[0] >= 0:                                              # not converging: no estimate
-        return {"seconds": None, "dofs": None, "spacing": None, "extrapolated": True,
-                "error_rate_vs_dofs": float(pe[0]), "time_rate_vs_dofs": float(pt[0])}
+        return rec
     dofs = float(np.exp((np.log(target) - pe[1]) / pe[0]))
-    return {"seconds": float(np.exp(np.polyval(pt, np.log(dofs)))), "dofs": dofs, "spacing": None,
-            "extrapolated": True, "error_rate_vs_dofs": float(pe[0]), "time_rate_vs_dofs": float(pt[0])}
+    rec["dofs_estimate"] = dofs
+    if dofs > max_extrapolation * float(last.dofs.iloc[-1]):   # too far beyond the runs: a bound only
+        return rec
+    return {**rec, "seconds": float(np.exp(np.polyval(pt, np.log(dofs)))), "dofs": dofs}
 
 
 def time_ratio(t):
     """EFGM / FEM time to a target (None if either has no estimate)."""
     a, b = t["efgm"]["seconds"], t["fem"]["seconds"]
     return None if a is None or b is None else a / b
+
+
+def ratio_bound(t):
+    """When only one backend has a time to the target: the bound on EFGM / FEM from the other's finest
+    run, which did not reach it - (">", value) if EFGM has no estimate, ("<", value) if FEM has none;
+    None otherwise."""
+    a, b = t["efgm"], t["fem"]
+    if a["seconds"] is None and b["seconds"] is not None:
+        return [">", a["at_least_seconds"] / b["seconds"]]
+    if b["seconds"] is None and a["seconds"] is not None:
+        return ["<", a["seconds"] / b["at_least_seconds"]]
+    return None
+
+
+def time_text(d):
+    """A time to accuracy (:func:`time_to`) as text."""
+    if d["seconds"] is None:
+        far = f", ~{d['dofs_estimate']:.3g} dofs needed" if "dofs_estimate" in d else ", error not falling"
+        return f"n/a (> {d['at_least_seconds']:.3g} s{far})"
+    return f"{d['seconds']:.3g} s{' (extrapolated)' if d['extrapolated'] else ''} @ {d['dofs']:.0f} dofs"
+
+
+def ratio_text(pr, norm):
+    """The EFGM / FEM ratio of ``pr`` for ``norm`` as text: the ratio, a bound (> or <), or n/a."""
+    r, bound = pr[f"{norm}_ratio_efgm_over_fem"], pr.get(f"{norm}_ratio_bound")
+    if r is not None:
+        return f"{r:.3g}"
+    return "n/a" if bound is None else f"{bound[0]} {bound[1]:.3g}"
 
 
 # ----------------------------------------------------------------------------- other problems
@@ -347,7 +387,8 @@ def bench_problems(pcfg, bench, quick):
             e = error_norms(result, prob.u, prob.strain, prob.c, *prob.quadrature(scene))
             return e["energy"], e["l2"]
 
-        out[name] = dict(accuracy_sweep(bench, name, scenes, errors, targets, pcfg["repeats"]), dim=prob.dim)
+        out[name] = dict(accuracy_sweep(bench, name, scenes, errors, targets, pcfg["repeats"],
+                                        pcfg.get("max_extrapolation", MAX_EXTRAPOLATION)), dim=prob.dim)
     return out
 
 
@@ -515,9 +556,8 @@ def ratio_table(summary):
     lines += ["", "time to accuracy (everything included; FEM: best of MUMPS direct and CG+GAMG)"]
     for norm in ("energy", "l2"):
         t = acc[f"{norm}_time_to_target"]
-        fmt = lambda d: f"{d['seconds']:.3g} s{' (extrapolated)' if d['extrapolated'] else ''} @ {d['dofs']:.0f} dofs"
-        lines.append(f"  {norm} <= {acc['targets'][norm]:g}: EFGM {fmt(t['efgm'])}, FEM {fmt(t['fem'])}, "
-                     f"ratio {acc[f'{norm}_ratio_efgm_over_fem']:.3g}")
+        lines.append(f"  {norm} <= {acc['targets'][norm]:g}: EFGM {time_text(t['efgm'])}, FEM {time_text(t['fem'])}, "
+                     f"ratio {ratio_text(acc, norm)}")
     lines += ["", "other problems, time to accuracy (EFGM default vs dolfinx P1, best solver; * extrapolated)"]
     for name, pr in summary.get("problems", {}).items():
         cells = []
@@ -526,7 +566,7 @@ def ratio_table(summary):
             star = lambda d: "*" if d["extrapolated"] else ""
             sec = lambda d: "n/a" if d["seconds"] is None else f"{d['seconds']:.3g} s{star(d)}"
             cells.append(f"{norm} <= {pr['targets'][norm]:g}: EFGM {sec(t['efgm'])} / FEM {sec(t['fem'])} = "
-                         + ("n/a" if r is None else f"{r:.3g}"))
+                         + ratio_text(pr, norm))
         lines.append(f"  {name:<11}" + "; ".join(cells))
     lines += ["", f"{'solvers (EFGM K+Kb)':<22}" + "".join(f"{k:>20}" for k in SOLVER_COLUMNS)]
     for name, s in summary["solvers"].items():
@@ -583,12 +623,11 @@ def targets(summary):
     for norm, limit in (("energy", 0.02), ("l2", 0.05)):
         r = acc[f"{norm}_ratio_efgm_over_fem"]
         rows.append((f"cantilever time to {norm} error {acc['targets'][norm]:g}, EFGM/FEM <= {limit:g}",
-                     "n/a" if r is None else f"{r:.3g}", r is not None and r <= limit))
+                     ratio_text(acc, norm), r is not None and r <= limit))
     for name, pr in summary.get("problems", {}).items():
-        vals = [pr[f"{n}_ratio_efgm_over_fem"] for n in ("energy", "l2")]
         ext = any(pr[f"{n}_time_to_target"][b]["extrapolated"] for n in ("energy", "l2") for b in ("efgm", "fem"))
         rows.append((f"{name}: time to energy {pr['targets']['energy']:g} / L2 {pr['targets']['l2']:g}, EFGM/FEM "
-                     "(reported)", " / ".join("n/a" if v is None else f"{v:.3g}" for v in vals)
+                     "(reported)", " / ".join(ratio_text(pr, n) for n in ("energy", "l2"))
                      + (" (some extrapolated)" if ext else ""), None))
     for key, label, top in (("scaling", "2D", 1e6), ("scaling_3d", "3D", 1e5)):
         # judged on the repeated solves (medians); the first solves are one sample per size, which one
@@ -736,7 +775,10 @@ What is measured:
 - **Assembly**: K of the cantilever with shape functions included, against dolfinx P1 `assemble_matrix` at equal DOFs.
 - **Time to accuracy**: everything included (nodes or meshing, shape functions, assembly, solve). dolfinx P1 on
   its fastest path: best of MUMPS and CG + GAMG (rigid-body near-null space). A target no run reaches is
-  extrapolated from power-law fits of error and time against DOFs over the three finest runs (marked).
+  extrapolated from power-law fits of error and time against DOFs over the three finest runs (marked), to
+  at most `max_extrapolation` ({MAX_EXTRAPOLATION:g}) times the finest run's DOFs. A target further out has
+  no estimate; the ratio is then bounded by the finest run that missed it ("> x": EFGM's finest run alone
+  took x times FEM's time to the target; "< x" the other way round).
   The other problems are those of `studies/tradeoff` (its spacings; P1 also its `p1_extra_spacings`).
 - **Cost per DOF**: each size in its own process, after a warm-up solve at a small spacing (imports, PETSc
   initialisation). The process solves at its size once, the **first solve** (what a user's single solve
