@@ -785,23 +785,25 @@ def _petsc_solve(S, rhs, configure, accept=lambda reason: reason >= 0, report=No
 AMG_OPTIONS = {"pc_gamg_threshold": 0.02, "mg_levels_ksp_type": "richardson", "mg_levels_ksp_max_it": 1,
                "mg_levels_pc_type": "sor", "mg_levels_pc_sor_symmetric": None}
 AMG_SOR_SHIFT = 1e-12
-# 3D: plain (unsmoothed) aggregation on the unsquared matrix graph. EFGM's 3D rows couple ~600
-# nodes, so smoothing the prolongator (one more product with K) makes GAMG's setup cost as much as 35-45 %
-# of setup + solve and buys no iterations. Same process, clamped block of examples/cantilever_3d.toml,
-# setup + solve (iterations), smoothed vs this: 1.5e4 DOFs 6.6 s (56) vs 4.7 s (55); 5.6e4 DOFs 32.2 s
-# (62) vs 22.6 s (61); 2e5 DOFs 135 s (65) vs 92 s (65); the spherical shell at 1.3e4 DOFs 16.4 s (246)
-# vs 14.5 s (218). In 2D it loses (3e5 DOFs: 15 -> 57 iterations, 2.6 s -> 4.9 s), so 2D keeps
+# Wide 3D rows (WIDE_ROWS_3D nonzeros per row or more: EFGM, ~450-650 at dilation 2; P1 tetrahedra have
+# ~40-80) take plain (unsmoothed) aggregation on the unsquared matrix graph: smoothing the prolongator (one
+# more product with K) made GAMG's setup 35-45 % of setup + solve and bought no iterations. Same process,
+# clamped block of examples/cantilever_3d.toml, setup + solve (iterations), smoothed vs plain: 1.5e4
+# DOFs 6.6 s (56) vs 4.7 s (55); 5.6e4 DOFs 32.2 s (62) vs 22.6 s (61); 2e5 DOFs 135 s (65) vs 92 s (65);
+# the spherical shell at 1.3e4 DOFs 16.4 s (246) vs 14.5 s (218). On 2D EFGM (~90 per row) it loses
+# (7.5e4 DOFs: 15 -> 57 iterations, 2.6 s -> 4.9 s), so 2D and narrow rows (the P1 reference) keep
 # AMG_OPTIONS. (PETSc >= 3.19 renames pc_gamg_square_graph to pc_gamg_aggressive_coarsening.)
 AMG_OPTIONS_3D = {"pc_gamg_agg_nsmooths": 0, "pc_gamg_square_graph": 0}
+WIDE_ROWS_3D = 200
 
 
 def amg_options(A, dim=2):
-    """AMG_OPTIONS (3D: with AMG_OPTIONS_3D) with the SOR diagonal shift scaled to the matrix A
-    (scipy.sparse)."""
+    """AMG_OPTIONS (with AMG_OPTIONS_3D for 3D matrices of WIDE_ROWS_3D nonzeros per row or more) with the
+    SOR diagonal shift scaled to the matrix A (scipy.sparse)."""
     d = np.abs(A.diagonal())
     scale = float(d.mean()) if d.size and np.isfinite(d).all() and d.mean() > 0 else 1.0
-    extra = AMG_OPTIONS_3D if dim == 3 else {}
-    return {**AMG_OPTIONS, **extra, "mg_levels_pc_sor_diagonal_shift": AMG_SOR_SHIFT * scale}
+    wide = dim == 3 and A.nnz >= WIDE_ROWS_3D * max(A.shape[0], 1)
+    return {**AMG_OPTIONS, **(AMG_OPTIONS_3D if wide else {}), "mg_levels_pc_sor_diagonal_shift": AMG_SOR_SHIFT * scale}
 
 
 def set_rigid_body_near_null_space(M, nodes, PETSc):

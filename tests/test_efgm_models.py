@@ -282,3 +282,18 @@ def test_cantilever_3d_example_bends_like_a_beam_and_cg_iterations_stay_low():
     assert iterations[0.125] <= 60 and iterations[0.125] - iterations[0.25] <= 12, iterations
     order4 = meshfree.solve(base.with_overrides(spacing=0.25, quadrature_order=4))
     assert abs(-order4.displacement(tip)[0, 2] - deflection[0.25]) < 0.5 * (deflection[0.125] - deflection[0.25])
+
+
+def test_plain_aggregation_only_for_wide_3d_rows():
+    """GAMG's 3D options (plain aggregation) apply to 3D matrices of WIDE_ROWS_3D nonzeros per row or
+    more (EFGM), not to the P1 reference's narrow 3D rows nor to 2D."""
+    import scipy.sparse as sp
+    from meshfree.efgm import AMG_OPTIONS_3D, WIDE_ROWS_3D, amg_options
+    n = 600
+    narrow = sp.random(n, n, density=60 / n, random_state=0, format="csr") + sp.identity(n)
+    wide = sp.random(n, n, density=(WIDE_ROWS_3D + 20) / n, random_state=0, format="csr") + sp.identity(n)
+    assert narrow.nnz < WIDE_ROWS_3D * n <= wide.nnz
+    has_3d = lambda opts: all(opts.get(k) == v for k, v in AMG_OPTIONS_3D.items())
+    assert has_3d(amg_options(wide, 3))
+    assert not has_3d(amg_options(narrow, 3)) and not has_3d(amg_options(wide, 2))
+    assert amg_options(wide, 3)["mg_levels_pc_sor_diagonal_shift"] > 0

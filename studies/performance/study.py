@@ -828,12 +828,13 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   So the 3D spread has two causes, both visible per nonzero above: a row couples more nodes as h falls
   (at h = 0.167 the block is 6 nodes thick and the supports reach 2 h), and the solve, whose cost per
   nonzero grows, as a direct 3D factorisation's does, up to the switch to CG + GAMG, whose iteration
-  count grows slowly. 3D GAMG aggregates without smoothing the prolongator and without squaring the graph
-  (`meshfree.efgm.AMG_OPTIONS_3D`): a 3D row already couples ~600 nodes, and the smoothed prolongator's
+  count grows slowly. 3D EFGM's GAMG aggregates without smoothing the prolongator and without squaring the
+  graph (`meshfree.efgm.AMG_OPTIONS_3D`, for 3D rows of 200 nonzeros or more, so not for the P1
+  reference): a 3D row already couples ~600 nodes, and the smoothed prolongator's
   extra product with K made the setup 35-45 % of setup + solve for no fewer iterations (2026-12-17, same
   process, setup + solve and iterations, smoothed against plain: 1.5e4 DOFs 6.6 s and 56 against 4.7 s and
   55; 5.6e4 DOFs 32.2 s and 62 against 22.6 s and 61; 2e5 DOFs 135 s and 65 against 92 s and 65; the
-  shell at 1.3e4 DOFs 16.4 s and 246 against 14.5 s and 218). In 2D plain aggregation loses (3e5 DOFs: 57
+  shell at 1.3e4 DOFs 16.4 s and 246 against 14.5 s and 218). In 2D plain aggregation loses (7.5e4 DOFs: 57
   iterations against 15, 4.9 s against 2.6 s), so 2D keeps the smoothed one. A forward SOR sweep before
   and a backward one after, instead of symmetric sweeps, takes 77 iterations against 55 on the block at
   1.5e4 DOFs and 8 % more time. The MUMPS orderings in 3D
