@@ -139,11 +139,13 @@ def stiffness_matrix(grads, c, weights, block=1 << 17):
     c = np.asarray(c, dtype=float)
     weights = np.asarray(weights, dtype=float)
     lame = _isotropic_lame(c, dim) if np.all(weights >= 0) else None
-    try:
-        L = np.linalg.cholesky(c)
-        symmetric = bool(np.all(np.isfinite(L))) and bool(np.all(weights >= 0))
-    except np.linalg.LinAlgError:
-        symmetric = False
+    symmetric, L = lame is not None, None              # the Gram products are exactly symmetric
+    if lame is None:
+        try:
+            L = np.linalg.cholesky(c)
+            symmetric = bool(np.all(np.isfinite(L))) and bool(np.all(weights >= 0))
+        except np.linalg.LinAlgError:
+            symmetric = False
     ip, ix = grads[0].indptr, grads[0].indices
     count = np.diff(ip)
     # points in the order of their first neighbour (rows are sorted), so that consecutive blocks touch

@@ -562,7 +562,7 @@ def ratio_table(summary):
     for name, pr in summary.get("problems", {}).items():
         cells = []
         for norm in ("energy", "l2"):
-            t, r = pr[f"{norm}_time_to_target"], pr[f"{norm}_ratio_efgm_over_fem"]
+            t = pr[f"{norm}_time_to_target"]
             star = lambda d: "*" if d["extrapolated"] else ""
             sec = lambda d: "n/a" if d["seconds"] is None else f"{d['seconds']:.3g} s{star(d)}"
             cells.append(f"{norm} <= {pr['targets'][norm]:g}: EFGM {sec(t['efgm'])} / FEM {sec(t['fem'])} = "
@@ -845,13 +845,13 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   (`tests/test_efgm_models.py`), the counts of the table above at 2e5-3e5 DOFs; it beat MUMPS at 5.6e4
   DOFs (2026-12-13, same process, 3.4e7 nonzeros: MUMPS 31 s and 3.0 GB peak, CG 22 s with the
   preconditioned-residual criterion, 43 iterations; at 1.5e4 DOFs Chebyshev/Jacobi levels took 117).
-  Tried on the block at 5.6e4 DOFs without gain (2026-12-17, same process, setup + solve 19-21 s for
-  every variant): Chebyshev smoothing with SOR (1, 2, 3 steps: 49, 28, 21 iterations
+  Tried on the block at 5.6e4 DOFs without gain, all with smoothed aggregation (2026-12-17, same
+  process, setup + solve 19-21 s for every variant): Chebyshev smoothing with SOR (1, 2, 3 steps: 49, 28, 21 iterations
   against 62), two SOR sweeps (44), GAMG thresholds 0 and -1 (66), a W-cycle (62); tolerance 1e-8
   instead of 1e-10 takes 50 iterations (-12 %) and moves the solution by 1e-11 relative. GAMG coarsens
   those 56355 DOFs to 648 in one step (aggregates of ~170 nodes: a node couples to ~200 others), but a
   finer coarse space does not help: threshold 0.1 (first coarse level 2004 DOFs) takes 75 iterations and
-  29 s, threshold 0.2 (8148 DOFs) 92 and 91 s, no graph squaring (4470 DOFs) 60 and 39 s. So the
+  29 s, threshold 0.2 (8148 DOFs) 92 and 91 s, no graph squaring alone (4470 DOFs) 60 and 39 s. So the
   iterations are not limited by the coarse grid's size; adding 3-12 near-null vectors relaxed from random
   by 10-30 SOR sweeps to the rigid-body modes (adaptive aggregation) takes 51-56 iterations against 56 at
   1.5e4 DOFs. Incomplete Cholesky helps on the block, not on the shell (2026-12-17, same process,
