@@ -799,13 +799,70 @@ AMG_OPTIONS_3D = {"pc_gamg_agg_nsmooths": 0, "pc_gamg_square_graph": 0}
 WIDE_ROWS_3D = 200
 
 
+def wide_3d(A, dim):
+    """True for a 3D matrix with WIDE_ROWS_3D nonzeros per row or more (3D EFGM, not P1)."""
+    return dim == 3 and A.nnz >= WIDE_ROWS_3D * max(A.shape[0], 1)
+
+
 def amg_options(A, dim=2):
     """AMG_OPTIONS (with AMG_OPTIONS_3D for 3D matrices of WIDE_ROWS_3D nonzeros per row or more) with the
     SOR diagonal shift scaled to the matrix A (scipy.sparse)."""
     d = np.abs(A.diagonal())
     scale = float(d.mean()) if d.size and np.isfinite(d).all() and d.mean() > 0 else 1.0
-    wide = dim == 3 and A.nnz >= WIDE_ROWS_3D * max(A.shape[0], 1)
-    return {**AMG_OPTIONS, **(AMG_OPTIONS_3D if wide else {}), "mg_levels_pc_sor_diagonal_shift": AMG_SOR_SHIFT * scale}
+    return {**AMG_OPTIONS, **(AMG_OPTIONS_3D if wide_3d(A, dim) else {}),
+            "mg_levels_pc_sor_diagonal_shift": AMG_SOR_SHIFT * scale}
+
+
+def petsc_block_copies(S, bs):
+    """PETSc copies of the CSR matrix S (n x n, n a multiple of bs) in bs x bs block storage: BAIJ (every
+    block) and SBAIJ (the upper block triangle, for a symmetric S), built from scipy's BSR form. PETSc's
+    own MatConvert from AIJ took 3.5 s (SBAIJ and BAIJ) where this takes 0.8 s (3D EFGM, 5.6e4 DOFs, 3.5e7
+    nonzeros)."""
+    from petsc4py import PETSc
+    B = sp.csr_matrix(S).tobsr(blocksize=(bs, bs))
+    it = PETSc.IntType
+    n_blocks = B.shape[0] // bs
+    indptr, indices = B.indptr.astype(it), B.indices.astype(it)
+    Mb = PETSc.Mat().createBAIJ(size=B.shape, bsize=bs, csr=(indptr, indices, B.data.reshape(-1)),
+                                comm=PETSc.COMM_SELF)
+    Mb.assemble()
+    block_row = np.repeat(np.arange(n_blocks, dtype=it), np.diff(indptr))
+    upper = indices >= block_row
+    up_ptr = np.zeros(n_blocks + 1, dtype=it)
+    np.cumsum(np.bincount(block_row[upper], minlength=n_blocks), out=up_ptr[1:])
+    Ms = PETSc.Mat().createSBAIJ(size=B.shape, bsize=bs, csr=(up_ptr, indices[upper],
+                                 np.ascontiguousarray(B.data[upper]).reshape(-1)), comm=PETSc.COMM_SELF)
+    Ms.assemble()
+    return Mb, Ms
+
+
+def _block_fine_level(ksp, S, M, PETSc):
+    """CG's products on an SBAIJ copy of S and the finest GAMG level smoothed on a BAIJ copy (point-block
+    SOR on dim x dim blocks); GAMG's setup keeps the AIJ matrix M (it needs AIJ). For the 3D EFGM rows
+    (~600 nonzeros), block storage reads one column index per 3 x 3 block instead of one per entry, and
+    SBAIJ half the entries: at 5.6e4 DOFs a product took 35 ms in AIJ, 33 ms in BAIJ and 21 ms in SBAIJ, a
+    symmetric SOR sweep 79 ms in AIJ and 41-56 ms in BAIJ; the CG solve after the setup fell from 13.3 s to
+    7.8 s for the same 61 iterations (same process, 2026-12-17). PETSc's BAIJ SOR has no diagonal shift,
+    so the finest level (positive diagonal, as K is SPD) drops the coarse levels' AMG_SOR_SHIFT."""
+    Mb, Ms = petsc_block_copies(S, M.getBlockSize())
+    try:
+        Ms.setOption(PETSc.Mat.Option.SPD, True)
+        ksp.setOperators(Ms, M)
+        ksp.setUp()
+        pc = ksp.getPC()
+        smoother = pc.getMGSmoother(pc.getMGLevels() - 1)
+        smoother.setOperators(Mb, Mb)
+        spc = smoother.getPC()
+        key = f"{spc.getOptionsPrefix()}pc_sor_diagonal_shift"
+        opts = PETSc.Options()
+        opts[key] = 0.0
+        try:
+            spc.setFromOptions()
+        finally:
+            opts.delValue(key)
+    finally:                     # the KSP holds its own references
+        Mb.destroy()
+        Ms.destroy()
 
 
 def set_rigid_body_near_null_space(M, nodes, PETSc):
@@ -815,14 +872,16 @@ def set_rigid_body_near_null_space(M, nodes, PETSc):
     M.setNearNullSpace(PETSc.NullSpace().create(vectors=vecs))
 
 
-def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max_it=2000):
+def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max_it=2000, blocks=None):
     """A ``configure`` for :func:`_petsc_solve`: CG with the PC ``pc_type`` and the PETSc ``options``
     (keys without prefix) under ``prefix``, the rigid-body near-null space of ``nodes`` (if given),
     relative tolerance ``tol`` on the true residual |b - A x| / |b| (PETSc's CG default, the preconditioned
     residual, ran 40 iterations to 9e-8 true residual on the 3D cantilever at 1.5e4 DOFs and reached 6e-7 at
     3.1e5 DOFs, near solve_linear's 1e-6 rejection: the penalty rows dominate the true residual and the
     preconditioner hides them; the true residual to 1e-10 took 56 there and 15 instead of 16 in 2D). The
-    matrix is flagged SPD (CG assumes it anyway), which spares GAMG symmetrising its graph."""
+    matrix is flagged SPD (CG assumes it anyway), which spares GAMG symmetrising its graph. With ``blocks``
+    (the scipy CSR matrix of M, GAMG only), CG and the finest level run on block copies of it
+    (:func:`_block_fine_level`)."""
     def configure(ksp, M, PETSc):
         M.setOption(PETSc.Mat.Option.SPD, True)
         if nodes is not None:
@@ -837,6 +896,8 @@ def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max
         ksp.setTolerances(rtol=tol, atol=0.0, max_it=max_it)
         ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
         ksp.setFromOptions()
+        if blocks is not None and pc_type == "gamg":
+            _block_fine_level(ksp, blocks, M, PETSc)
 
     return configure
 
@@ -844,8 +905,9 @@ def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max
 def _amg_cg_solve(A, b, nodes, tol, report=None):
     """CG + GAMG (PETSc) with the rigid-body near-null space; None if unavailable or not converged."""
     dim = 2 if nodes is None else np.asarray(nodes).shape[1]
-    return _petsc_solve(A, b, cg_configure(nodes, tol, amg_options(A, dim)), accept=lambda reason: reason > 0,
-                        report=report)
+    blocks = A if nodes is not None and wide_3d(A, dim) else None
+    return _petsc_solve(A, b, cg_configure(nodes, tol, amg_options(A, dim), blocks=blocks),
+                        accept=lambda reason: reason > 0, report=report)
 
 
 def _is_symmetric(S, rtol=1e-13):

@@ -297,3 +297,76 @@ def test_plain_aggregation_only_for_wide_3d_rows():
     assert has_3d(amg_options(wide, 3))
     assert not has_3d(amg_options(narrow, 3)) and not has_3d(amg_options(wide, 2))
     assert amg_options(wide, 3)["mg_levels_pc_sor_diagonal_shift"] > 0
+
+
+def test_block_copies_multiply_like_the_csr_matrix():
+    """petsc_block_copies: the BAIJ copy (every 3 x 3 block, nonsymmetric blocks) and the SBAIJ copy (upper
+    block triangle of a symmetric matrix) multiply like the scipy CSR matrix, including empty block rows."""
+    pytest.importorskip("petsc4py")
+    import scipy.sparse as sp
+    from petsc4py import PETSc
+    from meshfree.efgm import petsc_block_copies
+    rng = np.random.default_rng(3)
+    nb, bs = 40, 3
+    pattern = sp.random(nb, nb, density=0.15, random_state=4, format="csr")
+    keep = sp.diags((np.arange(nb) != 5).astype(float))      # an empty block row and column
+    pattern = (keep @ (pattern + pattern.T + sp.identity(nb)) @ keep).tocsr()
+    pattern.eliminate_zeros()
+    assert pattern.indptr[6] == pattern.indptr[5]
+    blocks = rng.standard_normal((pattern.nnz, bs, bs))
+    B = sp.bsr_matrix((blocks, pattern.indices, pattern.indptr), shape=(nb * bs, nb * bs))
+    S = (B + B.T).tocsr()                                   # symmetric, with nonsymmetric off-diagonal blocks
+    S.sort_indices()
+    Mb, Ms = petsc_block_copies(S, bs)
+    try:
+        assert Mb.getType() == "seqbaij" and Ms.getType() == "seqsbaij"
+        x = rng.standard_normal(nb * bs)
+        for M in (Mb, Ms):
+            X, Y = M.createVecs()
+            X.setArray(x)
+            M.mult(X, Y)
+            assert np.abs(Y.getArray() - S @ x).max() <= 1e-13 * np.abs(S @ x).max()
+    finally:
+        Mb.destroy()
+        Ms.destroy()
+
+
+def test_wide_3d_cg_runs_on_block_copies_with_the_same_iterations():
+    """3D EFGM CG (rows of WIDE_ROWS_3D nonzeros or more): CG multiplies with the SBAIJ copy and the finest
+    GAMG level smooths on the BAIJ copy (point-block SOR), GAMG's setup keeps AIJ. Same solution as the
+    AIJ-only solve to 1e-8 and within 2 of its iterations (measured: 40 both at h = 0.25)."""
+    pytest.importorskip("petsc4py")
+    from pathlib import Path
+    from petsc4py import PETSc
+    from meshfree.efgm import (_petsc_solve, amg_options, cg_configure, discretize, petsc_aij, solve_linear,
+                               wide_3d)
+    path = Path(__file__).parents[1] / "examples" / "cantilever_3d.toml"
+    model = discretize(meshfree.Scene.from_toml(path).with_overrides(spacing=0.25))
+    A, b = model.system()
+    A = A.tocsr()
+    assert wide_3d(A, 3)
+    runs = {}
+    for name, blocks in (("aij", None), ("blocks", A)):
+        report = {}
+        x = _petsc_solve(A, b, cg_configure(model.nodes, 1e-10, amg_options(A, 3), blocks=blocks),
+                         accept=lambda reason: reason > 0, report=report)
+        assert x is not None
+        runs[name] = (x, report["iterations"])
+    M = petsc_aij(A)
+    ksp = PETSc.KSP().create(comm=PETSc.COMM_SELF)
+    try:
+        cg_configure(model.nodes, 1e-10, amg_options(A, 3), blocks=A)(ksp, M, PETSc)
+        pc = ksp.getPC()
+        fine = pc.getMGSmoother(pc.getMGLevels() - 1).getOperators()[0]
+        assert ksp.getOperators()[0].getType() == "seqsbaij" and ksp.getOperators()[1].getType() == "seqaij"
+        assert fine.getType() == "seqbaij"
+    finally:
+        ksp.destroy()
+        M.destroy()
+    ref, _ = solve_linear(A, b, method="direct")
+    for x, _ in runs.values():
+        assert np.linalg.norm(x - ref) < 1e-8 * np.linalg.norm(ref)
+    assert abs(runs["blocks"][1] - runs["aij"][1]) <= 2, runs
+    info = {}
+    solve_linear(A, b, method="cg", nodes=model.nodes, info=info)       # the library path takes the blocks
+    assert info["solver"] == "cg_gamg" and info["iterations"] == runs["blocks"][1]

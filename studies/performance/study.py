@@ -837,7 +837,19 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   shell at 1.3e4 DOFs 16.4 s and 246 against 14.5 s and 218). In 2D plain aggregation loses (7.5e4 DOFs: 57
   iterations against 15, 4.9 s against 2.6 s), so 2D keeps the smoothed one. A forward SOR sweep before
   and a backward one after, instead of symmetric sweeps, takes 77 iterations against 55 on the block at
-  1.5e4 DOFs and 8 % more time. The MUMPS orderings in 3D
+  1.5e4 DOFs and 8 % more time. The 3D EFGM CG multiplies with an SBAIJ copy of K and smooths the
+  finest level on a BAIJ copy (3 x 3 blocks: one column index per block, point-block SOR;
+  `meshfree.efgm.petsc_block_copies`), while GAMG's setup keeps AIJ: at 5.6e4 DOFs a product took 35 ms
+  in AIJ, 33 in BAIJ and 21 in SBAIJ, a symmetric SOR sweep 79 ms in AIJ and 41-56 in BAIJ, and the CG
+  after the setup fell from 13.3 s to 7.8 s for the same 61 iterations; with the copies built from scipy's
+  BSR form (0.8 s; PETSc's MatConvert took 3.5 s) setup + solve fell by about a quarter (20.2-21.4 s
+  against 15.3-17.1 s; 2026-12-17, same process). In 2D (~90 nonzeros per row, 3e5 DOFs) the block copies
+  bought nothing (CG 3.1-3.5 s against 3.1-4.1 s). Also tried in 3D without gain (2026-12-17, same
+  process): GAMG built on K with entries below theta sqrt(K_ii K_jj) dropped (5.6e4 DOFs: theta = 3e-4
+  leaves 259 nonzeros per row, 83 iterations, 18.8 s against 21.5 s, and 1e-3 98 iterations, 21.0 s, the
+  gain shrinking with the size; at 1.5e4 DOFs theta = 1e-3 took 75 against 55), and MUMPS's block
+  low-rank factorisation as a CG preconditioner (5.6e4 DOFs, dropping tolerance 1e-4: 43.6 s, 8
+  iterations; 1e-2: 42.6 s, 51; full rank 43.3 s). The MUMPS orderings in 3D
   (2026-12-17, same process; this build has no METIS, and its default picks PORD): AMF factors the block
   18-34 % faster (1.5e4 DOFs 3.3 s against 5.0 s; 5.6e4 DOFs 32 s against 40 s, with 28 % more fill) but
   the shell 3-4 % slower and the 2D cantilever within the noise, so the default stays. On the block
