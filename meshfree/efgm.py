@@ -657,7 +657,8 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None, inf
     (n_nodes, dim) as near-null space; this keeps the iteration count flat under refinement (16 on the
     cantilever from 5e3 to 1.2e6 DOFs) where the direct solve's cost per DOF grows. ``method="auto"``
     (default): "cg" for systems with AMG_MIN_NNZ (3D: AMG_MIN_NNZ_3D) nonzeros or more and no
-    multipliers, else "direct"
+    multipliers, else "direct"; 3D EFGM systems from AMG_TRY_NNZ_3D nonzeros try "cg" first and give up
+    for "direct" when CG projects more than CG_GIVE_UP_ITERATIONS iterations
     (measured: the direct solve's fill grows with the nonzeros per row, so AMG wins first for EFGM -
     11.5 s vs 13.8 s at 3e5 DOFs, 2.5e7 nonzeros - while MUMPS stays faster for P1 at the same DOFs,
     2.0 s vs 3.0 s, 5e6 nonzeros); a CG that does not converge falls back to the direct solve.
@@ -670,14 +671,17 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None, inf
         rhs = np.concatenate([b, g])
     else:
         S, rhs = A.tocsr(), b
+    give_up = None
     if method == "auto":
         dim = 2 if nodes is None else np.asarray(nodes).shape[1]
         method = "cg" if (G is None and A.nnz >= (AMG_MIN_NNZ if dim < 3 else AMG_MIN_NNZ_3D)) else "direct"
+        if method == "direct" and G is None and nodes is not None and A.nnz >= AMG_TRY_NNZ_3D and wide_3d(A, dim):
+            method, give_up = "cg", CG_GIVE_UP_ITERATIONS
     x = None
     ran = {"requested": method, "solver": None, "iterations": 0, "fallback": False}
     if method == "cg" and G is None:
         petsc = {}
-        x = _amg_cg_solve(A, b, nodes, tol, report=petsc)
+        x = _amg_cg_solve(A, b, nodes, tol, report=petsc, give_up=give_up)
         ran.update(solver="cg_gamg", iterations=petsc.get("iterations", 0))
         if x is None and nodes is None:
             count = [0]
@@ -726,6 +730,17 @@ AMG_MIN_NNZ = 15_000_000
 # this size; studies/performance/solver_3d.py compares GAMG, BoomerAMG, Jacobi and SSOR with MUMPS on the
 # shell, and results/performance/README.md lists the variants measured on the block
 AMG_MIN_NNZ_3D = 60_000_000
+# Between AMG_TRY_NNZ_3D and AMG_MIN_NNZ_3D nonzeros, 3D EFGM ("auto") first tries CG + GAMG and gives up for
+# the direct solve once the iteration count it projects exceeds CG_GIVE_UP_ITERATIONS (see
+# :func:`give_up_test`): the block converges at a steady rate from about 15 iterations on (55-80 in all,
+# 1.5e4 to 3e5 DOFs; at 5.6e4 DOFs, 3.5e7 nonzeros, setup + solve 15-17 s against 40-43 s for MUMPS,
+# 2026-12-17), while the shell's residual falls by 1e-4 in 10 iterations and then crawls at 0.94 per
+# iteration (218 in all at 1.3e4 DOFs; projected 222 after 20), so it gives up after CG_GIVE_UP_START
+# iterations, having spent the AMG setup and those iterations (at 1.3e4 DOFs 2.0 s; MUMPS 4.2 s).
+AMG_TRY_NNZ_3D = 15_000_000
+CG_GIVE_UP_ITERATIONS = 150
+CG_GIVE_UP_START = 20
+CG_GIVE_UP_WINDOW = 10
 
 
 def rigid_body_modes(nodes):
@@ -872,7 +887,40 @@ def set_rigid_body_near_null_space(M, nodes, PETSc):
     M.setNearNullSpace(PETSc.NullSpace().create(vectors=vecs))
 
 
-def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max_it=2000, blocks=None):
+def give_up_test(rtol, max_projected, start=CG_GIVE_UP_START, window=CG_GIVE_UP_WINDOW, dtol=1e4):
+    """A KSP convergence test (petsc4py callback) on the residual norms |r_k| (zero initial guess, so
+    |r_0| = |b|): converged when |r_k| <= rtol |r_0|, diverged on NaN/inf, |r_k| > dtol |r_0| or the
+    KSP's maximum iterations, as PETSc's default test; and, from iteration ``start`` on, "diverged" (max
+    iterations) as soon as k plus the iterations left at the rate of the last ``window`` iterations,
+    log(rtol |r_0| / |r_k|) / log((|r_k| / |r_{k - window}|)^(1 / window)), exceeds ``max_projected``
+    (a stalled residual projects infinitely many)."""
+    from petsc4py import PETSc
+    R = PETSc.KSP.ConvergedReason
+    norms = []
+
+    def test(ksp, its, rnorm):
+        norms.append(float(rnorm))
+        r0 = norms[0]
+        if not np.isfinite(rnorm):
+            return R.DIVERGED_NANORINF
+        if rnorm <= rtol * r0:
+            return R.CONVERGED_RTOL
+        if rnorm > dtol * r0:
+            return R.DIVERGED_DTOL
+        if its >= ksp.getTolerances()[3]:
+            return R.DIVERGED_MAX_IT
+        if its >= start and len(norms) > window:
+            ratio = rnorm / norms[-1 - window]
+            left = np.inf if ratio >= 1 else np.log(rtol * r0 / rnorm) / (np.log(ratio) / window)
+            if its + left > max_projected:
+                return R.DIVERGED_MAX_IT
+        return R.ITERATING
+
+    return test
+
+
+def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max_it=2000, blocks=None,
+                 give_up=None):
     """A ``configure`` for :func:`_petsc_solve`: CG with the PC ``pc_type`` and the PETSc ``options``
     (keys without prefix) under ``prefix``, the rigid-body near-null space of ``nodes`` (if given),
     relative tolerance ``tol`` on the true residual |b - A x| / |b| (PETSc's CG default, the preconditioned
@@ -881,7 +929,8 @@ def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max
     preconditioner hides them; the true residual to 1e-10 took 56 there and 15 instead of 16 in 2D). The
     matrix is flagged SPD (CG assumes it anyway), which spares GAMG symmetrising its graph. With ``blocks``
     (the scipy CSR matrix of M, GAMG only), CG and the finest level run on block copies of it
-    (:func:`_block_fine_level`)."""
+    (:func:`_block_fine_level`). With ``give_up`` (iterations), CG stops early, unconverged, when it
+    projects more (:func:`give_up_test`)."""
     def configure(ksp, M, PETSc):
         M.setOption(PETSc.Mat.Option.SPD, True)
         if nodes is not None:
@@ -896,17 +945,20 @@ def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max
         ksp.setTolerances(rtol=tol, atol=0.0, max_it=max_it)
         ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
         ksp.setFromOptions()
+        if give_up is not None:
+            ksp.setConvergenceTest(give_up_test(tol, give_up))
         if blocks is not None and pc_type == "gamg":
             _block_fine_level(ksp, blocks, M, PETSc)
 
     return configure
 
 
-def _amg_cg_solve(A, b, nodes, tol, report=None):
-    """CG + GAMG (PETSc) with the rigid-body near-null space; None if unavailable or not converged."""
+def _amg_cg_solve(A, b, nodes, tol, report=None, give_up=None):
+    """CG + GAMG (PETSc) with the rigid-body near-null space; None if unavailable, not converged or given
+    up (``give_up``: see :func:`cg_configure`)."""
     dim = 2 if nodes is None else np.asarray(nodes).shape[1]
     blocks = A if nodes is not None and wide_3d(A, dim) else None
-    return _petsc_solve(A, b, cg_configure(nodes, tol, amg_options(A, dim), blocks=blocks),
+    return _petsc_solve(A, b, cg_configure(nodes, tol, amg_options(A, dim), blocks=blocks, give_up=give_up),
                         accept=lambda reason: reason > 0, report=report)
 
 

@@ -370,3 +370,40 @@ def test_wide_3d_cg_runs_on_block_copies_with_the_same_iterations():
     info = {}
     solve_linear(A, b, method="cg", nodes=model.nodes, info=info)       # the library path takes the blocks
     assert info["solver"] == "cg_gamg" and info["iterations"] == runs["blocks"][1]
+
+
+def test_3d_cg_gives_up_early_on_the_shell_not_on_the_block(monkeypatch):
+    """From AMG_TRY_NNZ_3D nonzeros, 3D EFGM tries CG + GAMG and gives up for MUMPS when it projects more
+    than CG_GIVE_UP_ITERATIONS iterations. The penalty-clamped spherical shell (h = 0.25, 7161 DOFs)
+    converges in 120 iterations (measured) after a fast start; the rule gives up after 20-30. The
+    block (examples/cantilever_3d.toml, h = 0.25) converges steadily: the same iterations with and
+    without the rule (40 measured). Through solve_linear ("auto", threshold lowered to these sizes): the
+    shell falls back to MUMPS, the block stays on CG, both with the direct solution."""
+    pytest.importorskip("petsc4py")
+    from pathlib import Path
+    from meshfree import efgm
+    from studies.performance.solver_3d import shell_system
+    shell, A_s, b_s = shell_system(0.25)
+    block = efgm.discretize(meshfree.Scene.from_toml(Path(__file__).parents[1] / "examples" / "cantilever_3d.toml")
+                            .with_overrides(spacing=0.25))
+    A_b, b_b = block.system()
+    cases = {"shell": (shell.nodes, A_s.tocsr(), b_s), "block": (block.nodes, A_b.tocsr(), b_b)}
+    its = {}
+    for name, (nodes, A, b) in cases.items():
+        for rule in (None, efgm.CG_GIVE_UP_ITERATIONS):
+            report = {}
+            x = efgm._amg_cg_solve(A, b, nodes, 1e-10, report=report, give_up=rule)
+            its[name, rule] = (x is not None, report["iterations"])
+    full = its["shell", None]
+    assert full[0] and 100 <= full[1] <= 140, its
+    assert its["shell", efgm.CG_GIVE_UP_ITERATIONS] == (False, its["shell", efgm.CG_GIVE_UP_ITERATIONS][1])
+    assert efgm.CG_GIVE_UP_START <= its["shell", efgm.CG_GIVE_UP_ITERATIONS][1] <= 30, its
+    assert its["block", None][0] and its["block", efgm.CG_GIVE_UP_ITERATIONS] == its["block", None], its
+    monkeypatch.setattr(efgm, "AMG_TRY_NNZ_3D", 0)
+    for name, (nodes, A, b) in cases.items():
+        info = {}
+        x, _ = efgm.solve_linear(A, b, nodes=nodes, info=info)
+        ref, _ = efgm.solve_linear(A, b, method="direct")
+        assert info["requested"] == "cg" and np.linalg.norm(x - ref) < 1e-7 * np.linalg.norm(ref)
+        expect = ("mumps", True) if name == "shell" else ("cg_gamg", False)
+        assert (info["solver"], info["fallback"]) == expect, (name, info)

@@ -711,9 +711,14 @@ def growth_text(summary, key="scaling"):
     # grouped by the solver each run recorded (solve_linear's choice, fallbacks included)
     amg = [r for r in runs if r["solver"]["solver"].startswith("cg")]
     direct = [r for r in runs if not r["solver"]["solver"].startswith("cg")]
-    threshold = efgm.AMG_MIN_NNZ_3D if three_d else efgm.AMG_MIN_NNZ
-    lines = [f"- **{'3D' if three_d else 'Solve'}.** Direct (MUMPS) below {threshold:.1e} nonzeros, CG + GAMG "
-             f"(rigid-body near-null space) above. In us/DOF:"]
+    if three_d:
+        rule = (f"Direct (MUMPS) below {efgm.AMG_TRY_NNZ_3D:.1e} nonzeros, CG + GAMG (rigid-body near-null space) "
+                f"above; below {efgm.AMG_MIN_NNZ_3D:.1e} the CG gives up for MUMPS when it projects more than "
+                f"{efgm.CG_GIVE_UP_ITERATIONS} iterations (`meshfree.efgm.give_up_test`).")
+    else:
+        rule = (f"Direct (MUMPS) below {efgm.AMG_MIN_NNZ:.1e} nonzeros, CG + GAMG (rigid-body near-null space) "
+                f"above.")
+    lines = [f"- **{'3D' if three_d else 'Solve'}.** {rule} In us/DOF:"]
     for label, rs in (("direct", direct), ("CG + GAMG", amg)):
         if rs:
             its = sorted({r["solver"]["iterations"] for r in rs if r["solver"]["iterations"]})
