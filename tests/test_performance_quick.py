@@ -92,3 +92,19 @@ def test_time_to_accuracy_extrapolates_at_most_max_extrapolation_and_bounds_the_
     assert ratio_bound({"efgm": near, "fem": fem}) is None
     pr = {"energy_ratio_efgm_over_fem": None, "energy_ratio_bound": [">", 4.0]}
     assert ratio_text(pr, "energy") == "> 4"
+
+
+def test_common_accuracy_is_the_finest_both_reach_and_needs_no_extrapolation():
+    """EFGM errors 0.2, 0.1, 0.05 at 0.1, 0.2, 0.4 s; FEM errors 0.3, 0.2, 0.15 at 0.1, 0.3, 0.9 s: the finest
+    accuracy both reach is FEM's 0.15 (EFGM first reaches it at 0.2 s, FEM at 0.9 s): ratio 0.2/0.9, measured."""
+    from studies.performance.study import common_accuracy, common_text
+    runs = pd.DataFrame({"backend": ["efgm"] * 3 + ["fem"] * 3, "dofs": [100, 200, 400] * 2,
+                         "seconds": [0.1, 0.2, 0.4, 0.1, 0.3, 0.9], "spacing": [1.0, 0.7, 0.5] * 2,
+                         "energy": [0.2, 0.1, 0.05, 0.3, 0.2, 0.15]})
+    c = common_accuracy(runs, "energy")
+    assert c["target"] == 0.15 and c["finest"] == {"efgm": 0.05, "fem": 0.15}
+    t = c["time_to_target"]
+    assert not t["efgm"]["extrapolated"] and not t["fem"]["extrapolated"]
+    assert t["efgm"]["seconds"] == 0.2 and t["fem"]["seconds"] == 0.9     # EFGM's 0.1 at 0.2 s is <= 0.15
+    assert abs(c["ratio_efgm_over_fem"] - 0.2 / 0.9) < 1e-12
+    assert common_text({"energy_common": c}, "energy") == "0.222 (energy 0.15)"

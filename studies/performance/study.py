@@ -293,7 +293,28 @@ def accuracy_sweep(bench, name, scenes, errors, targets, repeats=None, max_extra
         out[f"{norm}_time_to_target"] = t
         out[f"{norm}_ratio_efgm_over_fem"] = time_ratio(t)
         out[f"{norm}_ratio_bound"] = ratio_bound(t)
+        out[f"{norm}_common"] = common_accuracy(runs, norm)
     return out
+
+
+def common_accuracy(runs, norm):
+    """The finest accuracy in ``norm`` that both backends reach within their runs (the larger of their
+    smallest errors), each one's least time to it and the EFGM / FEM ratio: a measured ratio (no
+    extrapolation) where a fixed target is out of one backend's reach."""
+    finest = {b: float(runs[runs.backend == b][norm].min()) for b in ("efgm", "fem")}
+    target = max(finest.values())
+    if not np.isfinite(target):
+        return {"target": None, "finest": finest, "time_to_target": None, "ratio_efgm_over_fem": None}
+    t = {b: time_to(runs[runs.backend == b], norm, target) for b in ("efgm", "fem")}
+    return {"target": target, "finest": finest, "time_to_target": t, "ratio_efgm_over_fem": time_ratio(t)}
+
+
+def common_text(pr, norm):
+    """The ratio at the finest accuracy both backends reach, as text."""
+    c = pr.get(f"{norm}_common")
+    if not c or c["ratio_efgm_over_fem"] is None:
+        return "n/a"
+    return f"{c['ratio_efgm_over_fem']:.3g} ({norm} {c['target']:.3g})"
 
 
 def bench_accuracy(cfg, bench, efgm_spacings, fem_spacings):
@@ -568,6 +589,15 @@ def ratio_table(summary):
             cells.append(f"{norm} <= {pr['targets'][norm]:g}: EFGM {sec(t['efgm'])} / FEM {sec(t['fem'])} = "
                          + ratio_text(pr, norm))
         lines.append(f"  {name:<11}" + "; ".join(cells))
+        common = []
+        for norm in ("energy", "l2"):
+            c = pr.get(f"{norm}_common")
+            if c and c["ratio_efgm_over_fem"] is not None:
+                t = c["time_to_target"]
+                common.append(f"{norm} <= {c['target']:.3g}: EFGM {t['efgm']['seconds']:.3g} s / FEM "
+                              f"{t['fem']['seconds']:.3g} s = {c['ratio_efgm_over_fem']:.3g}")
+        if common:
+            lines.append(f"  {'':<11}at the finest accuracy both reach: " + "; ".join(common))
     lines += ["", f"{'solvers (EFGM K+Kb)':<22}" + "".join(f"{k:>20}" for k in SOLVER_COLUMNS)]
     for name, s in summary["solvers"].items():
         lines.append(f"{name:<22}" + "".join(f"{s[k]['seconds']:>19.3f}s" if k in s else f"{'-':>20}"
@@ -628,7 +658,8 @@ def targets(summary):
         ext = any(pr[f"{n}_time_to_target"][b]["extrapolated"] for n in ("energy", "l2") for b in ("efgm", "fem"))
         rows.append((f"{name}: time to energy {pr['targets']['energy']:g} / L2 {pr['targets']['l2']:g}, EFGM/FEM "
                      "(reported)", " / ".join(ratio_text(pr, n) for n in ("energy", "l2"))
-                     + (" (some extrapolated)" if ext else ""), None))
+                     + (" (some extrapolated)" if ext else "") + "; at the finest accuracy both reach: "
+                     + " / ".join(common_text(pr, n) for n in ("energy", "l2")), None))
     for key, label, top in (("scaling", "2D", 1e6), ("scaling_3d", "3D", 1e5)):
         # judged on the repeated solves (medians); the first solves are one sample per size, which one
         # slow moment of the host moves by 2x at the small end: reported, not judged
@@ -785,6 +816,9 @@ What is measured:
   no estimate; the ratio is then bounded by the finest run that missed it ("> x": EFGM's finest run alone
   took x times FEM's time to the target; "< x" the other way round).
   The other problems are those of `studies/tradeoff` (its spacings; P1 also its `p1_extra_spacings`).
+  Each is also compared at the finest accuracy both backends reach within their runs (the larger of
+  the two smallest errors, per norm), a measured ratio with no extrapolation: on the 3D sphere neither
+  backend reaches the fixed targets at the spacings run, and on the bimaterial EFGM does not.
 - **Cost per DOF**: each size in its own process, after a warm-up solve at a small spacing (imports, PETSc
   initialisation). The process solves at its size once, the **first solve** (what a user's single solve
   costs; peak RSS is taken after it), and then again: the **repeated solves** (median of
