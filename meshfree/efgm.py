@@ -736,7 +736,7 @@ AMG_MIN_NNZ_3D = 60_000_000
 # 1.5e4 to 3e5 DOFs; at 5.6e4 DOFs, 3.5e7 nonzeros, setup + solve 15-17 s against 40-43 s for MUMPS,
 # 2026-12-17), while the shell's residual falls by 1e-4 in 10 iterations and then crawls at 0.94 per
 # iteration (218 in all at 1.3e4 DOFs; projected 222 after 20), so it gives up after CG_GIVE_UP_START
-# iterations, having spent the AMG setup and those iterations (at 1.3e4 DOFs 2.0 s; MUMPS 4.2 s).
+# iterations, having spent the AMG setup and those iterations (at 1.3e4 DOFs 1.4-2.0 s; MUMPS 4.2 s).
 AMG_TRY_NNZ_3D = 15_000_000
 CG_GIVE_UP_ITERATIONS = 150
 CG_GIVE_UP_START = 20
