@@ -888,7 +888,13 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   leaves 259 nonzeros per row, 83 iterations, 18.8 s against 21.5 s, and 1e-3 98 iterations, 21.0 s, the
   gain shrinking with the size; at 1.5e4 DOFs theta = 1e-3 took 75 against 55), and MUMPS's block
   low-rank factorisation as a CG preconditioner (5.6e4 DOFs, dropping tolerance 1e-4: 43.6 s, 8
-  iterations; 1e-2: 42.6 s, 51; full rank 43.3 s). The MUMPS orderings in 3D
+  iterations; 1e-2: 42.6 s, 51; full rank 43.3 s). Nor other GAMG settings on the block copies
+  (2026-12-17, same process, setup + solve): aggregation thresholds 0, 0.05, 0.1 and 0.2 at 5.6e4 DOFs took
+  83, 63, 60 and 90 iterations, 16.2, 15.1, 15.1 and 31.9 s, against 61 and 13.5 s at 0.02; at 1.5e4 DOFs a
+  W-cycle, 2 or 3 SOR sweeps on the coarse levels, and a larger coarsest level (1000 or 3000 equations, down
+  to a two-level method with an exact coarse solve) all took 53-54 iterations against 55, within the noise
+  in time (2.5-3.3 s against 2.8-3.3 s): the iteration count is set by the finest level's smoothing and
+  aggregation, not by the coarse solve. The MUMPS orderings in 3D
   (2026-12-17, same process; this build has no METIS, and its default picks PORD): AMF factors the block
   18-34 % faster (1.5e4 DOFs 3.3 s against 5.0 s; 5.6e4 DOFs 32 s against 40 s, with 28 % more fill) but
   the shell 3-4 % slower and the 2D cantilever within the noise, so the default stays. On the block
