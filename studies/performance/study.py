@@ -894,7 +894,13 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   W-cycle, 2 or 3 SOR sweeps on the coarse levels, and a larger coarsest level (1000 or 3000 equations, down
   to a two-level method with an exact coarse solve) all took 53-54 iterations against 55, within the noise
   in time (2.5-3.3 s against 2.8-3.3 s): the iteration count is set by the finest level's smoothing and
-  aggregation, not by the coarse solve. The MUMPS orderings in 3D
+  aggregation, not by the coarse solve. GAMG's setup is mostly its graph step (`-log_view`: at 3.1e5
+  DOFs 12.0 s of its 17.0 s, which collapses K's 3 x 3 blocks row by row; 2.0 s of 2.9 s at 5.6e4). A
+  geometric aggregation of the grid nodes avoids that step: boxes of 3 x 3 x 3 nodes, with tentative
+  prolongators from the rigid-body modes and PCMG Galerkin levels (`python -m
+  studies.performance.aggregation_3d`, a diagnostic for grid nodes only). It takes 51 and 57 iterations
+  against GAMG's 55 and 61 at 1.5e4 and 5.6e4 DOFs, and 14 % less setup + solve time (medians of 3,
+  interleaved, 2026-12-17). The MUMPS orderings in 3D
   (2026-12-17, same process; this build has no METIS, and its default picks PORD): AMF factors the block
   18-34 % faster (1.5e4 DOFs 3.3 s against 5.0 s; 5.6e4 DOFs 32 s against 40 s, with 28 % more fill) but
   the shell 3-4 % slower and the 2D cantilever within the noise, so the default stays. On the block
