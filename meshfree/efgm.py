@@ -14,7 +14,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from . import mls
+from . import aggregation, mls
 from .errors import NumericalError, SceneError, SingularMomentError
 from .materials import n_voigt
 from .quadrature import background_cells
@@ -682,7 +682,7 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None, inf
     if method == "cg" and G is None:
         petsc = {}
         x = _amg_cg_solve(A, b, nodes, tol, report=petsc, give_up=give_up)
-        ran.update(solver="cg_gamg", iterations=petsc.get("iterations", 0))
+        ran.update(solver=f"cg_{petsc.get('preconditioner', 'gamg')}", iterations=petsc.get("iterations", 0))
         if x is None and nodes is None:
             count = [0]
             callback = lambda xk: count.__setitem__(0, count[0] + 1)
@@ -714,7 +714,7 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None, inf
 def solver_info(requested, solver, iterations, fallback, relative_residual):
     """The ``stats["solver"]`` record of a solve, the same for both backends: the method requested
     ("auto" resolved to "cg" or "direct"), the solver that produced the solution ("mumps", "superlu",
-    "cg_gamg" or "cg_scipy"), its iterations (0 for direct solves), whether a CG that failed fell back to
+    "cg_gamg", "cg_aggregation" or "cg_scipy"), its iterations (0 for direct solves), whether a CG that failed fell back to
     the direct solve, and the relative residual |S x - rhs| / |rhs|."""
     return {"requested": requested, "solver": solver, "iterations": int(iterations), "fallback": bool(fallback),
             "relative_residual": float(relative_residual)}
@@ -812,6 +812,13 @@ AMG_SOR_SHIFT = 1e-12
 # AMG_OPTIONS. (PETSc >= 3.19 renames pc_gamg_square_graph to pc_gamg_aggressive_coarsening.)
 AMG_OPTIONS_3D = {"pc_gamg_agg_nsmooths": 0, "pc_gamg_square_graph": 0}
 WIDE_ROWS_3D = 200
+# Wide 3D rows take CG + geometric aggregation (meshfree.aggregation: cubes of 3 node spacings, the
+# rigid-body modes' QR per aggregate, PCMG with Galerkin coarse operators) instead of GAMG: it skips
+# GAMG's graph step and its cubic aggregates take fewer iterations. Same process, setup + solve to a true
+# residual of 1e-10, block of examples/cantilever_3d.toml, both on the block copies of _block_fine_level:
+# 1.5e4 DOFs 2.1 s (51 iterations) vs 2.4 s (55); see results/performance/README.md for larger sizes. On
+# the scattered nodes of the penalty-clamped sphere (3.2e4 DOFs) both crawl: 26.5 s (348) vs 27.0 s (350).
+AMG_PC_WIDE_3D = "aggregation"
 
 
 def wide_3d(A, dim):
@@ -919,8 +926,19 @@ def give_up_test(rtol, max_projected, start=CG_GIVE_UP_START, window=CG_GIVE_UP_
     return test
 
 
+def _mg_interpolations(pc, prolongators, PETSc):
+    """PCMG (``pc``) levels from scipy prolongators (finest first): len + 1 levels, PETSc's level 0 the
+    coarsest."""
+    pc.setType("mg")
+    pc.setMGLevels(len(prolongators) + 1)
+    for level, P in enumerate(reversed(prolongators)):
+        Pm = petsc_aij(P)
+        pc.setMGInterpolation(level + 1, Pm)
+        Pm.destroy()                          # the PC holds its own reference
+
+
 def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max_it=2000, blocks=None,
-                 give_up=None):
+                 give_up=None, prolongators=None):
     """A ``configure`` for :func:`_petsc_solve`: CG with the PC ``pc_type`` and the PETSc ``options``
     (keys without prefix) under ``prefix``, the rigid-body near-null space of ``nodes`` (if given),
     relative tolerance ``tol`` on the true residual |b - A x| / |b| (PETSc's CG default, the preconditioned
@@ -930,7 +948,9 @@ def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max
     matrix is flagged SPD (CG assumes it anyway), which spares GAMG symmetrising its graph. With ``blocks``
     (the scipy CSR matrix of M, GAMG only), CG and the finest level run on block copies of it
     (:func:`_block_fine_level`). With ``give_up`` (iterations), CG stops early, unconverged, when it
-    projects more (:func:`give_up_test`)."""
+    projects more (:func:`give_up_test`). ``pc_type="aggregation"`` is PCMG on ``prolongators`` (scipy,
+    finest first; :func:`meshfree.aggregation.hierarchy`) with Galerkin coarse operators, the smoothers
+    of ``options`` and LU on the coarsest level."""
     def configure(ksp, M, PETSc):
         M.setOption(PETSc.Mat.Option.SPD, True)
         if nodes is not None:
@@ -941,25 +961,51 @@ def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max
             opts[f"{prefix}{key}"] = value
         ksp.setOperators(M)
         ksp.setType("cg")
-        ksp.getPC().setType(pc_type)
+        if pc_type == "aggregation":
+            opts[f"{prefix}pc_mg_galerkin"] = "both"
+            opts[f"{prefix}mg_coarse_pc_type"] = "lu"
+            _mg_interpolations(ksp.getPC(), prolongators, PETSc)
+        else:
+            ksp.getPC().setType(pc_type)
         ksp.setTolerances(rtol=tol, atol=0.0, max_it=max_it)
         ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
         ksp.setFromOptions()
         if give_up is not None:
             ksp.setConvergenceTest(give_up_test(tol, give_up))
-        if blocks is not None and pc_type == "gamg":
+        if blocks is not None and pc_type in ("gamg", "aggregation"):
+            if pc_type == "aggregation":
+                ksp.setUp()                  # PCMG's Galerkin products on AIJ (PETSc has no SBAIJ x AIJ PtAP)
             _block_fine_level(ksp, blocks, M, PETSc)
 
     return configure
 
 
-def _amg_cg_solve(A, b, nodes, tol, report=None, give_up=None):
-    """CG + GAMG (PETSc) with the rigid-body near-null space; None if unavailable, not converged or given
-    up (``give_up``: see :func:`cg_configure`)."""
+def _amg_cg_solve(A, b, nodes, tol, report=None, give_up=None, preconditioner=None):
+    """CG + multigrid (PETSc) with the rigid-body near-null space; None if unavailable, not converged or
+    given up (``give_up``: see :func:`cg_configure`). ``preconditioner`` "gamg" or "aggregation"
+    (geometric aggregation of ``nodes``, :mod:`meshfree.aggregation`); default: "aggregation" for wide 3D
+    rows (:func:`wide_3d`), else "gamg". Aggregation falls back to GAMG on a rank-deficient aggregate.
+    ``report`` also gets the preconditioner that ran."""
     dim = 2 if nodes is None else np.asarray(nodes).shape[1]
-    blocks = A if nodes is not None and wide_3d(A, dim) else None
-    return _petsc_solve(A, b, cg_configure(nodes, tol, amg_options(A, dim), blocks=blocks, give_up=give_up),
-                        accept=lambda reason: reason > 0, report=report)
+    wide = nodes is not None and wide_3d(A, dim)
+    blocks = A if wide else None
+    if preconditioner is None:
+        preconditioner = AMG_PC_WIDE_3D if wide else "gamg"
+    prolongators = None
+    if preconditioner == "aggregation":
+        try:
+            prolongators = aggregation.hierarchy(nodes, rigid_body_modes(nodes).T.copy())
+        except NumericalError:
+            preconditioner = "gamg"
+    options = amg_options(A, dim)
+    if preconditioner == "aggregation":
+        options = {k: v for k, v in options.items() if not k.startswith("pc_gamg_")}
+    if report is not None:
+        report["preconditioner"] = preconditioner
+    configure = cg_configure(nodes, tol, options, pc_type=preconditioner, blocks=blocks, give_up=give_up,
+                             prefix="mfbench_agg_" if preconditioner == "aggregation" else "mfbench_amg_",
+                             prolongators=prolongators)
+    return _petsc_solve(A, b, configure, accept=lambda reason: reason > 0, report=report)
 
 
 def _is_symmetric(S, rtol=1e-13):

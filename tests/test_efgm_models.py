@@ -258,9 +258,10 @@ def test_cantilever_3d_example_bends_like_a_beam_and_cg_iterations_stay_low():
     load 1 at the free end). Tip deflection against Timoshenko beam theory, P L^3 / (3 E I) + P L / (k G A)
     = 0.2685 (the clamped face also stops the section's Poisson contraction, so the block is a little
     stiffer: measured 0.2619 at h = 0.25, 0.2634 at h = 0.125); the 2x2x2 Gauss cells are fine enough
-    (order 4 moves the deflection by 0.2 % at h = 0.25, under half of what refining to 0.125 does); CG + GAMG equals the direct solve, in few
-    iterations that grow slowly with refinement (true residual 1e-10: measured 40 at h = 0.25, 49 at h = 0.125, with the
-    3D options of plain aggregation; 42 and 50 with smoothed aggregation)."""
+    (order 4 moves the deflection by 0.2 % at h = 0.25, under half of what refining to 0.125 does); CG (3D default:
+    geometric aggregation) equals the direct solve, in few iterations that grow slowly with refinement (true residual
+    1e-10; GAMG with the 3D options of plain aggregation took 40 at h = 0.25 and 49 at h = 0.125, 42 and 50 with
+    smoothed aggregation)."""
     pytest.importorskip("petsc4py")
     from pathlib import Path
     path = Path(__file__).parents[1] / "examples" / "cantilever_3d.toml"
@@ -272,7 +273,7 @@ def test_cantilever_3d_example_bends_like_a_beam_and_cg_iterations_stay_low():
     for h in (0.25, 0.125):
         direct = meshfree.solve(base.with_overrides(spacing=h, solver__method="direct"))
         cg = meshfree.solve(base.with_overrides(spacing=h, solver__method="cg"))
-        assert cg.stats["solver"]["solver"] == "cg_gamg" and not cg.stats["solver"]["fallback"]
+        assert cg.stats["solver"]["solver"] == "cg_aggregation" and not cg.stats["solver"]["fallback"]
         assert np.linalg.norm(cg.U - direct.U) < 1e-7 * np.linalg.norm(direct.U)
         deflection[h] = -direct.displacement(tip)[0, 2]
         iterations[h] = cg.stats["solver"]["iterations"]
@@ -369,13 +370,13 @@ def test_wide_3d_cg_runs_on_block_copies_with_the_same_iterations():
     assert abs(runs["blocks"][1] - runs["aij"][1]) <= 2, runs
     info = {}
     solve_linear(A, b, method="cg", nodes=model.nodes, info=info)       # the library path takes the blocks
-    assert info["solver"] == "cg_gamg" and info["iterations"] == runs["blocks"][1]
+    assert info["solver"] == "cg_aggregation"      # the 3D default (tests/test_aggregation.py)
 
 
 def test_3d_cg_gives_up_early_on_the_shell_not_on_the_block(monkeypatch):
-    """From AMG_TRY_NNZ_3D nonzeros, 3D EFGM tries CG + GAMG and gives up for MUMPS when it projects more
-    than CG_GIVE_UP_ITERATIONS iterations. The penalty-clamped spherical shell (h = 0.25, 7161 DOFs)
-    converges in 120 iterations (measured) after a fast start; the rule gives up after 20-30. The
+    """From AMG_TRY_NNZ_3D nonzeros, 3D EFGM tries CG (+ geometric aggregation, the 3D default) and gives
+    up for MUMPS when it projects more than CG_GIVE_UP_ITERATIONS iterations. The penalty-clamped spherical
+    shell (h = 0.25, 7161 DOFs) converges in 123 iterations (measured; GAMG 120) after a fast start; the rule gives up after 20-30. The
     block (examples/cantilever_3d.toml, h = 0.25) converges steadily: the same iterations with and
     without the rule (40 measured). Through solve_linear ("auto", threshold lowered to these sizes): the
     shell falls back to MUMPS, the block stays on CG, both with the direct solution."""
@@ -405,5 +406,5 @@ def test_3d_cg_gives_up_early_on_the_shell_not_on_the_block(monkeypatch):
         x, _ = efgm.solve_linear(A, b, nodes=nodes, info=info)
         ref, _ = efgm.solve_linear(A, b, method="direct")
         assert info["requested"] == "cg" and np.linalg.norm(x - ref) < 1e-7 * np.linalg.norm(ref)
-        expect = ("mumps", True) if name == "shell" else ("cg_gamg", False)
+        expect = ("mumps", True) if name == "shell" else ("cg_aggregation", False)
         assert (info["solver"], info["fallback"]) == expect, (name, info)

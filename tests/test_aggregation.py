@@ -1,0 +1,107 @@
+"""Geometric aggregation (meshfree.aggregation), the 3D EFGM CG preconditioner: whole cubes on grids,
+merged small bins on scattered nodes, prolongators that reproduce the rigid-body modes exactly with
+orthonormal columns, a named error for rank-deficient aggregates, and CG solves that match the direct
+solution with no more iterations than GAMG."""
+
+import numpy as np
+import pytest
+
+import meshfree
+from meshfree import aggregation, efgm
+from meshfree.errors import NumericalError
+
+
+def grid(nx, ny, nz, h=0.5):
+    ijk = np.stack(np.meshgrid(np.arange(nx), np.arange(ny), np.arange(nz), indexing="ij"), -1).reshape(-1, 3)
+    return ijk * h + np.array([1.0, -2.0, 0.5])
+
+
+def test_grid_nodes_fall_into_whole_cubes_and_thin_layers_merge():
+    """9 x 9 x 9 grid nodes: 27 cubes of 27 nodes. 10 x 9 x 9: the 10th layer (bins of 9 < 14 nodes) joins
+    the 9 cubes next to it, which grow to 36 nodes. The spacing estimate is the grid spacing."""
+    nodes = grid(9, 9, 9)
+    assert aggregation.spacing(nodes) == pytest.approx(0.5, rel=1e-12)
+    ids, n = aggregation.aggregate(nodes, 3 * 0.5, 14)
+    assert n == 27 and np.all(np.bincount(ids) == 27)
+    ids, n = aggregation.aggregate(grid(10, 9, 9), 3 * 0.5, 14)
+    assert n == 27 and sorted(np.bincount(ids)) == [27] * 18 + [36] * 9
+
+
+def test_scattered_nodes_aggregate_without_small_aggregates_and_reproduce_rigid_modes():
+    """4000 random nodes in a ball: every aggregate has at least the minimum size, P @ B_coarse = B to 1e-12
+    (rigid-body modes in P's range), P^T P = I, on every level of the hierarchy; the coarsest level is below
+    COARSE_DOFS and each level coarsens by at least 4x."""
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(12000, 3))
+    nodes = x[np.linalg.norm(x, axis=1) < 1.5][:4000]
+    assert len(nodes) == 4000
+    h = aggregation.spacing(nodes)
+    ids, n = aggregation.aggregate(nodes, 3 * h, 14)
+    assert np.bincount(ids).min() >= 14 and n < len(nodes) / 14
+    B = efgm.rigid_body_modes(nodes).T.copy()
+    levels = aggregation.hierarchy(nodes, B)
+    assert len(levels) >= 1 and levels[-1].shape[1] < aggregation.COARSE_DOFS
+    for k, P in enumerate(levels):
+        assert P.shape[0] >= 4 * P.shape[1] and (k == 0 or levels[k - 1].shape[1] == P.shape[0])
+        assert np.abs((P.T @ P).toarray() - np.eye(P.shape[1])).max() < 1e-12
+    ids, n = aggregation.aggregate(nodes, 3 * h, 14)
+    P, Bc = aggregation.tentative_prolongator(ids, n, B, 3)
+    assert np.abs(P @ Bc - B).max() < 1e-12 * np.abs(B).max()
+    assert np.abs((P.T @ P).toarray() - np.eye(P.shape[1])).max() < 1e-12
+
+
+def test_rank_deficient_aggregates_are_named():
+    """Nodes on a line cannot carry the six rigid-body modes; one node per aggregate has 3 DOFs < 6."""
+    line = np.stack([np.linspace(0, 1, 30), np.zeros(30), np.zeros(30)], 1)
+    B = efgm.rigid_body_modes(line).T
+    with pytest.raises(NumericalError, match="rank-deficient"):
+        aggregation.tentative_prolongator(np.zeros(30, dtype=np.int64), 1, B, 3)
+    with pytest.raises(NumericalError, match="fewer than the 6"):
+        aggregation.tentative_prolongator(np.arange(30), 30, B, 3)
+
+
+def _block(h):
+    from pathlib import Path
+    path = Path(__file__).parents[1] / "examples" / "cantilever_3d.toml"
+    model = efgm.discretize(meshfree.Scene.from_toml(path).with_overrides(spacing=h))
+    A, b = model.system()
+    return model.nodes, A.tocsr(), b
+
+
+def test_aggregation_cg_solves_the_block_with_no_more_iterations_than_gamg(monkeypatch):
+    """examples/cantilever_3d.toml at h = 0.25 (1275 DOFs; h = 0.2 2178): the default 3D preconditioner is
+    the aggregation; CG reaches the direct solution to 1e-8 in no more iterations than GAMG (measured 39
+    against 40 at h = 0.25). A rank-deficient hierarchy falls back to GAMG."""
+    pytest.importorskip("petsc4py")
+    nodes, A, b = _block(0.2)
+    assert efgm.wide_3d(A, 3) and efgm.AMG_PC_WIDE_3D == "aggregation"
+    ref, _ = efgm.solve_linear(A, b, method="direct")
+    its = {}
+    for name in ("aggregation", "gamg", None):
+        report = {}
+        x = efgm._amg_cg_solve(A, b, nodes, 1e-10, report=report, preconditioner=name)
+        assert x is not None and np.linalg.norm(x - ref) < 1e-8 * np.linalg.norm(ref)
+        its[name] = (report["preconditioner"], report["iterations"])
+    assert its[None] == its["aggregation"] and its["aggregation"][0] == "aggregation"
+    assert its["aggregation"][1] <= its["gamg"][1], its
+    info = {}
+    efgm.solve_linear(A, b, method="cg", nodes=nodes, info=info)
+    assert info["solver"] == "cg_aggregation" and info["iterations"] == its["aggregation"][1]
+
+    def deficient(*args, **kwargs):
+        raise NumericalError("aggregation: aggregate 0 is rank-deficient")
+    monkeypatch.setattr(aggregation, "hierarchy", deficient)
+    report = {}
+    x = efgm._amg_cg_solve(A, b, nodes, 1e-10, report=report)
+    assert report["preconditioner"] == "gamg" and report["iterations"] == its["gamg"][1]
+    assert np.linalg.norm(x - ref) < 1e-8 * np.linalg.norm(ref)
+
+
+def test_aggregation_diagnostic_compares_on_scattered_sphere_nodes():
+    """studies/performance/aggregation_3d.py on the sphere (gmsh nodes of a curved shell, h = 0.5): both
+    preconditioners converge to the same solution (1e-7: the penalty-clamped system is ill-conditioned)."""
+    pytest.importorskip("petsc4py")
+    from studies.performance.aggregation_3d import compare
+    out = compare("sphere", 0.5, repeats=1)
+    assert out["aggregation"]["ran"] == "aggregation" and out["gamg"]["ran"] == "gamg"
+    assert out["difference"] < 1e-7, out
