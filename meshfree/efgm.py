@@ -816,8 +816,9 @@ WIDE_ROWS_3D = 200
 # rigid-body modes' QR per aggregate, PCMG with Galerkin coarse operators) instead of GAMG: it skips
 # GAMG's graph step and its cubic aggregates take fewer iterations. Same process, setup + solve to a true
 # residual of 1e-10, block of examples/cantilever_3d.toml, both on the block copies of _block_fine_level:
-# 1.5e4 DOFs 2.1 s (51 iterations) vs 2.4 s (55); see results/performance/README.md for larger sizes. On
-# the scattered nodes of the penalty-clamped sphere (3.2e4 DOFs) both crawl: 26.5 s (348) vs 27.0 s (350).
+# 1.5e4 DOFs 2.1 s (51 iterations) vs 2.4 s (55), 2e5 DOFs 40.1 s (58) vs 47.6 s (66), 3.1e5 DOFs 67.2 s
+# (65) vs 82.0 s (80) (python -m studies.performance.aggregation_3d, 2026-12-17). On the scattered nodes of
+# the penalty-clamped sphere (3.2e4 DOFs) both crawl: 26.5 s (348) vs 27.0 s (350).
 AMG_PC_WIDE_3D = "aggregation"
 
 

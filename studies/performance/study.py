@@ -743,14 +743,14 @@ def growth_text(summary, key="scaling"):
     amg = [r for r in runs if r["solver"]["solver"].startswith("cg")]
     direct = [r for r in runs if not r["solver"]["solver"].startswith("cg")]
     if three_d:
-        rule = (f"Direct (MUMPS) below {efgm.AMG_TRY_NNZ_3D:.1e} nonzeros, CG + GAMG (rigid-body near-null space) "
-                f"above; below {efgm.AMG_MIN_NNZ_3D:.1e} the CG gives up for MUMPS when it projects more than "
+        rule = (f"Direct (MUMPS) below {efgm.AMG_TRY_NNZ_3D:.1e} nonzeros, CG + geometric aggregation "
+                f"(`meshfree.aggregation`, rigid-body near-null space) above; below {efgm.AMG_MIN_NNZ_3D:.1e} the CG gives up for MUMPS when it projects more than "
                 f"{efgm.CG_GIVE_UP_ITERATIONS} iterations (`meshfree.efgm.give_up_test`).")
     else:
         rule = (f"Direct (MUMPS) below {efgm.AMG_MIN_NNZ:.1e} nonzeros, CG + GAMG (rigid-body near-null space) "
                 f"above.")
     lines = [f"- **{'3D' if three_d else 'Solve'}.** {rule} In us/DOF:"]
-    for label, rs in (("direct", direct), ("CG + GAMG", amg)):
+    for label, rs in (("direct", direct), ("CG + aggregation" if three_d else "CG + GAMG", amg)):
         if rs:
             its = sorted({r["solver"]["iterations"] for r in rs if r["solver"]["iterations"]})
             span = "" if not its else (f" ({its[0]} iterations)" if len(its) == 1
@@ -895,12 +895,20 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   to a two-level method with an exact coarse solve) all took 53-54 iterations against 55, within the noise
   in time (2.5-3.3 s against 2.8-3.3 s): the iteration count is set by the finest level's smoothing and
   aggregation, not by the coarse solve. GAMG's setup is mostly its graph step (`-log_view`: at 3.1e5
-  DOFs 12.0 s of its 17.0 s, which collapses K's 3 x 3 blocks row by row; 2.0 s of 2.9 s at 5.6e4). A
-  geometric aggregation of the grid nodes avoids that step: boxes of 3 x 3 x 3 nodes, with tentative
-  prolongators from the rigid-body modes and PCMG Galerkin levels (`python -m
-  studies.performance.aggregation_3d`, a diagnostic for grid nodes only). It takes 51 and 57 iterations
-  against GAMG's 55 and 61 at 1.5e4 and 5.6e4 DOFs, and 14 % less setup + solve time (medians of 3,
-  interleaved, 2026-12-17). The MUMPS orderings in 3D
+  DOFs 12.0 s of its 17.0 s, which collapses K's 3 x 3 blocks row by row; 2.0 s of 2.9 s at 5.6e4). So
+  3D EFGM CG now takes a geometric aggregation instead (`meshfree.aggregation`, from 2026-12-17): the
+  nodes are binned into cubes of 3 nearest-neighbour spacings (27 grid nodes), bins with fewer than half
+  a full cube's nodes join their nodes' nearest aggregates, each aggregate's tentative prolongator is the
+  QR factorisation of the rigid-body modes on its DOFs (plain aggregation), and PETSc's PCMG runs the
+  levels with Galerkin coarse operators, the same SOR smoothing and block copies, and LU on the coarsest
+  level; a rank-deficient aggregate (named) falls back to GAMG. Same process, setup + solve to the same
+  true residual (`python -m studies.performance.aggregation_3d`): on the block 2.1 s and 51 iterations
+  against GAMG's 2.4 s and 55 at 1.5e4 DOFs, 9.0 s and 56 against 11.3 s and 61 at 5.6e4, 40.1 s and 58
+  against 47.6 s and 66 at 2e5, 67.2 s and 65 against 82.0 s and 80 at 3.1e5; on the scattered gmsh
+  nodes of the penalty-clamped sphere (3.2e4 DOFs) both crawl, 26.5 s and 348 against 27.0 s and 350
+  (the give-up rule sends it to MUMPS). With the aggregation, Chebyshev/Jacobi levels on the SBAIJ copy
+  took 104 (degree 2) and 80 (degree 3) iterations, 12.9 and 13.9 s against 9.0 s at 5.6e4 DOFs, and
+  forward/backward SOR 72 against 51 at 1.5e4 DOFs (2.1 s against 2.0 s). The MUMPS orderings in 3D
   (2026-12-17, same process; this build has no METIS, and its default picks PORD): AMF factors the block
   18-34 % faster (1.5e4 DOFs 3.3 s against 5.0 s; 5.6e4 DOFs 32 s against 40 s, with 28 % more fill) but
   the shell 3-4 % slower and the 2D cantilever within the noise, so the default stays. On the block
