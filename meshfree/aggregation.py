@@ -105,7 +105,7 @@ def hierarchy(nodes, B, box=BOX, min_fraction=MIN_FRACTION, coarse_dofs=COARSE_D
     """Prolongators (finest first, CSR) of the geometric aggregation of ``nodes`` (n, dim) with near-null
     space B (n * dofs_per_node, k), node-major DOFs: at least one level (a one-level PCMG would be SOR
     alone), then more while the coarsest has more than coarse_dofs DOFs. Raises NumericalError for a
-    rank-deficient aggregate."""
+    rank-deficient aggregate or nodes that do not coarsen."""
     points = np.asarray(nodes, dtype=float)
     dim = points.shape[1]
     dpn = B.shape[0] // max(len(points), 1)
@@ -122,4 +122,6 @@ def hierarchy(nodes, B, box=BOX, min_fraction=MIN_FRACTION, coarse_dofs=COARSE_D
         points = np.stack([np.bincount(ids, weights=points[:, d], minlength=n_agg) for d in range(dim)], 1)
         points /= counts[:, None]
         dpn, width = B.shape[1], width * box
+    if not prolongators:
+        raise NumericalError(f"aggregation: {len(points)} nodes do not coarsen (one node per aggregate)")
     return prolongators

@@ -51,13 +51,17 @@ def test_scattered_nodes_aggregate_without_small_aggregates_and_reproduce_rigid_
 
 
 def test_rank_deficient_aggregates_are_named():
-    """Nodes on a line cannot carry the six rigid-body modes; one node per aggregate has 3 DOFs < 6."""
+    """Nodes on a line cannot carry the six rigid-body modes; one node per aggregate has 3 DOFs < 6; a
+    single node does not coarsen."""
     line = np.stack([np.linspace(0, 1, 30), np.zeros(30), np.zeros(30)], 1)
     B = efgm.rigid_body_modes(line).T
     with pytest.raises(NumericalError, match="rank-deficient"):
         aggregation.tentative_prolongator(np.zeros(30, dtype=np.int64), 1, B, 3)
     with pytest.raises(NumericalError, match="fewer than the 6"):
         aggregation.tentative_prolongator(np.arange(30), 30, B, 3)
+    one = np.zeros((1, 3))
+    with pytest.raises(NumericalError, match="do not coarsen"):
+        aggregation.hierarchy(one, efgm.rigid_body_modes(one).T)
 
 
 def _block(h):
