@@ -817,8 +817,10 @@ WIDE_ROWS_3D = 200
 # GAMG's graph step and its cubic aggregates take fewer iterations. Same process, setup + solve to a true
 # residual of 1e-10, block of examples/cantilever_3d.toml, both on the block copies of _block_fine_level:
 # 1.5e4 DOFs 2.1 s (51 iterations) vs 2.4 s (55), 2e5 DOFs 40.1 s (58) vs 47.6 s (66), 3.1e5 DOFs 67.2 s
-# (65) vs 82.0 s (80) (python -m studies.performance.aggregation_3d, 2026-12-17). On the scattered nodes of
-# the penalty-clamped sphere (3.2e4 DOFs) both crawl: 26.5 s (348) vs 27.0 s (350).
+# (65) vs 82.0 s (80) (python -m studies.performance.aggregation_3d, 2026-12-17); with the coarse operators
+# formed here and the finest residual on SBAIJ (_aggregation_levels) 5.6e4 DOFs 8.65 s (56) vs 11.2 s (61),
+# medians of 3, and 3.1e5 DOFs 65.2 s vs 93.5 s, once. On the scattered nodes of the penalty-clamped sphere
+# (3.2e4 DOFs) both crawl: 26.5 s (348) vs 27.0 s (350).
 AMG_PC_WIDE_3D = "aggregation"
 
 
@@ -927,15 +929,44 @@ def give_up_test(rtol, max_projected, start=CG_GIVE_UP_START, window=CG_GIVE_UP_
     return test
 
 
-def _mg_interpolations(pc, prolongators, PETSc):
-    """PCMG (``pc``) levels from scipy prolongators (finest first): len + 1 levels, PETSc's level 0 the
-    coarsest."""
-    pc.setType("mg")
-    pc.setMGLevels(len(prolongators) + 1)
-    for level, P in enumerate(reversed(prolongators)):
-        Pm = petsc_aij(P)
-        pc.setMGInterpolation(level + 1, Pm)
-        Pm.destroy()                          # the PC holds its own reference
+def _aggregation_levels(ksp, M, S, prolongators, PETSc, opts, prefix):
+    """PCMG on scipy ``prolongators`` (finest first; len + 1 levels, PETSc's level 0 the coarsest) with the
+    Galerkin coarse operators P^T A P computed here on the AIJ matrix M, so PCMG's own Galerkin step (which
+    needs the finest operator in AIJ) is off. With S (scipy CSR, else None) the finest level runs on block
+    copies of it: CG and the finest residual multiply with SBAIJ, SOR sweeps the BAIJ copy (point-block SOR,
+    no diagonal shift: K is SPD). Against PCMG's Galerkin on AIJ, where the finest residual stays on AIJ,
+    setup + solve took 9.3 s against 10.5 s for the same 56 iterations (3D block, 5.6e4 DOFs, medians of 3,
+    same process, 2026-12-17). Leaves the finest level's shift key set in ``opts`` for the caller to delete
+    after the set-up; returns that key."""
+    interps = [petsc_aij(P) for P in prolongators]
+    coarse, current, copies = [], M, []
+    try:
+        for Pm in interps:
+            current = current.ptap(Pm)
+            coarse.append(current)
+        fine_a = fine_p = M
+        if S is not None:
+            fine_p, fine_a = copies = list(petsc_block_copies(S, M.getBlockSize()))     # BAIJ, SBAIJ
+            fine_a.setOption(PETSc.Mat.Option.SPD, True)
+        ksp.setOperators(fine_a, fine_p)
+        pc = ksp.getPC()
+        pc.setType("mg")
+        n = len(interps) + 1
+        pc.setMGLevels(n)
+        opts[f"{prefix}pc_mg_galerkin"] = "none"
+        opts[f"{prefix}mg_coarse_pc_type"] = "lu"
+        for level, Pm in enumerate(reversed(interps)):
+            pc.setMGInterpolation(level + 1, Pm)
+        for level, A_l in enumerate(reversed(coarse)):           # the coarse levels, coarsest first
+            pc.getMGSmoother(level).setOperators(A_l, A_l)
+        pc.getMGSmoother(n - 1).setOperators(fine_a, fine_p)
+        key = f"{prefix}mg_levels_{n - 1}_pc_sor_diagonal_shift"
+        if S is not None:
+            opts[key] = 0.0
+        return key
+    finally:                                # the PC holds its own references
+        for obj in interps + coarse + copies:
+            obj.destroy()
 
 
 def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max_it=2000, blocks=None,
@@ -951,7 +982,8 @@ def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max
     (:func:`_block_fine_level`). With ``give_up`` (iterations), CG stops early, unconverged, when it
     projects more (:func:`give_up_test`). ``pc_type="aggregation"`` is PCMG on ``prolongators`` (scipy,
     finest first; :func:`meshfree.aggregation.hierarchy`) with Galerkin coarse operators, the smoothers
-    of ``options`` and LU on the coarsest level."""
+    of ``options``, LU on the coarsest level and, with ``blocks``, block copies on the finest level
+    (:func:`_aggregation_levels`)."""
     def configure(ksp, M, PETSc):
         M.setOption(PETSc.Mat.Option.SPD, True)
         if nodes is not None:
@@ -960,22 +992,24 @@ def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max
         opts = PETSc.Options()
         for key, value in options.items():
             opts[f"{prefix}{key}"] = value
-        ksp.setOperators(M)
         ksp.setType("cg")
         if pc_type == "aggregation":
-            opts[f"{prefix}pc_mg_galerkin"] = "both"
-            opts[f"{prefix}mg_coarse_pc_type"] = "lu"
-            _mg_interpolations(ksp.getPC(), prolongators, PETSc)
+            shift_key = _aggregation_levels(ksp, M, blocks, prolongators, PETSc, opts, prefix)
         else:
+            ksp.setOperators(M)
             ksp.getPC().setType(pc_type)
         ksp.setTolerances(rtol=tol, atol=0.0, max_it=max_it)
         ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
         ksp.setFromOptions()
         if give_up is not None:
             ksp.setConvergenceTest(give_up_test(tol, give_up))
-        if blocks is not None and pc_type in ("gamg", "aggregation"):
-            if pc_type == "aggregation":
-                ksp.setUp()                  # PCMG's Galerkin products on AIJ (PETSc has no SBAIJ x AIJ PtAP)
+        if pc_type == "aggregation":
+            try:
+                ksp.setUp()
+            finally:
+                if opts.hasName(shift_key):
+                    opts.delValue(shift_key)
+        elif blocks is not None and pc_type == "gamg":
             _block_fine_level(ksp, blocks, M, PETSc)
 
     return configure

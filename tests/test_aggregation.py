@@ -75,7 +75,8 @@ def _block(h):
 def test_aggregation_cg_solves_the_block_with_no_more_iterations_than_gamg(monkeypatch):
     """examples/cantilever_3d.toml at h = 0.25 (1275 DOFs; h = 0.2 2178): the default 3D preconditioner is
     the aggregation; CG reaches the direct solution to 1e-8 in no more iterations than GAMG (measured 39
-    against 40 at h = 0.25). A rank-deficient hierarchy falls back to GAMG."""
+    against 40 at h = 0.25); CG and the finest residual multiply with the SBAIJ copy, the finest SOR sweeps
+    the BAIJ copy, the coarsest operator is P^T K P (1e-10). A rank-deficient hierarchy falls back to GAMG."""
     pytest.importorskip("petsc4py")
     nodes, A, b = _block(0.2)
     assert efgm.wide_3d(A, 3) and efgm.AMG_PC_WIDE_3D == "aggregation"
@@ -91,6 +92,30 @@ def test_aggregation_cg_solves_the_block_with_no_more_iterations_than_gamg(monke
     info = {}
     efgm.solve_linear(A, b, method="cg", nodes=nodes, info=info)
     assert info["solver"] == "cg_aggregation" and info["iterations"] == its["aggregation"][1]
+    # operators: CG and the finest residual on SBAIJ, the finest SOR on BAIJ, coarse levels AIJ (P^T A P)
+    from petsc4py import PETSc
+    M = efgm.petsc_aij(A)
+    ksp = PETSc.KSP().create(comm=PETSc.COMM_SELF)
+    try:
+        prolongators = aggregation.hierarchy(nodes, efgm.rigid_body_modes(nodes).T.copy())
+        options = {k: v for k, v in efgm.amg_options(A, 3).items() if not k.startswith("pc_gamg_")}
+        efgm.cg_configure(nodes, 1e-10, options, pc_type="aggregation", blocks=A, prefix="test_agg_",
+                          prolongators=prolongators)(ksp, M, PETSc)
+        pc = ksp.getPC()
+        n = pc.getMGLevels()
+        assert n == len(prolongators) + 1
+        assert [m.getType() for m in ksp.getOperators()] == ["seqsbaij", "seqbaij"]
+        assert [m.getType() for m in pc.getMGSmoother(n - 1).getOperators()] == ["seqsbaij", "seqbaij"]
+        A_c = pc.getMGSmoother(0).getOperators()[0]
+        P = prolongators[0]
+        for Q in prolongators[1:]:
+            P = P @ Q
+        ref_c = (P.T @ A @ P).toarray()
+        got = A_c.convert("dense", PETSc.Mat()).getDenseArray()
+        assert A_c.getType() == "seqaij" and np.abs(got - ref_c).max() < 1e-10 * np.abs(ref_c).max()
+    finally:
+        ksp.destroy()
+        M.destroy()
 
     def deficient(*args, **kwargs):
         raise NumericalError("aggregation: aggregate 0 is rank-deficient")

@@ -904,7 +904,12 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   level; a rank-deficient aggregate (named) falls back to GAMG. Same process, setup + solve to the same
   true residual (`python -m studies.performance.aggregation_3d`): on the block 2.1 s and 51 iterations
   against GAMG's 2.4 s and 55 at 1.5e4 DOFs, 9.0 s and 56 against 11.3 s and 61 at 5.6e4, 40.1 s and 58
-  against 47.6 s and 66 at 2e5, 67.2 s and 65 against 82.0 s and 80 at 3.1e5; on the scattered gmsh
+  against 47.6 s and 66 at 2e5, 67.2 s and 65 against 82.0 s and 80 at 3.1e5. Forming the coarse
+  operators P^T K P in the library (`meshfree.efgm._aggregation_levels`) instead of PCMG's Galerkin step
+  lets the finest level's residual, not only CG's product, run on the SBAIJ copy (PCMG's Galerkin step
+  needs that operator in AIJ): 9.3 s against 10.5 s for the same 56 iterations at 5.6e4 DOFs (medians of
+  3); through the library then 8.65 s against GAMG's 11.2 s (medians of 3) and 65.2 s against 93.5 s at
+  3.1e5 DOFs (once). On the scattered gmsh
   nodes of the penalty-clamped sphere (3.2e4 DOFs) both crawl, 26.5 s and 348 against 27.0 s and 350
   (the give-up rule sends it to MUMPS). With the aggregation, Chebyshev/Jacobi levels on the SBAIJ copy
   took 104 (degree 2) and 80 (degree 3) iterations, 12.9 and 13.9 s against 9.0 s at 5.6e4 DOFs, and
