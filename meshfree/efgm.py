@@ -714,8 +714,8 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None, inf
 def solver_info(requested, solver, iterations, fallback, relative_residual):
     """The ``stats["solver"]`` record of a solve, the same for both backends: the method requested
     ("auto" resolved to "cg" or "direct"), the solver that produced the solution ("mumps", "superlu",
-    "cg_gamg", "cg_aggregation" or "cg_scipy"), its iterations (0 for direct solves), whether a CG that failed fell back to
-    the direct solve, and the relative residual |S x - rhs| / |rhs|."""
+    "cg_gamg", "cg_aggregation" or "cg_scipy"), its iterations (0 for direct solves), whether a CG that
+    failed fell back to the direct solve, and the relative residual |S x - rhs| / |rhs|."""
     return {"requested": requested, "solver": solver, "iterations": int(iterations), "fallback": bool(fallback),
             "relative_residual": float(relative_residual)}
 
@@ -815,7 +815,7 @@ WIDE_ROWS_3D = 200
 # Wide 3D rows take CG + geometric aggregation (meshfree.aggregation: cubes of 3 node spacings, the
 # rigid-body modes' QR per aggregate, PCMG with Galerkin coarse operators) instead of GAMG: it skips
 # GAMG's graph step and its cubic aggregates take fewer iterations. Same process, setup + solve to a true
-# residual of 1e-10, block of examples/cantilever_3d.toml, both on the block copies of _block_fine_level:
+# residual of 1e-10, block of examples/cantilever_3d.toml, both on block copies of K:
 # 1.5e4 DOFs 2.1 s (51 iterations) vs 2.4 s (55), 2e5 DOFs 40.1 s (58) vs 47.6 s (66), 3.1e5 DOFs 67.2 s
 # (65) vs 82.0 s (80) (python -m studies.performance.aggregation_3d, 2026-12-17); with the coarse operators
 # formed here and the finest residual on SBAIJ (_aggregation_levels) 5.6e4 DOFs 8.65 s (56) vs 11.2 s (61),
@@ -978,9 +978,9 @@ def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max
     3.1e5 DOFs, near solve_linear's 1e-6 rejection: the penalty rows dominate the true residual and the
     preconditioner hides them; the true residual to 1e-10 took 56 there and 15 instead of 16 in 2D). The
     matrix is flagged SPD (CG assumes it anyway), which spares GAMG symmetrising its graph. With ``blocks``
-    (the scipy CSR matrix of M, GAMG only), CG and the finest level run on block copies of it
-    (:func:`_block_fine_level`). With ``give_up`` (iterations), CG stops early, unconverged, when it
-    projects more (:func:`give_up_test`). ``pc_type="aggregation"`` is PCMG on ``prolongators`` (scipy,
+    (the scipy CSR matrix of M; GAMG or aggregation), CG and the finest level run on block copies of it
+    (:func:`_block_fine_level`, :func:`_aggregation_levels`). With ``give_up`` (iterations), CG stops
+    early, unconverged, when it projects more (:func:`give_up_test`). ``pc_type="aggregation"`` is PCMG on ``prolongators`` (scipy,
     finest first; :func:`meshfree.aggregation.hierarchy`) with Galerkin coarse operators, the smoothers
     of ``options``, LU on the coarsest level and, with ``blocks``, block copies on the finest level
     (:func:`_aggregation_levels`)."""
