@@ -980,10 +980,9 @@ def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max
     matrix is flagged SPD (CG assumes it anyway), which spares GAMG symmetrising its graph. With ``blocks``
     (the scipy CSR matrix of M; GAMG or aggregation), CG and the finest level run on block copies of it
     (:func:`_block_fine_level`, :func:`_aggregation_levels`). With ``give_up`` (iterations), CG stops
-    early, unconverged, when it projects more (:func:`give_up_test`). ``pc_type="aggregation"`` is PCMG on ``prolongators`` (scipy,
-    finest first; :func:`meshfree.aggregation.hierarchy`) with Galerkin coarse operators, the smoothers
-    of ``options``, LU on the coarsest level and, with ``blocks``, block copies on the finest level
-    (:func:`_aggregation_levels`)."""
+    early, unconverged, when it projects more (:func:`give_up_test`). ``pc_type="aggregation"`` is PCMG
+    on ``prolongators`` (scipy, finest first; :func:`meshfree.aggregation.hierarchy`) with Galerkin coarse
+    operators, the smoothers of ``options`` and LU on the coarsest level."""
     def configure(ksp, M, PETSc):
         M.setOption(PETSc.Mat.Option.SPD, True)
         if nodes is not None:
