@@ -875,19 +875,24 @@ def _block_fine_level(ksp, S, M, PETSc):
         ksp.setOperators(Ms, M)
         ksp.setUp()
         pc = ksp.getPC()
-        smoother = pc.getMGSmoother(pc.getMGLevels() - 1)
-        smoother.setOperators(Mb, Mb)
-        spc = smoother.getPC()
-        key = f"{spc.getOptionsPrefix()}pc_sor_diagonal_shift"
-        opts = PETSc.Options()
-        opts[key] = 0.0
-        try:
-            spc.setFromOptions()
-        finally:
-            opts.delValue(key)
+        pc.getMGSmoother(pc.getMGLevels() - 1).setOperators(Mb, Mb)
+        _unshift_finest_sor(pc, PETSc)
     finally:                     # the KSP holds its own references
         Mb.destroy()
         Ms.destroy()
+
+
+def _unshift_finest_sor(pc, PETSc):
+    """Zero diagonal shift for the SOR of the finest level of the set-up multigrid ``pc``, which sweeps a
+    BAIJ copy (PETSc's BAIJ SOR has no shift); the coarser levels keep AMG_SOR_SHIFT."""
+    spc = pc.getMGSmoother(pc.getMGLevels() - 1).getPC()
+    key = f"{spc.getOptionsPrefix()}pc_sor_diagonal_shift"
+    opts = PETSc.Options()
+    opts[key] = 0.0
+    try:
+        spc.setFromOptions()
+    finally:
+        opts.delValue(key)
 
 
 def set_rigid_body_near_null_space(M, nodes, PETSc):
@@ -936,8 +941,8 @@ def _aggregation_levels(ksp, M, S, prolongators, PETSc, opts, prefix):
     copies of it: CG and the finest residual multiply with SBAIJ, SOR sweeps the BAIJ copy (point-block SOR,
     no diagonal shift: K is SPD). Against PCMG's Galerkin on AIJ, where the finest residual stays on AIJ,
     setup + solve took 9.3 s against 10.5 s for the same 56 iterations (3D block, 5.6e4 DOFs, medians of 3,
-    same process, 2026-12-17). Leaves the finest level's shift key set in ``opts`` for the caller to delete
-    after the set-up; returns that key."""
+    same process, 2026-12-17). The caller zeroes the finest level's SOR shift after the set-up
+    (:func:`_unshift_finest_sor`)."""
     interps = [petsc_aij(P) for P in prolongators]
     coarse, current, copies = [], M, []
     try:
@@ -960,10 +965,6 @@ def _aggregation_levels(ksp, M, S, prolongators, PETSc, opts, prefix):
         for level, A_l in enumerate(reversed(coarse)):           # the coarse levels, coarsest first
             pc.getMGSmoother(level).setOperators(A_l, A_l)
         pc.getMGSmoother(n - 1).setOperators(fine_a, fine_p)
-        key = f"{prefix}mg_levels_{n - 1}_pc_sor_diagonal_shift"
-        if S is not None:
-            opts[key] = 0.0
-        return key
     finally:                                # the PC holds its own references
         for obj in interps + coarse + copies:
             obj.destroy()
@@ -993,7 +994,7 @@ def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max
             opts[f"{prefix}{key}"] = value
         ksp.setType("cg")
         if pc_type == "aggregation":
-            shift_key = _aggregation_levels(ksp, M, blocks, prolongators, PETSc, opts, prefix)
+            _aggregation_levels(ksp, M, blocks, prolongators, PETSc, opts, prefix)
         else:
             ksp.setOperators(M)
             ksp.getPC().setType(pc_type)
@@ -1003,11 +1004,9 @@ def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max
         if give_up is not None:
             ksp.setConvergenceTest(give_up_test(tol, give_up))
         if pc_type == "aggregation":
-            try:
-                ksp.setUp()
-            finally:
-                if opts.hasName(shift_key):
-                    opts.delValue(shift_key)
+            ksp.setUp()
+            if blocks is not None:
+                _unshift_finest_sor(ksp.getPC(), PETSc)
         elif blocks is not None and pc_type == "gamg":
             _block_fine_level(ksp, blocks, M, PETSc)
 

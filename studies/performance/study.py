@@ -744,8 +744,9 @@ def growth_text(summary, key="scaling"):
     direct = [r for r in runs if not r["solver"]["solver"].startswith("cg")]
     if three_d:
         rule = (f"Direct (MUMPS) below {efgm.AMG_TRY_NNZ_3D:.1e} nonzeros, CG + geometric aggregation "
-                f"(`meshfree.aggregation`, rigid-body near-null space) above; below {efgm.AMG_MIN_NNZ_3D:.1e} the CG gives up for MUMPS when it projects more than "
-                f"{efgm.CG_GIVE_UP_ITERATIONS} iterations (`meshfree.efgm.give_up_test`).")
+                f"(`meshfree.aggregation`, rigid-body near-null space) above; below {efgm.AMG_MIN_NNZ_3D:.1e} "
+                f"the CG gives up for MUMPS when it projects more than {efgm.CG_GIVE_UP_ITERATIONS} iterations "
+                f"(`meshfree.efgm.give_up_test`).")
     else:
         rule = (f"Direct (MUMPS) below {efgm.AMG_MIN_NNZ:.1e} nonzeros, CG + GAMG (rigid-body near-null space) "
                 f"above.")
