@@ -24,8 +24,16 @@ measures each choice):
 * points are processed in blocks (a loop over blocks of thousands of points, not over points); the
   rows of a block are evaluated in chunks grouped by neighbour count, so a chunk is padded to its own
   widest row (scattered nodes: the block's widest row is ~1.5-2x the mean), and the entries are
-  written straight into CSR order; the value and gradient matrices share one sparsity pattern.
+  written straight into CSR order; the value and gradient matrices share one sparsity pattern;
+* with more than one thread (:func:`threads`), worker threads evaluate the blocks whose neighbours the
+  calling thread has found, while it searches the next block's; the blocks are cut as in one thread,
+  so the entries are the same to the last bit.
 """
+
+import contextlib
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import scipy.sparse as sp
@@ -47,6 +55,72 @@ FIRST_BLOCK = 2048
 # bound itself carries a rounding error ~ cond x eps)
 SAFETY = 1e-2
 CELLS_PER_REACH = 3
+
+
+# worker threads of the shape-function evaluation (see _evaluate_blocks): MESHFREE_THREADS, else the
+# cores this process may run on, at most MAX_DEFAULT_THREADS (the GIL serialises the Python between
+# NumPy calls, so more threads gain little); set_threads / using_threads override both
+THREADS_ENV = "MESHFREE_THREADS"
+MAX_DEFAULT_THREADS = 4
+_threads = None
+_pools = {}
+_pools_lock = threading.Lock()
+
+
+def threads():
+    """The number of threads the shape-function evaluation uses (see :data:`THREADS_ENV`)."""
+    if _threads is not None:
+        return _threads
+    text = os.environ.get(THREADS_ENV, "").strip()
+    if text:
+        try:
+            value = int(text)
+        except ValueError:
+            value = 0
+        if value < 1:
+            raise SceneError(f"must be a whole number >= 1, got {text!r}", key=THREADS_ENV, source="environment")
+        return value
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, min(MAX_DEFAULT_THREADS, cores))
+
+
+def set_threads(n):
+    """Use ``n`` threads (an int >= 1, or None for the default of :func:`threads`); returns the previous
+    setting. Results do not depend on it."""
+    global _threads
+    if n is not None and (int(n) != n or n < 1):
+        raise ValueError(f"set_threads: need a whole number >= 1 or None, got {n!r}")
+    previous, _threads = _threads, None if n is None else int(n)
+    return previous
+
+
+@contextlib.contextmanager
+def using_threads(n):
+    """Context manager: :func:`set_threads` (n) inside, the previous setting restored after."""
+    previous = set_threads(n)
+    try:
+        yield
+    finally:
+        set_threads(previous)
+
+
+def _pool(n):
+    """A process-wide pool of ``n`` worker threads, made on first use and kept (a forked child, which
+    inherits the pools but not their threads, starts afresh: see _forget_pools)."""
+    with _pools_lock:
+        if n not in _pools:
+            _pools[n] = ThreadPoolExecutor(max_workers=n, thread_name_prefix="meshfree-mls")
+        return _pools[n]
+
+
+def _forget_pools():
+    global _pools_lock
+    _pools.clear()                  # their threads did not survive the fork: work queued there never ran
+    _pools_lock = threading.Lock()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pools)
 
 
 def n_basis(dim, basis):
@@ -492,22 +566,72 @@ def _check_moments(A, L, inv, ok, count, need, nbas, condition_limit):
     return check[fail], cond[fail]
 
 
+def _evaluate_block(sup, x, index, mask, count, basis, weight, derivatives, condition_limit, need, nbas,
+                    n_values, values):
+    """One block's CSR-ordered entries [phi, dphi_dx, ...] (see :func:`_evaluate_blocks`) and its failing
+    rows (block-local) with their condition numbers. Pure function of its arguments: the blocks of one
+    call may run in worker threads (:func:`threads`)."""
+    flat = np.flatnonzero(mask)
+    entries = [np.empty(len(flat)) for _ in range(n_values)]
+    row_start = np.cumsum(count) - count
+    bad, bad_cond = [], []
+    for rows in _chunks(count):
+        if rows is None:                                    # the whole block at once
+            xi, ix, mk, ct = x, index, mask, count
+        else:
+            width = max(int(count[rows[-1]]), 1)            # rows ascend by count
+            xi, ix, mk, ct = x[rows], index[rows, :width], mask[rows, :width], count[rows]
+        phi, dphi, A, L, inv, ok = _evaluate(sup, xi, ix, mk, ct, basis, weight, derivatives)
+        fail, cond = _check_moments(A, L, inv, ok, ct, need, nbas, condition_limit)
+        if len(fail):
+            bad.append(fail if rows is None else rows[fail])
+            bad_cond.append(cond)
+        out = ([phi] if values else []) + (dphi or [])
+        if rows is None:
+            for v, o in zip(entries, out):
+                v[:] = o.ravel()[flat]
+        else:
+            sel = np.flatnonzero(mk)
+            dest = (row_start[rows][:, None] + np.arange(mk.shape[1])).ravel()[sel]
+            for v, o in zip(entries, out):
+                v[dest] = o.ravel()[sel]
+    return entries, bad, bad_cond
+
+
 def _evaluate_blocks(nodes, points, rad, basis, weight, support, derivatives, condition_limit,
-                     neighbours, point_labels, node_bits, need=None, failures=None, values=True):
+                     neighbours, point_labels, node_bits, need=None, failures=None, values=True, n_threads=None):
     """Generator over point blocks: yields (start, stop, index, mask, count, cols, entries) - the padded
     neighbours (index, mask (m, k), count (m,)) and the entries in CSR order: cols the node of each
     entry (row by row, ascending), entries [phi, dphi_dx, ...] of the same length ([dphi_dx, ...] with
     ``values=False``: the shape function values are not kept). Raises SingularMomentError after the
     last block if any point failed (the message counts all failing points, as a whole-array check
     would). A point fails with fewer than ``need`` (default: n_basis) neighbours; with a list
-    ``failures``, the failing points are appended to it as (rows, condition numbers, counts) instead."""
+    ``failures``, the failing points are appended to it as (rows, condition numbers, counts) instead.
+    With ``n_threads`` > 1 (default: :func:`threads`), the neighbour search of each block runs in the
+    calling thread, which also sizes the next block, and the evaluation of up to ``n_threads`` blocks
+    in worker threads (NumPy releases the GIL inside its array operations); the blocks, and so every
+    entry to the last bit, are the same for any number of threads."""
     dim = nodes.shape[1]
     nbas = n_basis(dim, basis)
     need = nbas if need is None else need
     sup = _Support(nodes, rad, support, node_bits)
+    if neighbours is None:
+        sup.grid                                            # built once, before any worker reads it
     bad_rows, bad_cond, bad_count = [], [], []
     blocks = _Blocks(len(points))
     n_values = int(values) + dim * bool(derivatives)
+    n_threads = threads() if n_threads is None else int(n_threads)
+    pool = _pool(n_threads) if n_threads > 1 and len(points) > FIRST_BLOCK else None
+    pending = []
+
+    def finish(start, stop, index, mask, count, work):
+        entries, bad, cond = work.result() if pool is not None else work
+        for rows, c in zip(bad, cond):
+            bad_rows.append(start + rows)
+            bad_cond.append(c)
+            bad_count.append(count[rows])
+        return start, stop, index, mask, count, index.ravel()[np.flatnonzero(mask)], entries
+
     for start, stop in blocks:
         x = points[start:stop]
         if neighbours is None:
@@ -517,32 +641,16 @@ def _evaluate_blocks(nodes, points, rad, basis, weight, support, derivatives, co
             index, mask = neighbours.index[start:stop], neighbours.mask[start:stop]
             count = neighbours.count[start:stop]
             blocks.width = index.shape[1]
-        flat = np.flatnonzero(mask)
-        cols = index.ravel()[flat]
-        entries = [np.empty(len(flat)) for _ in range(n_values)]
-        row_start = np.cumsum(count) - count
-        for rows in _chunks(count):
-            if rows is None:                                    # the whole block at once
-                xi, ix, mk, ct = x, index, mask, count
-            else:
-                width = max(int(count[rows[-1]]), 1)            # rows ascend by count
-                xi, ix, mk, ct = x[rows], index[rows, :width], mask[rows, :width], count[rows]
-            phi, dphi, A, L, inv, ok = _evaluate(sup, xi, ix, mk, ct, basis, weight, derivatives)
-            fail, cond = _check_moments(A, L, inv, ok, ct, need, nbas, condition_limit)
-            if len(fail):
-                bad_rows.append(start + (fail if rows is None else rows[fail]))
-                bad_cond.append(cond)
-                bad_count.append(ct[fail])
-            out = ([phi] if values else []) + (dphi or [])
-            if rows is None:
-                for v, o in zip(entries, out):
-                    v[:] = o.ravel()[flat]
-            else:
-                sel = np.flatnonzero(mk)
-                dest = (row_start[rows][:, None] + np.arange(mk.shape[1])).ravel()[sel]
-                for v, o in zip(entries, out):
-                    v[dest] = o.ravel()[sel]
-        yield start, stop, index, mask, count, cols, entries
+        args = (sup, x, index, mask, count, basis, weight, derivatives, condition_limit, need, nbas, n_values,
+                values)
+        if pool is None:
+            yield finish(start, stop, index, mask, count, _evaluate_block(*args))
+            continue
+        pending.append((start, stop, index, mask, count, pool.submit(_evaluate_block, *args)))
+        if len(pending) > n_threads:
+            yield finish(*pending.pop(0))
+    while pending:
+        yield finish(*pending.pop(0))
     if failures is not None:
         if bad_rows:
             failures.append((np.concatenate(bad_rows), np.concatenate(bad_cond), np.concatenate(bad_count)))

@@ -13,13 +13,20 @@ from studies.output import REPO
 
 def test_benchmark_quick_runs_and_fast_path_matches_loop():
     from studies import performance
+    from meshfree import mls
+    before = (mls._threads, mls.os.environ.get(mls.THREADS_ENV))
     assert performance.main(["--quick"]) == 0
+    assert (mls._threads, mls.os.environ.get(mls.THREADS_ENV)) == before      # the one-thread run is undone
     out = REPO / "results" / "_quick" / "performance"
     summary = json.loads((out / "summary.json").read_text())
     for name, s in summary["shape"].items():
         # vectorised shape functions and gradients equal the per-point loop to rounding
         assert s["max_abs_difference_vs_loop"] < 1e-10, name
         assert 15 <= s["mean_neighbours"] <= 70, name
+        # timed also with the library's default threads (when > 1): the same entries to the last bit
+        assert s.get("threads", 1) == summary["threads"] or summary["threads"] == 1, name
+        if summary["threads"] > 1:
+            assert s["threads_bit_identical"] and s["us_per_point_threads"] > 0, name
     df = pd.read_csv(out / "benchmark.csv")
     assert {"efgm", "fem", "loop"} <= set(df.backend)
     assert (df.seconds_median > 0).all()

@@ -194,3 +194,71 @@ def test_neighbour_lists_equal_a_brute_force_search(dim, support):
             c = nb.count[i]
             assert np.array_equal(nb.index[i, :c], np.flatnonzero(cover[i]))
             assert nb.mask[i, :c].all() and not nb.mask[i, c:].any() and not nb.index[i, c:].any()
+
+
+def test_threads_give_the_same_csr_bit_for_bit_and_the_same_failures(monkeypatch):
+    """The blocks' evaluation runs in worker threads (mls.threads()); the blocks are cut the same way
+    for any number of threads, so every entry, the pattern and the first failing point named are the
+    same as in one thread."""
+    from meshfree import mls
+    monkeypatch.setattr(mls, "FIRST_BLOCK", 64)
+    monkeypatch.setattr(mls, "BLOCK_ENTRIES", 4000)              # later blocks of ~256 points
+    nodes, points, h = scattered(2, 900, seed=11)
+    points = 0.1 + 0.8 * np.random.default_rng(12).random((5000, 2))
+    runs = {}
+    for n in (1, 2, 3):
+        with mls.using_threads(n):
+            assert mls.threads() == n
+            runs[n] = shape_functions(nodes, points, 2.5 * h)
+    for n in (2, 3):
+        for a, b in zip([runs[n][0]] + runs[n][1], [runs[1][0]] + runs[1][1]):
+            assert np.array_equal(a.indptr, b.indptr) and np.array_equal(a.indices, b.indices)
+            assert np.array_equal(a.data, b.data)
+    messages = {}
+    for n in (1, 3):                       # too small a support: many points fail, in several blocks
+        with mls.using_threads(n), pytest.raises(meshfree.SingularMomentError) as err:
+            shape_functions(nodes, points, 0.8 * h)
+        messages[n] = str(err.value)
+    assert messages[1] == messages[3] and "such points" in messages[1]
+
+
+def test_thread_setting_is_checked_and_named(monkeypatch):
+    from meshfree import mls
+    monkeypatch.setattr(mls, "_threads", None)
+    monkeypatch.setenv(mls.THREADS_ENV, "3")
+    assert mls.threads() == 3
+    monkeypatch.setenv(mls.THREADS_ENV, "two")
+    with pytest.raises(meshfree.SceneError, match=r"environment: \[MESHFREE_THREADS\] .*'two'"):
+        mls.threads()
+    monkeypatch.setenv(mls.THREADS_ENV, "0")
+    with pytest.raises(meshfree.SceneError, match="MESHFREE_THREADS"):
+        mls.threads()
+    monkeypatch.delenv(mls.THREADS_ENV)
+    assert 1 <= mls.threads() <= mls.MAX_DEFAULT_THREADS
+    for bad in (0, 1.5, -2):
+        with pytest.raises(ValueError, match="set_threads"):
+            mls.set_threads(bad)
+    with mls.using_threads(2):
+        assert mls.threads() == 2
+    assert mls._threads is None
+
+
+def test_threads_work_in_a_forked_child_of_a_process_that_used_them():
+    """A forked worker (studies/tradeoff's process pool) inherits the thread pool but not its threads;
+    it must make its own rather than wait forever on work queued to dead threads."""
+    import multiprocessing
+    from meshfree import mls
+    nodes, _, h = scattered(2, 900, seed=11)
+    points = 0.1 + 0.8 * np.random.default_rng(12).random((6000, 2))
+    with mls.using_threads(2):
+        ref = shape_functions(nodes, points, 2.5 * h)[0]
+        with multiprocessing.get_context("fork").Pool(1) as pool:
+            result = pool.apply_async(_child_shape_sum, (nodes, points, 2.5 * h))
+            total = result.get(timeout=60)
+    assert total == float(ref.sum())
+
+
+def _child_shape_sum(nodes, points, radius):
+    from meshfree import mls
+    with mls.using_threads(2):
+        return float(shape_functions(nodes, points, radius)[0].sum())

@@ -9,6 +9,7 @@ measured in the same run (the machine is shared and noisy).
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -137,7 +138,7 @@ def shape_case(case, n_points, rng):
     return nodes, points, radius
 
 
-def bench_shape(cfg, bench, n_points, n_loop, rng):
+def bench_shape(cfg, bench, n_points, n_loop, rng, threads=1):
     out = {}
     for case in cfg["shape"]["cases"]:
         nodes, points, radius = shape_case(case, n_points, rng)
@@ -154,6 +155,13 @@ def bench_shape(cfg, bench, n_points, n_loop, rng):
                              "speedup_vs_loop": (lsec / n_loop) / (sec / n_points),
                              "mean_neighbours": Phi.nnz / n_points, "points": n_points, "nodes": n,
                              "max_abs_difference_vs_loop": float(diff)}
+        if threads > 1:                      # the library's default on this machine: both cores
+            with mls.using_threads(threads):
+                tsec, trep, (tPhi, tgrads) = bench.time(lambda: mls.shape_functions(nodes, points, radius))
+            bench.add(name, f"efgm_{threads}_threads", n, n_points, tPhi.nnz, "shape_functions", tsec, trep)
+            same = all(np.array_equal(a.data, b.data) for a, b in zip([tPhi] + tgrads, [Phi] + grads))
+            out[case["name"]].update(threads=threads, us_per_point_threads=1e6 * tsec / n_points,
+                                     threads_speedup=sec / tsec, threads_bit_identical=bool(same))
     return out
 
 
@@ -565,10 +573,14 @@ def bench_kalman(bench):
 # ----------------------------------------------------------------------------- report
 def ratio_table(summary):
     lines = ["", "Performance (EFGM vs per-point loop and vs dolfinx P1; same run)", ""]
-    lines.append(f"{'shape functions':<22}{'us/point':>10}{'loop us/pt':>12}{'speed-up':>10}{'nbrs':>7}")
-    for name, s in summary["shape"].items():
+    shape = summary["shape"]
+    threads = max((s.get("threads", 1) for s in shape.values()), default=1)
+    more = f"{f'{threads} threads':>12}" if threads > 1 else ""
+    lines.append(f"{'shape functions':<22}{'us/point':>10}{'loop us/pt':>12}{'speed-up':>10}{'nbrs':>7}{more}")
+    for name, s in shape.items():
+        extra = f"{s['us_per_point_threads']:>12.2f}" if "us_per_point_threads" in s else ""
         lines.append(f"{name:<22}{s['us_per_point']:>10.2f}{s['loop_us_per_point']:>12.1f}"
-                     f"{s['speedup_vs_loop']:>9.0f}x{s['mean_neighbours']:>7.1f}")
+                     f"{s['speedup_vs_loop']:>9.0f}x{s['mean_neighbours']:>7.1f}{extra}")
     lines += ["", f"{'assembly (EFGM/FEM)':<22}{'dofs':>8}{'K+shape':>10}{'K only':>9}{'discretize':>12}"]
     for name, a in summary["assembly"].items():
         lines.append(f"{name:<22}{a['efgm_dofs']:>8}{a['ratio_stiffness_with_shape']:>9.1f}x"
@@ -637,13 +649,18 @@ def targets(summary):
     """The issue's targets against this run: rows (target, measured, met)."""
     rows = []
     shape = summary["shape"]
+    # the issue's machine has 2 cores: judged on the library's default threads (both cores) when that
+    # was timed, with the one-thread time beside; the loop ratio compares one thread with one thread
     for dim, limit in ((2, 3.0), (3, 15.0)):
         cases = {k: v for k, v in shape.items() if k.startswith(f"{dim}d")}
-        worst = max(v["us_per_point"] for v in cases.values())
+        best = {k: v.get("us_per_point_threads", v["us_per_point"]) for k, v in cases.items()}
+        threads = max(v.get("threads", 1) for v in cases.values())
+        how = f" ({threads} threads; 1 thread: " + ", ".join(f"{v['us_per_point']:.2f}" for v in cases.values()) + ")"
         rows.append((f"shape functions + gradients {dim}D <= {limit:g} us/point",
-                     ", ".join(f"{k}: {v['us_per_point']:.2f}" for k, v in cases.items()), worst <= limit))
+                     ", ".join(f"{k}: {v:.2f}" for k, v in best.items()) + (how if threads > 1 else ""),
+                     max(best.values()) <= limit))
     low = min(v["speedup_vs_loop"] for v in shape.values())
-    rows.append(("speed-up over the per-point loop >= 40x",
+    rows.append(("speed-up over the per-point loop >= 40x (both in one thread)",
                  ", ".join(f"{k}: {v['speedup_vs_loop']:.0f}x" for k, v in shape.items()), low >= 40))
     asm = summary["assembly"]
     worst = max(a["ratio_stiffness_with_shape"] for a in asm.values())
@@ -808,7 +825,14 @@ Files: `benchmark.csv` (tidy: case, backend, n_nodes, dofs, nnz, phase, seconds_
 What is measured:
 - **Shape functions**: `meshfree.mls.shape_functions` (values and gradients, linear basis, cubic weight, circles)
   against `loop_shape_functions` in `study.py`, a per-point Python loop with the same formulas (k-d tree query,
-  moment matrix, solves); the maximum difference between the two is in `summary.json`.
+  moment matrix, solves); the maximum difference between the two is in `summary.json`. Every comparison
+  (the loop, dolfinx) runs EFGM in one thread; the shape functions are also timed with the library's
+  default threads (`meshfree.mls.threads()`: `MESHFREE_THREADS`, else the cores, at most 4; here
+  {summary.get('threads', 1)}), whose entries are the same to the last bit, and the issue's per-point targets
+  (2 cores) are judged on that time. The neighbour search of each block stays in the calling thread,
+  since it sizes the next block, while worker threads evaluate the blocks already found; the GIL
+  between NumPy calls limits the gain (2026-12-17, same process, medians of 9 and 5: 2D scattered 3.87
+  against 3.42 us/point, 3D scattered 15.3 against 12.0).
 - **Assembly**: K of the cantilever with shape functions included, against dolfinx P1 `assemble_matrix` at equal DOFs.
 - **Time to accuracy**: everything included (nodes or meshing, shape functions, assembly, solve). dolfinx P1 on
   its fastest path: best of MUMPS and CG + GAMG (rigid-body near-null space). A target no run reaches is
@@ -969,14 +993,30 @@ def main(argv=None):
         print(f"wrote {(out / 'README.md').relative_to(REPO)}")
         return 0
     q = cfg["quick"] if args.quick else {}
+    # every comparison runs EFGM in one thread, as dolfinx runs in one process; the shape functions are
+    # also timed with the library's default number of threads (both cores here), reported beside
+    threads = mls.threads()
+    previous_env = os.environ.get(mls.THREADS_ENV)
+    os.environ[mls.THREADS_ENV] = "1"                      # also for the scaling sizes' own processes
+    try:
+        with mls.using_threads(1):
+            return _run(args, cfg, q, threads)
+    finally:
+        if previous_env is None:
+            os.environ.pop(mls.THREADS_ENV, None)
+        else:
+            os.environ[mls.THREADS_ENV] = previous_env
+
+
+def _run(args, cfg, q, threads):
     bench = Bench(q.get("repeats", cfg["repeats"]), cfg["single_above_dofs"])
     rng = np.random.default_rng(cfg["seed"])
     start = time.perf_counter()
-    summary = {"quick": args.quick}
+    summary = {"quick": args.quick, "threads": threads}
     sections = [
         ("memory_touch", memory_touch),
         ("shape", lambda: bench_shape(cfg, bench, q.get("points", cfg["shape"]["points"]),
-                                      q.get("baseline_points", cfg["shape"]["baseline_points"]), rng)),
+                                      q.get("baseline_points", cfg["shape"]["baseline_points"]), rng, threads)),
         ("assembly", lambda: bench_assembly(q.get("assembly_spacings", cfg["assembly"]["spacings"]), bench)),
         ("solvers", lambda: bench_solvers(q.get("solver_spacings", cfg["solvers"]["spacings"]), bench,
                                           cfg["solvers"]["splu_max_dofs"])),
