@@ -25,9 +25,9 @@ measures each choice):
   rows of a block are evaluated in chunks grouped by neighbour count, so a chunk is padded to its own
   widest row (scattered nodes: the block's widest row is ~1.5-2x the mean), and the entries are
   written straight into CSR order; the value and gradient matrices share one sparsity pattern;
-* with more than one thread (:func:`threads`), worker threads evaluate the blocks whose neighbours the
-  calling thread has found, while it searches the next block's; the blocks are cut as in one thread,
-  so the entries are the same to the last bit.
+* with more than one thread (:func:`threads`), the calling thread finds each block's candidate runs,
+  whose count sizes the next block, and worker threads do the rest of the blocks found; the blocks
+  are cut as in one thread, so the entries are the same to the last bit.
 """
 
 import contextlib
@@ -209,12 +209,12 @@ class _NodeGrid:
         self.start = np.zeros(int(np.prod(shape)) + 1, dtype=np.int64)
         np.cumsum(np.bincount(cid, minlength=int(np.prod(shape))), out=self.start[1:])
 
-    def candidates(self, points, reach, ball=None):
-        """Every node within ``reach`` per axis of each point: the number of candidates of each point and,
-        as one flat array (row-major, no padding), the cell-sorted node position of each candidate.
-        Candidates are runs of consecutive cells along the last axis, one run per cell of the leading
-        axes. With ``ball`` (a radius; circle supports), runs whose cells lie farther than ``ball`` from
-        the point are dropped and each run is cut to the ball's chord. Positions increase along each row."""
+    def runs(self, points, reach, ball=None):
+        """The candidates of each point, every node within ``reach`` per axis, as runs of consecutive
+        cells along the last axis, one run per cell of the leading axes: the number of candidates of
+        each point (m,), and each run's first cell-sorted node position and length (flat, row-major).
+        With ``ball`` (a radius; circle supports), runs whose cells lie farther than ``ball`` from the
+        point are emptied and each run is cut to the ball's chord."""
         m, dim = points.shape
         slack = reach * (1 + 1e-9)
         lo = np.floor((points - slack - self.lo) / self.cell)
@@ -255,12 +255,22 @@ class _NodeGrid:
         length -= first
         np.maximum(length, 0, out=length)           # an empty cut run (first cell past the last)
         length *= ok
-        total = length.sum(axis=1)
-        length = length.ravel()
-        shift = first.ravel() - (np.cumsum(length) - length)      # position - flat slot, per run
+        return length.sum(axis=1), first.ravel(), length.ravel()
+
+    @staticmethod
+    def positions(first, length):
+        """The flat candidate positions of the runs (first position, length) of :meth:`runs`."""
+        shift = first - (np.cumsum(length) - length)      # position - flat slot, per run
         position = np.repeat(shift, length)
         position += np.arange(len(position))
-        return total, position
+        return position
+
+    def candidates(self, points, reach, ball=None):
+        """Every node within ``reach`` per axis of each point: the number of candidates of each point and,
+        as one flat array (row-major, no padding), the cell-sorted node position of each candidate
+        (:meth:`runs`, then :meth:`positions`). Positions increase along each row."""
+        total, first, length = self.runs(points, reach, ball)
+        return total, self.positions(first, length)
 
 
 class _Support:
@@ -289,12 +299,18 @@ class _Support:
             self._grid = g
         return self._grid
 
-    def neighbours(self, points, labels=None):
+    def runs(self, points):
+        """The candidate runs of ``points`` (:meth:`_NodeGrid.runs`): (total, first, length)."""
+        return self.grid.runs(points, self.reach, self.reach[0] if self.support == "circle" else None)
+
+    def neighbours(self, points, labels=None, runs=None):
         """index (m, width) node indices sorted per row (padding last, 0), mask, count, and the mean
-        number of candidates per point (to size the next block)."""
+        number of candidates per point (to size the next block); ``runs`` the points' candidate runs if
+        already found (:meth:`runs`)."""
         g = self.grid
         m = len(points)
-        total, pos = g.candidates(points, self.reach, self.reach[0] if self.support == "circle" else None)
+        total, first, length = self.runs(points) if runs is None else runs
+        pos = g.positions(first, length)
         if self.support == "circle":
             d2 = 0.0
             for d in range(self.dim):
@@ -566,11 +582,18 @@ def _check_moments(A, L, inv, ok, count, need, nbas, condition_limit):
     return check[fail], cond[fail]
 
 
+def _block_job(sup, x, labels, runs, neighbours, *args):
+    """One block of :func:`_evaluate_blocks`: its neighbours (index, mask, count; from the candidate
+    ``runs``, or the given ``neighbours``), then :func:`_evaluate_block`. A pure function of its
+    arguments, so blocks may run in worker threads (:func:`threads`)."""
+    index, mask, count = sup.neighbours(x, labels, runs)[:3] if neighbours is None else neighbours
+    return (index, mask, count) + _evaluate_block(sup, x, index, mask, count, *args)
+
+
 def _evaluate_block(sup, x, index, mask, count, basis, weight, derivatives, condition_limit, need, nbas,
                     n_values, values):
     """One block's CSR-ordered entries [phi, dphi_dx, ...] (see :func:`_evaluate_blocks`) and its failing
-    rows (block-local) with their condition numbers. Pure function of its arguments: the blocks of one
-    call may run in worker threads (:func:`threads`)."""
+    rows (block-local) with their condition numbers."""
     flat = np.flatnonzero(mask)
     entries = [np.empty(len(flat)) for _ in range(n_values)]
     row_start = np.cumsum(count) - count
@@ -607,10 +630,11 @@ def _evaluate_blocks(nodes, points, rad, basis, weight, support, derivatives, co
     last block if any point failed (the message counts all failing points, as a whole-array check
     would). A point fails with fewer than ``need`` (default: n_basis) neighbours; with a list
     ``failures``, the failing points are appended to it as (rows, condition numbers, counts) instead.
-    With ``n_threads`` > 1 (default: :func:`threads`), the neighbour search of each block runs in the
-    calling thread, which also sizes the next block, and the evaluation of up to ``n_threads`` blocks
-    in worker threads (NumPy releases the GIL inside its array operations); the blocks, and so every
-    entry to the last bit, are the same for any number of threads."""
+    With ``n_threads`` > 1 (default: :func:`threads`), the calling thread finds each block's candidate
+    runs (:meth:`_NodeGrid.runs`), whose mean count per point sizes the next block, and up to
+    ``n_threads`` worker threads do the rest of each block (the candidates' distances, the sorted
+    neighbour lists, the shape functions; NumPy releases the GIL inside its array operations); the
+    blocks, and so every entry to the last bit, are the same for any number of threads."""
     dim = nodes.shape[1]
     nbas = n_basis(dim, basis)
     need = nbas if need is None else need
@@ -624,8 +648,8 @@ def _evaluate_blocks(nodes, points, rad, basis, weight, support, derivatives, co
     pool = _pool(n_threads) if n_threads > 1 and len(points) > FIRST_BLOCK else None
     pending = []
 
-    def finish(start, stop, index, mask, count, work):
-        entries, bad, cond = work.result() if pool is not None else work
+    def finish(start, stop, work):
+        index, mask, count, entries, bad, cond = work.result() if pool is not None else work
         for rows, c in zip(bad, cond):
             bad_rows.append(start + rows)
             bad_cond.append(c)
@@ -634,19 +658,20 @@ def _evaluate_blocks(nodes, points, rad, basis, weight, support, derivatives, co
 
     for start, stop in blocks:
         x = points[start:stop]
+        labels = runs = given = None
         if neighbours is None:
             labels = None if point_labels is None else point_labels[start:stop]
-            index, mask, count, blocks.width = sup.neighbours(x, labels)
+            runs = sup.runs(x)
+            blocks.width = float(runs[0].sum()) / max(len(x), 1)      # mean candidates per point
         else:
-            index, mask = neighbours.index[start:stop], neighbours.mask[start:stop]
-            count = neighbours.count[start:stop]
-            blocks.width = index.shape[1]
-        args = (sup, x, index, mask, count, basis, weight, derivatives, condition_limit, need, nbas, n_values,
-                values)
+            given = (neighbours.index[start:stop], neighbours.mask[start:stop], neighbours.count[start:stop])
+            blocks.width = given[0].shape[1]
+        args = (sup, x, labels, runs, given, basis, weight, derivatives, condition_limit, need, nbas,
+                n_values, values)
         if pool is None:
-            yield finish(start, stop, index, mask, count, _evaluate_block(*args))
+            yield finish(start, stop, _block_job(*args))
             continue
-        pending.append((start, stop, index, mask, count, pool.submit(_evaluate_block, *args)))
+        pending.append((start, stop, pool.submit(_block_job, *args)))
         if len(pending) > n_threads:
             yield finish(*pending.pop(0))
     while pending:

@@ -829,10 +829,12 @@ What is measured:
   (the loop, dolfinx) runs EFGM in one thread; the shape functions are also timed with the library's
   default threads (`meshfree.mls.threads()`: `MESHFREE_THREADS`, else the cores, at most 4; here
   {summary.get('threads', 1)}), whose entries are the same to the last bit, and the issue's per-point targets
-  (2 cores) are judged on that time. The neighbour search of each block stays in the calling thread,
-  since it sizes the next block, while worker threads evaluate the blocks already found; the GIL
-  between NumPy calls limits the gain (2026-12-17, same process, medians of 9 and 5: 2D scattered 3.87
-  against 3.42 us/point, 3D scattered 15.3 against 12.0).
+  (2 cores) are judged on that time. The calling thread finds each block's candidate runs (their
+  count sizes the next block, as in one thread), worker threads do the rest of the blocks found. The
+  gain is modest and moves with the host (2026-12-17, same process, medians of 5-9, one thread against
+  two, in three runs: 2D scattered 1.11-1.36x, 3D scattered 1.11-1.16x): two threads burn ~1.6 cores
+  for it, each point costing ~1.5x the CPU time it takes in one thread (the GIL between NumPy calls,
+  and the two cores' shared caches).
 - **Assembly**: K of the cantilever with shape functions included, against dolfinx P1 `assemble_matrix` at equal DOFs.
 - **Time to accuracy**: everything included (nodes or meshing, shape functions, assembly, solve). dolfinx P1 on
   its fastest path: best of MUMPS and CG + GAMG (rigid-body near-null space). A target no run reaches is
