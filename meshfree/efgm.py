@@ -820,7 +820,9 @@ WIDE_ROWS_3D = 200
 # (65) vs 82.0 s (80) (python -m studies.performance.aggregation_3d, 2026-12-17); with the coarse operators
 # formed here and the finest residual on SBAIJ (_aggregation_levels) 5.6e4 DOFs 8.65 s (56) vs 11.2 s (61),
 # medians of 3, and 3.1e5 DOFs 65.2 s vs 93.5 s, once. On the scattered nodes of the penalty-clamped sphere
-# (3.2e4 DOFs) both crawl: 26.5 s (348) vs 27.0 s (350).
+# (3.2e4 DOFs) both crawl: 26.5 s (348) vs 27.0 s (350). ICC(0) smoothing the finest level instead of SOR
+# halves the iterations but its factorisation eats the gain at 2e5 DOFs (39.0 s vs 38.7 s; the measurements
+# are in results/performance/README.md), so SOR stays.
 AMG_PC_WIDE_3D = "aggregation"
 
 

@@ -964,7 +964,13 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   1.3e4 DOFs the same two take 729 and 1370 iterations, 26 and 19 s, against 12 s (246 iterations) for
   the SOR-smoothed GAMG and 4.2 s for MUMPS (same session; without the rigid-body near-null space GAMG
   takes 241). The shell is the cardiac-like geometry (a thick-walled closed surface), so
-  the SOR-smoothed GAMG stays the one iterative method.
+  the SOR-smoothed GAMG stays the one iterative method. With the geometric aggregation (2026-12-17,
+  same process, setup + solve, ICC(0) on the finest level's SBAIJ copy, SOR below): Chebyshev/ICC takes
+  17, 35 and 39 iterations at 1.5e4, 5.6e4 and 2e5 DOFs, 1.24-1.41 s against SOR's 1.83-2.28 s (51), 7.45-8.64 s
+  against 8.73-9.51 s (56), and 39.0 s against 38.7 s (58): the factorisation (with the eigenvalue
+  estimate, 0.5 s, 2.1-2.5 s and 10.9 s) eats the gain at the large end, and the preconditioned
+  spectrum widens with the size (largest eigenvalue 2.6 at 1.5e4, 4.1 at 5.6e4), so a fixed damping
+  (Richardson/ICC, 1.14 s and 18 iterations at 1.5e4) is indefinite from 5.6e4 DOFs on; not adopted.
   The 3D direct/AMG threshold is set by another scene: on the penalty-constrained spherical shell of
   `studies/tradeoff` no iterative solver beats MUMPS (`python -m studies.performance.solver_3d`, 1.3e4
   DOFs, 2026-12-12: MUMPS 3.7 s; CG + GAMG with SSOR-smoothed levels 270 iterations, 19 s; with
