@@ -259,18 +259,12 @@ class _NodeGrid:
 
     @staticmethod
     def positions(first, length):
-        """The flat candidate positions of the runs (first position, length) of :meth:`runs`."""
+        """The flat candidate positions (row-major, no padding; increasing along each row) of the runs
+        (first position, length) of :meth:`runs`."""
         shift = first - (np.cumsum(length) - length)      # position - flat slot, per run
         position = np.repeat(shift, length)
         position += np.arange(len(position))
         return position
-
-    def candidates(self, points, reach, ball=None):
-        """Every node within ``reach`` per axis of each point: the number of candidates of each point and,
-        as one flat array (row-major, no padding), the cell-sorted node position of each candidate
-        (:meth:`runs`, then :meth:`positions`). Positions increase along each row."""
-        total, first, length = self.runs(points, reach, ball)
-        return total, self.positions(first, length)
 
 
 class _Support:
@@ -622,7 +616,7 @@ def _evaluate_block(sup, x, index, mask, count, basis, weight, derivatives, cond
 
 
 def _evaluate_blocks(nodes, points, rad, basis, weight, support, derivatives, condition_limit,
-                     neighbours, point_labels, node_bits, need=None, failures=None, values=True, n_threads=None):
+                     neighbours, point_labels, node_bits, need=None, failures=None, values=True):
     """Generator over point blocks: yields (start, stop, index, mask, count, cols, entries) - the padded
     neighbours (index, mask (m, k), count (m,)) and the entries in CSR order: cols the node of each
     entry (row by row, ascending), entries [phi, dphi_dx, ...] of the same length ([dphi_dx, ...] with
@@ -630,11 +624,11 @@ def _evaluate_blocks(nodes, points, rad, basis, weight, support, derivatives, co
     last block if any point failed (the message counts all failing points, as a whole-array check
     would). A point fails with fewer than ``need`` (default: n_basis) neighbours; with a list
     ``failures``, the failing points are appended to it as (rows, condition numbers, counts) instead.
-    With ``n_threads`` > 1 (default: :func:`threads`), the calling thread finds each block's candidate
-    runs (:meth:`_NodeGrid.runs`), whose mean count per point sizes the next block, and up to
-    ``n_threads`` worker threads do the rest of each block (the candidates' distances, the sorted
-    neighbour lists, the shape functions; NumPy releases the GIL inside its array operations); the
-    blocks, and so every entry to the last bit, are the same for any number of threads."""
+    With more than one thread (:func:`threads`), the calling thread finds each block's candidate runs
+    (:meth:`_NodeGrid.runs`), whose mean count per point sizes the next block, and that many worker
+    threads do the rest of each block (the candidates' distances, the sorted neighbour lists, the shape
+    functions; NumPy releases the GIL inside its array operations); the blocks, and so every entry to
+    the last bit, are the same for any number of threads."""
     dim = nodes.shape[1]
     nbas = n_basis(dim, basis)
     need = nbas if need is None else need
@@ -644,7 +638,7 @@ def _evaluate_blocks(nodes, points, rad, basis, weight, support, derivatives, co
     bad_rows, bad_cond, bad_count = [], [], []
     blocks = _Blocks(len(points))
     n_values = int(values) + dim * bool(derivatives)
-    n_threads = threads() if n_threads is None else int(n_threads)
+    n_threads = threads()
     pool = _pool(n_threads) if n_threads > 1 and len(points) > FIRST_BLOCK else None
     pending = []
 
