@@ -586,9 +586,10 @@ def _block_job(sup, x, labels, runs, neighbours, *args):
 
 def _evaluate_block(sup, x, index, mask, count, basis, weight, derivatives, condition_limit, need, nbas,
                     n_values, values):
-    """One block's CSR-ordered entries [phi, dphi_dx, ...] (see :func:`_evaluate_blocks`) and its failing
-    rows (block-local) with their condition numbers."""
+    """One block's CSR-ordered columns (the node of each entry) and entries [phi, dphi_dx, ...] (see
+    :func:`_evaluate_blocks`), and its failing rows (block-local) with their condition numbers."""
     flat = np.flatnonzero(mask)
+    cols = index.ravel()[flat]
     entries = [np.empty(len(flat)) for _ in range(n_values)]
     row_start = np.cumsum(count) - count
     bad, bad_cond = [], []
@@ -612,7 +613,7 @@ def _evaluate_block(sup, x, index, mask, count, basis, weight, derivatives, cond
             dest = (row_start[rows][:, None] + np.arange(mk.shape[1])).ravel()[sel]
             for v, o in zip(entries, out):
                 v[dest] = o.ravel()[sel]
-    return entries, bad, bad_cond
+    return cols, entries, bad, bad_cond
 
 
 def _evaluate_blocks(nodes, points, rad, basis, weight, support, derivatives, condition_limit,
@@ -643,12 +644,12 @@ def _evaluate_blocks(nodes, points, rad, basis, weight, support, derivatives, co
     pending = []
 
     def finish(start, stop, work):
-        index, mask, count, entries, bad, cond = work.result() if pool is not None else work
+        index, mask, count, cols, entries, bad, cond = work.result() if pool is not None else work
         for rows, c in zip(bad, cond):
             bad_rows.append(start + rows)
             bad_cond.append(c)
             bad_count.append(count[rows])
-        return start, stop, index, mask, count, index.ravel()[np.flatnonzero(mask)], entries
+        return start, stop, index, mask, count, cols, entries
 
     for start, stop in blocks:
         x = points[start:stop]
