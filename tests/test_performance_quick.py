@@ -115,3 +115,21 @@ def test_common_accuracy_is_the_finest_both_reach_and_needs_no_extrapolation():
     assert t["efgm"]["seconds"] == 0.2 and t["fem"]["seconds"] == 0.9     # EFGM's 0.1 at 0.2 s is <= 0.15
     assert abs(c["ratio_efgm_over_fem"] - 0.2 / 0.9) < 1e-12
     assert common_text({"energy_common": c}, "energy") == "0.222 (energy 0.15)"
+
+
+def test_interleaved_timing_runs_the_callables_round_by_round_and_takes_each_median(monkeypatch):
+    import studies.performance.study as study
+    now, calls = [0.0], []
+    costs = {"a": [100.0, 5.0, 1.0, 3.0], "b": [100.0, 10.0, 30.0, 20.0]}    # warm-up first
+
+    def make(name):
+        def f():
+            now[0] += costs[name][sum(c == name for c in calls)]
+            calls.append(name)
+            return name
+        return f
+
+    monkeypatch.setattr(study.time, "perf_counter", lambda: now[0])
+    timed = study.Bench(repeats=3, single_above_dofs=10).time_interleaved({"a": make("a"), "b": make("b")})
+    assert calls == ["a", "b"] * 4                       # one warm-up round, then 3 timed rounds
+    assert timed == {"a": (3.0, 3, "a"), "b": (20.0, 3, "b")}     # medians without the warm-up
