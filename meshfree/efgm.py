@@ -130,6 +130,9 @@ def stiffness_matrix(grads, c, weights, block=1 << 17):
     take two such products, of sqrt(w lambda) and sqrt(w mu) grad phi (both must be >= 0); K stays
     exactly symmetric.
     Falls back to the product with D and explicit symmetrisation if some C_q is not positive definite.
+    The blocks' products run in :func:`meshfree.mls.threads` worker threads (scipy's sparse products
+    release the GIL) and are summed in the blocks' order, so K is the same to the last bit for any
+    number of threads.
     """
     dim = len(grads)
     q, n = grads[0].shape
@@ -158,34 +161,34 @@ def stiffness_matrix(grads, c, weights, block=1 << 17):
     ranges = [(a, min(q, a + block)) for a, f in zip(range(0, q, block), first) if f < n]
     first_node = [f for f in first if f < n]
 
-    def parts():
-        for start, stop in ranges:
-            if order is None:
-                rows = np.arange(start, stop)
-                pos = slice(ip[start], ip[stop])
-                local = ip[start:stop + 1] - ip[start]
-            else:
-                rows = order[start:stop]
-                local = np.concatenate([[0], np.cumsum(count[rows])])
-                pos = np.repeat(ip[rows] - local[:-1], count[rows]) + np.arange(local[-1])
-            cols = ix[pos]
-            rows = np.repeat(rows, count[rows])
-            g = [x.data[pos] for x in grads]
-            n0, n1 = int(cols.min()), int(cols.max()) + 1            # the nodes (rows of K) this block touches
-            if lame is not None:
-                yield n0 * dim, _isotropic_block(g, weights[rows], lame, rows, cols, local, n0, n1, n, dim)
-                continue
-            if symmetric:
-                root_w = np.sqrt(weights[rows])
-                left = right = _strain_blocks([gk * root_w for gk in g], dim, L if c.ndim == 2 else L[rows])
-            else:
-                left = _strain_blocks(g, dim)
-                right = _full_times(c if c.ndim == 2 else c[rows], left) * weights[rows][:, None, None]
-            SL = sp.bsr_matrix((left, cols - n0, local), shape=((len(local) - 1) * left.shape[1], (n1 - n0) * dim))
-            SR = sp.bsr_matrix((right, cols, local), shape=SL.shape[:1] + (n * dim,))
-            yield n0 * dim, (SL.T @ SR).tocsr()
+    def part(start, stop):                   # one block's rows of K (a pure function: worker threads)
+        if order is None:
+            rows = np.arange(start, stop)
+            pos = slice(ip[start], ip[stop])
+            local = ip[start:stop + 1] - ip[start]
+        else:
+            rows = order[start:stop]
+            local = np.concatenate([[0], np.cumsum(count[rows])])
+            pos = np.repeat(ip[rows] - local[:-1], count[rows]) + np.arange(local[-1])
+        cols = ix[pos]
+        rows = np.repeat(rows, count[rows])
+        g = [x.data[pos] for x in grads]
+        n0, n1 = int(cols.min()), int(cols.max()) + 1            # the nodes (rows of K) this block touches
+        if lame is not None:
+            return n0 * dim, _isotropic_block(g, weights[rows], lame, rows, cols, local, n0, n1, n, dim)
+        if symmetric:
+            root_w = np.sqrt(weights[rows])
+            left = right = _strain_blocks([gk * root_w for gk in g], dim, L if c.ndim == 2 else L[rows])
+        else:
+            left = _strain_blocks(g, dim)
+            right = _full_times(c if c.ndim == 2 else c[rows], left) * weights[rows][:, None, None]
+        SL = sp.bsr_matrix((left, cols - n0, local), shape=((len(local) - 1) * left.shape[1], (n1 - n0) * dim))
+        SR = sp.bsr_matrix((right, cols, local), shape=SL.shape[:1] + (n * dim,))
+        return n0 * dim, (SL.T @ SR).tocsr()
 
-    K = _sum_row_windows(parts(), [f * dim for f in first_node], n * dim)
+    jobs = ((None, part, r) for r in ranges)
+    parts = (P for _, P in mls.in_order(jobs, mls.threads() if len(ranges) > 1 else 1))
+    K = _sum_row_windows(parts, [f * dim for f in first_node], n * dim)
     if not symmetric:
         K = 0.5 * (K + K.T)
     return K.tocsr()

@@ -27,7 +27,8 @@ measures each choice):
   written straight into CSR order; the value and gradient matrices share one sparsity pattern;
 * with more than one thread (:func:`threads`), the calling thread finds each block's candidate runs,
   whose count sizes the next block, and worker threads do the rest of the blocks found; the blocks
-  are cut as in one thread, so the entries are the same to the last bit.
+  are cut as in one thread, so the entries are the same to the last bit. :func:`in_order` runs such
+  jobs; the stiffness assembly (:func:`meshfree.efgm.stiffness_matrix`) runs its blocks with it too.
 """
 
 import contextlib
@@ -57,9 +58,10 @@ SAFETY = 1e-2
 CELLS_PER_REACH = 3
 
 
-# worker threads of the shape-function evaluation (see _evaluate_blocks): MESHFREE_THREADS, else the
-# cores this process may run on, at most MAX_DEFAULT_THREADS (the GIL serialises the Python between
-# NumPy calls, so more threads gain little); set_threads / using_threads override both
+# worker threads of the shape-function evaluation (see _evaluate_blocks) and of the stiffness assembly
+# (meshfree.efgm.stiffness_matrix): MESHFREE_THREADS, else the cores this process may run on, at most
+# MAX_DEFAULT_THREADS (the GIL serialises the Python between NumPy calls, so more threads gain little);
+# set_threads / using_threads override both
 THREADS_ENV = "MESHFREE_THREADS"
 MAX_DEFAULT_THREADS = 4
 _threads = None
@@ -68,7 +70,8 @@ _pools_lock = threading.Lock()
 
 
 def threads():
-    """The number of threads the shape-function evaluation uses (see :data:`THREADS_ENV`)."""
+    """The number of threads the shape-function evaluation and the stiffness assembly use (see
+    :data:`THREADS_ENV`)."""
     if _threads is not None:
         return _threads
     text = os.environ.get(THREADS_ENV, "").strip()
@@ -121,6 +124,28 @@ def _forget_pools():
 
 if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=_forget_pools)
+
+
+def in_order(jobs, n_threads):
+    """Run ``jobs``, an iterable of (tag, fn, args) that the caller may produce lazily, and yield
+    (tag, fn(*args)) in the order of the jobs. With ``n_threads`` > 1 the calls run in the shared pool
+    of that many worker threads, at most ``n_threads`` + 1 of them submitted and not yet yielded (so the
+    next job is drawn from ``jobs`` only as a result is taken); else each runs in the calling thread as
+    it comes. The results do not depend on ``n_threads`` as long as each fn is a pure function of its
+    arguments. An exception raised by a job is raised here, when its result is taken."""
+    if n_threads <= 1:
+        for tag, fn, args in jobs:
+            yield tag, fn(*args)
+        return
+    pool, pending = _pool(n_threads), []
+    for tag, fn, args in jobs:
+        pending.append((tag, pool.submit(fn, *args)))
+        if len(pending) > n_threads:
+            tag0, work = pending.pop(0)
+            yield tag0, work.result()
+    while pending:
+        tag0, work = pending.pop(0)
+        yield tag0, work.result()
 
 
 def n_basis(dim, basis):
@@ -639,38 +664,29 @@ def _evaluate_blocks(nodes, points, rad, basis, weight, support, derivatives, co
     bad_rows, bad_cond, bad_count = [], [], []
     blocks = _Blocks(len(points))
     n_values = int(values) + dim * bool(derivatives)
-    n_threads = threads()
-    pool = _pool(n_threads) if n_threads > 1 and len(points) > FIRST_BLOCK else None
-    pending = []
+    n_threads = threads() if len(points) > FIRST_BLOCK else 1
 
-    def finish(start, stop, work):
-        index, mask, count, cols, entries, bad, cond = work.result() if pool is not None else work
+    def jobs():
+        for start, stop in blocks:
+            x = points[start:stop]
+            labels = runs = given = None
+            if neighbours is None:
+                labels = None if point_labels is None else point_labels[start:stop]
+                runs = sup.runs(x)
+                blocks.width = float(runs[0].sum()) / max(len(x), 1)      # mean candidates per point
+            else:
+                given = (neighbours.index[start:stop], neighbours.mask[start:stop],
+                         neighbours.count[start:stop])
+                blocks.width = given[0].shape[1]
+            yield (start, stop), _block_job, (sup, x, labels, runs, given, basis, weight, derivatives,
+                                              condition_limit, need, nbas, n_values, values)
+
+    for (start, stop), (index, mask, count, cols, entries, bad, cond) in in_order(jobs(), n_threads):
         for rows, c in zip(bad, cond):
             bad_rows.append(start + rows)
             bad_cond.append(c)
             bad_count.append(count[rows])
-        return start, stop, index, mask, count, cols, entries
-
-    for start, stop in blocks:
-        x = points[start:stop]
-        labels = runs = given = None
-        if neighbours is None:
-            labels = None if point_labels is None else point_labels[start:stop]
-            runs = sup.runs(x)
-            blocks.width = float(runs[0].sum()) / max(len(x), 1)      # mean candidates per point
-        else:
-            given = (neighbours.index[start:stop], neighbours.mask[start:stop], neighbours.count[start:stop])
-            blocks.width = given[0].shape[1]
-        args = (sup, x, labels, runs, given, basis, weight, derivatives, condition_limit, need, nbas,
-                n_values, values)
-        if pool is None:
-            yield finish(start, stop, _block_job(*args))
-            continue
-        pending.append((start, stop, pool.submit(_block_job, *args)))
-        if len(pending) > n_threads:
-            yield finish(*pending.pop(0))
-    while pending:
-        yield finish(*pending.pop(0))
+        yield start, stop, index, mask, count, cols, entries
     if failures is not None:
         if bad_rows:
             failures.append((np.concatenate(bad_rows), np.concatenate(bad_cond), np.concatenate(bad_count)))

@@ -113,3 +113,26 @@ def test_isotropic_detection_covers_plane_stress_and_rejects_negative_lame_param
     K = stiffness_matrix(grads, auxetic, w)
     R = reference(grads, auxetic, w)
     assert np.abs(K.toarray() - R).max() <= 1e-13 * np.abs(R).max()
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_stiffness_is_the_same_bit_for_bit_in_any_number_of_threads(dim):
+    """The quadrature blocks' products run in worker threads and are summed in the blocks' order: every
+    path (isotropic uniform and varying, anisotropic, indefinite) gives the same CSR arrays in 1, 2 and 3
+    threads, over many blocks whose node windows overlap (points in random order)."""
+    grads, w, rng = gradients(dim, seed=4)
+    c = isotropic(dim)
+    q = len(w)
+    cases = [c, c[None] * rng.uniform(0.5, 2.0, q)[:, None, None], anisotropic(dim, rng),
+             c - 3.0 * np.eye(len(c))]
+    for cc in cases:
+        out = {}
+        for n in (1, 2, 3):
+            with mls.using_threads(n):
+                K = stiffness_matrix(grads, cc, w, block=23)
+            out[n] = (K.indptr, K.indices, K.data)
+        R = reference(grads, cc, w)
+        assert np.abs(sp.csr_matrix((out[1][2], out[1][1], out[1][0]), shape=R.shape).toarray() - R).max() \
+            <= 1e-13 * np.abs(R).max()
+        for n in (2, 3):
+            assert all(np.array_equal(a, b) for a, b in zip(out[1], out[n]))

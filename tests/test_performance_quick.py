@@ -27,6 +27,10 @@ def test_benchmark_quick_runs_and_fast_path_matches_loop():
         assert s.get("threads", 1) == summary["threads"] or summary["threads"] == 1, name
         if summary["threads"] > 1:
             assert s["threads_bit_identical"] and s["us_per_point_threads"] > 0, name
+    for name, a in summary["assembly"].items():            # K assembled in threads too: the same K
+        if summary["threads"] > 1:
+            assert a["threads"] == summary["threads"] and a["threads_bit_identical"], name
+            assert a["ratio_stiffness_with_shape_threads"] > 0, name
     df = pd.read_csv(out / "benchmark.csv")
     assert {"efgm", "fem", "loop"} <= set(df.backend)
     assert (df.seconds_median > 0).all()

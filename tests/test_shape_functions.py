@@ -222,6 +222,32 @@ def test_threads_give_the_same_csr_bit_for_bit_and_the_same_failures(monkeypatch
     assert messages[1] == messages[3] and "such points" in messages[1]
 
 
+def test_in_order_yields_in_job_order_draws_jobs_lazily_and_raises_a_jobs_error_at_its_turn():
+    import time
+    from meshfree import mls
+    drawn = []
+
+    def work(i):
+        time.sleep(0.02 * (5 - i))                      # later jobs finish first
+        if i == 4:
+            raise ValueError("job 4")
+        return i * i
+
+    def jobs(n):
+        for i in range(n):
+            drawn.append(i)
+            yield i, work, (i,)
+
+    for n_threads in (1, 2, 3):
+        drawn.clear()
+        got = []
+        with pytest.raises(ValueError, match="job 4"):
+            for tag, value in mls.in_order(jobs(6), n_threads):
+                got.append((tag, value))
+                assert len(drawn) <= tag + 1 + (n_threads if n_threads > 1 else 0)
+        assert got == [(i, i * i) for i in range(4)]
+
+
 def test_thread_setting_is_checked_and_named(monkeypatch):
     from meshfree import mls
     monkeypatch.setattr(mls, "_threads", None)

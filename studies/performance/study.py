@@ -194,7 +194,7 @@ def efgm_model(spacing):
     return efgm.discretize(cantilever(spacing))
 
 
-def bench_assembly(spacings, bench):
+def bench_assembly(spacings, bench, threads=1):
     import fem_reference
     from fem_reference import compat
     out = {}
@@ -209,6 +209,10 @@ def bench_assembly(spacings, bench):
         s_k, r2, K = bench.time(lambda: efgm.stiffness_matrix(grads, c, qw), dofs)
         s_both, r3, _ = bench.time(lambda: efgm.stiffness_matrix(m.shape(qpts)[1], c, qw), dofs)
         s_all, r4, _ = bench.time(lambda: efgm.discretize(scene), dofs)
+        if threads > 1:                      # reported: the target compares one thread with dolfinx
+            with mls.using_threads(threads):
+                s_thr, r7, K_thr = bench.time(lambda: efgm.stiffness_matrix(m.shape(qpts)[1], c, qw), dofs)
+            bench.add(case, f"efgm_{threads}_threads", m.n_nodes, dofs, K.nnz, "stiffness_with_shape", s_thr, r7)
         for phase, sec, rep in (("shape_functions", s_shape, r1), ("stiffness_from_gradients", s_k, r2),
                                 ("stiffness_with_shape", s_both, r3), ("discretize_all", s_all, r4)):
             bench.add(case, "efgm", m.n_nodes, dofs, K.nnz, phase, sec, rep)
@@ -222,6 +226,11 @@ def bench_assembly(spacings, bench):
                            "efgm_stiffness_with_shape_s": s_both, "fem_stiffness_s": f_k,
                            "ratio_stiffness_with_shape": s_both / f_k, "ratio_stiffness_only": s_k / f_k,
                            "ratio_discretize_all": s_all / f_all}
+        if threads > 1:
+            out[f"h={h:g}"].update(threads=threads, ratio_stiffness_with_shape_threads=s_thr / f_k,
+                                   threads_speedup=s_both / s_thr,
+                                   threads_bit_identical=bool(np.array_equal(K.data, K_thr.data)
+                                                              and np.array_equal(K.indices, K_thr.indices)))
     return out
 
 
@@ -605,10 +614,14 @@ def ratio_table(summary):
         extra = f"{s['us_per_point_threads']:>12.2f}" if "us_per_point_threads" in s else ""
         lines.append(f"{name:<22}{s['us_per_point']:>10.2f}{s['loop_us_per_point']:>12.1f}"
                      f"{s['speedup_vs_loop']:>9.0f}x{s['mean_neighbours']:>7.1f}{extra}")
-    lines += ["", f"{'assembly (EFGM/FEM)':<22}{'dofs':>8}{'K+shape':>10}{'K only':>9}{'discretize':>12}"]
+    asm_threads = max((a.get("threads", 1) for a in summary["assembly"].values()), default=1)
+    more = f"{f'K+shape, {asm_threads} thr':>17}" if asm_threads > 1 else ""
+    lines += ["", f"{'assembly (EFGM/FEM)':<22}{'dofs':>8}{'K+shape':>10}{'K only':>9}{'discretize':>12}{more}"]
     for name, a in summary["assembly"].items():
+        extra = (f"{a['ratio_stiffness_with_shape_threads']:>16.1f}x"
+                 if "ratio_stiffness_with_shape_threads" in a else "")
         lines.append(f"{name:<22}{a['efgm_dofs']:>8}{a['ratio_stiffness_with_shape']:>9.1f}x"
-                     f"{a['ratio_stiffness_only']:>8.1f}x{a['ratio_discretize_all']:>11.1f}x")
+                     f"{a['ratio_stiffness_only']:>8.1f}x{a['ratio_discretize_all']:>11.1f}x{extra}")
     acc = summary["accuracy"]
     lines += ["", "time to accuracy (everything included; FEM: best of MUMPS direct and CG+GAMG)"]
     for norm in ("energy", "l2"):
@@ -863,7 +876,14 @@ What is measured:
   two, in three runs: 2D scattered 1.11-1.36x, 3D scattered 1.11-1.16x): two threads burn ~1.6 cores
   for it, each point costing ~1.5x the CPU time it takes in one thread (the GIL between NumPy calls,
   and the two cores' shared caches).
-- **Assembly**: K of the cantilever with shape functions included, against dolfinx P1 `assemble_matrix` at equal DOFs.
+- **Assembly**: K of the cantilever with shape functions included, against dolfinx P1 `assemble_matrix` at equal DOFs,
+  EFGM in one thread (the target); also with the default threads (reported: the "threads" column;
+  `meshfree.efgm.stiffness_matrix` runs its blocks of 2^17 quadrature points in worker threads, scipy's sparse
+  products releasing the GIL, and sums them in order, so K is the same to the last bit). Only sizes with
+  more than one block gain from it (2026-12-17, same process, K from the gradients, medians of 3, one thread
+  against two: 2D cantilever h = 0.0625 (1.3e6 points) 3.69 s against 1.75 s; 3D block h = 0.04 (5e5
+  points) 17.2-18.9 s against 9.5 s; in fresh processes at the 3D size the peak memory rose from 3.8 to
+  4.7 GB, at the 1e6-node 2D size from 5.1 to 5.4 GB, with two blocks in flight).
 - **Time to accuracy**: everything included (nodes or meshing, shape functions, assembly, solve). dolfinx P1 on
   its fastest path: best of MUMPS and CG + GAMG (rigid-body near-null space). A target no run reaches is
   extrapolated from power-law fits of error and time against DOFs over the three finest runs (marked), to
@@ -1053,7 +1073,8 @@ def _run(args, cfg, q, threads):
         ("memory_touch", memory_touch),
         ("shape", lambda: bench_shape(cfg, bench, q.get("points", cfg["shape"]["points"]),
                                       q.get("baseline_points", cfg["shape"]["baseline_points"]), rng, threads)),
-        ("assembly", lambda: bench_assembly(q.get("assembly_spacings", cfg["assembly"]["spacings"]), bench)),
+        ("assembly", lambda: bench_assembly(q.get("assembly_spacings", cfg["assembly"]["spacings"]), bench,
+                                            threads)),
         ("solvers", lambda: bench_solvers(q.get("solver_spacings", cfg["solvers"]["spacings"]), bench,
                                           cfg["solvers"]["splu_max_dofs"])),
         ("accuracy", lambda: bench_accuracy(cfg, bench, q.get("efgm_spacings", cfg["accuracy"]["efgm_spacings"]),
