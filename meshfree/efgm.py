@@ -900,10 +900,12 @@ def _unshift_finest_sor(pc, PETSc):
         opts.delValue(key)
 
 
-def set_rigid_body_near_null_space(M, nodes, PETSc):
-    """Block size dim and the rigid-body modes of ``nodes`` as near-null space of the PETSc matrix M."""
+def set_rigid_body_near_null_space(M, nodes, PETSc, modes=None):
+    """Block size dim and the rigid-body modes of ``nodes`` (``modes``, if already computed:
+    :func:`rigid_body_modes`) as near-null space of the PETSc matrix M."""
     M.setBlockSize(np.asarray(nodes).shape[1])
-    vecs = [PETSc.Vec().createWithArray(np.ascontiguousarray(v)) for v in rigid_body_modes(nodes)]
+    modes = rigid_body_modes(nodes) if modes is None else modes
+    vecs = [PETSc.Vec().createWithArray(np.ascontiguousarray(v)) for v in modes]
     M.setNearNullSpace(PETSc.NullSpace().create(vectors=vecs))
 
 
@@ -976,7 +978,7 @@ def _aggregation_levels(ksp, M, S, prolongators, PETSc, opts, prefix):
 
 
 def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max_it=2000, blocks=None,
-                 give_up=None, prolongators=None):
+                 give_up=None, prolongators=None, modes=None):
     """A ``configure`` for :func:`_petsc_solve`: CG with the PC ``pc_type`` and the PETSc ``options``
     (keys without prefix) under ``prefix``, the rigid-body near-null space of ``nodes`` (if given),
     relative tolerance ``tol`` on the true residual |b - A x| / |b| (PETSc's CG default, the preconditioned
@@ -988,11 +990,12 @@ def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max
     (:func:`_block_fine_level`, :func:`_aggregation_levels`). With ``give_up`` (iterations), CG stops
     early, unconverged, when it projects more (:func:`give_up_test`). ``pc_type="aggregation"`` is PCMG
     on ``prolongators`` (scipy, finest first; :func:`meshfree.aggregation.hierarchy`) with Galerkin coarse
-    operators, the smoothers of ``options`` and LU on the coarsest level."""
+    operators, the smoothers of ``options`` and LU on the coarsest level. ``modes``: the rigid-body modes
+    of ``nodes`` if the caller has them (:func:`rigid_body_modes`)."""
     def configure(ksp, M, PETSc):
         M.setOption(PETSc.Mat.Option.SPD, True)
         if nodes is not None:
-            set_rigid_body_near_null_space(M, nodes, PETSc)
+            set_rigid_body_near_null_space(M, nodes, PETSc, modes)
         ksp.setOptionsPrefix(prefix)
         opts = PETSc.Options()
         for key, value in options.items():
@@ -1029,10 +1032,11 @@ def _amg_cg_solve(A, b, nodes, tol, report=None, give_up=None, preconditioner=No
     blocks = A if wide else None
     if preconditioner is None:
         preconditioner = AMG_PC_WIDE_3D if wide else "gamg"
-    prolongators = None
+    prolongators = modes = None
     if preconditioner == "aggregation":
+        modes = rigid_body_modes(nodes)
         try:
-            prolongators = aggregation.hierarchy(nodes, rigid_body_modes(nodes).T.copy())
+            prolongators = aggregation.hierarchy(nodes, modes.T.copy())
         except NumericalError:
             preconditioner = "gamg"
     options = amg_options(A, dim)
@@ -1042,7 +1046,7 @@ def _amg_cg_solve(A, b, nodes, tol, report=None, give_up=None, preconditioner=No
         report["preconditioner"] = preconditioner
     configure = cg_configure(nodes, tol, options, pc_type=preconditioner, blocks=blocks, give_up=give_up,
                              prefix="mfbench_agg_" if preconditioner == "aggregation" else "mfbench_amg_",
-                             prolongators=prolongators)
+                             prolongators=prolongators, modes=modes)
     return _petsc_solve(A, b, configure, accept=lambda reason: reason > 0, report=report)
 
 
