@@ -136,3 +136,20 @@ def test_stiffness_is_the_same_bit_for_bit_in_any_number_of_threads(dim):
             <= 1e-13 * np.abs(R).max()
         for n in (2, 3):
             assert all(np.array_equal(a, b) for a, b in zip(out[1], out[n]))
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_isotropic_combination_in_pieces_is_the_same_bit_for_bit(dim, monkeypatch):
+    """K = lambda S + mu (S^T + tr S I) is formed over S's blocks in pieces of COMBINE_BLOCKS: any piece
+    size gives the same K, equal to the reference."""
+    from meshfree import efgm
+    grads, w, _ = gradients(dim, seed=5)
+    c = isotropic(dim)
+    whole = stiffness_matrix(grads, c, w)
+    monkeypatch.setattr(efgm, "COMBINE_BLOCKS", 7)
+    pieces = stiffness_matrix(grads, c, w)
+    assert whole.nnz > 7 * dim * dim * 10                 # many pieces
+    assert all(np.array_equal(a, b) for a, b in zip((whole.indptr, whole.indices, whole.data),
+                                                    (pieces.indptr, pieces.indices, pieces.data)))
+    R = reference(grads, c, w)
+    assert np.abs(pieces.toarray() - R).max() <= 1e-13 * np.abs(R).max()
