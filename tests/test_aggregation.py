@@ -6,7 +6,6 @@ solution with no more iterations than GAMG."""
 import numpy as np
 import pytest
 
-import meshfree
 from meshfree import aggregation, efgm
 from meshfree.errors import NumericalError
 
@@ -65,9 +64,8 @@ def test_rank_deficient_aggregates_are_named():
 
 
 def _block(h):
-    from pathlib import Path
-    path = Path(__file__).parents[1] / "examples" / "cantilever_3d.toml"
-    model = efgm.discretize(meshfree.Scene.from_toml(path).with_overrides(spacing=h))
+    from studies.performance.aggregation_3d import problem_scene
+    model = efgm.discretize(problem_scene("block", h))
     A, b = model.system()
     return model.nodes, A.tocsr(), b
 
