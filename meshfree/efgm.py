@@ -277,7 +277,7 @@ def _sum_row_windows(parts, starts, n_rows):
         if acc is not None and later[i] > a0:      # rows a0 .. later[i] receive nothing more
             k = min(int(later[i]) - a0, acc.shape[0])
             finish(k)
-            acc, a0 = acc[k:], a0 + k
+            acc, a0 = _drop_rows(acc, k), a0 + k
         if acc is None or acc.shape[0] == 0:
             acc, a0 = P, r0
             continue
@@ -316,6 +316,13 @@ def _pattern_positions(K, B):
     if np.any(loc >= len(keys_k)) or np.any(keys_k[loc] != keys_b):      # the second only when all in range
         return None
     return idx[loc]
+
+
+def _drop_rows(M, k):
+    """CSR M without its first k rows, sharing M's entries (M[k:] copies them; 3D block h = 0.04, K from
+    the gradients in one thread: 15.04-15.06 s against 15.17-15.20 s, K the same to the bit)."""
+    e = M.indptr[k]
+    return sp.csr_matrix((M.data[e:], M.indices[e:], M.indptr[k:] - e), shape=(M.shape[0] - k, M.shape[1]))
 
 
 def _pad_rows(M, top, bottom):
