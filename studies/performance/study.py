@@ -877,7 +877,7 @@ What is measured:
   for it, each point costing ~1.5x the CPU time it takes in one thread (the GIL between NumPy calls,
   and the two cores' shared caches).
 - **Assembly**: K of the cantilever with shape functions included, against dolfinx P1 `assemble_matrix` at equal DOFs,
-  EFGM in one thread (the target); also with the default threads (reported: the "threads" column;
+  EFGM in one thread (the target); also with the default threads (reported: the "K+shape, N thr" column;
   `meshfree.efgm.stiffness_matrix` runs its blocks of 2^17 quadrature points in worker threads, scipy's sparse
   products releasing the GIL, and sums them in order, so K is the same to the last bit). Only sizes with
   more than one block gain from it (2026-12-17, same process, K from the gradients, medians of 3, one thread
