@@ -860,32 +860,70 @@ def amg_options(A, dim=2):
             "mg_levels_pc_sor_diagonal_shift": AMG_SOR_SHIFT * scale}
 
 
-def petsc_block_copies(S, bs):
-    """PETSc copies of the CSR matrix S (n x n, n a multiple of bs) in bs x bs block storage: BAIJ (every
-    block) and SBAIJ (the upper block triangle, for a symmetric S), built from scipy's BSR form. PETSc's
-    own MatConvert from AIJ took 3.5 s (SBAIJ and BAIJ) where this takes 0.8 s (3D EFGM, 5.6e4 DOFs, 3.5e7
-    nonzeros)."""
+# The finest level's SOR sweeps a copy of K without its weak blocks: 3 x 3 blocks K_IJ with |K_IJ|_F below
+# SMOOTHER_DROP sqrt(|K_II|_F |K_JJ|_F). A 3D EFGM row's blocks fall in two groups (3D block at 5.6e4
+# DOFs): 27 % at 1e-8 to 1e-6 (node pairs whose supports overlap only in a thin lens near both edges, where
+# the weight functions vanish) and the rest above 1e-4, 0.2 % between. Dropping the first group cut a
+# symmetric sweep from 43.4 to 32.5 ms and left CG's iterations at 56 (same process, 2026-12-18). CG and
+# the multigrid residuals keep the whole K, so the solution is that of K to the same tolerance; only the
+# smoother changes, by at most SMOOTHER_DROP times the blocks in a row relative to the diagonal blocks
+# (1.5e-4 on the 3D block), which keeps the smoother convergent (its M + M^T - K stays positive definite).
+SMOOTHER_DROP = 1e-5
+
+
+BLOCK_COPY_BLOCKS = 1 << 16       # blocks handed to PETSc at a time (4.7 MB of values in 3D)
+
+
+def petsc_block_copies(S, bs, drop=SMOOTHER_DROP):
+    """PETSc copies of the CSR matrix S (n x n, n a multiple of bs, symmetric) in bs x bs block storage,
+    from scipy's BSR form: SBAIJ (the upper block triangle, every block) and BAIJ without the weak blocks,
+    for the smoother: |S_IJ|_F < drop sqrt(|S_II|_F |S_JJ|_F) (``drop`` 0 keeps every block; blocks in a
+    row or column without a diagonal block are kept). Both are preallocated and filled BLOCK_COPY_BLOCKS
+    blocks at a time, so no masked copy of the whole BSR form is made: against one masked copy per matrix
+    handed over whole, the same time in recycled memory (5.6e4 DOFs: 0.89 s against 0.84 s) and less in a
+    fresh process (2e5 DOFs: 7.1 s against 9.5 s, and 2.8 GB more peak memory against 3.9 GB; 2026-12-18).
+    PETSc's MatConvert from AIJ took 3.5 s at 5.6e4 DOFs. Returns (BAIJ, SBAIJ)."""
     from petsc4py import PETSc
     B = sp.csr_matrix(S).tobsr(blocksize=(bs, bs))
     it = PETSc.IntType
     n_blocks = B.shape[0] // bs
-    indptr, indices = B.indptr.astype(it), B.indices.astype(it)
-    Mb = PETSc.Mat().createBAIJ(size=B.shape, bsize=bs, csr=(indptr, indices, B.data.reshape(-1)),
+    row = np.repeat(np.arange(n_blocks, dtype=it), np.diff(B.indptr))
+    columns = B.indices.astype(it)
+    upper = columns >= row
+    if drop > 0:
+        sq = np.einsum("kij,kij->k", B.data, B.data)                       # |S_IJ|_F^2
+        diag = np.zeros(n_blocks)
+        on = columns == row
+        diag[row[on]] = np.sqrt(sq[on])
+        keep = sq >= drop ** 2 * diag[row] * diag[columns]
+        del sq, on, diag
+    else:
+        keep = np.ones(len(columns), dtype=bool)
+    Mb = PETSc.Mat().createBAIJ(size=B.shape, bsize=bs, nnz=np.bincount(row[keep], minlength=n_blocks).astype(it),
                                 comm=PETSc.COMM_SELF)
+    Ms = PETSc.Mat().createSBAIJ(size=B.shape, bsize=bs, nnz=np.bincount(row[upper], minlength=n_blocks).astype(it),
+                                 comm=PETSc.COMM_SELF)
+    for M in (Mb, Ms):
+        M.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, True)
+    r0 = 0
+    while r0 < n_blocks:
+        r1 = int(np.searchsorted(B.indptr, B.indptr[r0] + BLOCK_COPY_BLOCKS, side="right")) - 1
+        r1 = min(max(r1, r0 + 1), n_blocks)
+        s, e = B.indptr[r0], B.indptr[r1]
+        local, rows = row[s:e] - r0, np.arange(r0, r1, dtype=it)
+        for M, mask in ((Mb, keep[s:e]), (Ms, upper[s:e])):
+            ptr = np.zeros(r1 - r0 + 1, dtype=it)
+            np.cumsum(np.bincount(local[mask], minlength=r1 - r0), out=ptr[1:])
+            M.setValuesBlockedIJV(ptr, columns[s:e][mask], B.data[s:e][mask].reshape(-1), rowmap=rows)
+        r0 = r1
     Mb.assemble()
-    block_row = np.repeat(np.arange(n_blocks, dtype=it), np.diff(indptr))
-    upper = indices >= block_row
-    up_ptr = np.zeros(n_blocks + 1, dtype=it)
-    np.cumsum(np.bincount(block_row[upper], minlength=n_blocks), out=up_ptr[1:])
-    Ms = PETSc.Mat().createSBAIJ(size=B.shape, bsize=bs, csr=(up_ptr, indices[upper],
-                                 np.ascontiguousarray(B.data[upper]).reshape(-1)), comm=PETSc.COMM_SELF)
     Ms.assemble()
     return Mb, Ms
 
 
 def _block_fine_level(ksp, S, M, PETSc):
-    """CG's products on an SBAIJ copy of S and the finest GAMG level smoothed on a BAIJ copy (point-block
-    SOR on dim x dim blocks); GAMG's setup keeps the AIJ matrix M (it needs AIJ). For the 3D EFGM rows
+    """CG's products on an SBAIJ copy of S and the finest GAMG level smoothed on a BAIJ copy without the
+    weak blocks (point-block SOR on dim x dim blocks; :func:`petsc_block_copies`); GAMG's setup keeps the AIJ matrix M (it needs AIJ). For the 3D EFGM rows
     (~600 nonzeros), block storage reads one column index per 3 x 3 block instead of one per entry, and
     SBAIJ half the entries: at 5.6e4 DOFs a product took 35 ms in AIJ, 33 ms in BAIJ and 21 ms in SBAIJ, a
     symmetric SOR sweep 79 ms in AIJ and 41-56 ms in BAIJ; the CG solve after the setup fell from 13.3 s to
@@ -962,8 +1000,8 @@ def _aggregation_levels(ksp, M, S, prolongators, PETSc, opts, prefix):
     """PCMG on scipy ``prolongators`` (finest first; len + 1 levels, PETSc's level 0 the coarsest) with the
     Galerkin coarse operators P^T A P computed here on the AIJ matrix M, so PCMG's own Galerkin step (which
     needs the finest operator in AIJ) is off. With S (scipy CSR, else None) the finest level runs on block
-    copies of it: CG and the finest residual multiply with SBAIJ, SOR sweeps the BAIJ copy (point-block SOR,
-    no diagonal shift: K is SPD). Against PCMG's Galerkin on AIJ, where the finest residual stays on AIJ,
+    copies of it: CG and the finest residual multiply with SBAIJ, SOR sweeps the BAIJ copy without the weak
+    blocks (:func:`petsc_block_copies`; point-block SOR, no diagonal shift: K is SPD). Against PCMG's Galerkin on AIJ, where the finest residual stays on AIJ,
     setup + solve took 9.3 s against 10.5 s for the same 56 iterations (3D block, 5.6e4 DOFs, medians of 3,
     same process, 2026-12-17). The caller zeroes the finest level's SOR shift after the set-up
     (:func:`_unshift_finest_sor`)."""

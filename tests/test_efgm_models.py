@@ -301,12 +301,13 @@ def test_plain_aggregation_only_for_wide_3d_rows():
 
 
 def test_block_copies_multiply_like_the_csr_matrix():
-    """petsc_block_copies: the BAIJ copy (every 3 x 3 block, nonsymmetric blocks) and the SBAIJ copy (upper
-    block triangle of a symmetric matrix) multiply like the scipy CSR matrix, including empty block rows."""
+    """petsc_block_copies: the SBAIJ copy (upper block triangle of a symmetric matrix) multiplies like the
+    scipy CSR matrix, the BAIJ copy (every 3 x 3 block, nonsymmetric blocks) like it without the weak
+    blocks (|S_IJ|_F < drop sqrt(|S_II|_F |S_JJ|_F)), or like all of it with drop 0; including an empty
+    block row, whose column's blocks are kept, and pieces of a few blocks (BLOCK_COPY_BLOCKS)."""
     pytest.importorskip("petsc4py")
     import scipy.sparse as sp
-    from petsc4py import PETSc
-    from meshfree.efgm import petsc_block_copies
+    from meshfree import efgm
     rng = np.random.default_rng(3)
     nb, bs = 40, 3
     pattern = sp.random(nb, nb, density=0.15, random_state=4, format="csr")
@@ -315,21 +316,41 @@ def test_block_copies_multiply_like_the_csr_matrix():
     pattern.eliminate_zeros()
     assert pattern.indptr[6] == pattern.indptr[5]
     blocks = rng.standard_normal((pattern.nnz, bs, bs))
+    row = np.repeat(np.arange(nb), np.diff(pattern.indptr))
+    col = pattern.indices
+    weak = (row != col) & ((row + col + row * col) % 3 == 0)          # symmetric in (I, J)
+    blocks[weak] *= 1e-8                                     # |S_IJ|_F ~ 1e-8 sqrt(|S_II| |S_JJ|): weak
     B = sp.bsr_matrix((blocks, pattern.indices, pattern.indptr), shape=(nb * bs, nb * bs))
     S = (B + B.T).tocsr()                                   # symmetric, with nonsymmetric off-diagonal blocks
     S.sort_indices()
-    Mb, Ms = petsc_block_copies(S, bs)
+    strong = (B + B.T).tobsr(blocksize=(bs, bs))
+    norms = np.sqrt((strong.data ** 2).sum(axis=(1, 2)))
+    brow = np.repeat(np.arange(nb), np.diff(strong.indptr))
+    diag = np.zeros(nb)
+    diag[brow[strong.indices == brow]] = norms[strong.indices == brow]
+    is_weak = norms < 1e-5 * np.sqrt(diag[brow] * diag[strong.indices])
+    assert 0.1 < is_weak.mean() < 0.5
+    strong.data[is_weak] = 0.0
+    x = rng.standard_normal(nb * bs)
+    old = efgm.BLOCK_COPY_BLOCKS
     try:
-        assert Mb.getType() == "seqbaij" and Ms.getType() == "seqsbaij"
-        x = rng.standard_normal(nb * bs)
-        for M in (Mb, Ms):
-            X, Y = M.createVecs()
-            X.setArray(x)
-            M.mult(X, Y)
-            assert np.abs(Y.getArray() - S @ x).max() <= 1e-13 * np.abs(S @ x).max()
+        for drop, pieces, baij_like in ((1e-5, 7, strong), (0.0, 1 << 16, S)):
+            efgm.BLOCK_COPY_BLOCKS = pieces
+            Mb, Ms = efgm.petsc_block_copies(S, bs, drop=drop)
+            try:
+                assert Mb.getType() == "seqbaij" and Ms.getType() == "seqsbaij"
+                for M, ref in ((Mb, baij_like @ x), (Ms, S @ x)):
+                    X, Y = M.createVecs()
+                    X.setArray(x)
+                    M.mult(X, Y)
+                    assert np.abs(Y.getArray() - ref).max() <= 1e-13 * np.abs(ref).max()
+                assert Mb.getInfo()["nz_used"] == (pattern.nnz * bs * bs if drop == 0 else
+                                                   (~is_weak).sum() * bs * bs)
+            finally:
+                Mb.destroy()
+                Ms.destroy()
     finally:
-        Mb.destroy()
-        Ms.destroy()
+        efgm.BLOCK_COPY_BLOCKS = old
 
 
 def test_wide_3d_cg_runs_on_block_copies_with_the_same_iterations():

@@ -958,8 +958,14 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   after the setup fell from 13.3 s to 7.8 s for the same 61 iterations; with the copies built from scipy's
   BSR form (0.8 s; PETSc's MatConvert took 3.5 s) setup + solve fell by about a quarter (20.2-21.4 s
   against 15.3-17.1 s; 2026-12-17, same process). In 2D (~90 nonzeros per row, 3e5 DOFs) the block copies
-  bought nothing (CG 3.1-3.5 s against 3.1-4.1 s). Also tried in 3D without gain (2026-12-17, same
-  process): GAMG built on K with entries below theta sqrt(K_ii K_jj) dropped (5.6e4 DOFs: theta = 3e-4
+  bought nothing (CG 3.1-3.5 s against 3.1-4.1 s). The BAIJ copy leaves out the weak blocks,
+  |K_IJ|_F < 1e-5 sqrt(|K_II|_F |K_JJ|_F) (`meshfree.efgm.SMOOTHER_DROP`, from 2026-12-18): 27 % of a 3D
+  row's blocks lie at 1e-8 to 1e-6 (node pairs whose supports overlap only in a thin lens near both
+  edges), the rest above 1e-4. CG and the residuals keep all of K, so the solution is K's; the smoother
+  sweeps 27 % fewer blocks (5.6e4 DOFs: 32.5 against 43.4 ms a sweep) for the same iterations. Same
+  process, setup + solve: 6.9 against 7.8 s at 5.6e4 DOFs (56 iterations, medians of 3), 28.3 against
+  31.9 s at 2e5 (58), and on the scattered nodes of the shell at 3.2e4 DOFs 20.0 against 23.0 s (333).
+  Also tried in 3D without gain (2026-12-17, same process): GAMG built on K with entries below theta sqrt(K_ii K_jj) dropped (5.6e4 DOFs: theta = 3e-4
   leaves 259 nonzeros per row, 83 iterations, 18.8 s against 21.5 s, and 1e-3 98 iterations, 21.0 s, the
   gain shrinking with the size; at 1.5e4 DOFs theta = 1e-3 took 75 against 55), and MUMPS's block
   low-rank factorisation as a CG preconditioner (5.6e4 DOFs, dropping tolerance 1e-4: 43.6 s, 8
