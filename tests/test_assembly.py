@@ -65,6 +65,10 @@ def test_stiffness_matches_reference_and_is_exactly_symmetric(dim, block):
         R = reference(grads, cc, w)
         assert np.abs(K.toarray() - R).max() <= 1e-13 * np.abs(R).max()
         assert (K - K.T).nnz == 0 or np.abs((K - K.T).data).max() == 0.0      # bit-for-bit symmetric
+        if lame is not None or cc is aniso:                     # symmetric paths: no K + K^T at the end
+            row = np.repeat(np.arange(K.shape[0]), np.diff(K.indptr))
+            step = np.diff(K.indices.astype(np.int64))
+            assert np.all((step > 0) | (np.diff(row) > 0))      # sorted rows, as PETSc takes them
 
 
 def test_stiffness_indefinite_material_falls_back_to_symmetrised_product():
