@@ -884,16 +884,16 @@ BLOCK_COPY_BLOCKS = 1 << 16       # blocks handed to PETSc at a time (4.7 MB of 
 
 
 def petsc_block_copies(S, bs, drop=SMOOTHER_DROP):
-    """PETSc copies of the CSR matrix S (n x n, n a multiple of bs, symmetric) in bs x bs block storage,
-    from scipy's BSR form: SBAIJ (the upper block triangle, every block) and BAIJ without the weak blocks,
-    for the smoother: |S_IJ|_F < drop sqrt(|S_II|_F |S_JJ|_F) (``drop`` 0 keeps every block; blocks in a
-    row or column without a diagonal block are kept). Both are preallocated and filled BLOCK_COPY_BLOCKS
+    """PETSc copies of the CSR matrix S (n x n, n a multiple of bs, symmetric; or its BSR form with bs x bs
+    blocks) in bs x bs block storage, from scipy's BSR form: SBAIJ (the upper block triangle, every
+    block) and BAIJ without the weak blocks, for the smoother: |S_IJ|_F < drop sqrt(|S_II|_F |S_JJ|_F)
+    (``drop`` 0 keeps every block; blocks in a row or column without a diagonal block are kept). Both are preallocated and filled BLOCK_COPY_BLOCKS
     blocks at a time, so no masked copy of the whole BSR form is made: against one masked copy per matrix
     handed over whole, the same time in recycled memory (5.6e4 DOFs: 0.89 s against 0.84 s) and less in a
     fresh process (2e5 DOFs: 7.1 s against 9.5 s, and 2.8 GB more peak memory against 3.9 GB; 2026-12-18).
     PETSc's MatConvert from AIJ took 3.5 s at 5.6e4 DOFs. Returns (BAIJ, SBAIJ)."""
     from petsc4py import PETSc
-    B = sp.csr_matrix(S).tobsr(blocksize=(bs, bs))
+    B = S if sp.isspmatrix_bsr(S) and S.blocksize == (bs, bs) else sp.csr_matrix(S).tobsr(blocksize=(bs, bs))
     it = PETSc.IntType
     n_blocks = B.shape[0] // bs
     row = np.repeat(np.arange(n_blocks, dtype=it), np.diff(B.indptr))
@@ -1005,25 +1005,53 @@ def give_up_test(rtol, max_projected, start=CG_GIVE_UP_START, window=CG_GIVE_UP_
     return test
 
 
+def galerkin_operators(B, prolongators, k):
+    """Coarse operators P^T A P of a hierarchy (finest first), A = B (BSR) on the finest level, as scipy
+    BSR products in node blocks: (bs, k) blocks of the finest prolongator, (k, k) below, k the
+    near-null-space modes per node (a prolongator whose columns are not whole k-blocks takes the CSR
+    product). At 5.6e4 DOFs (3D block) the finest took 0.18 s, against 0.64 s for scipy's CSR product and
+    0.76 s for PETSc's PtAP on AIJ (2026-12-18, same process). Returns the operators as CSR, sorted rows,
+    coarsest last."""
+    out, A = [], B
+    for P in prolongators:
+        r = A.blocksize[0] if sp.isspmatrix_bsr(A) else 1
+        if P.shape[0] % r == 0 and P.shape[1] % k == 0 and r > 1:
+            Pb = P.tobsr(blocksize=(r, k))
+            A = _sorted(Pb.T @ _sorted(A @ Pb))
+        else:
+            A = sp.csr_matrix(P.T @ (A @ P))
+        C = A.tocsr()
+        C.sort_indices()
+        out.append(C)
+    return out
+
+
 def _aggregation_levels(ksp, M, S, prolongators, PETSc, opts, prefix):
     """PCMG on scipy ``prolongators`` (finest first; len + 1 levels, PETSc's level 0 the coarsest) with the
-    Galerkin coarse operators P^T A P computed here on the AIJ matrix M, so PCMG's own Galerkin step (which
-    needs the finest operator in AIJ) is off. With S (scipy CSR, else None) the finest level runs on block
-    copies of it: CG and the finest residual multiply with SBAIJ, SOR sweeps the BAIJ copy without the weak
-    blocks (:func:`petsc_block_copies`; point-block SOR, no diagonal shift: K is SPD). Against PCMG's Galerkin on AIJ, where the finest residual stays on AIJ,
-    setup + solve took 9.3 s against 10.5 s for the same 56 iterations (3D block, 5.6e4 DOFs, medians of 3,
-    same process, 2026-12-17). The caller zeroes the finest level's SOR shift after the set-up
+    Galerkin coarse operators P^T A P computed here, so PCMG's own Galerkin step (which needs the finest
+    operator in AIJ) is off. With S (scipy CSR, else None) the coarse operators are scipy block products
+    from S's BSR form (:func:`galerkin_operators`) and the finest level runs on block copies of it: CG and
+    the finest residual multiply with SBAIJ, SOR sweeps the BAIJ copy without the weak blocks
+    (:func:`petsc_block_copies`; point-block SOR, no diagonal shift: K is SPD). Without S, PETSc's PtAP on
+    the AIJ matrix M. Against PCMG's Galerkin on AIJ, where the finest residual stays on AIJ, setup +
+    solve took 9.3 s against 10.5 s for the same 56 iterations (3D block, 5.6e4 DOFs, medians of 3, same
+    process, 2026-12-17). The caller zeroes the finest level's SOR shift after the set-up
     (:func:`_unshift_finest_sor`)."""
     interps = [petsc_aij(P) for P in prolongators]
-    coarse, current, copies = [], M, []
+    coarse, copies = [], []
     try:
-        for Pm in interps:
-            current = current.ptap(Pm)
-            coarse.append(current)
-        fine_a = fine_p = M
         if S is not None:
-            fine_p, fine_a = copies = list(petsc_block_copies(S, M.getBlockSize()))     # BAIJ, SBAIJ
+            bs = M.getBlockSize()
+            B = sp.csr_matrix(S).tobsr(blocksize=(bs, bs))
+            coarse = [petsc_aij(C) for C in galerkin_operators(B, prolongators, bs * (bs + 1) // 2)]
+            fine_p, fine_a = copies = list(petsc_block_copies(B, bs))     # BAIJ, SBAIJ
             fine_a.setOption(PETSc.Mat.Option.SPD, True)
+            del B
+        else:
+            current = fine_a = fine_p = M
+            for Pm in interps:
+                current = current.ptap(Pm)
+                coarse.append(current)
         ksp.setOperators(fine_a, fine_p)
         pc = ksp.getPC()
         pc.setType("mg")

@@ -63,6 +63,32 @@ def test_rank_deficient_aggregates_are_named():
         aggregation.hierarchy(one, efgm.rigid_body_modes(one).T)
 
 
+def test_galerkin_operators_are_the_block_products_on_every_level():
+    """galerkin_operators: P^T A P on every level of a two-level hierarchy of grid nodes, from the BSR form
+    of a random symmetric matrix with 3 x 3 blocks (node blocks (3, 6), then (6, 6)), equal to the plain
+    product to 1e-13 with sorted rows; a prolongator whose columns are not whole 6-blocks takes the CSR
+    product and gives the same."""
+    import scipy.sparse as sp
+    nodes = grid(9, 9, 9)
+    prolongators = aggregation.hierarchy(nodes, efgm.rigid_body_modes(nodes).T.copy(), coarse_dofs=10)
+    assert len(prolongators) == 2
+    n = 3 * len(nodes)
+    R = sp.random(n, n, density=0.02, random_state=5, format="csr")
+    A = (R + R.T + sp.identity(n)).tocsr()
+    ref, P_all = [], None
+    for P in prolongators:
+        P_all = P if P_all is None else P_all @ P
+        ref.append((P_all.T @ A @ P_all).toarray())
+    got = efgm.galerkin_operators(A.tobsr(blocksize=(3, 3)), prolongators, 6)
+    for C, D in zip(got, ref):
+        assert sp.isspmatrix_csr(C) and C.has_sorted_indices
+        assert np.abs(C.toarray() - D).max() <= 1e-13 * np.abs(D).max()
+    odd = [prolongators[0][:, :-1]]                          # 6 * n_agg - 1 columns: no 6-blocks
+    (C,) = efgm.galerkin_operators(A.tobsr(blocksize=(3, 3)), odd, 6)
+    D = (odd[0].T @ A @ odd[0]).toarray()
+    assert np.abs(C.toarray() - D).max() <= 1e-13 * np.abs(D).max()
+
+
 def _block(h):
     from studies.performance.aggregation_3d import problem_scene
     model = efgm.discretize(problem_scene("block", h))

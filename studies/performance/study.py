@@ -965,6 +965,12 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   sweeps 27 % fewer blocks (5.6e4 DOFs: 32.5 against 43.4 ms a sweep) for the same iterations. Same
   process, setup + solve: 6.9 against 7.8 s at 5.6e4 DOFs (56 iterations, medians of 3), 28.3 against
   31.9 s at 2e5 (58), and on the scattered nodes of the shell at 3.2e4 DOFs 20.0 against 23.0 s (333).
+  The coarse operators P^T K P are scipy products in node blocks from the same BSR form
+  (`meshfree.efgm.galerkin_operators`: 3 x 6 blocks of the finest prolongator): 0.18 s against 0.76 s
+  for PETSc's PtAP on AIJ at 5.6e4 DOFs. And the assembly sorts each product's 3 x 3 blocks by column
+  (0.49 s) where the solve sorted K's CSR rows (0.89 s). With the two, the solve phase at 5.6e4 DOFs
+  fell from 7.7-8.0 to 6.5 s and the assembly rose from 3.1 to 3.2-3.4 s (fresh processes, second
+  solves, 2026-12-18).
   Also tried in 3D without gain (2026-12-17, same process): GAMG built on K with entries below theta sqrt(K_ii K_jj) dropped (5.6e4 DOFs: theta = 3e-4
   leaves 259 nonzeros per row, 83 iterations, 18.8 s against 21.5 s, and 1e-3 98 iterations, 21.0 s, the
   gain shrinking with the size; at 1.5e4 DOFs theta = 1e-3 took 75 against 55), and MUMPS's block
