@@ -885,12 +885,12 @@ BLOCK_COPY_BLOCKS = 1 << 16       # blocks handed to PETSc at a time (4.7 MB of 
 
 def petsc_block_copies(S, bs, drop=SMOOTHER_DROP):
     """PETSc copies of the CSR matrix S (n x n, n a multiple of bs, symmetric; or its BSR form with bs x bs
-    blocks) in bs x bs block storage, from scipy's BSR form: SBAIJ (the upper block triangle, every
-    block) and BAIJ without the weak blocks, for the smoother: |S_IJ|_F < drop sqrt(|S_II|_F |S_JJ|_F)
-    (``drop`` 0 keeps every block; blocks in a row or column without a diagonal block are kept). Both are preallocated and filled BLOCK_COPY_BLOCKS
-    blocks at a time, so no masked copy of the whole BSR form is made: against one masked copy per matrix
-    handed over whole, the same time in recycled memory (5.6e4 DOFs: 0.89 s against 0.84 s) and less in a
-    fresh process (2e5 DOFs: 7.1 s against 9.5 s, and 2.8 GB more peak memory against 3.9 GB; 2026-12-18).
+    blocks) in bs x bs block storage, from scipy's BSR form: SBAIJ (the upper block triangle, every block) and
+    BAIJ without the weak blocks, for the smoother: |S_IJ|_F < drop sqrt(|S_II|_F |S_JJ|_F) (``drop`` 0 keeps
+    every block; blocks in a row or column without a diagonal block are kept). Both are preallocated and filled
+    BLOCK_COPY_BLOCKS blocks at a time, so no masked copy of the whole BSR form is made: against one masked copy
+    per matrix handed over whole, the same time in recycled memory (5.6e4 DOFs: 0.89 s against 0.84 s) and less
+    in a fresh process (2e5 DOFs: 7.1 s against 9.5 s, and 2.8 GB more peak memory against 3.9 GB; 2026-12-18).
     PETSc's MatConvert from AIJ took 3.5 s at 5.6e4 DOFs. Returns (BAIJ, SBAIJ)."""
     from petsc4py import PETSc
     B = S if sp.isspmatrix_bsr(S) and S.blocksize == (bs, bs) else sp.csr_matrix(S).tobsr(blocksize=(bs, bs))
@@ -931,13 +931,14 @@ def petsc_block_copies(S, bs, drop=SMOOTHER_DROP):
 
 
 def _block_fine_level(ksp, S, M, PETSc):
-    """CG's products on an SBAIJ copy of S and the finest GAMG level smoothed on a BAIJ copy without the
-    weak blocks (point-block SOR on dim x dim blocks; :func:`petsc_block_copies`); GAMG's setup keeps the AIJ matrix M (it needs AIJ). For the 3D EFGM rows
-    (~600 nonzeros), block storage reads one column index per 3 x 3 block instead of one per entry, and
-    SBAIJ half the entries: at 5.6e4 DOFs a product took 35 ms in AIJ, 33 ms in BAIJ and 21 ms in SBAIJ, a
-    symmetric SOR sweep 79 ms in AIJ and 41-56 ms in BAIJ; the CG solve after the setup fell from 13.3 s to
-    7.8 s for the same 61 iterations (same process, 2026-12-17). PETSc's BAIJ SOR has no diagonal shift,
-    so the finest level (positive diagonal, as K is SPD) drops the coarse levels' AMG_SOR_SHIFT."""
+    """CG's products on an SBAIJ copy of S and the finest GAMG level smoothed on a BAIJ copy without the weak
+    blocks (point-block SOR on dim x dim blocks; :func:`petsc_block_copies`); GAMG's setup keeps the AIJ matrix M
+    (it needs AIJ). For the 3D EFGM rows (~600 nonzeros), block storage reads one column index per 3 x 3 block
+    instead of one per entry, and SBAIJ half the entries: at 5.6e4 DOFs a product took 35 ms in AIJ, 33 ms in
+    BAIJ and 21 ms in SBAIJ, a symmetric SOR sweep 79 ms in AIJ and 41-56 ms in BAIJ; the CG solve after the
+    setup fell from 13.3 s to 7.8 s for the same 61 iterations (same process, 2026-12-17). PETSc's BAIJ SOR has
+    no diagonal shift, so the finest level (positive diagonal, as K is SPD) drops the coarse levels'
+    AMG_SOR_SHIFT."""
     Mb, Ms = petsc_block_copies(S, M.getBlockSize())
     try:
         Ms.setOption(PETSc.Mat.Option.SPD, True)
@@ -1043,7 +1044,8 @@ def _aggregation_levels(ksp, M, S, prolongators, PETSc, opts, prefix):
         if S is not None:
             bs = M.getBlockSize()
             B = sp.csr_matrix(S).tobsr(blocksize=(bs, bs))
-            coarse = [petsc_aij(C) for C in galerkin_operators(B, prolongators, bs * (bs + 1) // 2)]
+            modes = bs * (bs + 1) // 2                 # rigid-body modes per node: the prolongators' column blocks
+            coarse = [petsc_aij(C) for C in galerkin_operators(B, prolongators, modes)]
             fine_p, fine_a = copies = list(petsc_block_copies(B, bs))     # BAIJ, SBAIJ
             fine_a.setOption(PETSc.Mat.Option.SPD, True)
             del B
