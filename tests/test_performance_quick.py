@@ -137,3 +137,15 @@ def test_interleaved_timing_runs_the_callables_round_by_round_and_takes_each_med
     timed = study.Bench(repeats=3, single_above_dofs=10).time_interleaved({"a": make("a"), "b": make("b")})
     assert calls == ["a", "b"] * 4                       # one warm-up round, then 3 timed rounds
     assert timed == {"a": (3.0, 3, "a"), "b": (20.0, 3, "b")}     # medians without the warm-up
+
+
+def test_loop_text_states_the_3d_budget_from_the_run():
+    from studies.performance.study import loop_text
+    shape = {"2d_scattered": {"loop_us_per_point": 150.0, "us_per_point": 3.7, "mean_neighbours": 20.0},
+             "3d_scattered": {"loop_us_per_point": 194.0, "us_per_point": 14.8, "mean_neighbours": 57.0},
+             "3d_grid": {"loop_us_per_point": 180.0, "us_per_point": 11.0, "mean_neighbours": 57.0}}
+    text = loop_text({"shape": shape})
+    # the slowest loop and the slowest vectorised case of each dimension; 194 / 40 = 4.85 us
+    assert "150 us in 2D, 194 us in 3D" in text and "3.70 -> 14.80 us" in text
+    assert f"40x in 3D needs {194.0 / 40:.1f} us per point in one thread" in text
+    assert loop_text({"shape": {"2d_grid": shape["2d_scattered"]}}) == ""      # one dimension: nothing to say

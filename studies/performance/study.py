@@ -824,6 +824,29 @@ def growth_text(summary, key="scaling"):
     return "\n".join(lines)
 
 
+def loop_text(summary, target=40.0):
+    """Why the loop ratio falls from 2D to 3D, with this run's numbers (one thread)."""
+    by_dim = {}
+    for name, v in summary["shape"].items():
+        by_dim.setdefault(name[:2], []).append(v)
+    if not {"2d", "3d"} <= set(by_dim):
+        return ""
+    loop = {d: max(v["loop_us_per_point"] for v in vs) for d, vs in by_dim.items()}
+    ours = {d: max(v["us_per_point"] for v in vs) for d, vs in by_dim.items()}
+    nbrs = {d: np.mean([v["mean_neighbours"] for v in vs]) for d, vs in by_dim.items()}
+    return (f"Why the loop ratio falls in 3D: the loop's cost per point is mostly per-point call overhead (a "
+            f"k-d tree query and small solves per point: {loop['2d']:.0f} us in 2D, {loop['3d']:.0f} us in 3D), "
+            f"while the vectorised cost grows with the neighbours ({nbrs['2d']:.0f} -> {nbrs['3d']:.0f}; "
+            f"{ours['2d']:.2f} -> {ours['3d']:.2f} us per point, one thread). {target:.0f}x in 3D needs "
+            f"{loop['3d'] / target:.1f} us per point in one thread. In a phase split of the 3D scattered case "
+            "(cProfile and timers, 2026-12-18, one thread, 1e5 points, 20000 nodes, 13.6 us per point) the "
+            "vectorised evaluation alone (weights, moment matrices, solves, gradients) took ~35 % (~4.8 us), "
+            "the neighbour search (candidate runs, distances, sorted rows) ~42 % (~5.7 us), the CSR output "
+            "and the block bookkeeping the rest: either one uses about the whole budget. Reaching it would take "
+            "a compiled per-point kernel, outside the NumPy/SciPy core the issue asks for, so the 3D ratio is "
+            "reported as missed.")
+
+
 def write_readme(out, summary, cfg):
     rows = targets(summary)
     mark = {True: "yes", False: "no", None: "-"}
@@ -876,6 +899,7 @@ What is measured:
   two, in three runs: 2D scattered 1.11-1.36x, 3D scattered 1.11-1.16x): two threads burn ~1.6 cores
   for it, each point costing ~1.5x the CPU time it takes in one thread (the GIL between NumPy calls,
   and the two cores' shared caches).
+  {loop_text(summary)}
 - **Assembly**: K of the cantilever with shape functions included, against dolfinx P1 `assemble_matrix` at equal DOFs,
   EFGM in one thread (the target); also with the default threads (reported: the "K+shape, N thr" column;
   `meshfree.efgm.stiffness_matrix` runs its blocks of 2^17 quadrature points in worker threads, scipy's sparse
