@@ -399,9 +399,10 @@ def traction_operator(normals, dim):
     return sp.bmat(blocks, format="csr")
 
 
-def stiffness_at(scene, points):
-    """Material matrix at points: (nv, nv) when uniform over the points, else (q, nv, nv)."""
-    labels = scene.region_index(points)
+def stiffness_at(scene, points, labels=None):
+    """Material matrix at points: (nv, nv) when uniform over the points, else (q, nv, nv). ``labels``
+    (the region index of each point, default :meth:`Scene.region_index`) chooses a side at interfaces."""
+    labels = scene.region_index(points) if labels is None else np.asarray(labels)
     used = np.unique(labels)
     names = scene.region_names
     if len(used) == 1:
@@ -446,16 +447,18 @@ class EFGMModel:
     def dofs(self):
         return self.n_nodes * self.dim
 
-    def _labels(self, points):
+    def _labels(self, points, labels=None):
         if self.node_bits is None:
             return {}
-        return {"point_labels": self.scene.region_index(points), "node_bits": self.node_bits}
+        labels = self.scene.region_index(points) if labels is None else np.asarray(labels)
+        return {"point_labels": labels, "node_bits": self.node_bits}
 
-    def shape(self, points, derivatives=True, values=True):
-        """(Phi, grads) at points; see :func:`meshfree.mls.shape_functions`."""
+    def shape(self, points, derivatives=True, values=True, labels=None):
+        """(Phi, grads) at points; see :func:`meshfree.mls.shape_functions`. With visibility, each point
+        sees the nodes of its region (``labels``, default :meth:`Scene.region_index`: a side at interfaces)."""
         points = np.asarray(points, dtype=float)
         return mls.shape_functions(self.nodes, points, self.radius, derivatives=derivatives, values=values,
-                                   **self._sf, **self._labels(points))
+                                   **self._sf, **self._labels(points, labels))
 
     def interpolation(self, points):
         """CSR (m, n_nodes): displacement at points = Phi @ U.reshape(n_nodes, dim)."""
@@ -492,19 +495,22 @@ class EFGMModel:
         return assemble_loads(self.scene, self, t)
 
 
-def support_radii(scene, nodes, sample_points, node_bits=None, n_shape=0, values=True):
+def support_radii(scene, nodes, sample_points, node_bits=None, n_shape=0, values=True, sample_labels=None):
     """Node support sizes for a scene: dilation x local node spacing (the scene spacing for generated
     node sets, the distance to the (2 dim)-th nearest node for explicit ones), grown adaptively by
     :func:`meshfree.mls.adaptive_radii` (the paper's adaptive influence domain). With ``n_shape`` > 0,
     returns (radius, Phi, grads): the shape functions at the first n_shape sample points, or None (see
-    :func:`meshfree.mls.adaptive_shape_functions`; Phi None also with ``values=False``)."""
+    :func:`meshfree.mls.adaptive_shape_functions`; Phi None also with ``values=False``). With visibility,
+    ``sample_labels`` gives the sample points' regions (default :meth:`Scene.region_index`)."""
     e = scene.discretization["efgm"]
     dim = scene.dim
     if isinstance(scene.discretization["nodes"], np.ndarray):
         spacing = mls.local_spacing(nodes)
     else:
         spacing = np.full(len(nodes), scene.discretization["spacing"])
-    labels = {} if node_bits is None else {"point_labels": scene.region_index(sample_points), "node_bits": node_bits}
+    if sample_labels is None and node_bits is not None:
+        sample_labels = scene.region_index(sample_points)
+    labels = {} if node_bits is None else {"point_labels": sample_labels, "node_bits": node_bits}
     try:
         out = mls.adaptive_shape_functions(nodes, sample_points, e["dilation"] * spacing, n_shape, basis=e["basis"],
                                            weight=e["weight"], support=e["support"], adaptive=e["adaptive"],
@@ -532,6 +538,52 @@ def node_region_bits(scene, nodes):
         inside = scene.domain.contains(p)
         bits[inside] |= np.left_shift(1, scene.region_index(p[inside]))
     return bits
+
+
+def interface_quadrature(scene):
+    """Gauss points on the material interfaces of a scene with ``interface`` coupling: (points, weights,
+    normals, sides), sides (q, 2) the region indices of the two sides, normals from sides[:, 0] to
+    sides[:, 1]; None without coupling. The interfaces are the mesh facets between cells of two regions
+    (each cell's region is that of its centroid)."""
+    if scene.discretization["efgm"]["interface"] == "none":
+        return None
+    dom = scene.domain
+    labels = scene.region_index(dom.vertices[dom.cells].mean(axis=1))
+    return dom.interface_quadrature(labels, boundary_order(scene))
+
+
+def interface_terms(scene, model, quadrature):
+    """Symmetric Nitsche coupling of the two sides of each material interface (visibility makes the
+    approximation discontinuous there), added to K^b:
+    - int {sigma(u) n} . [v] - int {sigma(v) n} . [u] + int beta [u] . [v], with [u] = u_a - u_b the jump
+    from side a to side b (n points from a to b) and the weighted average {sigma n} = g_a sigma_a n +
+    g_b sigma_b n, g_a = E_b / (E_a + E_b), g_b = E_a / (E_a + E_b), beta = interface_beta 2 E_a E_b /
+    (E_a + E_b) / h (the harmonic mean of the sides' moduli, E = the material's largest Young's
+    modulus). These weights keep the stabilisation needed for coercivity bounded by the softer side
+    whatever the contrast (Annavarapu et al. 2012). Consistent: the exact solution satisfies it, so the
+    method converges at the smooth rate where a shared continuous MLS approximation cannot bend at the
+    interface (its energy error then falls as h^(1/2))."""
+    pts, w, normals, sides = quadrature
+    dim, e = scene.dim, scene.discretization["efgm"]
+    names = scene.region_names
+    N, T, E = [], [], []
+    for k in range(2):
+        Phi, grads = model.shape(pts, labels=sides[:, k])
+        c = stiffness_at(scene, pts, sides[:, k])
+        N.append(vector_operator(Phi, dim))
+        T.append(traction_operator(normals, dim) @ material_operator(c, np.ones(len(pts))) @ strain_operator(grads))
+        modulus = np.array([scene.materials[name].E_max if name in scene.materials else np.nan for name in names])
+        E.append(modulus[sides[:, k]])
+    ga, gb = E[1] / (E[0] + E[1]), E[0] / (E[0] + E[1])
+    beta = e["interface_beta"] * 2.0 * E[0] * E[1] / (E[0] + E[1]) / scene.discretization["spacing"]
+
+    def per_row(v):                                                    # rows are component-major
+        return sp.diags(np.tile(v, dim))
+
+    jump = N[0] - N[1]
+    average = per_row(ga) @ T[0] + per_row(gb) @ T[1]
+    cross = jump.T @ per_row(w) @ average
+    return (jump.T @ per_row(w * beta) @ jump - cross - cross.T).tocsr()
 
 
 def domain_quadrature(scene, nodes):
@@ -637,14 +689,20 @@ def discretize(scene, **overrides):
         # evaluations of the solution (contours, edge measurements) happen, not only the cell quadrature
         bpts = [scene.domain.boundary_quadrature(b, scene.discretization["spacing"], boundary_order(scene))[0]
                 for b in scene.domain.boundary_names]
+        iq = interface_quadrature(scene)
     with timer.phase("discretize"):
         e = scene.discretization["efgm"]
         node_bits = node_region_bits(scene, nodes) if e["visibility"] else None
         sample = np.concatenate([qpts, nodes] + bpts)
+        labels = None
+        if iq is not None:                        # the interface points, seen from each of their sides
+            labels = np.concatenate([scene.region_index(sample), iq[3][:, 0], iq[3][:, 1]])
+            sample = np.concatenate([sample, iq[0], iq[0]])
         # the first check of the supports evaluates the shape functions at the quadrature points; their
         # values only for a mass matrix (body forces evaluate their own), K needs the gradients
         values = scene.is_dynamic
-        radius, Phi, grads = support_radii(scene, nodes, sample, node_bits, n_shape=len(qpts), values=values)
+        radius, Phi, grads = support_radii(scene, nodes, sample, node_bits, n_shape=len(qpts), values=values,
+                                           sample_labels=labels)
         model = EFGMModel(scene, nodes, radius, node_bits, timer)
         model.quadrature = (qpts, qw)
         if grads is None:                                 # the supports grew: evaluate with the final ones
@@ -655,6 +713,8 @@ def discretize(scene, **overrides):
         del grads                                         # freed before the loads, constraints and solve
         model.f = assemble_loads(scene, model)
         model.Kb, model.Rb, model.G, model.g = assemble_constraints(scene, model)
+        if iq is not None:
+            model.Kb = (model.Kb + interface_terms(scene, model, iq)).tocsr()
         if scene.is_dynamic:
             rho = scene.density_at(qpts)
             Ms = (Phi.T @ sp.diags(rho * qw) @ Phi).tocsr()

@@ -153,6 +153,31 @@ def simplex_facets(dim):
     return [tuple(j for j in range(dim + 1) if j != i) for i in range(dim + 1)]
 
 
+def _facet_normals(fv):
+    """Unit normals (nf, dim) of facets given by their vertices fv (nf, dim, dim), oriented by the
+    vertex order, and their measures (nf,)."""
+    if fv.shape[-1] == 2:
+        e = fv[:, 1] - fv[:, 0]
+        nrm = np.stack([e[:, 1], -e[:, 0]], 1)
+        size = np.linalg.norm(nrm, axis=1)
+    else:
+        nrm = np.cross(fv[:, 1] - fv[:, 0], fv[:, 2] - fv[:, 0])
+        size = 0.5 * np.linalg.norm(nrm, axis=1)
+    return nrm / np.maximum(np.linalg.norm(nrm, axis=1), 1e-300)[:, None], size
+
+
+def _facet_rule(fv, size, order):
+    """Gauss points (nf, nq, dim) and weights (nf, nq) on facets with vertices fv and measures size."""
+    if fv.shape[-1] == 2:
+        t, w = gauss_legendre(order)
+        pts = fv[:, None, 0, :] + t[None, :, None] * (fv[:, None, 1, :] - fv[:, None, 0, :])
+        return pts, w[None, :] * size[:, None]
+    ref, w = simplex_rule(order, 2)
+    pts = (fv[:, None, 0, :] + ref[None, :, 0, None] * (fv[:, None, 1, :] - fv[:, None, 0, :])
+           + ref[None, :, 1, None] * (fv[:, None, 2, :] - fv[:, None, 0, :]))
+    return pts, 2.0 * w[None, :] * size[:, None]
+
+
 class _SimplexLocator:
     """Point location in a simplex mesh with a uniform bucket grid (vectorised, no Python loop per point)."""
 
@@ -383,22 +408,13 @@ class GmshGeometry(_Geometry):
         from the adjacent cell (outward on the domain boundary)."""
         self._check_name(name)
         f = self.facets[name]
-        fv = self.vertices[f]
-        if self.dim == 2:
-            e = fv[:, 1] - fv[:, 0]
-            nrm = np.stack([e[:, 1], -e[:, 0]], 1)
-            size = np.linalg.norm(nrm, axis=1)
-        else:
-            nrm = np.cross(fv[:, 1] - fv[:, 0], fv[:, 2] - fv[:, 0])
-            size = 0.5 * np.linalg.norm(nrm, axis=1)
-        n = nrm / np.maximum(np.linalg.norm(nrm, axis=1), 1e-300)[:, None]
+        n, size = _facet_normals(self.vertices[f])
         for k, facet in enumerate(f.tolist()):
             owner = self._facet_owner.get(tuple(sorted(facet)))
             if owner is None:
                 raise SceneError(f"boundary group {name!r} has a facet that is not a face of any cell",
                                  key="geometry.file", source=self.source)
-            opposite = self.vertices[owner[1]]
-            if np.dot(n[k], opposite - fv[k, 0]) > 0:
+            if np.dot(n[k], self.vertices[owner[1]] - self.vertices[facet[0]]) > 0:
                 n[k] = -n[k]
         return n, size
 
@@ -406,20 +422,41 @@ class GmshGeometry(_Geometry):
         """Gauss points on the facets of a boundary group: points, weights, outward normals, facet index.
         ``h`` is ignored (one segment per mesh facet)."""
         normals, size = self.facet_normals(name)
-        fv = self.vertices[self.facets[name]]
-        nf = len(fv)
-        if self.dim == 2:
-            t, w = gauss_legendre(order)
-            pts = fv[:, None, 0, :] + t[None, :, None] * (fv[:, None, 1, :] - fv[:, None, 0, :])
-            weights = w[None, :] * size[:, None]
-        else:
-            ref, w = simplex_rule(order, 2)
-            pts = (fv[:, None, 0, :] + ref[None, :, 0, None] * (fv[:, None, 1, :] - fv[:, None, 0, :])
-                   + ref[None, :, 1, None] * (fv[:, None, 2, :] - fv[:, None, 0, :]))
-            weights = 2.0 * w[None, :] * size[:, None]
+        pts, weights = _facet_rule(self.vertices[self.facets[name]], size, order)
         nq = weights.shape[1]
         return (pts.reshape(-1, self.dim), weights.reshape(-1), np.repeat(normals, nq, axis=0),
-                np.repeat(np.arange(nf), nq))
+                np.repeat(np.arange(len(size)), nq))
+
+    def interface_quadrature(self, cell_labels, order):
+        """Gauss points on the interior facets whose two cells carry different labels (``cell_labels``
+        (n_cells,) integers, e.g. the region of each cell): points, weights, unit normals and sides (q, 2),
+        the labels (smaller, larger) of the two cells; each normal points from the smaller label's cell
+        into the larger's. Empty arrays when no facet separates two labels."""
+        dim = self.dim
+        labels = np.asarray(cell_labels, dtype=np.int64)
+        local = np.array(simplex_facets(dim))                   # facet i opposite vertex i
+        keys = np.sort(self.cells[:, local].reshape(-1, dim), axis=1)       # (nc (dim + 1), dim)
+        _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+        inverse = inverse.reshape(-1)
+        slots = np.argsort(inverse, kind="stable")           # a facet's slots side by side
+        shared = counts[inverse[slots]] == 2
+        pairs = slots[shared].reshape(-1, 2)                  # the two (cell, local facet) slots of a facet
+        lab = labels[pairs // (dim + 1)]
+        keep = lab[:, 0] != lab[:, 1]
+        pairs, lab = pairs[keep], lab[keep]
+        low = np.where(lab[:, 0] < lab[:, 1], 0, 1)             # the slot of the smaller label
+        slot = pairs[np.arange(len(pairs)), low]
+        c, i = slot // (dim + 1), slot % (dim + 1)
+        fv = self.vertices[self.cells[c[:, None], local[i]]]   # (m, dim, dim): the facet's vertices
+        n, size = _facet_normals(fv)
+        opposite = self.vertices[self.cells[c, i]]
+        flip = np.einsum("ij,ij->i", n, opposite - fv[:, 0]) > 0      # n must point away from that cell
+        n[flip] *= -1.0
+        pts, weights = _facet_rule(fv, size, order)
+        nq = weights.shape[1]
+        sides = np.sort(lab, axis=1)
+        return (pts.reshape(-1, dim), weights.reshape(-1), np.repeat(n, nq, axis=0),
+                np.repeat(sides, nq, axis=0))
 
     def cell_quadrature(self, order):
         """Collapsed Gauss rule with ``order`` points per direction on every mesh simplex: (points, weights)."""

@@ -30,7 +30,7 @@ BC_METHODS = ("penalty", "nitsche", "lagrange", "dirichlet")
 
 EFGM_DEFAULTS = {
     "basis": "linear", "weight": "cubic", "support": "circle", "dilation": 2.0,
-    "adaptive": True, "min_neighbours": 0, "visibility": False,
+    "adaptive": True, "min_neighbours": 0, "visibility": False, "interface": "none", "interface_beta": 10.0,
     "condition_limit": 1e10, "max_growth_steps": 12, "growth_factor": 1.2,
 }
 QUADRATURE_DEFAULTS = {"cells": "paper", "order": "paper", "scheme": "background", "boundary_order": 0}
@@ -430,6 +430,10 @@ class Scene:
         efgm["dilation"] = rd.get(e, "dilation", ep, "positive", default=EFGM_DEFAULTS["dilation"])
         efgm["adaptive"] = rd.get(e, "adaptive", ep, "bool", default=True)
         efgm["visibility"] = rd.get(e, "visibility", ep, "bool", default=False)
+        efgm["interface"] = rd.get(e, "interface", ep, "string", default="none", choices=("none", "nitsche"))
+        efgm["interface_beta"] = rd.get(e, "interface_beta", ep, "positive", default=EFGM_DEFAULTS["interface_beta"])
+        if efgm["interface"] != "none":
+            self._check_interfaces(rd, efgm)
         efgm["min_neighbours"] = rd.get(e, "min_neighbours", ep, "int", default=0)
         efgm["condition_limit"] = rd.get(e, "condition_limit", ep, "positive", default=1e10)
         efgm["max_growth_steps"] = rd.get(e, "max_growth_steps", ep, "int", default=12)
@@ -459,6 +463,16 @@ class Scene:
                "mesh": rd.get(f, "mesh", "discretization.fem", "string", default="gmsh", choices=("gmsh", "nodes"))}
         self.discretization = {"spacing": float(spacing), "nodes": nodes, "jitter": float(jitter), "seed": seed,
                                "efgm": efgm, "fem": fem}
+
+    def _check_interfaces(self, rd, efgm):
+        key = "discretization.efgm.interface"
+        if not efgm["visibility"]:
+            rd.fail(key, "needs visibility = true: without it both sides of a material interface share one "
+                         "approximation, which has no jump to couple")
+        if not hasattr(self.domain, "interface_quadrature"):
+            rd.fail(key, "needs a gmsh geometry: the interfaces are the mesh facets between cells of two regions")
+        if len(self.materials) < 2:
+            rd.fail(key, "needs at least two regions with their own materials")
 
     # ------------------------------------------------------------------ queries
     @property

@@ -6,7 +6,9 @@ strain, quarter disc with symmetry conditions, u = delta (x, y) on r = b).
 Both backends run on the same gmsh mesh, whose interface conforms to r = a (a polygon inscribed in it).
 FEM P1 is optimal there (energy rate 1). EFGM with its default settings (linear basis, cubic spline,
 circular supports, dilation 2, no visibility criterion) has smooth shape functions across the
-interface, so it cannot represent the kink of u: the energy error converges at about h^0.5.
+interface, so it cannot represent the kink of u: the energy error converges at about h^0.5. With
+visibility and the Nitsche coupling of the two sides (``interface = "nitsche"``) it converges at the
+smooth rate again, and beats FEM P1 on the same nodes.
 Every test asserts numbers; the measured values are in the comments.
 """
 
@@ -238,3 +240,38 @@ def test_efgm_error_exceeds_fem_at_the_interface(efgm_sweep, fem_sweep):
     ratio = [e["energy"] / f["energy"] for e, f in zip(efgm_sweep, fem_sweep)]
     # measured 4.4, 6.6, 9.0 at h = 0.2, 0.1, 0.05: the gap grows like h^-0.5
     assert ratio[0] > 3 and ratio[-1] > 6 and ratio[-1] > ratio[0]
+
+
+COUPLED = {"visibility": True, "interface": "nitsche"}
+
+
+@pytest.fixture(scope="module")
+def coupled_sweep(problem):
+    return sweep(problem, meshfree.solve, COUPLED)
+
+
+def test_efgm_with_interface_coupling_converges_at_the_smooth_rate(coupled_sweep, efgm_sweep):
+    """Visibility + symmetric Nitsche on the interface facets (interface_beta 10): measured energy
+    0.0177, 0.00594, 0.00220 at h = 0.2, 0.1, 0.05 (rate 1.50, like the annulus's 1.8 on smooth
+    solutions, far from the 0.49 of shared shape functions); L2 0.0026, 0.00063, 0.00016 (rate 2.0)."""
+    energy = [e["energy"] for e in coupled_sweep]
+    assert 1.3 < rate(coupled_sweep, "energy") < 2.0
+    assert 1.7 < rate(coupled_sweep, "l2") < 2.5
+    assert energy[-1] < 0.003
+    for c, e in zip(coupled_sweep, efgm_sweep):
+        assert c["dofs"] == e["dofs"] and c["energy"] < e["energy"] / 8     # measured 10x to 41x
+
+
+def test_efgm_with_interface_coupling_beats_fem_on_the_same_nodes(coupled_sweep, fem_sweep):
+    """Same nodes (the mesh vertices), same DOFs: measured energy ratio EFGM / P1 0.43, 0.30, 0.22."""
+    ratio = [c["energy"] / f["energy"] for c, f in zip(coupled_sweep, fem_sweep)]
+    assert all(r < 0.6 for r in ratio) and ratio[-1] < 0.3
+
+
+def test_visibility_alone_does_not_couple_the_sides(problem, coupled_sweep):
+    """Visibility without the coupling: the two sides' approximations meet only through the shared
+    interface nodes, which MLS does not interpolate; measured energy 0.084, 0.024, 0.016 (erratic:
+    0.042 at h = 0.07), 4 to 7 times the coupled error."""
+    alone = sweep(problem, meshfree.solve, {"visibility": True})
+    for a, c in zip(alone, coupled_sweep):
+        assert a["energy"] > 3 * c["energy"]

@@ -430,9 +430,11 @@ def ratio_text(pr, norm):
 def bench_problems(pcfg, bench, quick):
     """Time to accuracy, everything included, on the trade-off study's problems with exact solutions
     (studies/tradeoff: Kirsch plate, pressurised annulus, bimaterial disc, 3D spherical shell), measured
-    in this run: EFGM in its default configuration against dolfinx P1 on its fastest path (best of MUMPS
-    and CG + GAMG with the rigid-body near-null space) at the same targets as the cantilever."""
+    in this run: EFGM in the trade-off configuration ``efgm_configs`` names for the problem (default
+    ``efgm``, the paper's defaults) against dolfinx P1 on its fastest path (best of MUMPS and CG + GAMG
+    with the rigid-body near-null space) at the same targets as the cantilever."""
     from studies.tradeoff import problems as tp
+    from studies.tradeoff.study import overrides_of
     tcfg = tomllib.loads((REPO / "studies" / "tradeoff" / "config.toml").read_text())
     cache = REPO / "results" / "_cache" / "tradeoff"
     targets = {"energy": pcfg["energy_target"], "l2": pcfg["l2_target"]}
@@ -442,7 +444,9 @@ def bench_problems(pcfg, bench, quick):
         p = tcfg["problems"][name]
         efgm_h = p["spacings"][:2] if quick else p["spacings"]
         fem_h = p["spacings"][:2] if quick else p["spacings"] + p.get("p1_extra_spacings", [])
-        scenes = ([("efgm", h, prob.scene(h)) for h in efgm_h]
+        config = pcfg.get("efgm_configs", {}).get(name, "efgm")
+        efgm = overrides_of(tcfg, name, config)
+        scenes = ([("efgm", h, prob.scene(h).with_overrides(**efgm)) for h in efgm_h]
                   + [("fem", h, prob.scene(h).with_overrides(degree=1)) for h in fem_h])
 
         def errors(result, scene, prob=prob):
@@ -450,7 +454,8 @@ def bench_problems(pcfg, bench, quick):
             return e["energy"], e["l2"]
 
         out[name] = dict(accuracy_sweep(bench, name, scenes, errors, targets, pcfg["repeats"],
-                                        pcfg.get("max_extrapolation", MAX_EXTRAPOLATION)), dim=prob.dim)
+                                        pcfg.get("max_extrapolation", MAX_EXTRAPOLATION)), dim=prob.dim,
+                         efgm_config=config)
     return out
 
 
@@ -628,7 +633,10 @@ def ratio_table(summary):
         t = acc[f"{norm}_time_to_target"]
         lines.append(f"  {norm} <= {acc['targets'][norm]:g}: EFGM {time_text(t['efgm'])}, FEM {time_text(t['fem'])}, "
                      f"ratio {ratio_text(acc, norm)}")
-    lines += ["", "other problems, time to accuracy (EFGM default vs dolfinx P1, best solver; * extrapolated)"]
+    configs = {n: pr.get("efgm_config", "efgm") for n, pr in summary.get("problems", {}).items()}
+    named = ", ".join(f"{n}: {c}" for n, c in configs.items() if c != "efgm")
+    lines += ["", "other problems, time to accuracy (EFGM default" + (f", {named}" if named else "")
+              + " vs dolfinx P1, best solver; * extrapolated)"]
     for name, pr in summary.get("problems", {}).items():
         cells = []
         for norm in ("energy", "l2"):
@@ -710,8 +718,9 @@ def targets(summary):
                      ratio_text(acc, norm), r is not None and r <= limit))
     for name, pr in summary.get("problems", {}).items():
         ext = any(pr[f"{n}_time_to_target"][b]["extrapolated"] for n in ("energy", "l2") for b in ("efgm", "fem"))
-        rows.append((f"{name}: time to energy {pr['targets']['energy']:g} / L2 {pr['targets']['l2']:g}, EFGM/FEM "
-                     "(reported)", " / ".join(ratio_text(pr, n) for n in ("energy", "l2"))
+        config = pr.get("efgm_config", "efgm")
+        rows.append((f"{name}{'' if config == 'efgm' else f' (EFGM {config})'}: time to energy "
+                     f"{pr['targets']['energy']:g} / L2 {pr['targets']['l2']:g}, EFGM/FEM (reported)", " / ".join(ratio_text(pr, n) for n in ("energy", "l2"))
                      + (" (some extrapolated)" if ext else "") + "; at the finest accuracy both reach: "
                      + " / ".join(common_text(pr, n) for n in ("energy", "l2")), None))
     for key, label, top in (("scaling", "2D", 1e6), ("scaling_3d", "3D", 1e5)):
@@ -914,10 +923,15 @@ What is measured:
   at most `max_extrapolation` ({MAX_EXTRAPOLATION:g}) times the finest run's DOFs. A target further out has
   no estimate; the ratio is then bounded by the finest run that missed it ("> x": EFGM's finest run alone
   took x times FEM's time to the target; "< x" the other way round).
-  The other problems are those of `studies/tradeoff` (its spacings; P1 also its `p1_extra_spacings`).
+  The other problems are those of `studies/tradeoff` (its spacings; P1 also its `p1_extra_spacings`),
+  EFGM in the trade-off configuration `[problems] efgm_configs` names (default `efgm`, the paper's
+  defaults). The bimaterial runs `efgm_interface`: visibility and the symmetric Nitsche coupling of the
+  two sides on the interface facets (`meshfree.efgm.interface_terms`), since shape functions shared
+  across the interface cannot bend there (energy error ~h^0.5: 0.091 at the finest spacing, where the
+  coupled method reaches ~0.002; `studies/tradeoff`, tests/test_bimaterial.py).
   Each is also compared at the finest accuracy both backends reach within their runs (the larger of
   the two smallest errors, per norm), a measured ratio with no extrapolation: on the 3D sphere neither
-  backend reaches the fixed targets at the spacings run, and on the bimaterial EFGM does not.
+  backend reaches the fixed targets at the spacings run.
 - **Cost per DOF**: each size in its own process, after a warm-up solve at a small spacing (imports, PETSc
   initialisation). The process solves at its size once, the **first solve** (what a user's single solve
   costs; peak RSS is taken after it), and then again: the **repeated solves** (median of

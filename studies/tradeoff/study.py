@@ -31,6 +31,22 @@ def backend_of(config):
     return "fem" if config.startswith("fem") else "efgm"
 
 
+def overrides_of(cfg, problem, config):
+    """The scene overrides of a configuration: [configs], or the problem's own [problem_configs.NAME]."""
+    if config in cfg["configs"]:
+        return cfg["configs"][config]
+    return cfg["problem_configs"][problem][config]
+
+
+def configs_of(cfg, problem, quick):
+    """The configurations run on a problem: [quick] configs with --quick, else [sphere] configs for the
+    sphere or every [configs] entry, then the problem's [problem_configs.NAME] (not with --quick)."""
+    if quick:
+        return list(cfg["quick"]["configs"])
+    base = list(cfg["sphere"]["configs"]) if problem == "sphere" else list(cfg["configs"])
+    return base + list(cfg.get("problem_configs", {}).get(problem, {}))
+
+
 def run_case(args):
     """One solve; returns (row without timings, timing row). Exceptions become failed rows."""
     cfg, problem_name, config, level, h = args
@@ -43,7 +59,7 @@ def run_case(args):
     row = {"problem": problem_name, "config": config, "backend": be, "level": level, "spacing": h}
     start = time.perf_counter()
     try:
-        scene = prob.scene(h).with_overrides(**cfg["configs"][config])
+        scene = prob.scene(h).with_overrides(**overrides_of(cfg, problem_name, config))
         if be == "fem":
             import fem_reference
             solve = fem_reference.solve
@@ -236,9 +252,7 @@ def main(argv=None):
     tasks = []
     for prob, pc in cfg["problems"].items():
         spacings = pc["quick_spacings" if args.quick else "spacings"]
-        configs = cfg["quick"]["configs"] if args.quick else (cfg["sphere"]["configs"] if prob == "sphere"
-                                                              else list(cfg["configs"]))
-        for config in configs:
+        for config in configs_of(cfg, prob, args.quick):
             extra = pc.get("p1_extra_spacings", []) if (config == "fem_p1" and not args.quick) else []
             for level, h in enumerate(list(spacings) + list(extra)):
                 tasks.append((cfg, prob, config, level, h))
