@@ -119,6 +119,7 @@ def _fail_file(path, message, source):
 
 
 def _geo_to_msh(src, dst, dim, source=None):
+    src = Path(src).resolve()          # the child runs in the file's folder (its includes are relative to it)
     proc = subprocess.run([sys.executable, "-c", _GEO_TO_MSH, str(src), str(dst), str(int(dim))],
                           capture_output=True, text=True, cwd=str(Path(src).parent))
     if proc.returncode != 0 or not Path(dst).is_file():

@@ -11,6 +11,9 @@ Convergence on the bimaterial disc is in tests/test_bimaterial.py.
 """
 
 import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -27,19 +30,6 @@ from meshfree.efgm import interface_quadrature
 from meshfree.errors import SceneError
 from meshfree.gmsh_geometry import GmshGeometry
 from meshfree.materials import isotropic_3d
-
-LAYERS_GEO = """// [0, 2] x [0, 1] in two layers split at x = 1, mesh size h
-h = {h};
-Point(1) = {{0, 0, 0, h}}; Point(2) = {{1, 0, 0, h}}; Point(3) = {{2, 0, 0, h}};
-Point(4) = {{2, 1, 0, h}}; Point(5) = {{1, 1, 0, h}}; Point(6) = {{0, 1, 0, h}};
-Line(1) = {{1, 2}}; Line(2) = {{2, 3}}; Line(3) = {{3, 4}}; Line(4) = {{4, 5}}; Line(5) = {{5, 6}};
-Line(6) = {{6, 1}}; Line(7) = {{2, 5}};
-Curve Loop(1) = {{1, 7, 5, 6}}; Plane Surface(1) = {{1}};
-Curve Loop(2) = {{2, 3, 4, -7}}; Plane Surface(2) = {{2}};
-Physical Curve("bottom") = {{1, 2}}; Physical Curve("top") = {{4, 5}};
-Physical Curve("left") = {{6}}; Physical Curve("right") = {{3}};
-Physical Surface("soft") = {{1}}; Physical Surface("stiff") = {{2}};
-"""
 
 SLABS_GEO = """SetFactory("OpenCASCADE");
 Box(1) = {0, 0, 0, 0.5, 1, 0.5};
@@ -72,23 +62,13 @@ NU = {"soft": 0.25, "stiff": 0.3}
 S = 0.01                                      # sigma_xx across both layers
 
 
-@pytest.fixture(scope="module")
-def layers_geo(tmp_path_factory):
-    path = tmp_path_factory.mktemp("layers") / "layers.geo"
-    path.write_text(LAYERS_GEO.format(h=0.2))
-    return path
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "examples" / "two_layers.toml"     # its moduli, S and constraints are those above
 
 
-def layers_scene(path, **efgm):
-    return meshfree.Scene.from_dict({
-        "name": "layers", "dim": 2, "plane": "strain",
-        "geometry": {"kind": "gmsh", "file": str(path)},
-        "regions": [{"name": "soft"}, {"name": "stiff"}],
-        "materials": [{"region": k, "model": "isotropic", "E": E[k], "nu": NU[k]} for k in ("soft", "stiff")],
-        "loads": [{"kind": "traction", "boundary": "right", "value": [S, 0.0]}],
-        "constraints": [{"boundary": "left", "components": [0]}, {"boundary": "bottom", "components": [1]},
-                        {"boundary": "top", "components": [1]}],
-        "discretization": {"spacing": 0.2, "efgm": efgm}})
+def layers_scene(**overrides):
+    """The example (visibility + Nitsche interface coupling) with scene overrides."""
+    return meshfree.Scene.from_toml(EXAMPLE).with_overrides(**overrides)
 
 
 def layers_exact(x, split=1.0):
@@ -99,10 +79,10 @@ def layers_exact(x, split=1.0):
     return np.concatenate([ux[:, None], np.zeros((len(x), x.shape[1] - 1))], 1)
 
 
-def test_interface_quadrature_2d(layers_geo):
+def test_interface_quadrature_2d():
     """The facets between the layers: total length 1 (the line x = 1), unit normals (1, 0) from the
     first region (soft, x < 1) to the second, points on x = 1, sides (0, 1)."""
-    sc = layers_scene(layers_geo, visibility=True, interface="nitsche")
+    sc = layers_scene()
     pts, w, n, sides = interface_quadrature(sc)
     assert w.sum() == pytest.approx(1.0, rel=1e-12)
     assert np.allclose(pts[:, 0], 1.0, atol=1e-12) and np.ptp(pts[:, 1]) > 0.9
@@ -133,17 +113,17 @@ def patch_error(scene, n=400, split=1.0):
     return np.abs(r.displacement(x) - ex).max() / np.abs(ex).max()
 
 
-def test_interface_patch_test(layers_geo):
+def test_interface_patch_test():
     """The kinked field is in each side's MLS space (linear on each side, continuous at the shared
     interface nodes), and the Nitsche terms and penalties vanish on it: the coupled solve reproduces
     it up to the quadrature error of the rational shape functions, and the error falls when the rule is
     refined (measured 2.5e-4 with the paper's order 3 on the cells, 4.0e-5 with order 6). Without the
     coupling the error is O(1e-2): smooth shape functions across the interface 0.043, visibility alone
     (no coupling of the two sides' approximations) 0.013."""
-    coupled = patch_error(layers_scene(layers_geo, visibility=True, interface="nitsche"))
-    fine = patch_error(layers_scene(layers_geo, visibility=True, interface="nitsche", quadrature={"order": 6}))
-    plain = patch_error(layers_scene(layers_geo))
-    seen = patch_error(layers_scene(layers_geo, visibility=True))
+    coupled = patch_error(layers_scene())
+    fine = patch_error(layers_scene(quadrature_order=6))
+    plain = patch_error(layers_scene(visibility=False, interface="none"))
+    seen = patch_error(layers_scene(interface="none"))
     assert coupled < 1e-3 and fine < 1e-4 and fine < coupled / 3
     assert plain > 50 * coupled and seen > 20 * coupled
 
@@ -171,23 +151,66 @@ def test_interface_patch_test_3d(tmp_path):
     assert coupled < 2e-3 and plain > 20 * coupled
 
 
-@pytest.mark.parametrize("efgm,geometry,message", [
-    ({"interface": "nitsche"}, None, "needs visibility = true"),
-    ({"interface": "mortar", "visibility": True}, None, "must be one of"),
-    ({"interface": "nitsche", "visibility": True, "interface_beta": -1.0}, None, "must be a positive number"),
-    ({"interface": "nitsche", "visibility": True}, "rectangle", "needs a gmsh geometry"),
+@pytest.mark.parametrize("overrides,message", [
+    ({"visibility": False}, "needs visibility = true"),
+    ({"interface": "mortar"}, "must be one of"),
+    ({"interface_beta": -1.0}, "must be a positive number"),
 ])
-def test_interface_errors_name_the_key(layers_geo, efgm, geometry, message):
+def test_interface_errors_name_the_key(overrides, message):
     """Bad interface settings: a SceneError naming discretization.efgm.interface(_beta)."""
     with pytest.raises(SceneError) as info:
-        if geometry is None:
-            layers_scene(layers_geo, **efgm)
-        else:
-            meshfree.Scene.from_dict({
-                "name": "plate", "dim": 2, "geometry": {"kind": "rectangle", "origin": [0, 0], "size": [2, 1]},
-                "regions": [{"name": "left", "box": [[0, 1], [0, 1]]}],
-                "materials": [{"region": "left", "model": "isotropic", "E": 1.0, "nu": 0.3},
-                              {"model": "isotropic", "E": 10.0, "nu": 0.3}],
-                "discretization": {"spacing": 0.25, "efgm": efgm}})
-    assert info.value.key.startswith("discretization.efgm.interface")
-    assert message in str(info.value)
+        layers_scene(**overrides)
+    assert info.value.key.startswith("discretization.efgm.interface") and message in str(info.value)
+
+
+def test_interface_needs_a_gmsh_geometry():
+    with pytest.raises(SceneError) as info:
+        meshfree.Scene.from_dict({
+            "name": "plate", "dim": 2, "geometry": {"kind": "rectangle", "origin": [0, 0], "size": [2, 1]},
+            "regions": [{"name": "left", "box": [[0, 1], [0, 1]]}],
+            "materials": [{"region": "left", "model": "isotropic", "E": 1.0, "nu": 0.3},
+                          {"model": "isotropic", "E": 10.0, "nu": 0.3}],
+            "discretization": {"spacing": 0.25, "efgm": {"visibility": True, "interface": "nitsche"}}})
+    assert info.value.key == "discretization.efgm.interface" and "needs a gmsh geometry" in str(info.value)
+
+
+def run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "meshfree.cli", *args], capture_output=True, text=True,
+                          cwd=ROOT, timeout=300)
+
+
+def test_cli_solves_the_example_and_names_a_bad_interface_key(tmp_path):
+    """``mfbench solve examples/two_layers.toml``: nodal displacements (EFGM parameters interpolated at
+    the nodes) within 1e-3 of the kinked exact field (a .geo given relative to a scene given by a relative
+    path once meshed to nothing: the child gmsh process ran in the file's folder); a copy without visibility: exit 2, one line naming
+    the key and the file, no output directory."""
+    import meshio
+    out = tmp_path / "run"
+    p = run_cli("solve", "examples/two_layers.toml", "--out", str(out))      # a relative path (cwd: the repo)
+    assert p.returncode == 0, p.stderr
+    mesh = meshio.read(out / "displacement.vtu")
+    ex = layers_exact(mesh.points[:, :2])
+    assert np.abs(mesh.point_data["displacement"][:, :2] - ex).max() < 1e-3 * np.abs(ex).max()
+    bad = tmp_path / "bad.toml"
+    bad.write_text(EXAMPLE.read_text().replace("visibility = true", "visibility = false")
+                   .replace('file = "two_layers.geo"', f'file = "{EXAMPLE.parent / "two_layers.geo"}"'))
+    p = run_cli("solve", str(bad), "--out", str(tmp_path / "bad_run"))
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1
+    assert "discretization.efgm.interface" in p.stderr and "bad.toml" in p.stderr
+    assert not (tmp_path / "bad_run").exists()
+
+
+def test_fem_reference_is_exact_on_the_layers():
+    """The dolfinx P1 reference on the same mesh (its vertices are the EFGM nodes) holds the kinked
+    field in its space: error at rounding level (measured 4e-14)."""
+    try:
+        import fem_reference
+    except ImportError:
+        if os.environ.get("CI", "").lower() == "true":
+            raise
+        pytest.skip("dolfinx is not installed")
+    sc = layers_scene()
+    r = fem_reference.solve(sc)
+    x = sc.domain.sample_points(400)
+    ex = layers_exact(x)
+    assert np.abs(r.displacement(x) - ex).max() < 1e-10 * np.abs(ex).max()
