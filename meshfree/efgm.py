@@ -565,14 +565,14 @@ def interface_terms(scene, model, quadrature):
     interface (its energy error then falls as h^(1/2))."""
     pts, w, normals, sides = quadrature
     dim, e = scene.dim, scene.discretization["efgm"]
-    names = scene.region_names
+    modulus = np.array([scene.materials[name].E_max if name in scene.materials else np.nan
+                        for name in scene.region_names])
     N, T, E = [], [], []
     for k in range(2):
         Phi, grads = model.shape(pts, labels=sides[:, k])
         c = stiffness_at(scene, pts, sides[:, k])
         N.append(vector_operator(Phi, dim))
         T.append(traction_operator(normals, dim) @ material_operator(c, np.ones(len(pts))) @ strain_operator(grads))
-        modulus = np.array([scene.materials[name].E_max if name in scene.materials else np.nan for name in names])
         E.append(modulus[sides[:, k]])
     ga, gb = E[1] / (E[0] + E[1]), E[0] / (E[0] + E[1])
     beta = e["interface_beta"] * 2.0 * E[0] * E[1] / (E[0] + E[1]) / scene.discretization["spacing"]
