@@ -171,7 +171,7 @@ def figure_pareto(runs, timings, out):
     save_figure(fig, out)
 
 
-def write_readme(out, runs, rates, acc, quick):
+def write_readme(out, runs, rates, acc, quick, cfg=None):
     decided = acc[acc.faster != "neither"] if len(acc) else acc
     wins = int((decided.faster == "efgm").sum()) if len(decided) else 0
     dec_n = acc[acc.fewer_dofs != "neither"] if len(acc) else acc
@@ -232,6 +232,19 @@ def write_readme(out, runs, rates, acc, quick):
     for _, r in rates.iterrows():
         lines.append(f"| {r.problem} | {r.config} | {r.levels} | {r.rate_energy:.2f} | {r.rate_l2:.2f} | "
                      f"{r.finest_energy:.3g} | {r.finest_l2:.3g} |")
+    if cfg is not None:
+        lines += ["", "Configurations (scene overrides; `efgm` is the paper's defaults, `fem_pK` dolfinx degree K):", ""]
+        per_problem = {c: p for p, cs in cfg.get("problem_configs", {}).items() for c in cs}
+        for config in sorted(set(runs.config)):
+            where = f" (only {per_problem[config]})" if config in per_problem else ""
+            over = overrides_of(cfg, per_problem.get(config, ""), config)
+            lines.append(f"- `{config}`{where}: " + (", ".join(f"{k} = {v!r}" for k, v in over.items()) or "defaults"))
+        if set(per_problem) & set(runs.config):
+            lines += ["", "The bimaterial's `efgm_interface*` runs couple the two sides of the interface (visibility + "
+                      "symmetric Nitsche, `meshfree.efgm.interface_terms`). Shape functions shared across the interface "
+                      "cannot bend there, so the EFGM configurations without visibility converge at about h^0.5 in "
+                      "energy; `efgm_visibility` gives each side its own nodes but leaves the sides uncoupled "
+                      "except through the shared interface nodes, which MLS does not interpolate."]
     failed = runs[runs.failed]
     lines += ["", f"Failed runs: {len(failed)}" + ("".join(f"\n- {r.problem} {r.config} h={r.spacing:g}: {r.reason}"
                                                       for _, r in failed.iterrows()) if len(failed) else ""),
@@ -270,6 +283,6 @@ def main(argv=None):
     write_csv(rates, out / "rates.csv")
     write_csv(acc, out / "time_to_accuracy.csv")
     figure_pareto(runs, timings, out / "pareto")
-    write_readme(out, runs, rates, acc, args.quick)
+    write_readme(out, runs, rates, acc, args.quick, cfg)
     write_json(provenance(parameters=cfg, timestamp=False), out / "provenance.json")
     return 0
