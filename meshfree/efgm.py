@@ -734,7 +734,7 @@ def discretize(scene, **overrides):
 PETSC_MIN_SIZE = 1000
 
 
-def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None, info=None):
+def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None, info=None, definite=False):
     """Solve A x = b, or the saddle point [[A, G^T], [G, 0]] [x; lam] = [b; g]. Returns (x, lam).
     With a dict ``info``, fills it with the record of what ran (:func:`solver_info`): the solver that
     produced x, its iterations, whether a CG fell back to the direct solve, the relative residual.
@@ -752,7 +752,11 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None, inf
     11.5 s vs 13.8 s at 3e5 DOFs, 2.5e7 nonzeros - while MUMPS stays faster for P1 at the same DOFs,
     2.0 s vs 3.0 s, 5e6 nonzeros); a CG that does not converge falls back to the direct solve.
     Raises NumericalError if the solution is not finite or the relative residual exceeds 1e-6
-    (an ill-conditioned system, e.g. a penalty far too large)."""
+    (an ill-conditioned system, e.g. a penalty far too large), and with ``definite=True`` (A should be
+    positive definite) if MUMPS's LDL^T finds more negative pivots than there are multipliers: an
+    unstable symmetric Nitsche term, which LDL^T with pivoting would otherwise solve without complaint
+    (the check needs the MUMPS path, PETSC_MIN_SIZE unknowns or more; CG fails on such a matrix and falls
+    back to it)."""
     n = A.shape[0]
     # kept in CSR: PETSc takes CSR, and only the SuperLU fallback needs a CSC copy
     if G is not None:
@@ -782,8 +786,15 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None, inf
                 x = None
         ran["fallback"] = x is None
     if x is None:
-        x = _mumps_solve(S, rhs) if S.shape[0] >= PETSC_MIN_SIZE else None
+        factor = {}
+        x = _mumps_solve(S, rhs, factor) if S.shape[0] >= PETSC_MIN_SIZE else None
         ran.update(solver="mumps", iterations=0)
+        # the saddle point of a positive definite A has one negative eigenvalue per multiplier
+        expected = 0 if G is None else G.shape[0]
+        if definite and x is not None and (factor.get("negative_pivots") or 0) > expected:
+            raise NumericalError(f"the system matrix is indefinite ({factor['negative_pivots'] - expected} negative "
+                                 "eigenvalues in MUMPS's LDL^T): a symmetric Nitsche term with too small a beta "
+                                 "(constraints[].beta, discretization.efgm.interface_beta) or a non-positive material")
         if x is None:
             ran["solver"] = "superlu"
             try:
@@ -851,11 +862,11 @@ def rigid_body_modes(nodes):
     return np.array([m.reshape(-1) for m in modes])
 
 
-def _petsc_solve(S, rhs, configure, accept=lambda reason: reason >= 0, report=None):
+def _petsc_solve(S, rhs, configure, accept=lambda reason: reason >= 0, report=None, inspect=None):
     """Solve S x = rhs with a PETSc KSP set up by ``configure(ksp, M, PETSc)``; petsc4py is imported
     here, only when needed. Returns None when petsc4py is unavailable, PETSc fails, or ``accept`` rejects
     the converged reason (the caller then falls back). A dict ``report`` gets the KSP's iterations and
-    converged reason."""
+    converged reason; ``inspect(ksp)`` runs after the solve, before the KSP is destroyed."""
     try:
         from petsc4py import PETSc
     except ImportError:
@@ -870,6 +881,8 @@ def _petsc_solve(S, rhs, configure, accept=lambda reason: reason >= 0, report=No
         ksp.solve(b, x)
         if report is not None:
             report.update(iterations=int(ksp.getIterationNumber()), reason=int(ksp.getConvergedReason()))
+        if inspect is not None:
+            inspect(ksp)
         if not accept(ksp.getConvergedReason()):
             return None
         return x.getArray().copy()
@@ -1226,18 +1239,25 @@ def petsc_aij(S):
     return M
 
 
-def _mumps_solve(S, rhs):
+def _mumps_solve(S, rhs, report=None):
     """Direct solve with MUMPS via petsc4py: LDL^T (with pivoting) if S is symmetric to rounding, else
     LU. Returns None when petsc4py or MUMPS is unavailable or the factorisation fails (the caller then
-    uses SuperLU)."""
+    uses SuperLU). A dict ``report`` gets ``negative_pivots``, the LDL^T's count of negative pivots
+    (MUMPS INFOG(12): the matrix's negative eigenvalues), or None after an LU."""
+    symmetric = _is_symmetric(S)
+
     def configure(ksp, M, PETSc):
         ksp.setOperators(M)
         ksp.setType("preonly")
         pc = ksp.getPC()
-        pc.setType("cholesky" if _is_symmetric(S) else "lu")
+        pc.setType("cholesky" if symmetric else "lu")
         pc.setFactorSolverType("mumps")
 
-    return _petsc_solve(S, rhs, configure)
+    def inspect(ksp):
+        if report is not None:
+            report["negative_pivots"] = int(ksp.getPC().getFactorMatrix().getMumpsInfog(12)) if symmetric else None
+
+    return _petsc_solve(S, rhs, configure, inspect=inspect)
 
 
 def _cg_has_tol():
@@ -1252,7 +1272,7 @@ def solve(scene, **overrides):
     with timer.phase("solve"), model.system_in_place() as (A, b):
         ran = {}
         U, lam = solve_linear(A, b, model.G, model.g, model.scene.solver["method"], model.scene.solver["tolerance"],
-                              nodes=model.nodes, info=ran)
+                              nodes=model.nodes, info=ran, definite=True)
     with timer.phase("post"):
         stats = dict(model.stats)
         stats["solution_norm"] = float(np.linalg.norm(U))

@@ -42,3 +42,14 @@ def test_penalty_overconstrains_beyond_its_window(setup):
     best = penalty_gap(setup, 1e3)
     assert best < 3e-4                                              # measured 1.4e-4
     assert penalty_gap(setup, 1e8) > 10 * best
+
+
+@pytest.mark.parametrize("beta", [1.0, 0.1])
+def test_unstable_nitsche_is_detected_not_solved(setup, beta):
+    """Symmetric Nitsche needs beta above a trace-inverse constant of the shape functions. On the
+    cantilever (h = 1, 1274 DOFs) beta = 1 and 0.1 (x E/h) make K + K^b indefinite (13 and 19 negative
+    pivots in MUMPS's LDL^T, measured), which the pivoted LDL^T solved without complaint before: now a
+    NumericalError that names it. The default beta = 100 (the fixture's Nitsche solve) passes the check."""
+    base = setup[0]
+    with pytest.raises(meshfree.NumericalError, match="indefinite"):
+        meshfree.solve(with_constraint_method(base, "nitsche", beta=beta))
