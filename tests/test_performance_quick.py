@@ -149,3 +149,22 @@ def test_loop_text_states_the_3d_budget_from_the_run():
     assert "150 us in 2D, 194 us in 3D" in text and "3.70 -> 14.80 us" in text
     assert f"40x in 3D needs {194.0 / 40:.1f} us per point in one thread" in text
     assert loop_text({"shape": {"2d_grid": shape["2d_scattered"]}}) == ""      # one dimension: nothing to say
+
+
+def test_problems_run_the_efgm_configuration_named_for_them():
+    """``[problems] efgm_configs`` picks the trade-off configuration EFGM runs: the bimaterial runs
+    efgm_interface (visibility + Nitsche interface), recorded in the summary; its EFGM energy errors at
+    the two coarse spacings are the coupled method's (measured 0.0177 and 0.0116 at h = 0.2 and 0.14,
+    against 0.178 and 0.149 with shared shape functions), and P1's are unchanged by it."""
+    import tomllib
+    from studies.performance import study
+    pcfg = tomllib.loads((REPO / "studies" / "performance" / "config.toml").read_text())["problems"]
+    assert pcfg["efgm_configs"]["bimaterial"] == "efgm_interface"
+    pcfg = dict(pcfg, quick_names=["bimaterial"], repeats=1)
+    out = study.bench_problems(pcfg, study.Bench(repeats=1, single_above_dofs=0), quick=True)["bimaterial"]
+    assert out["efgm_config"] == "efgm_interface"
+    runs = pd.DataFrame(out["runs"]).sort_values(["backend", "spacing"], ascending=[True, False])
+    efgm = runs[runs.backend == "efgm"].energy.to_numpy()
+    fem = runs[runs.backend == "fem"].energy.to_numpy()
+    assert np.allclose(efgm, [0.0177, 0.0116], rtol=0.02)
+    assert np.all(efgm < 0.5 * fem)                        # P1: 0.041 and ~0.03 on the same meshes
