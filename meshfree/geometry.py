@@ -220,36 +220,43 @@ class SphericalShell(_RadialShell):
             out.append(self.center + r * np.stack([rho * np.cos(phi), rho * np.sin(phi), z], 1))
         return np.concatenate(out)
 
-    def _sphere_cells(self, r, h):
-        nu = max(4, _divisions(2 * r, h))
-        nphi = max(8, _divisions(2 * np.pi * r, h))
-        return nu, nphi
+    @staticmethod
+    def _sphere_rule(r, h, order):
+        """Gauss points on the unit sphere for cells about h wide at radius r: bands of equal polar
+        angle, each cut into azimuthal cells about as long as the band is wide (fewer near the poles),
+        Gauss points in (cos(theta), phi) so that the area is exact. Cells of equal cos(theta) would be
+        ~sqrt(h r) long at the poles, far longer than h: under-integrated polar caps there, an error
+        that grows as h shrinks. Returns unit vectors (q, 3), areas on the unit sphere (q,), cell ids."""
+        nt = max(4, _divisions(np.pi * r, h))
+        theta = np.linspace(0.0, np.pi, nt + 1)
+        u_hi, u_lo = np.cos(theta[:-1]), np.cos(theta[1:])
+        widest = np.maximum(np.sin(theta[:-1]), np.sin(theta[1:]))      # the band's longest parallel
+        nphi = np.maximum(3, np.round(2 * np.pi * r * widest / h).astype(np.int64))
+        band = np.repeat(np.arange(nt), nphi)                           # one entry per cell
+        cell_phi = np.arange(len(band)) - np.repeat(np.cumsum(nphi) - nphi, nphi)
+        du, dp = (u_hi - u_lo)[band], 2 * np.pi / nphi[band]
+        ref, rw = tensor_rule(order, 2)
+        u = (u_lo[band][:, None] + ref[None, :, 0] * du[:, None]).ravel()
+        p = ((cell_phi[:, None] + ref[None, :, 1]) * dp[:, None]).ravel()
+        s = np.sqrt(np.clip(1 - u * u, 0, None))
+        e_r = np.stack([s * np.cos(p), s * np.sin(p), u], 1)
+        return e_r, (rw[None, :] * (du * dp)[:, None]).ravel(), np.repeat(np.arange(len(band)), len(rw))
 
     def boundary_quadrature(self, name, h, order):
         r = self.ri if name == "inner" else self.ro
-        nu, nphi = self._sphere_cells(r, h)
-        ref, rw = tensor_rule(order, 2)
-        iu, ip = np.meshgrid(np.arange(nu), np.arange(nphi), indexing="ij")
-        du, dp = 2.0 / nu, 2 * np.pi / nphi
-        u = (-1 + (iu.ravel()[:, None] + ref[None, :, 0]) * du).ravel()
-        p = ((ip.ravel()[:, None] + ref[None, :, 1]) * dp).ravel()
-        s = np.sqrt(np.clip(1 - u * u, 0, None))
-        e_r = np.stack([s * np.cos(p), s * np.sin(p), u], 1)
-        w = np.tile(rw, nu * nphi) * du * dp * r * r
+        e_r, area, seg = self._sphere_rule(r, h, order)
         normal = -e_r if name == "inner" else e_r
-        return self.center + r * e_r, w, normal, np.repeat(np.arange(nu * nphi), len(rw))
+        return self.center + r * e_r, area * r * r, normal, seg
 
     def conforming_quadrature(self, h, order):
+        """Radial layers about h thick, each with the cells of :meth:`_sphere_rule` at its middle radius."""
         nr = _divisions(self.ro - self.ri, h)
-        rm = 0.5 * (self.ri + self.ro)
-        nu, nphi = self._sphere_cells(rm, h)
-        ref, rw = tensor_rule(order, 3)
-        grid = np.stack([g.ravel() for g in np.meshgrid(np.arange(nr), np.arange(nu), np.arange(nphi),
-                                                          indexing="ij")], 1)
-        dr, du, dp = (self.ro - self.ri) / nr, 2.0 / nu, 2 * np.pi / nphi
-        r = (self.ri + (grid[:, None, 0] + ref[None, :, 0]) * dr).ravel()
-        u = (-1 + (grid[:, None, 1] + ref[None, :, 1]) * du).ravel()
-        p = ((grid[:, None, 2] + ref[None, :, 2]) * dp).ravel()
-        s = np.sqrt(np.clip(1 - u * u, 0, None))
-        pts = self.center + r[:, None] * np.stack([s * np.cos(p), s * np.sin(p), u], 1)
-        return pts, np.tile(rw, len(grid)) * dr * du * dp * r * r
+        dr = (self.ro - self.ri) / nr
+        x, wx = gauss_legendre(order)
+        pts, wts = [], []
+        for i in range(nr):
+            e_r, area, _ = self._sphere_rule(self.ri + (i + 0.5) * dr, h, order)
+            r = self.ri + (i + x) * dr                                  # (order,) radii of the layer
+            pts.append((r[:, None, None] * e_r[None]).reshape(-1, 3))
+            wts.append((wx[:, None] * dr * r[:, None] ** 2 * area[None]).ravel())
+        return self.center + np.concatenate(pts), np.concatenate(wts)

@@ -108,10 +108,13 @@ def test_visibility_restricts_neighbours_to_own_material():
 
 
 def test_spherical_shell_under_pressure_3d():
-    """3D: thick spherical shell, internal pressure, exact Lame displacement prescribed (Nitsche) outside."""
+    """3D: thick spherical shell, internal pressure, exact Lame displacement prescribed (Nitsche) outside,
+    conforming quadrature in polar-angle bands. Rates fitted over three spacings (measured: energy 1.34,
+    L2 2.26; errors at h = 0.25 0.0905 and 0.0051). With cells of equal cos(theta), whose polar caps
+    are ~sqrt(h r) long, the errors grew from h = 0.38 to 0.2 (L2 0.018 -> 0.044)."""
     u, strain = lame_sphere(10.0, 1.0, 2.0, 1000.0, 0.3)
     errs = []
-    hs = [0.5, 0.35]
+    hs = np.array([0.5, 0.35, 0.25])
     for h in hs:
         scene = meshfree.Scene.from_dict({
             "name": "shell", "dim": 3,
@@ -120,13 +123,14 @@ def test_spherical_shell_under_pressure_3d():
             "loads": [{"kind": "pressure", "boundary": "inner", "value": 10.0}],
             "constraints": [{"boundary": "outer", "method": "nitsche",
                              "value": [lambda p, t, k=k: u(p)[:, k] for k in range(3)]}],
-            "discretization": {"spacing": h, "efgm": {"quadrature": {"scheme": "conforming", "order": 3}}}})
+            "discretization": {"spacing": float(h), "efgm": {"quadrature": {"scheme": "conforming", "order": 3}}}})
         c = scene.materials["all"].stiffness(None)
         pts, w = scene.domain.conforming_quadrature(0.3, 3)
         errs.append(error_norms(meshfree.solve(scene), u, strain, c, pts, w))
-    rate = np.log(errs[0]["energy"] / errs[1]["energy"]) / np.log(hs[0] / hs[1])
-    assert rate > 0.5, (rate, errs)          # coarse, irregular (Fibonacci) 3D node layers: pre-asymptotic
-    assert errs[-1]["energy"] < 0.2 and errs[-1]["l2"] < 0.03, errs[-1]   # measured 0.151 and 0.021
+    rate_energy = np.polyfit(np.log(hs), np.log([e["energy"] for e in errs]), 1)[0]
+    rate_l2 = np.polyfit(np.log(hs), np.log([e["l2"] for e in errs]), 1)[0]
+    assert rate_energy > 1.0 and rate_l2 > 1.8, (rate_energy, rate_l2, errs)
+    assert errs[-1]["energy"] < 0.1 and errs[-1]["l2"] < 0.006, errs[-1]
 
 
 def test_amg_cg_solver_matches_direct_and_rigid_modes_are_null():
@@ -394,32 +398,39 @@ def test_wide_3d_cg_runs_on_block_copies_with_the_same_iterations():
     assert info["solver"] == "cg_aggregation"      # the 3D default (tests/test_aggregation.py)
 
 
-def test_3d_cg_gives_up_early_on_the_shell_not_on_the_block(monkeypatch):
+def test_3d_cg_gives_up_early_on_a_stiff_penalty_not_on_the_default(monkeypatch):
     """From AMG_TRY_NNZ_3D nonzeros, 3D EFGM tries CG (+ geometric aggregation, the 3D default) and gives
-    up for MUMPS when it projects more than CG_GIVE_UP_ITERATIONS iterations. The penalty-clamped spherical
-    shell (h = 0.25, 7161 DOFs) converges in 123 iterations (measured; GAMG 120) after a fast start; the rule gives up after 20-30. The
-    block (examples/cantilever_3d.toml, h = 0.25) converges steadily: the same iterations with and
-    without the rule (40 measured). Through solve_linear ("auto", threshold lowered to these sizes): the
-    shell falls back to MUMPS, the block stays on CG, both with the direct solution."""
+    up for MUMPS when it projects more than CG_GIVE_UP_ITERATIONS iterations. The clamped block
+    (examples/cantilever_3d.toml, h = 0.25) with a penalty 100 times the default (alpha_factor 1e5)
+    converges in 140 iterations (measured) after a fast start; the rule gives up after 20-30. With the
+    default penalty it converges steadily: the same iterations with and without the rule (40 measured).
+    Through solve_linear ("auto", threshold lowered to these sizes): the stiff one falls back to MUMPS,
+    the default stays on CG, both with the direct solution. (The spherical shell was the slow case
+    until its polar quadrature cells were fixed: 23 iterations at h = 0.25 now, 123 before.)"""
     pytest.importorskip("petsc4py")
+    import copy
     from pathlib import Path
     from meshfree import efgm
-    from studies.performance.solver_3d import shell_system
-    shell, A_s, b_s = shell_system(0.25)
-    block = efgm.discretize(meshfree.Scene.from_toml(Path(__file__).parents[1] / "examples" / "cantilever_3d.toml")
-                            .with_overrides(spacing=0.25))
+    base = meshfree.Scene.from_toml(Path(__file__).parents[1] / "examples" / "cantilever_3d.toml") \
+        .with_overrides(spacing=0.25)
+    raw = copy.deepcopy(base.raw)
+    for c in raw["constraints"]:
+        c["alpha_factor"] = 1e5
+    stiff = efgm.discretize(meshfree.Scene(raw, source=base.source))
+    block = efgm.discretize(base)
+    A_s, b_s = stiff.system()
     A_b, b_b = block.system()
-    cases = {"shell": (shell.nodes, A_s.tocsr(), b_s), "block": (block.nodes, A_b.tocsr(), b_b)}
+    cases = {"stiff": (stiff.nodes, A_s.tocsr(), b_s), "block": (block.nodes, A_b.tocsr(), b_b)}
     its = {}
     for name, (nodes, A, b) in cases.items():
         for rule in (None, efgm.CG_GIVE_UP_ITERATIONS):
             report = {}
             x = efgm._amg_cg_solve(A, b, nodes, 1e-10, report=report, give_up=rule)
             its[name, rule] = (x is not None, report["iterations"])
-    full = its["shell", None]
-    assert full[0] and 100 <= full[1] <= 140, its
-    assert its["shell", efgm.CG_GIVE_UP_ITERATIONS] == (False, its["shell", efgm.CG_GIVE_UP_ITERATIONS][1])
-    assert efgm.CG_GIVE_UP_START <= its["shell", efgm.CG_GIVE_UP_ITERATIONS][1] <= 30, its
+    full = its["stiff", None]
+    assert full[0] and 100 <= full[1] <= 180, its
+    assert its["stiff", efgm.CG_GIVE_UP_ITERATIONS] == (False, its["stiff", efgm.CG_GIVE_UP_ITERATIONS][1])
+    assert efgm.CG_GIVE_UP_START <= its["stiff", efgm.CG_GIVE_UP_ITERATIONS][1] <= 30, its
     assert its["block", None][0] and its["block", efgm.CG_GIVE_UP_ITERATIONS] == its["block", None], its
     monkeypatch.setattr(efgm, "AMG_TRY_NNZ_3D", 0)
     for name, (nodes, A, b) in cases.items():
@@ -427,5 +438,5 @@ def test_3d_cg_gives_up_early_on_the_shell_not_on_the_block(monkeypatch):
         x, _ = efgm.solve_linear(A, b, nodes=nodes, info=info)
         ref, _ = efgm.solve_linear(A, b, method="direct")
         assert info["requested"] == "cg" and np.linalg.norm(x - ref) < 1e-7 * np.linalg.norm(ref)
-        expect = ("mumps", True) if name == "shell" else ("cg_aggregation", False)
+        expect = ("mumps", True) if name == "stiff" else ("cg_aggregation", False)
         assert (info["solver"], info["fallback"]) == expect, (name, info)

@@ -29,6 +29,22 @@ def test_boundary_measures_normals_and_nodes(geo, boundaries):
     assert np.all(geo.contains(pts))
 
 
+@pytest.mark.parametrize("h", [0.3, 0.1, 0.03])
+def test_sphere_cells_stay_about_h_wide_at_the_poles(h):
+    """Every boundary cell of the spherical shell, polar caps included, lies within h of its centre
+    (cells of equal cos(theta) were ~sqrt(h r) long there: 0.63 at r = 2, h = 0.1), and the volume
+    rule of the same cells integrates r^2 and z^2 exactly."""
+    geo = SphericalShell([0.0, 0.0, 0.0], 1.0, 2.0)
+    for name in ("inner", "outer"):
+        pts, w, _, seg = geo.boundary_quadrature(name, h, 3)
+        centre = np.stack([np.bincount(seg, pts[:, k]) / np.bincount(seg) for k in range(3)], 1)
+        assert np.linalg.norm(pts - centre[seg], axis=1).max() < h
+    pts, w = geo.conforming_quadrature(h, 3)
+    r2, z = (pts ** 2).sum(axis=1), pts[:, 2]
+    assert abs(np.sum(w * r2) - 4 * np.pi * (2 ** 5 - 1) / 5) < 1e-12 * 4 * np.pi * 31 / 5
+    assert abs(np.sum(w * z ** 2) - 4 * np.pi * (2 ** 5 - 1) / 15) < 1e-12 * 4 * np.pi * 31 / 15
+
+
 def test_background_cells_cut_by_curved_boundary_converge():
     geo = Annulus([0.0, 0.0], 1.0, 2.0)
     errs = []
