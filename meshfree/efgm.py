@@ -821,23 +821,22 @@ def solver_info(requested, solver, iterations, fallback, relative_residual):
 
 
 AMG_MIN_NNZ = 15_000_000
-# 3D EFGM (dilation 2: ~550-650 nonzeros per row) under GAMG depends on the problem: the penalty-clamped
-# spherical shell converges slowly (3.6e4 DOFs, 2.1e7 nonzeros: MUMPS 34 s, CG + GAMG >100 s, 300+
-# iterations; 4x fewer with alpha_factor 10 instead of 1e3), the clamped cantilever block of
-# examples/cantilever_3d.toml well (5.6e4 DOFs, 3.4e7 nonzeros: MUMPS 17-31 s and 3.0 GB peak, CG + GAMG
-# with smoothed aggregation 19-32 s, 62 iterations to a true residual of 1e-10, 75 at 3.1e5 DOFs; with
-# AMG_OPTIONS_3D about 30 % less). So 3D stays direct up to
-# this size; studies/performance/solver_3d.py compares GAMG, BoomerAMG, Jacobi and SSOR with MUMPS on the
-# shell, and results/performance/README.md lists the variants measured on the block
+# 3D EFGM (dilation 2: ~550-650 nonzeros per row): the direct solve's fill grows fast with the size, CG +
+# geometric aggregation (meshfree.aggregation) converges in a flat 20-60 iterations on the clamped block of
+# examples/cantilever_3d.toml and on the spherical shell of studies/tradeoff. Measured 2026-12-21, MUMPS /
+# CG + aggregation, one process: block 1.6e6 nonzeros 0.26 / 0.44 s (44 iterations), 4.0e6 0.80 / 0.88 s
+# (48), 8.1e6 3.6 / 2.5 s (51); shell 1.4e6 0.37 / 0.24 s (28), 3.7e6 1.6 / 0.56 s (23), 7.4e6 4.1 / 1.3 s
+# (23). (The shell used to need 200-300 iterations under every AMG variant, which kept 3D direct up to
+# 1.5e7 nonzeros: its polar quadrature cells were ~sqrt(h r) long, a quadrature defect since fixed in
+# meshfree.geometry.SphericalShell.) From AMG_TRY_NNZ_3D to AMG_MIN_NNZ_3D nonzeros, 3D EFGM ("auto") tries
+# CG and gives up for the direct solve once the iteration count it projects exceeds CG_GIVE_UP_ITERATIONS
+# (see :func:`give_up_test`): a penalty far stiffer than the default (alpha_factor 1e5 on the block: 140
+# iterations, the residual falling fast and then slowly) gives up after CG_GIVE_UP_START iterations,
+# having spent the AMG setup and those iterations; from AMG_MIN_NNZ_3D on CG runs to convergence (a CG
+# that fails still falls back to the direct solve). studies/performance/solver_3d.py compares GAMG,
+# BoomerAMG, Jacobi and SSOR with MUMPS on the shell.
 AMG_MIN_NNZ_3D = 60_000_000
-# Between AMG_TRY_NNZ_3D and AMG_MIN_NNZ_3D nonzeros, 3D EFGM ("auto") first tries CG + GAMG and gives up for
-# the direct solve once the iteration count it projects exceeds CG_GIVE_UP_ITERATIONS (see
-# :func:`give_up_test`): the block converges at a steady rate from about 15 iterations on (55-80 in all,
-# 1.5e4 to 3e5 DOFs; at 5.6e4 DOFs, 3.5e7 nonzeros, setup + solve 15-17 s against 40-43 s for MUMPS,
-# 2026-12-17), while the shell's residual falls by 1e-4 in 10 iterations and then crawls at 0.94 per
-# iteration (218 in all at 1.3e4 DOFs; projected 222 after 20), so it gives up after CG_GIVE_UP_START
-# iterations, having spent the AMG setup and those iterations (at 1.3e4 DOFs 1.4-2.0 s; MUMPS 4.2 s).
-AMG_TRY_NNZ_3D = 15_000_000
+AMG_TRY_NNZ_3D = 4_000_000
 CG_GIVE_UP_ITERATIONS = 150
 CG_GIVE_UP_START = 20
 CG_GIVE_UP_WINDOW = 10

@@ -1,4 +1,4 @@
-"""Why 3D EFGM solves stay direct: iterative solvers on the spherical shell of `studies/tradeoff`.
+"""Iterative solvers against MUMPS on the spherical shell of `studies/tradeoff` (3D EFGM).
 
     python -m studies.performance.solver_3d [--spacing 0.2] [--eigen-spacing 0.3]
 
@@ -9,8 +9,10 @@ wider Chebyshev interval, hypre BoomerAMG, Jacobi, SSOR), the solve time and the
 computes the spectrum of the Jacobi-scaled matrix at that (coarse) spacing and, for the lowest
 eigenvectors, the ratio of the MLS field's RMS at the quadrature points to the RMS of the nodal vector
 (sqrt(3) for a rigid translation): a small ratio means a nodal oscillation the MLS approximation
-smooths away - a low-energy mode that is not smooth, which multigrid coarse spaces do not represent.
-Diagnostic only (not part of ``make bench``); run time about 3 minutes.
+smooths away - a low-energy mode that is not smooth. Such modes were blamed for the shell's slow
+multigrid convergence (200-300 iterations) until its polar quadrature cells were fixed (2026-12-21): the
+modes remain (ratios 0.13-0.17 at h = 0.3), CG + GAMG now takes 23 iterations at h = 0.2, 2.3 s against
+4.9 s for MUMPS. Diagnostic only (not part of ``make bench``); run time about 1 minute.
 """
 
 import argparse

@@ -1069,16 +1069,18 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   estimate, 0.5 s, 2.1-2.5 s and 10.9 s) eats the gain at the large end, and the preconditioned
   spectrum widens with the size (largest eigenvalue 2.6 at 1.5e4, 4.1 at 5.6e4), so a fixed damping
   (Richardson/ICC, 1.14 s and 18 iterations at 1.5e4) is indefinite from 5.6e4 DOFs on; not adopted.
-  The 3D direct/AMG threshold is set by another scene: on the penalty-constrained spherical shell of
-  `studies/tradeoff` no iterative solver beats MUMPS (`python -m studies.performance.solver_3d`, 1.3e4
-  DOFs, 2026-12-12: MUMPS 3.7 s; CG + GAMG with SSOR-smoothed levels 270 iterations, 19 s; with
-  Chebyshev/Jacobi 319, 32 s; BoomerAMG 274, 23 s; SSOR 385, 10 s; Jacobi 887, 17 s). The lowest modes
-  of its Jacobi-scaled matrix are not smooth: the MLS field of the lowest eigenvectors has 0.2-0.3 times
-  the RMS of their nodal values (a rigid translation: 1.73), i.e. nodal oscillations that the MLS
-  approximation averages away cost little energy, and multigrid coarse spaces built from smooth modes do
-  not represent them. The penalty makes it worse but is not the whole story (2026-12-13): 270 iterations
-  with the default alpha = 1e3 E/h, 148 with 1e2, 66 with 10, 150 with Nitsche's method; the shell with
-  no constraint at all (rigid-body modes projected out) takes 34 iterations at 4e3 DOFs and 61 at 1.3e4.
+  The spherical shell of `studies/tradeoff` (penalty on the outer surface) used to set the 3D
+  direct/AMG threshold: no iterative solver beat MUMPS on it (1.3e4 DOFs, 2026-12-12: MUMPS 3.7 s; CG +
+  GAMG 270 iterations, 19 s; BoomerAMG 274; SSOR 385; Jacobi 887), and 3D stayed direct up to 1.5e7
+  nonzeros. The cause was a quadrature defect, not the solver: the shell's cells had equal cos(theta)
+  widths, so the polar caps were ~sqrt(2 h r) long and under-integrated as h shrank (EFGM's L2 error
+  also grew under refinement there, 0.018 at h = 0.38 to 0.044 at h = 0.2). With cells in bands of
+  equal polar angle (2026-12-21, `python -m studies.performance.solver_3d`, 1.3e4 DOFs, same process):
+  MUMPS 4.9 s; CG + GAMG 23 iterations, 2.3 s; Chebyshev/Jacobi levels 46, 4.3 s; BoomerAMG 23, 2.2 s;
+  SSOR 31, 0.56 s; Jacobi 111, 0.90 s; so 3D EFGM now tries CG from 4e6 nonzeros (`meshfree.efgm.AMG_TRY_NNZ_3D`).
+  The lowest modes of the shell's Jacobi-scaled matrix are still not smooth (the MLS field of the
+  lowest eigenvectors has 0.13-0.17 times the RMS of their nodal values, a rigid translation 1.73), but
+  they no longer slow multigrid: the scaled matrix's condition number is 328 at 4e3 DOFs.
 """
     atomic_write_text(out / "README.md", text)
 
