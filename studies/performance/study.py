@@ -1078,6 +1078,7 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   equal polar angle (2026-12-21, `python -m studies.performance.solver_3d`, 1.3e4 DOFs, same process):
   MUMPS 4.9 s; CG + GAMG 23 iterations, 2.3 s; Chebyshev/Jacobi levels 46, 4.3 s; BoomerAMG 23, 2.2 s;
   SSOR 31, 0.56 s; Jacobi 111, 0.90 s; so 3D EFGM now tries CG from 4e6 nonzeros (`meshfree.efgm.AMG_TRY_NNZ_3D`).
+  Every shell or sphere measurement dated before 2026-12-21 in these notes was taken on the defective cells.
   The lowest modes of the shell's Jacobi-scaled matrix are still not smooth (the MLS field of the
   lowest eigenvectors has 0.13-0.17 times the RMS of their nodal values, a rigid translation 1.73), but
   they no longer slow multigrid: the scaled matrix's condition number is 328 at 4e3 DOFs.
