@@ -734,7 +734,8 @@ def discretize(scene, **overrides):
 PETSC_MIN_SIZE = 1000
 
 
-def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None, info=None, definite=False):
+def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None, info=None, definite=False,
+                 definite_small=False):
     """Solve A x = b, or the saddle point [[A, G^T], [G, 0]] [x; lam] = [b; g]. Returns (x, lam).
     With a dict ``info``, fills it with the record of what ran (:func:`solver_info`): the solver that
     produced x, its iterations, whether a CG fell back to the direct solve, the relative residual.
@@ -756,7 +757,9 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None, inf
     positive definite) if MUMPS's LDL^T finds more negative pivots than there are multipliers: an
     unstable symmetric Nitsche term, which LDL^T with pivoting would otherwise solve without complaint
     (the check needs the MUMPS path, PETSC_MIN_SIZE unknowns or more; CG fails on such a matrix and falls
-    back to it)."""
+    back to it). With ``definite_small=True`` too, systems without multipliers that SuperLU solves (below
+    PETSC_MIN_SIZE) are checked as well, at the cost of a second factorisation (:func:`superlu_inertia`);
+    :func:`solve` asks for it when the scene has Nitsche terms, the one known source of indefiniteness."""
     n = A.shape[0]
     # kept in CSR: PETSc takes CSR, and only the SuperLU fallback needs a CSC copy
     if G is not None:
@@ -791,9 +794,12 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None, inf
         ran.update(solver="mumps", iterations=0)
         # the saddle point of a positive definite A has one negative eigenvalue per multiplier
         expected = 0 if G is None else G.shape[0]
-        if definite and x is not None and (factor.get("negative_pivots") or 0) > expected:
+        by = "MUMPS's LDL^T"
+        if definite and x is None and definite_small and G is None:
+            factor["negative_pivots"], by = superlu_inertia(S), "a symmetric SuperLU factorisation"
+        if definite and (factor.get("negative_pivots") or 0) > expected:
             raise NumericalError(f"the system matrix is indefinite ({factor['negative_pivots'] - expected} negative "
-                                 "eigenvalues in MUMPS's LDL^T): a symmetric Nitsche term with too small a beta "
+                                 f"eigenvalues in {by}): a symmetric Nitsche term with too small a beta "
                                  "(constraints[].beta, discretization.efgm.interface_beta) or a non-positive material")
         if x is None:
             ran["solver"] = "superlu"
@@ -809,6 +815,22 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None, inf
     if info is not None:
         info.update(solver_info(**ran, relative_residual=res))
     return (x[:n], x[n:]) if G is not None else (x, None)
+
+
+def superlu_inertia(S):
+    """The number of negative eigenvalues of the symmetric sparse matrix S, from a SuperLU factorisation
+    in symmetric mode without pivoting: P S P^T = L U with U = D L^T, so diag(U) has the signs of S's
+    eigenvalues (Sylvester's law of inertia). None when SuperLU pivoted anyway (a zero pivot; the count
+    would not be the inertia) or the factorisation failed. Matches numpy.linalg.eigvalsh on the
+    cantilever with unstable Nitsche terms (7, 10, 9 and 13 negative at 350 and 594 DOFs)."""
+    try:
+        lu = spla.splu(sp.csc_matrix(S), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                       options={"SymmetricMode": True})
+    except RuntimeError:
+        return None
+    if not np.array_equal(lu.perm_r, lu.perm_c):
+        return None
+    return int(np.count_nonzero(lu.U.diagonal() < 0))
 
 
 def solver_info(requested, solver, iterations, fallback, relative_residual):
@@ -1264,6 +1286,12 @@ def _cg_has_tol():
     return "tol" in inspect.signature(spla.cg).parameters
 
 
+def has_nitsche(scene):
+    """True if the scene's EFGM system has symmetric Nitsche terms (constraints or material interfaces)."""
+    return (any(c["method"] == "nitsche" for c in scene.constraints)
+            or scene.discretization["efgm"]["interface"] == "nitsche")
+
+
 def solve(scene, **overrides):
     """Static EFGM solve of ``scene``: returns :class:`meshfree.results.Result`."""
     model = discretize(scene, **overrides)
@@ -1271,7 +1299,7 @@ def solve(scene, **overrides):
     with timer.phase("solve"), model.system_in_place() as (A, b):
         ran = {}
         U, lam = solve_linear(A, b, model.G, model.g, model.scene.solver["method"], model.scene.solver["tolerance"],
-                              nodes=model.nodes, info=ran, definite=True)
+                              nodes=model.nodes, info=ran, definite=True, definite_small=has_nitsche(model.scene))
     with timer.phase("post"):
         stats = dict(model.stats)
         stats["solution_norm"] = float(np.linalg.norm(U))

@@ -53,3 +53,22 @@ def test_unstable_nitsche_is_detected_not_solved(setup, beta):
     base = setup[0]
     with pytest.raises(meshfree.NumericalError, match="indefinite"):
         meshfree.solve(with_constraint_method(base, "nitsche", beta=beta))
+
+
+@pytest.mark.parametrize("spacing,beta,negative", [(2.0, 1.0, 7), (2.0, 0.1, 10), (1.5, 1.0, 9), (2.0, 100.0, 0)])
+def test_unstable_nitsche_is_detected_below_the_mumps_size(spacing, beta, negative):
+    """Below PETSC_MIN_SIZE SuperLU solves; for scenes with Nitsche terms a second, symmetric SuperLU
+    factorisation (no pivoting) counts the negative eigenvalues: the count equals numpy's dense
+    eigvalsh (350 and 594 DOFs; 7, 10 and 9 measured), and meshfree.solve raises on it. Stable beta
+    (100, the default) solves, and its count is 0."""
+    from meshfree import efgm
+    scene = with_constraint_method(cantilever(spacing=spacing), "nitsche", beta=beta)
+    A, _ = efgm.discretize(scene).system()
+    assert A.shape[0] < efgm.PETSC_MIN_SIZE
+    dense = int(np.count_nonzero(np.linalg.eigvalsh(A.toarray()) < 0))
+    assert efgm.superlu_inertia(A) == dense == negative
+    if negative:
+        with pytest.raises(meshfree.NumericalError, match="indefinite .* symmetric SuperLU"):
+            meshfree.solve(scene)
+    else:
+        assert meshfree.solve(scene).stats["solver"]["solver"] == "superlu"
