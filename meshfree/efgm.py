@@ -849,7 +849,7 @@ AMG_MIN_NNZ = 15_000_000
 # CG + aggregation, one process: block 1.6e6 nonzeros 0.26 / 0.44 s (44 iterations), 4.0e6 0.80 / 0.88 s
 # (48), 8.1e6 3.6 / 2.5 s (51); shell 1.4e6 0.37 / 0.24 s (28), 3.7e6 1.6 / 0.56 s (23), 7.4e6 4.1 / 1.3 s
 # (23). (The shell used to need 200-300 iterations under every AMG variant, which kept 3D direct up to
-# 1.5e7 nonzeros: its polar quadrature cells were ~sqrt(h r) long, a quadrature defect since fixed in
+# 1.5e7 nonzeros: its polar quadrature cells were ~sqrt(2 h r) long, a quadrature defect since fixed in
 # meshfree.geometry.SphericalShell.) From AMG_TRY_NNZ_3D to AMG_MIN_NNZ_3D nonzeros, 3D EFGM ("auto") tries
 # CG and gives up for the direct solve once the iteration count it projects exceeds CG_GIVE_UP_ITERATIONS
 # (see :func:`give_up_test`): a penalty far stiffer than the default (alpha_factor 1e5 on the block: 140

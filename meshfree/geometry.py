@@ -225,7 +225,7 @@ class SphericalShell(_RadialShell):
         """Gauss points on the unit sphere for cells about h wide at radius r: bands of equal polar
         angle, each cut into azimuthal cells about as long as the band is wide (fewer near the poles),
         Gauss points in (cos(theta), phi) so that the area is exact. Cells of equal cos(theta) would be
-        ~sqrt(h r) long at the poles, far longer than h: under-integrated polar caps there, an error
+        ~sqrt(2 h r) long at the poles, far longer than h: under-integrated polar caps there, an error
         that grows as h shrinks. Returns unit vectors (q, 3), areas on the unit sphere (q,), cell ids."""
         nt = max(4, _divisions(np.pi * r, h))
         theta = np.linspace(0.0, np.pi, nt + 1)

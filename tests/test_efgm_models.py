@@ -111,7 +111,7 @@ def test_spherical_shell_under_pressure_3d():
     """3D: thick spherical shell, internal pressure, exact Lame displacement prescribed (Nitsche) outside,
     conforming quadrature in polar-angle bands. Rates fitted over three spacings (measured: energy 1.34,
     L2 2.26; errors at h = 0.25 0.0905 and 0.0051). With cells of equal cos(theta), whose polar caps
-    are ~sqrt(h r) long, the errors grew from h = 0.38 to 0.2 (L2 0.018 -> 0.044)."""
+    are ~sqrt(2 h r) long, the errors grew from h = 0.38 to 0.2 (L2 0.018 -> 0.044)."""
     u, strain = lame_sphere(10.0, 1.0, 2.0, 1000.0, 0.3)
     errs = []
     hs = np.array([0.5, 0.35, 0.25])

@@ -32,7 +32,7 @@ def test_boundary_measures_normals_and_nodes(geo, boundaries):
 @pytest.mark.parametrize("h", [0.3, 0.1, 0.03])
 def test_sphere_cells_stay_about_h_wide_at_the_poles(h):
     """Every boundary cell of the spherical shell, polar caps included, lies within h of its centre
-    (cells of equal cos(theta) were ~sqrt(h r) long there: 0.63 at r = 2, h = 0.1), and the volume
+    (cells of equal cos(theta) were ~sqrt(2 h r) long there: 0.63 at r = 2, h = 0.1), and the volume
     rule of the same cells integrates r^2 and z^2 exactly."""
     geo = SphericalShell([0.0, 0.0, 0.0], 1.0, 2.0)
     for name in ("inner", "outer"):
