@@ -408,15 +408,12 @@ def test_3d_cg_gives_up_early_on_a_stiff_penalty_not_on_the_default(monkeypatch)
     the default stays on CG, both with the direct solution. (The spherical shell was the slow case
     until its polar quadrature cells were fixed: 23 iterations at h = 0.25 now, 123 before.)"""
     pytest.importorskip("petsc4py")
-    import copy
     from pathlib import Path
     from meshfree import efgm
+    from scenes import with_constraint_method
     base = meshfree.Scene.from_toml(Path(__file__).parents[1] / "examples" / "cantilever_3d.toml") \
         .with_overrides(spacing=0.25)
-    raw = copy.deepcopy(base.raw)
-    for c in raw["constraints"]:
-        c["alpha_factor"] = 1e5
-    stiff = efgm.discretize(meshfree.Scene(raw, source=base.source))
+    stiff = efgm.discretize(with_constraint_method(base, "penalty", alpha_factor=1e5))
     block = efgm.discretize(base)
     A_s, b_s = stiff.system()
     A_b, b_b = block.system()
