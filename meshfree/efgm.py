@@ -598,6 +598,23 @@ def domain_quadrature(scene, nodes):
     return background_cells(scene.domain, nodes, q["cells"], q["order"])
 
 
+def check_quadrature_count(scene, n_nodes, n_points):
+    """K = sum over the quadrature points of B^T D B w has rank at most n_voigt x n_points, so with fewer
+    point-strains than DOFs beyond the rigid-body motions it has zero-energy modes for certain; raises
+    NumericalError naming the quadrature keys. (A necessary condition only: one Gauss point per cell
+    passes it on the 3D block at h = 0.25 and still leaves 19 such modes, which the solve's
+    :func:`check_zero_energy` catches.)"""
+    dim = scene.dim
+    rank = n_voigt(dim) * n_points
+    free = dim * n_nodes - (3 if dim == 2 else 6)
+    if rank < free:
+        q = scene.discretization["efgm"]["quadrature"]
+        raise NumericalError(
+            f"{n_points} quadrature points x {n_voigt(dim)} strains = {rank} < {free} DOFs beyond the rigid-body "
+            f"motions: K has zero-energy modes (order {q['order']!r}, cells {q['cells']!r}); raise "
+            "discretization.efgm.quadrature.order or .cells")
+
+
 def boundary_order(scene):
     q = scene.discretization["efgm"]["quadrature"]
     if q["boundary_order"]:
@@ -685,6 +702,7 @@ def discretize(scene, **overrides):
             raise SceneError(f"node {bad} {nodes[bad]} lies outside the domain", key="discretization.nodes",
                              source=scene.source)
         qpts, qw = domain_quadrature(scene, nodes)
+        check_quadrature_count(scene, len(nodes), len(qw))
         # every boundary (in a fixed order): the supports must cover where loads, constraints and
         # evaluations of the solution (contours, edge measurements) happen, not only the cell quadrature
         bpts = [scene.domain.boundary_quadrature(b, scene.discretization["spacing"], boundary_order(scene))[0]
@@ -735,7 +753,7 @@ PETSC_MIN_SIZE = 1000
 
 
 def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None, info=None, definite=False,
-                 definite_small=False):
+                 definite_small=False, soft_mode=None):
     """Solve A x = b, or the saddle point [[A, G^T], [G, 0]] [x; lam] = [b; g]. Returns (x, lam).
     With a dict ``info``, fills it with the record of what ran (:func:`solver_info`): the solver that
     produced x, its iterations, whether a CG fell back to the direct solve, the relative residual.
@@ -759,7 +777,11 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None, inf
     (the check needs the MUMPS path, PETSC_MIN_SIZE unknowns or more; CG fails on such a matrix and falls
     back to it). With ``definite_small=True`` too, systems without multipliers that SuperLU solves (below
     PETSC_MIN_SIZE) are checked as well, at the cost of a second factorisation (:func:`superlu_inertia`);
-    :func:`solve` asks for it when the scene has Nitsche terms, the one known source of indefiniteness."""
+    :func:`solve` asks for it when the scene has Nitsche terms, the one known source of indefiniteness.
+    With a dict ``soft_mode``, a direct solve also runs SOFT_MODE_STEPS steps of inverse iteration with
+    its factorisation (a seeded random start; on the saddle point, the constrained inverse) and stores
+    the unit vector it converges to, A's softest mode, as ``soft_mode["vector"]`` (the first n entries);
+    CG solves leave it empty (see :func:`zero_energy_ratio`)."""
     n = A.shape[0]
     # kept in CSR: PETSc takes CSR, and only the SuperLU fallback needs a CSC copy
     if G is not None:
@@ -790,7 +812,10 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None, inf
         ran["fallback"] = x is None
     if x is None:
         factor = {}
-        x = _mumps_solve(S, rhs, factor) if S.shape[0] >= PETSC_MIN_SIZE else None
+        iterate = None
+        if soft_mode is not None:
+            iterate = lambda solve: soft_mode.update(vector=softest_mode(solve, n, S.shape[0]))  # noqa: E731
+        x = _mumps_solve(S, rhs, factor, iterate=iterate) if S.shape[0] >= PETSC_MIN_SIZE else None
         ran.update(solver="mumps", iterations=0)
         # the saddle point of a positive definite A has one negative eigenvalue per multiplier
         expected = 0 if G is None else G.shape[0]
@@ -804,9 +829,12 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None, inf
         if x is None:
             ran["solver"] = "superlu"
             try:
-                x = spla.splu(S.tocsc()).solve(rhs)
+                lu = spla.splu(S.tocsc())
             except RuntimeError as exc:
                 raise NumericalError(f"system matrix is singular ({exc}); check constraints and quadrature") from None
+            x = lu.solve(rhs)
+            if iterate is not None:
+                iterate(lu.solve)
     if not np.all(np.isfinite(x)):
         raise NumericalError("solution contains NaN or inf: the system is singular or ill-conditioned")
     res = np.linalg.norm(S @ x - rhs) / max(np.linalg.norm(rhs), 1e-300)
@@ -815,6 +843,54 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None, inf
     if info is not None:
         info.update(solver_info(**ran, relative_residual=res))
     return (x[:n], x[n:]) if G is not None else (x, None)
+
+
+# Zero-energy modes (an under-integrating quadrature). The softest mode v of the system, found by
+# SOFT_MODE_STEPS inverse iterations with the direct solve's factorisation, is judged by the ratio of its
+# strain energy v.K v (K the stiffness alone, without constraint terms) to the difference energy
+# 1/2 sum_rc |K_rc| (v_r - v_c')^2 (c' the dof of column c's node with row r's component) - a graph
+# Laplacian with K's weights, zero on translations, of the order of v.K v for a smooth field, far larger
+# for a field that oscillates from node to node with no strain at the quadrature points. Measured
+# (2026-12-21, 2 steps from a seeded random start): properly integrated, 6.2e-3 to 6.7e-3 on the 2D
+# Timoshenko cantilever at h = 1 to 0.125 (it does not fall with h), 4.2e-3 / 4.4e-3 on the clamped 3D
+# block of examples/cantilever_3d.toml at h = 0.25 / 0.16; it falls as ~0.1 (D/L)^2 with a beam's
+# slenderness (D = 3: 3.9e-4, D = 1.2: 6.0e-5 at L = 48) and with 1 - 2 nu in plane strain (nu = 0.4999:
+# 6.4e-6, 0.499999: 2.5e-7; the 3D block at 0.4999: 3.3e-6). One Gauss point per cell on the 3D block:
+# 8.9e-11 at h = 0.25 and 5.1e-12 at h = 0.125, which MUMPS solves with a relative residual ~1e-11 and
+# nothing else notices. ZERO_ENERGY_RATIO sits between: a beam of aspect ratio ~1e4 passes.
+ZERO_ENERGY_RATIO = 1e-9
+SOFT_MODE_STEPS = 2
+SOFT_MODE_SEED = 20261221
+
+
+def softest_mode(solve, n, size, steps=SOFT_MODE_STEPS):
+    """Inverse iteration with ``solve(r)`` = S^-1 r, S of order ``size`` (the first n rows the primal
+    unknowns, the rest multipliers, whose right-hand side stays zero): the unit primal vector after
+    ``steps`` steps from a seeded random start."""
+    v = np.random.default_rng(SOFT_MODE_SEED).standard_normal(n)
+    r = np.zeros(size)
+    for _ in range(steps):
+        r[:n] = v / np.linalg.norm(v)
+        v = solve(r)[:n]
+        if not np.all(np.isfinite(v)) or not np.any(v):
+            return None
+    return v / np.linalg.norm(v)
+
+
+def zero_energy_ratio(energy, K, v, dim):
+    """The ratio of a vector's strain energy ``energy`` (v.K v) to its difference energy
+    1/2 sum_rc |K_rc| (v_r - v_c')^2 over K's entries (c' the dof of column c's node with row r's
+    component): of order 1e-3 for the smooth softest mode of a properly integrated cantilever, at
+    rounding level for a zero-energy mode of an under-integrated K (see ZERO_ENERGY_RATIO)."""
+    K = K.tocsr()
+    spread, step = 0.0, max(1, (1 << 21) * K.shape[0] // max(K.nnz, 1))   # ~2e6 entries at a time
+    for start in range(0, K.shape[0], step):
+        lo, hi = K.indptr[start], K.indptr[min(start + step, K.shape[0])]
+        rows = np.repeat(np.arange(start, min(start + step, K.shape[0])), np.diff(K.indptr[start:start + step + 1]))
+        cols = K.indices[lo:hi]
+        diff = v[rows] - v[cols - cols % dim + rows % dim]
+        spread += 0.5 * float(np.dot(np.abs(K.data[lo:hi]), diff * diff))
+    return float(energy) / spread if spread > 0 else np.inf
 
 
 def superlu_inertia(S):
@@ -1260,11 +1336,12 @@ def petsc_aij(S):
     return M
 
 
-def _mumps_solve(S, rhs, report=None):
+def _mumps_solve(S, rhs, report=None, iterate=None):
     """Direct solve with MUMPS via petsc4py: LDL^T (with pivoting) if S is symmetric to rounding, else
     LU. Returns None when petsc4py or MUMPS is unavailable or the factorisation fails (the caller then
     uses SuperLU). A dict ``report`` gets ``negative_pivots``, the LDL^T's count of negative pivots
-    (MUMPS INFOG(12): the matrix's negative eigenvalues), or None after an LU."""
+    (MUMPS INFOG(12): the matrix's negative eigenvalues), or None after an LU. ``iterate(solve)``, if
+    given, runs after the solve with ``solve(r)`` = S^-1 r by the same factorisation."""
     symmetric = _is_symmetric(S)
 
     def configure(ksp, M, PETSc):
@@ -1277,6 +1354,14 @@ def _mumps_solve(S, rhs, report=None):
     def inspect(ksp):
         if report is not None:
             report["negative_pivots"] = int(ksp.getPC().getFactorMatrix().getMumpsInfog(12)) if symmetric else None
+        if iterate is not None:
+            y, r = ksp.getOperators()[0].createVecs()
+
+            def solve(v):
+                r.setArray(np.ascontiguousarray(v, dtype=float))
+                ksp.solve(r, y)
+                return y.getArray().copy()
+            iterate(solve)
 
     return _petsc_solve(S, rhs, configure, inspect=inspect)
 
@@ -1292,16 +1377,37 @@ def has_nitsche(scene):
             or scene.discretization["efgm"]["interface"] == "nitsche")
 
 
+def check_zero_energy(model, v):
+    """The :func:`zero_energy_ratio` of ``v``, the softest mode of the system K + K^b (None if no direct
+    solve found it: CG solves), in the stiffness K alone; raises NumericalError below ZERO_ENERGY_RATIO -
+    zero-energy modes beyond the rigid-body motions, which the quadrature under-integrates."""
+    if v is None:
+        return None
+    ratio = zero_energy_ratio(float(v @ (model.K @ v)), model.K, v, model.nodes.shape[1])
+    if ratio < ZERO_ENERGY_RATIO:
+        q = model.scene.discretization["efgm"]["quadrature"]
+        raise NumericalError(
+            f"the stiffness matrix has a zero-energy mode (strain / difference energy {ratio:.2g} < "
+            f"{ZERO_ENERGY_RATIO:g}): the quadrature ({len(model.quadrature[1])} points for {model.n_nodes} nodes, "
+            f"order {q['order']!r}, cells {q['cells']!r}) under-integrates K; raise "
+            "discretization.efgm.quadrature.order or .cells")
+    return ratio
+
+
 def solve(scene, **overrides):
     """Static EFGM solve of ``scene``: returns :class:`meshfree.results.Result`."""
     model = discretize(scene, **overrides)
     timer = model.timer
     with timer.phase("solve"), model.system_in_place() as (A, b):
-        ran = {}
+        ran, soft = {}, {}
         U, lam = solve_linear(A, b, model.G, model.g, model.scene.solver["method"], model.scene.solver["tolerance"],
-                              nodes=model.nodes, info=ran, definite=True, definite_small=has_nitsche(model.scene))
+                              nodes=model.nodes, info=ran, definite=True, definite_small=has_nitsche(model.scene),
+                              soft_mode=soft)
+    with timer.phase("solve"):                         # K is itself again
+        ratio = check_zero_energy(model, soft.get("vector"))
     with timer.phase("post"):
         stats = dict(model.stats)
+        stats["zero_energy_ratio"] = ratio
         stats["solution_norm"] = float(np.linalg.norm(U))
         stats["solver"] = ran
         stats["peak_rss_mb"] = peak_rss_mb()

@@ -437,3 +437,51 @@ def test_3d_cg_gives_up_early_on_a_stiff_penalty_not_on_the_default(monkeypatch)
         assert info["requested"] == "cg" and np.linalg.norm(x - ref) < 1e-7 * np.linalg.norm(ref)
         expect = ("mumps", True) if name == "stiff" else ("cg_aggregation", False)
         assert (info["solver"], info["fallback"]) == expect, (name, info)
+
+
+def test_under_integrated_stiffness_is_detected_not_solved():
+    """One Gauss point per cell on the clamped 3D block (examples/cantilever_3d.toml) leaves K with
+    zero-energy modes beyond the rigid-body motions (19 at h = 0.25, by eigvalsh). At h = 0.5 there are
+    fewer point-strains than DOFs (32 x 6 < 243 - 6): discretize refuses, naming the quadrature keys. At
+    h = 0.25 the count passes and MUMPS solves with a small residual, but the softest mode's strain /
+    difference energy ratio is at rounding level (8.9e-11 measured) against 4.2e-3 with 2 x 2 x 2 points,
+    so solve raises NumericalError (a margin of 11x below ZERO_ENERGY_RATIO, 4e6x above for the
+    properly integrated block)."""
+    from pathlib import Path
+    from meshfree import efgm
+    from meshfree.errors import NumericalError
+    base = meshfree.Scene.from_toml(Path(__file__).parents[1] / "examples" / "cantilever_3d.toml")
+    with pytest.raises(NumericalError, match=r"192 < 237 DOFs .*quadrature\.order"):
+        efgm.discretize(base.with_overrides(spacing=0.5, quadrature_order=1))
+    with pytest.raises(NumericalError, match=r"zero-energy mode .*quadrature\.order"):
+        efgm.solve(base.with_overrides(spacing=0.25, quadrature_order=1))
+    ok = efgm.solve(base.with_overrides(spacing=0.25))
+    assert 2e-3 < ok.stats["zero_energy_ratio"] < 1e-2
+    ratios = {}
+    for order in (1, 2):
+        m = efgm.discretize(base.with_overrides(spacing=0.25, quadrature_order=order))
+        A, b = m.system()
+        soft = {}
+        efgm.solve_linear(A, b, method="direct", soft_mode=soft)
+        v = soft["vector"]
+        ratios[order] = efgm.zero_energy_ratio(v @ (m.K @ v), m.K, v, 3)
+    assert ratios[1] < 0.2 * efgm.ZERO_ENERGY_RATIO and ratios[2] > 1e6 * efgm.ZERO_ENERGY_RATIO, ratios
+
+
+def test_zero_energy_ratio_is_mesh_independent_and_small_systems_are_checked_by_superlu(monkeypatch):
+    """The ratio is a property of the discretised operator, not of h: on the 2D Timoshenko cantilever
+    at h = 2, 1, 0.5 the fitted slope of log(ratio) against log(h) is ~0 (|slope| < 0.1; measured
+    6.2e-3 to 6.7e-3 from h = 1 to 0.125), so one threshold serves every size. With PETSc's size limit
+    raised, the same system through SuperLU gives the same ratio to 1e-6 (the same inverse iteration,
+    another factorisation)."""
+    from meshfree import efgm
+    from scenes import cantilever
+    hs, ratios = [2.0, 1.0, 0.5], []
+    for h in hs:
+        ratios.append(efgm.solve(cantilever(spacing=h)).stats["zero_energy_ratio"])
+    slope = np.polyfit(np.log(hs), np.log(ratios), 1)[0]
+    assert abs(slope) < 0.1 and min(ratios) > 1e-3, ratios
+    monkeypatch.setattr(efgm, "PETSC_MIN_SIZE", 10 ** 9)
+    r = efgm.solve(cantilever(spacing=0.5))
+    assert r.stats["solver"]["solver"] == "superlu"
+    assert abs(r.stats["zero_energy_ratio"] - ratios[-1]) < 1e-6 * ratios[-1]
