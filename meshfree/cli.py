@@ -101,7 +101,7 @@ def main(argv=None):
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except NumericalError as exc:
-        print(f"numerical error: {exc}", file=sys.stderr)
+        print(f"numerical error in {args.scene}: {exc}", file=sys.stderr)
         return 3
 
 

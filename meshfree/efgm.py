@@ -1389,7 +1389,8 @@ def check_zero_energy(model, v):
         raise NumericalError(
             f"the stiffness matrix has a zero-energy mode (strain / difference energy {ratio:.2g} < "
             f"{ZERO_ENERGY_RATIO:g}): the quadrature ({len(model.quadrature[1])} points for {model.n_nodes} nodes, "
-            f"order {q['order']!r}, cells {q['cells']!r}) under-integrates K; raise "
+            f"order {q['order']!r}, cells {q['cells']!r}) under-integrates K where it has fewer points than the "
+            "nodes need (too low an order, or nodes clustered within a cell); raise "
             "discretization.efgm.quadrature.order or .cells")
     return ratio
 

@@ -485,3 +485,26 @@ def test_zero_energy_ratio_is_mesh_independent_and_small_systems_are_checked_by_
     r = efgm.solve(cantilever(spacing=0.5))
     assert r.stats["solver"]["solver"] == "superlu"
     assert abs(r.stats["zero_energy_ratio"] - ratios[-1]) < 1e-6 * ratios[-1]
+
+
+def test_cli_names_an_under_integrated_scene_in_one_line(tmp_path):
+    """``mfbench solve examples/cantilever_3d.toml --set discretization.efgm.quadrature.order=1``: exit 3,
+    one line naming the file and the key to raise, no output folder; order 2 (the file's own) solves."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+    root = Path(__file__).parents[1]
+    scene = root / "examples" / "cantilever_3d.toml"
+
+    def run(*extra, out):
+        return subprocess.run([sys.executable, "-m", "meshfree.cli", "solve", str(scene), "--out", str(out),
+                               *extra], capture_output=True, text=True, cwd=root, timeout=300)
+    bad = run("--set", "discretization.efgm.quadrature.order=1", out=tmp_path / "bad")
+    assert bad.returncode == 3 and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+    assert "cantilever_3d.toml" in bad.stderr and "discretization.efgm.quadrature.order" in bad.stderr
+    assert "zero-energy mode" in bad.stderr and not (tmp_path / "bad").exists()
+    good = run(out=tmp_path / "good")
+    assert good.returncode == 0, good.stderr
+    summary = json.loads((tmp_path / "good" / "summary.json").read_text())
+    assert summary["stats"]["zero_energy_ratio"] > 1e-3
