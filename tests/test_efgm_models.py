@@ -508,3 +508,21 @@ def test_cli_names_an_under_integrated_scene_in_one_line(tmp_path):
     assert good.returncode == 0, good.stderr
     summary = json.loads((tmp_path / "good" / "summary.json").read_text())
     assert summary["stats"]["zero_energy_ratio"] > 1e-3
+
+
+@pytest.mark.parametrize("grading, fails", [(2.0, False), (3.0, True)])
+def test_clustered_nodes_inside_a_quadrature_cell_are_caught(grading, fails):
+    """The extremes study's graded node set x = 48 s^g (25 x 7 nodes, background cells): at g = 3 its
+    first columns are 0.0035 apart, within one quadrature cell, and the solve used to return a relative
+    energy error of 1.03 (system condition 2e17) without complaint; the zero-energy check names it
+    (ratio ~3e-18 measured). g = 2 (energy error 0.041) stays a normal solve: ratio 1.3e-4, 1e5 times
+    the threshold."""
+    from meshfree import efgm
+    from meshfree.errors import NumericalError
+    from studies.extremes.study import cantilever_scene, graded_nodes
+    scene = cantilever_scene(2.0, nodes=graded_nodes(grading).tolist())
+    if fails:
+        with pytest.raises(NumericalError, match="zero-energy mode"):
+            efgm.solve(scene)
+    else:
+        assert efgm.solve(scene).stats["zero_energy_ratio"] > 1e4 * efgm.ZERO_ENERGY_RATIO
