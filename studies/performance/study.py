@@ -466,7 +466,7 @@ import numpy as np
 import meshfree
 from meshfree.results import reset_rss_high_water
 def scene_at(h):
-    return meshfree.Scene.from_toml({path!r}).with_overrides(spacing=h)
+    return meshfree.Scene.from_toml({path!r}).with_overrides(spacing=h, **{overrides!r})
 scene, small = scene_at({h!r}), scene_at({warm_h!r})
 meshfree.solve(small)                          # warm-up at a small size: imports, PETSc initialisation
 def reference(n=3):                            # the small solve again: this process's speed of the moment
@@ -499,7 +499,8 @@ print(json.dumps({{"timings": median(runs[1:]), "timings_first": runs[0], **stat
 """
 
 
-def bench_scaling(spacings, bench, scene=CANTILEVER, max_repeated_dofs=20000, warmup_spacing=1.0):
+def bench_scaling(spacings, bench, scene=CANTILEVER, max_repeated_dofs=20000, warmup_spacing=1.0, overrides=None,
+                  tag=""):
     """Cost per DOF of one EFGM solve of the scene file ``scene`` at each spacing, everything included,
     each size in its own process. Every process
     first solves the problem once at ``warmup_spacing`` (small), so that one-time costs (imports, PETSc
@@ -512,7 +513,8 @@ def bench_scaling(spacings, bench, scene=CANTILEVER, max_repeated_dofs=20000, wa
     be divided by its own process's reference, a ratio measured in one process, which the host's speed
     drift between processes (minutes apart) does not move. It times it 3 times after them too
     (``total_after``, recorded, not used): after a 1.2e6-DOF solve the small one ran up to 30 % slower in
-    the same process, which would flatter the large sizes."""
+    the same process, which would flatter the large sizes. ``overrides`` (scene keys, e.g.
+    ``{"solver__method": "cg"}``) apply to every solve of the process; ``tag`` marks its benchmark cases."""
     out = []
     scene = Path(scene) if Path(scene).is_absolute() else REPO / scene
     name = meshfree.Scene.from_toml(scene).name
@@ -520,13 +522,14 @@ def bench_scaling(spacings, bench, scene=CANTILEVER, max_repeated_dofs=20000, wa
         at = meshfree.Scene.from_toml(scene).with_overrides(spacing=h)
         dofs = len(at.node_positions()) * at.dim
         reps = bench.repeats_for(dofs) if dofs > max_repeated_dofs else bench.repeats
-        code = WORKER.format(path=str(scene), h=float(h), warm_h=float(warmup_spacing), reps=reps, budget=20.0)
+        code = WORKER.format(path=str(scene), h=float(h), warm_h=float(warmup_spacing), reps=reps, budget=20.0,
+                             overrides=dict(overrides or {}))
         proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True)
         if proc.returncode != 0:
             out.append({"spacing": h, "error": proc.stderr.strip().splitlines()[-1:]})
             continue
         rec = json.loads(proc.stdout.strip().splitlines()[-1])
-        case = f"scaling_{name}_h{h:g}"
+        case = f"scaling_{name}{tag}_h{h:g}"
         for suffix, key, n in (("", "timings", rec["repeats"]), ("_first", "timings_first", 1)):
             for phase, sec in rec[key].items():
                 bench.add(case + suffix, "efgm", rec["n_nodes"], rec["dofs"], rec["nnz"], phase, sec, n)
@@ -536,6 +539,19 @@ def bench_scaling(spacings, bench, scene=CANTILEVER, max_repeated_dofs=20000, wa
         rec["reference_us_per_dof"] = 1e6 * rec["reference"]["total"] / rec["reference"]["dofs"]
         out.append(rec)
     return out
+
+
+def bench_scaling_one_solver(scaling, spacings, bench, scene, warmup_spacing, method="cg"):
+    """The 3D cost per DOF with one solver at every size: the sizes of ``scaling`` (a bench_scaling run
+    with the default "auto" policy) whose solve did not run ``method`` again with ``solver.method`` =
+    ``method`` (CG + aggregation, what "auto" picks from AMG_TRY_NNZ_3D nonzeros), the others as they
+    were. "auto" picks MUMPS where it is faster, so the smallest sizes cost less per DOF than CG would
+    make them; this separates the scaling of one algorithm from that choice. Reported, not judged."""
+    ran = {r["spacing"]: r for r in scaling if "error" not in r}
+    redo = [h for h in spacings if h in ran and not ran[h]["solver"]["solver"].startswith(method)]
+    again = {r["spacing"]: r for r in bench_scaling(redo, bench, scene, warmup_spacing=warmup_spacing,
+                                                     overrides={"solver__method": method}, tag=f"_{method}")}
+    return [again.get(h, ran.get(h)) for h in spacings if h in again or h in ran]
 
 
 def flatness(scaling, key="us_per_dof"):
@@ -659,7 +675,8 @@ def ratio_table(summary):
     for name, s in summary["solvers"].items():
         lines.append(f"{name:<22}" + "".join(f"{s[k]['seconds']:>19.3f}s" if k in s else f"{'-':>20}"
                                              for k in SOLVER_COLUMNS))
-    for key, title in (("scaling", "cost per DOF, 2D cantilever"), ("scaling_3d", "cost per DOF, 3D cantilever")):
+    for key, title in (("scaling", "cost per DOF, 2D cantilever"), ("scaling_3d", "cost per DOF, 3D cantilever"),
+                       ("scaling_3d_cg", "3D, CG at every size")):
         if key not in summary:
             continue
         lines += ["", f"{title:<28}{'nodes':>9}{'dofs':>9}{'us/dof total':>14}{'(first)':>9}{'(ref)':>8}"
@@ -740,6 +757,12 @@ def targets(summary):
                          f"over {lo} to {hi} nodes" + ("" if covered else ", short of the target's range"),
                          None if suffix else ((f["plus_minus_percent"] <= 30) if covered
                                               else (False if f["plus_minus_percent"] > 30 else None))))
+    f = summary.get("scaling_3d_cg_flatness")
+    if f:
+        rows.append(("cost per DOF, 3D, CG + aggregation at every size (\"auto\" picks MUMPS where it is faster; "
+                     "repeated solves; reported)",
+                     f"{f['min_us_per_dof']:.0f} to {f['max_us_per_dof']:.0f} us/DOF (+-{f['plus_minus_percent']:.0f} %; "
+                     f"+-{f['normalised_plus_minus_percent']:.0f} % relative to each process's reference solve)", None))
     big = [r for r in summary.get("scaling", []) if "error" not in r and r["n_nodes"] >= 900_000]
     if big:
         rows.append(("1e6-node 2D solve fits in 16 GB", f"{big[-1]['n_nodes']} nodes: {big[-1]['peak_rss_mb'] / 1024:.1f} GB peak",
@@ -944,6 +967,11 @@ What is measured:
   times the small solve 3 times before its runs, and the spreads are also given for the cost per DOF
   divided by that reference, a ratio measured within one process. (The same small solve after the runs
   is recorded as `reference.total_after` but not used: after a large solve it ran up to 30 % slower.)
+  In 3D the solver policy ("auto") picks MUMPS below 4e6 nonzeros, where it is faster than CG, so the
+  smallest sizes cost less per DOF than the one algorithm the large sizes run would make them; the
+  row "3D, CG + aggregation at every size" solves those sizes again with `solver.method = "cg"` (the
+  others are the same runs) to show the spread of one algorithm. It is reported, not judged: the
+  target stays on what a user gets by default.
 
 Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and the figure):
 {growth_2d}
@@ -1138,6 +1166,9 @@ def _run(args, cfg, q, threads):
         ("scaling_3d", lambda: bench_scaling(q.get("scaling_3d_spacings", cfg["scaling_3d"]["spacings"]), bench,
                                              cfg["scaling_3d"]["scene"],
                                              warmup_spacing=cfg["scaling_3d"]["warmup_spacing"])),
+        ("scaling_3d_cg", lambda: bench_scaling_one_solver(
+            summary["scaling_3d"], q.get("scaling_3d_spacings", cfg["scaling_3d"]["spacings"]), bench,
+            cfg["scaling_3d"]["scene"], cfg["scaling_3d"]["warmup_spacing"])),
         ("kalman", lambda: bench_kalman(bench)),
     ]
     progress = tqdm(sections, desc="performance", unit="section", file=sys.stderr)
