@@ -1379,16 +1379,18 @@ def has_nitsche(scene):
 
 def check_zero_energy(model, v):
     """The :func:`zero_energy_ratio` of ``v``, the softest mode of the system K + K^b (None if no direct
-    solve found it: CG solves), in the stiffness K alone; raises NumericalError below ZERO_ENERGY_RATIO -
-    zero-energy modes beyond the rigid-body motions, which the quadrature under-integrates."""
+    solve found it: CG solves), in the stiffness K alone; raises NumericalError below the scene's
+    ``solver.zero_energy_ratio`` (default ZERO_ENERGY_RATIO; 0: never) - zero-energy modes beyond the
+    rigid-body motions, which the quadrature under-integrates."""
     if v is None:
         return None
     ratio = zero_energy_ratio(float(v @ (model.K @ v)), model.K, v, model.nodes.shape[1])
-    if ratio < ZERO_ENERGY_RATIO:
+    limit = model.scene.solver["zero_energy_ratio"]
+    if ratio < limit:
         q = model.scene.discretization["efgm"]["quadrature"]
         raise NumericalError(
             f"the stiffness matrix has a zero-energy mode (strain / difference energy {ratio:.2g} < "
-            f"{ZERO_ENERGY_RATIO:g}): the quadrature ({len(model.quadrature[1])} points for {model.n_nodes} nodes, "
+            f"solver.zero_energy_ratio = {limit:g}): the quadrature ({len(model.quadrature[1])} points for {model.n_nodes} nodes, "
             f"order {q['order']!r}, cells {q['cells']!r}) under-integrates K where it has fewer points than the "
             "nodes need (too low an order, or nodes clustered within a cell); raise "
             "discretization.efgm.quadrature.order or .cells")
@@ -1400,12 +1402,13 @@ def solve(scene, **overrides):
     model = discretize(scene, **overrides)
     timer = model.timer
     with timer.phase("solve"), model.system_in_place() as (A, b):
-        ran, soft = {}, {}
+        ran = {}
+        soft = {} if model.scene.solver["zero_energy_ratio"] > 0 else None
         U, lam = solve_linear(A, b, model.G, model.g, model.scene.solver["method"], model.scene.solver["tolerance"],
                               nodes=model.nodes, info=ran, definite=True, definite_small=has_nitsche(model.scene),
                               soft_mode=soft)
     with timer.phase("solve"):                         # K is itself again
-        ratio = check_zero_energy(model, soft.get("vector"))
+        ratio = check_zero_energy(model, None if soft is None else soft.get("vector"))
     with timer.phase("post"):
         stats = dict(model.stats)
         stats["zero_energy_ratio"] = ratio

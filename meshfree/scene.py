@@ -180,10 +180,14 @@ class Scene:
         self._parse_dynamics(rd, raw)
         self._parse_discretization(rd, raw)
         solver = rd.table(raw, "solver", "solver")
-        rd.no_unknown(solver, {"method", "tolerance"}, "solver")
+        rd.no_unknown(solver, {"method", "tolerance", "zero_energy_ratio"}, "solver")
         self.solver = {"method": rd.get(solver, "method", "solver", "string", default="auto",
                                         choices=("auto", "direct", "cg")),
-                       "tolerance": rd.get(solver, "tolerance", "solver", "positive", default=1e-10)}
+                       "tolerance": rd.get(solver, "tolerance", "solver", "positive", default=1e-10),
+                       # EFGM: the threshold of meshfree.efgm.check_zero_energy (0 turns the check off)
+                       "zero_energy_ratio": rd.get(solver, "zero_energy_ratio", "solver", "number", default=1e-9)}
+        if self.solver["zero_energy_ratio"] < 0:
+            rd.fail("solver.zero_energy_ratio", "must be >= 0 (0 turns the check off)")
 
     def _parse_geometry(self, rd, raw):
         g = rd.table(raw, "geometry", "geometry", required=True)

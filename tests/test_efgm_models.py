@@ -457,6 +457,10 @@ def test_under_integrated_stiffness_is_detected_not_solved():
         efgm.solve(base.with_overrides(spacing=0.25, quadrature_order=1))
     ok = efgm.solve(base.with_overrides(spacing=0.25))
     assert 2e-3 < ok.stats["zero_energy_ratio"] < 1e-2
+    off = efgm.solve(base.with_overrides(spacing=0.25, quadrature_order=1, solver__zero_energy_ratio=0))
+    assert off.stats["zero_energy_ratio"] is None                  # the check turned off: solved, unchecked
+    with pytest.raises(meshfree.SceneError, match="solver.zero_energy_ratio"):
+        base.with_overrides(solver__zero_energy_ratio=-1.0)
     ratios = {}
     for order in (1, 2):
         m = efgm.discretize(base.with_overrides(spacing=0.25, quadrature_order=order))
