@@ -857,7 +857,9 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None, inf
 # slenderness (D = 3: 3.9e-4, D = 1.2: 6.0e-5 at L = 48) and with 1 - 2 nu in plane strain (nu = 0.4999:
 # 6.4e-6, 0.499999: 2.5e-7; the 3D block at 0.4999: 3.3e-6). One Gauss point per cell on the 3D block:
 # 8.9e-11 at h = 0.25 and 5.1e-12 at h = 0.125, which MUMPS solves with a relative residual ~1e-11 and
-# nothing else notices. ZERO_ENERGY_RATIO sits between: a beam of aspect ratio ~1e4 passes.
+# nothing else notices. ZERO_ENERGY_RATIO sits between: a beam of aspect ratio ~1e4 passes. Two steps:
+# after one, the block at h = 0.2 with one point per cell still reads 1.6e-9 (4.4e-11 after two, 4.1e-11
+# after three); a properly integrated system's ratio only falls towards its converged value with steps.
 ZERO_ENERGY_RATIO = 1e-9
 SOFT_MODE_STEPS = 2
 SOFT_MODE_SEED = 20261221
@@ -882,14 +884,20 @@ def zero_energy_ratio(energy, K, v, dim):
     1/2 sum_rc |K_rc| (v_r - v_c')^2 over K's entries (c' the dof of column c's node with row r's
     component): of order 1e-3 for the smooth softest mode of a properly integrated cantilever, at
     rounding level for a zero-energy mode of an under-integrated K (see ZERO_ENERGY_RATIO)."""
+    # expanded per component j: sum_rc |K_rc| (v_r^2 - 2 v_r V_cj + V_cj^2) over the rows r of component
+    # j (V the nodal values, (n_nodes, dim); V_cj the value of column c's node), all terms from one
+    # product of |K| with 1 + 2 dim columns (2.5x faster than differences entry by entry; the same to 1e-13)
     K = K.tocsr()
-    spread, step = 0.0, max(1, (1 << 21) * K.shape[0] // max(K.nnz, 1))   # ~2e6 entries at a time
-    for start in range(0, K.shape[0], step):
-        lo, hi = K.indptr[start], K.indptr[min(start + step, K.shape[0])]
-        rows = np.repeat(np.arange(start, min(start + step, K.shape[0])), np.diff(K.indptr[start:start + step + 1]))
-        cols = K.indices[lo:hi]
-        diff = v[rows] - v[cols - cols % dim + rows % dim]
-        spread += 0.5 * float(np.dot(np.abs(K.data[lo:hi]), diff * diff))
+    W = sp.csr_matrix((np.abs(K.data), K.indices, K.indptr), shape=K.shape)
+    V = np.asarray(v, dtype=float).reshape(-1, dim)
+    X = np.empty((K.shape[0], 1 + 2 * dim))
+    X[:, 0] = 1.0
+    for j in range(dim):
+        X[:, 1 + j] = np.repeat(V[:, j], dim)
+        X[:, 1 + dim + j] = np.repeat(V[:, j] ** 2, dim)
+    Y = (W @ X).reshape(-1, dim, 1 + 2 * dim)
+    spread = 0.5 * sum(float(np.sum(V[:, j] ** 2 * Y[:, j, 0] - 2.0 * V[:, j] * Y[:, j, 1 + j] + Y[:, j, 1 + dim + j]))
+                       for j in range(dim))
     return float(energy) / spread if spread > 0 else np.inf
 
 

@@ -280,6 +280,33 @@ def bench_solvers(spacings, bench, splu_max):
     return out
 
 
+def bench_zero_energy_check(spacings, bench):
+    """What the zero-energy check costs (:func:`meshfree.efgm.check_zero_energy`: two inverse-iteration
+    steps with the direct solve's factorisation and the difference energy over K's entries): the solve
+    phase of meshfree.solve on the cantilever with the check (default) and without
+    (``solver.zero_energy_ratio = 0``), interleaved in one run; medians."""
+    out = {}
+    for h in spacings:
+        scenes = {"checked": cantilever(h), "unchecked": cantilever(h).with_overrides(solver__zero_energy_ratio=0)}
+        phase = {k: [] for k in scenes}
+
+        def run(k):
+            r = meshfree.solve(scenes[k])
+            phase[k].append(r.stats["timings"]["solve"])
+            return r
+        timed = bench.time_interleaved({k: (lambda k=k: run(k)) for k in scenes})
+        r = timed["checked"][2]
+        sec = {k: float(np.median(v[1:])) for k, v in phase.items()}      # the warm-up run left out
+        for k, v in sec.items():
+            bench.add(f"zero_energy_check_h{h:g}", "efgm", r.stats["n_nodes"], r.stats["dofs"], r.stats["nnz"],
+                      f"solve_{k}", v, len(phase[k]) - 1)
+        out[f"h={h:g}"] = {"dofs": r.stats["dofs"], "solver": r.stats["solver"]["solver"],
+                           "ratio": r.stats["zero_energy_ratio"], "solve_checked_s": sec["checked"],
+                           "solve_unchecked_s": sec["unchecked"],
+                           "overhead_percent": 100 * (sec["checked"] / sec["unchecked"] - 1)}
+    return out
+
+
 # ----------------------------------------------------------------------------- time to accuracy
 class CantileverErrors:
     def __init__(self):
@@ -697,6 +724,12 @@ def ratio_table(summary):
                              f"max/min {f['max_over_min']:.2f} (+-{f['plus_minus_percent']:.0f} %); divided by "
                              f"the process's reference solve: max/min {f['normalised_max_over_min']:.2f} "
                              f"(+-{f['normalised_plus_minus_percent']:.0f} %)")
+    z = summary.get("zero_energy_check")
+    if z:
+        lines += ["", "zero-energy check (solve phase of meshfree.solve, cantilever): checked / unchecked"]
+        for name, c in z.items():
+            lines.append(f"  {name:<10}{c['dofs']:>8} dofs  {c['solve_checked_s']:.3f} s / {c['solve_unchecked_s']:.3f} s "
+                         f"({c['overhead_percent']:+.0f} %; {c['solver']}, ratio {c['ratio']:.2g})")
     m = summary.get("memory_touch")
     if m:
         lines += ["", f"memory write rate of this machine: new to a process {m['fresh_gb_per_s']:.2f} GB/s, "
@@ -1158,6 +1191,8 @@ def _run(args, cfg, q, threads):
                                             threads)),
         ("solvers", lambda: bench_solvers(q.get("solver_spacings", cfg["solvers"]["spacings"]), bench,
                                           cfg["solvers"]["splu_max_dofs"])),
+        ("zero_energy_check", lambda: bench_zero_energy_check(q.get("solver_spacings", cfg["solvers"]["spacings"]),
+                                                              bench)),
         ("accuracy", lambda: bench_accuracy(cfg, bench, q.get("efgm_spacings", cfg["accuracy"]["efgm_spacings"]),
                                             q.get("fem_spacings", cfg["accuracy"]["fem_spacings"]))),
         ("problems", lambda: bench_problems(cfg["problems"], bench, args.quick)),
