@@ -814,7 +814,8 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None, inf
         factor = {}
         iterate = None
         if soft_mode is not None:
-            iterate = lambda solve: soft_mode.update(vector=softest_mode(solve, n, S.shape[0]))  # noqa: E731
+            def iterate(solve):
+                soft_mode["vector"] = softest_mode(solve, n, S.shape[0])
         x = _mumps_solve(S, rhs, factor, iterate=iterate) if S.shape[0] >= PETSC_MIN_SIZE else None
         ran.update(solver="mumps", iterations=0)
         # the saddle point of a positive definite A has one negative eigenvalue per multiplier
@@ -896,8 +897,8 @@ def zero_energy_ratio(energy, K, v, dim):
         X[:, 1 + j] = np.repeat(V[:, j], dim)
         X[:, 1 + dim + j] = np.repeat(V[:, j] ** 2, dim)
     Y = (W @ X).reshape(-1, dim, 1 + 2 * dim)
-    spread = 0.5 * sum(float(np.sum(V[:, j] ** 2 * Y[:, j, 0] - 2.0 * V[:, j] * Y[:, j, 1 + j] + Y[:, j, 1 + dim + j]))
-                       for j in range(dim))
+    spread = 0.5 * sum(float(np.sum(V[:, j] ** 2 * Y[:, j, 0] - 2.0 * V[:, j] * Y[:, j, 1 + j]
+                                    + Y[:, j, 1 + dim + j])) for j in range(dim))
     return float(energy) / spread if spread > 0 else np.inf
 
 
@@ -1398,9 +1399,9 @@ def check_zero_energy(model, v):
         q = model.scene.discretization["efgm"]["quadrature"]
         raise NumericalError(
             f"the stiffness matrix has a zero-energy mode (strain / difference energy {ratio:.2g} < "
-            f"solver.zero_energy_ratio = {limit:g}): the quadrature ({len(model.quadrature[1])} points for {model.n_nodes} nodes, "
-            f"order {q['order']!r}, cells {q['cells']!r}) under-integrates K where it has fewer points than the "
-            "nodes need (too low an order, or nodes clustered within a cell); raise "
+            f"solver.zero_energy_ratio = {limit:g}): the quadrature ({len(model.quadrature[1])} points for "
+            f"{model.n_nodes} nodes, order {q['order']!r}, cells {q['cells']!r}) under-integrates K where it has "
+            "fewer points than the nodes need (too low an order, or nodes clustered within a cell); raise "
             "discretization.efgm.quadrature.order or .cells")
     return ratio
 

@@ -479,12 +479,17 @@ def test_zero_energy_ratio_is_mesh_independent_and_small_systems_are_checked_by_
     raised, the same system through SuperLU gives the same ratio to 1e-6 (the same inverse iteration,
     another factorisation)."""
     from meshfree import efgm
-    from scenes import cantilever
+    from scenes import cantilever, with_constraint_method
     hs, ratios = [2.0, 1.0, 0.5], []
     for h in hs:
         ratios.append(efgm.solve(cantilever(spacing=h)).stats["zero_energy_ratio"])
     slope = np.polyfit(np.log(hs), np.log(ratios), 1)[0]
     assert abs(slope) < 0.1 and min(ratios) > 1e-3, ratios
+    # the constraint method does not enter: the softest mode of K + K^b, or of K on the multipliers'
+    # constrained space, is the same bending mode (measured 6.278e-3 / 6.279e-3 / 6.280e-3 at h = 1)
+    by = {m: efgm.solve(with_constraint_method(cantilever(spacing=1.0), m)).stats["zero_energy_ratio"]
+          for m in ("penalty", "lagrange", "nitsche")}
+    assert max(by.values()) < 1.01 * min(by.values()), by
     monkeypatch.setattr(efgm, "PETSC_MIN_SIZE", 10 ** 9)
     r = efgm.solve(cantilever(spacing=0.5))
     assert r.stats["solver"]["solver"] == "superlu"

@@ -794,8 +794,9 @@ def targets(summary):
     if f:
         rows.append(("cost per DOF, 3D, CG + aggregation at every size (\"auto\" picks MUMPS where it is faster; "
                      "repeated solves; reported)",
-                     f"{f['min_us_per_dof']:.0f} to {f['max_us_per_dof']:.0f} us/DOF (+-{f['plus_minus_percent']:.0f} %; "
-                     f"+-{f['normalised_plus_minus_percent']:.0f} % relative to each process's reference solve)", None))
+                     f"{f['min_us_per_dof']:.0f} to {f['max_us_per_dof']:.0f} us/DOF "
+                     f"(+-{f['plus_minus_percent']:.0f} %; +-{f['normalised_plus_minus_percent']:.0f} % relative to "
+                     "each process's reference solve)", None))
     big = [r for r in summary.get("scaling", []) if "error" not in r and r["n_nodes"] >= 900_000]
     if big:
         rows.append(("1e6-node 2D solve fits in 16 GB", f"{big[-1]['n_nodes']} nodes: {big[-1]['peak_rss_mb'] / 1024:.1f} GB peak",
