@@ -572,8 +572,7 @@ def bench_scaling_one_solver(scaling, spacings, bench, scene, warmup_spacing, me
     """The 3D cost per DOF with one solver at every size: the sizes of ``scaling`` (a bench_scaling run
     with the default "auto" policy) whose solve did not run ``method`` again with ``solver.method`` =
     ``method`` (CG + aggregation, what "auto" picks from AMG_TRY_NNZ_3D nonzeros), the others as they
-    were. "auto" picks MUMPS where it is faster, so the smallest sizes cost less per DOF than CG would
-    make them; this separates the scaling of one algorithm from that choice. Reported, not judged."""
+    were: the scaling of one algorithm, apart from the policy's switch of solver. Reported, not judged."""
     ran = {r["spacing"]: r for r in scaling if "error" not in r}
     redo = [h for h in spacings if h in ran and not ran[h]["solver"]["solver"].startswith(method)]
     again = {r["spacing"]: r for r in bench_scaling(redo, bench, scene, warmup_spacing=warmup_spacing,
@@ -792,7 +791,7 @@ def targets(summary):
                                               else (False if f["plus_minus_percent"] > 30 else None))))
     f = summary.get("scaling_3d_cg_flatness")
     if f:
-        rows.append(("cost per DOF, 3D, CG + aggregation at every size (\"auto\" picks MUMPS where it is faster; "
+        rows.append(("cost per DOF, 3D, CG + aggregation at every size (\"auto\" picks MUMPS below 4e6 nonzeros; "
                      "repeated solves; reported)",
                      f"{f['min_us_per_dof']:.0f} to {f['max_us_per_dof']:.0f} us/DOF "
                      f"(+-{f['plus_minus_percent']:.0f} %; +-{f['normalised_plus_minus_percent']:.0f} % relative to "
@@ -1001,11 +1000,12 @@ What is measured:
   times the small solve 3 times before its runs, and the spreads are also given for the cost per DOF
   divided by that reference, a ratio measured within one process. (The same small solve after the runs
   is recorded as `reference.total_after` but not used: after a large solve it ran up to 30 % slower.)
-  In 3D the solver policy ("auto") picks MUMPS below 4e6 nonzeros, where it is faster than CG, so the
-  smallest sizes cost less per DOF than the one algorithm the large sizes run would make them; the
-  row "3D, CG + aggregation at every size" solves those sizes again with `solver.method = "cg"` (the
-  others are the same runs) to show the spread of one algorithm. It is reported, not judged: the
-  target stays on what a user gets by default.
+  In 3D the solver policy ("auto") picks MUMPS below 4e6 nonzeros, where MUMPS and CG + aggregation
+  were measured to tie (the block at 1.6e6 nonzeros: 0.26 / 0.44 s on 2026-12-21 in one session, 0.32 /
+  0.28 s in the next, one process each: the host decides), so the smallest size runs another algorithm
+  than the rest; the row "3D, CG + aggregation at every size" solves those sizes again with
+  `solver.method = "cg"` (the others are the same runs) to show the spread of one algorithm. It is
+  reported, not judged: the target stays on what a user gets by default.
 
 Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and the figure):
 {growth_2d}
