@@ -17,7 +17,7 @@ import scipy.sparse.linalg as spla
 from . import aggregation, mls
 from .errors import NumericalError, SceneError, SingularMomentError
 from .materials import n_voigt
-from .quadrature import background_cells
+from .quadrature import background_cells, grid_cells, piecewise_edges, tensor_rule
 from .results import PhaseTimer, Result, peak_rss_mb
 
 
@@ -548,6 +548,8 @@ def interface_quadrature(scene):
     if scene.discretization["efgm"]["interface"] == "none":
         return None
     dom = scene.domain
+    if not hasattr(dom, "interface_quadrature"):           # an analytic rectangle or box with box regions
+        return box_interface_quadrature(scene, boundary_order(scene))
     labels = scene.region_index(dom.vertices[dom.cells].mean(axis=1))
     return dom.interface_quadrature(labels, boundary_order(scene))
 
@@ -592,10 +594,66 @@ def domain_quadrature(scene, nodes):
     if hasattr(scene.domain, "cell_quadrature"):          # gmsh meshes integrate on their cells
         order = 3 if q["order"] == "paper" else q["order"]
         return scene.domain.cell_quadrature(order)
+    planes = region_planes(scene) if scene.discretization["efgm"]["interface"] != "none" else None
     if q["scheme"] == "conforming":
         order = 4 if q["order"] == "paper" else q["order"]
-        return scene.domain.conforming_quadrature(h, order)
-    return background_cells(scene.domain, nodes, q["cells"], q["order"])
+        if planes is None:
+            return scene.domain.conforming_quadrature(h, order)
+        return scene.domain.conforming_quadrature(h, order, planes=planes)
+    return background_cells(scene.domain, nodes, q["cells"], q["order"], planes=planes)
+
+
+def region_planes(scene):
+    """Per axis, the coordinates of the region boxes' faces strictly inside the domain's bounding box
+    (sorted): where the region of a point can change on an analytic geometry, whose regions are boxes
+    in priority order."""
+    lo, hi = scene.domain.bbox
+    planes = [set() for _ in range(scene.dim)]
+    for r in scene.regions:
+        if r["box"] is not None:
+            for k in range(scene.dim):
+                planes[k].update(float(c) for c in r["box"][k] if lo[k] < c < hi[k])
+    return [np.array(sorted(p)) for p in planes]
+
+
+def box_interface_quadrature(scene, order):
+    """Gauss points on the interfaces between the box regions of an analytic rectangle or box, in the
+    layout of :func:`interface_quadrature`: on every plane of :func:`region_planes`, the tiles of the
+    grid cut at all the planes (and divided to about h) whose two sides lie in different regions (the
+    region is constant on each side of a tile, since it changes only at the planes)."""
+    dim, h = scene.dim, scene.discretization["spacing"]
+    lo, hi = scene.domain.bbox
+    planes = region_planes(scene)
+    eps = 1e-6 * h
+    ref, rw = tensor_rule(order, dim - 1)
+    out = [[] for _ in range(4)]
+    for k in range(dim):
+        others = [a for a in range(dim) if a != k]
+        tile_lo, tile_size = grid_cells([piecewise_edges(lo[a], hi[a], h, planes[a]) for a in others])
+        for c in planes[k]:
+            centre = np.empty((len(tile_lo), dim))
+            centre[:, others] = tile_lo + 0.5 * tile_size
+            centre[:, k] = c
+            below, above = centre.copy(), centre.copy()
+            below[:, k] -= eps
+            above[:, k] += eps
+            la, lb = scene.region_index(below), scene.region_index(above)
+            keep = (la != lb) & scene.domain.contains(below) & scene.domain.contains(above)
+            if not keep.any():
+                continue
+            q = (tile_lo[keep][:, None, :] + ref[None] * tile_size[keep][:, None, :]).reshape(-1, dim - 1)
+            pts = np.empty((len(q), dim))
+            pts[:, others] = q
+            pts[:, k] = c
+            normal = np.zeros((int(keep.sum()), dim))
+            normal[:, k] = np.where(la[keep] < lb[keep], 1.0, -1.0)       # from the smaller label's side
+            sides = np.sort(np.stack([la[keep], lb[keep]], 1), axis=1)
+            for lst, arr in zip(out, (pts, (rw[None] * np.prod(tile_size[keep], axis=1)[:, None]).reshape(-1),
+                                      np.repeat(normal, len(rw), axis=0), np.repeat(sides, len(rw), axis=0))):
+                lst.append(arr)
+    if not out[0]:
+        return np.zeros((0, dim)), np.zeros(0), np.zeros((0, dim)), np.zeros((0, 2), dtype=np.int64)
+    return tuple(np.concatenate(lst) for lst in out)
 
 
 def check_quadrature_count(scene, n_nodes, n_points):

@@ -473,8 +473,9 @@ class Scene:
         if not efgm["visibility"]:
             rd.fail(key, "needs visibility = true: without it both sides of a material interface share one "
                          "approximation, which has no jump to couple")
-        if not hasattr(self.domain, "interface_quadrature"):
-            rd.fail(key, "needs a gmsh geometry: the interfaces are the mesh facets between cells of two regions")
+        if not hasattr(self.domain, "interface_quadrature") and self.geometry["kind"] not in ("rectangle", "box"):
+            rd.fail(key, "needs a gmsh geometry (the interfaces are then the mesh facets between cells of two "
+                         "regions) or a rectangle / box with box regions")
         if len(self.materials) < 2:
             rd.fail(key, "needs at least two regions with their own materials")
 

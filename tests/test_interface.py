@@ -163,15 +163,87 @@ def test_interface_errors_name_the_key(overrides, message):
     assert info.value.key.startswith("discretization.efgm.interface") and message in str(info.value)
 
 
-def test_interface_needs_a_gmsh_geometry():
+def plate_scene(dim=2, h=0.25, split=1.0, interface="nitsche", scheme="background", **efgm):
+    """The layers of the patch test on an analytic rectangle [0, 2] x [0, 1] (or box [0, 1] x [0, 0.5]^2,
+    split = 0.5) with a box region "soft" below x = split and the stiff rest ("all"): u_x = 0 on the
+    left, traction S on the right, u_y (u_z) = 0 on the other sides."""
+    if dim == 2:
+        geo = {"kind": "rectangle", "origin": [0.0, 0.0], "size": [2.0, 1.0]}
+        box, names = [[0.0, split], [0.0, 1.0]], ("left", "right", ("bottom", 1), ("top", 1))
+    else:
+        geo = {"kind": "box", "origin": [0.0, 0.0, 0.0], "size": [1.0, 0.5, 0.5]}
+        box = [[0.0, split], [0.0, 0.5], [0.0, 0.5]]
+        names = ("xmin", "xmax", ("ymin", 1), ("ymax", 1), ("zmin", 2), ("zmax", 2))
+    value = [S] + [0.0] * (dim - 1)
+    return meshfree.Scene.from_dict({
+        "name": "plate", "dim": dim, **({"plane": "strain"} if dim == 2 else {}), "geometry": geo,
+        "regions": [{"name": "soft", "box": box}],
+        "materials": [{"region": "soft", "model": "isotropic", "E": E["soft"], "nu": NU["soft"]},
+                      {"model": "isotropic", "E": E["stiff"], "nu": NU["stiff"]}],
+        "loads": [{"kind": "traction", "boundary": names[1], "value": value}],
+        "constraints": [{"boundary": names[0], "components": [0]}]
+        + [{"boundary": b, "components": [k]} for b, k in names[2:]],
+        "discretization": {"spacing": h, "efgm": dict({"visibility": interface != "none", "interface": interface,
+                                                       "quadrature": {"scheme": scheme}}, **efgm)}})
+
+
+@pytest.mark.parametrize("dim, h", [(2, 0.3), (3, 0.15)])
+def test_box_region_interface_quadrature_and_cut_cells(dim, h):
+    """On an analytic rectangle / box with a box region, the interface is the region's face inside the
+    domain: x = split, measure 1 (2D) or 0.25 (3D), normals +x from "soft" (region 0) to the rest
+    (region 1 = "all"). The volume cells are cut there (h = 0.3 and 0.15 do not divide the split), so
+    the weights on each side sum to each side's measure to rounding, for the background (paper) and the
+    conforming schemes."""
+    split = 1.0 if dim == 2 else 0.5
+    for scheme in ("background", "conforming"):
+        sc = plate_scene(dim, h, split, scheme=scheme)
+        pts, w, n, sides = interface_quadrature(sc)
+        assert w.sum() == pytest.approx(1.0 if dim == 2 else 0.25, rel=1e-12)
+        assert np.allclose(pts[:, 0], split, atol=1e-14) and np.all(sides == [0, 1])
+        assert np.allclose(n, np.eye(dim)[0], atol=0)
+        from meshfree.efgm import domain_quadrature
+        q, qw = domain_quadrature(sc, sc.node_positions())
+        side = 1.0 if dim == 2 else 0.125
+        assert qw[q[:, 0] < split].sum() == pytest.approx(side, rel=1e-12), scheme
+        assert qw[q[:, 0] > split].sum() == pytest.approx(side, rel=1e-12), scheme
+
+
+@pytest.mark.parametrize("dim, h, bound", [(2, 0.25, 1e-3), (2, 0.3, 1e-3), (3, 0.125, 2e-3)])
+def test_box_region_interface_patch_test(dim, h, bound):
+    """The kinked field across a box region's face is reproduced by visibility + Nitsche on an analytic
+    geometry as on the gmsh layers (measured 2.6e-4 at h = 0.25 and 3.5e-4 at h = 0.3, where no node
+    lies on the interface; 3D 6.0e-5 at h = 0.125), and not without the coupling (shared shape
+    functions: 1.3e-2 to 6.2e-2)."""
+    split = 1.0 if dim == 2 else 0.5
+    coupled = patch_error(plate_scene(dim, h, split), split=split)
+    plain = patch_error(plate_scene(dim, h, split, interface="none"), split=split)
+    assert coupled < bound and plain > 20 * coupled, (coupled, plain)
+
+
+def test_box_region_interface_needs_the_cut_cells(monkeypatch):
+    """At h = 0.25 the paper's background cells straddle x = 1: with the interface rule but uncut cells
+    the patch error is 3.5e-2 (measured), against 2.6e-4 with the cells cut at the plane."""
+    from meshfree import efgm
+    from meshfree.quadrature import background_cells
+    cut = patch_error(plate_scene(2, 0.25))
+    monkeypatch.setattr(efgm, "domain_quadrature",
+                        lambda scene, nodes: background_cells(scene.domain, nodes, "paper", "paper"))
+    uncut = patch_error(plate_scene(2, 0.25))
+    assert cut < 1e-3 and uncut > 30 * cut, (cut, uncut)
+
+
+def test_interface_needs_box_regions_on_a_rectangle_or_box():
+    """An analytic geometry other than a rectangle / box (here an annulus with a box region): SceneError
+    naming discretization.efgm.interface."""
     with pytest.raises(SceneError) as info:
         meshfree.Scene.from_dict({
-            "name": "plate", "dim": 2, "geometry": {"kind": "rectangle", "origin": [0, 0], "size": [2, 1]},
-            "regions": [{"name": "left", "box": [[0, 1], [0, 1]]}],
-            "materials": [{"region": "left", "model": "isotropic", "E": 1.0, "nu": 0.3},
+            "name": "ring", "dim": 2, "geometry": {"kind": "annulus", "center": [0, 0], "inner_radius": 1.0,
+                                                   "outer_radius": 2.0},
+            "regions": [{"name": "right", "box": [[0, 3], [-3, 3]]}],
+            "materials": [{"region": "right", "model": "isotropic", "E": 1.0, "nu": 0.3},
                           {"model": "isotropic", "E": 10.0, "nu": 0.3}],
             "discretization": {"spacing": 0.25, "efgm": {"visibility": True, "interface": "nitsche"}}})
-    assert info.value.key == "discretization.efgm.interface" and "needs a gmsh geometry" in str(info.value)
+    assert info.value.key == "discretization.efgm.interface" and "rectangle / box" in str(info.value)
 
 
 def run_cli(*args):
