@@ -272,6 +272,17 @@ def test_cli_solves_the_example_and_names_a_bad_interface_key(tmp_path):
     assert not (tmp_path / "bad_run").exists()
 
 
+def test_cli_solves_the_box_layers_example(tmp_path):
+    """``mfbench solve examples/two_layers_box.toml`` (the layers on an analytic rectangle, no gmsh):
+    nodal displacements within 1e-3 of the kinked exact field (measured 3.0e-4)."""
+    import meshio
+    p = run_cli("solve", "examples/two_layers_box.toml", "--out", str(tmp_path / "run"))
+    assert p.returncode == 0, p.stderr
+    mesh = meshio.read(tmp_path / "run" / "displacement.vtu")
+    ex = layers_exact(mesh.points[:, :2])
+    assert np.abs(mesh.point_data["displacement"][:, :2] - ex).max() < 1e-3 * np.abs(ex).max()
+
+
 def test_fem_reference_is_exact_on_the_layers():
     """The dolfinx P1 reference on the same mesh (its vertices are the EFGM nodes) holds the kinked
     field in its space: error at rounding level (measured 4e-14)."""
