@@ -648,8 +648,9 @@ def box_interface_quadrature(scene, order):
             normal = np.zeros((int(keep.sum()), dim))
             normal[:, k] = np.where(la[keep] < lb[keep], 1.0, -1.0)       # from the smaller label's side
             sides = np.sort(np.stack([la[keep], lb[keep]], 1), axis=1)
-            for lst, arr in zip(out, (pts, (rw[None] * np.prod(tile_size[keep], axis=1)[:, None]).reshape(-1),
-                                      np.repeat(normal, len(rw), axis=0), np.repeat(sides, len(rw), axis=0))):
+            weights = (rw[None] * np.prod(tile_size[keep], axis=1)[:, None]).reshape(-1)
+            found = (pts, weights, np.repeat(normal, len(rw), axis=0), np.repeat(sides, len(rw), axis=0))
+            for lst, arr in zip(out, found):
                 lst.append(arr)
     if not out[0]:
         return np.zeros((0, dim)), np.zeros(0), np.zeros((0, dim)), np.zeros((0, 2), dtype=np.int64)
