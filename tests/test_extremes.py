@@ -8,7 +8,8 @@ import pytest
 from studies.output import REPO
 
 OUT = REPO / "results" / "_quick" / "extremes"
-SWEEPS = ("penalty", "poisson", "dilation", "min_neighbours", "irregularity", "scale_offset", "snake_tau", "kalman")
+SWEEPS = ("penalty", "poisson", "dilation", "min_neighbours", "quadrature", "irregularity", "scale_offset", "snake_tau",
+          "kalman")
 TEXT = ["method", "backend", "stage", "failure_kind", "reason", "constraint", "basis", "kind", "problem",
         "sweep", "condition", "knob", "tolerance", "lo_limited_by", "hi_limited_by", "example"]
 EXPECTED_FAILURES = {"SingularMomentError", "NumericalError", "divergence", "KalmanError"}
@@ -82,6 +83,20 @@ def test_dilation_without_adaptivity_fails_below_a_limit(tables):
     assert not fixed.loc[2.0, "failed"] and fixed.loc[2.0, "energy_error"] < 0.03      # measured 0.0225
     adaptive = df[(df.method == "efgm_linear_adaptive")].set_index("dilation")
     assert not adaptive.loc[failed.index.min(), "failed"]             # adaptive growth rescues the smallest support
+
+
+def test_quadrature_sweep_names_under_integration(tables):
+    """Quick sweep (cells_x 8, 32; orders 1, 2 on the cantilever's 175 nodes): 8 x 2 cells with 1 or 2 points
+    per direction are below K's rank (16 / 64 points x 3 strains < 347 DOFs) and fail (in discretize, stage
+    "solve" by the study's convention) with the count check's NumericalError; 32 x 8 solve with a zero-energy
+    ratio of ~7e-3 (measured 6.7e-3, 6.8e-3) and an energy error below 0.05."""
+    t = tables["quadrature"]
+    low, high = t[t.cells_x == 8], t[t.cells_x == 32]
+    assert low.failed.all() and (low.stage == "solve").all() and (low.failure_kind == "NumericalError").all()
+    assert low.reason.str.contains("strains").all()
+    assert (~high.failed).all() and high.zero_energy_ratio.between(3e-3, 2e-2).all(), high.zero_energy_ratio
+    assert (high.energy_error < 0.05).all()
+    assert np.allclose(t.points_per_node, t.n_quadrature / 175)
 
 
 def test_volumetric_locking_of_p1(tables):

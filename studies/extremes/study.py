@@ -8,6 +8,8 @@ Sweeps (one CSV and one figure each, in ``results/extremes/``; ``results/_quick/
 * ``poisson``        nu = 0.3 .. 0.4999 in plane strain (volumetric locking), EFGM linear/quadratic, FEM P1/P2;
 * ``dilation``       EFGM support dilation 0.5 .. 6 with adaptive growth off and on;
 * ``min_neighbours`` the adaptive minimum neighbour count;
+* ``quadrature``     EFGM background cells 2 x 1 .. 48 x 12 with 1 .. 3 Gauss points per direction, down to
+  under-integration (zero-energy modes, caught by meshfree.efgm's count and zero-energy checks);
 * ``irregularity``   jittered nodes (up to 0.45 h), graded (clustered) nodes, a node-free hole;
 * ``scale_offset``   the cantilever and a linear patch test scaled by 1e-3 .. 1e3 and translated by up to 1e8;
 * ``snake_tau``      the time step of the elastic GVF snake (studies/snake) up to divergence;
@@ -52,7 +54,8 @@ SNAKE_CONFIG = REPO / "studies" / "snake" / "config.toml"
 KALMAN_CONFIG = REPO / "studies" / "kalman" / "config.toml"
 NA = -1.0                     # "not applicable / not available" in numeric columns
 COND_CAP = 1e300              # condition number of a matrix singular to working precision
-SWEEPS = ("penalty", "poisson", "dilation", "min_neighbours", "irregularity", "scale_offset", "snake_tau", "kalman")
+SWEEPS = ("penalty", "poisson", "dilation", "min_neighbours", "quadrature", "irregularity", "scale_offset",
+          "snake_tau", "kalman")
 # failures a run may legitimately end with; anything else (TypeError, IndexError...) is a bug and propagates
 FAILURES = (SceneError, NumericalError, np.linalg.LinAlgError, ValueError, RuntimeError, ArithmeticError)
 # Worker environment: one BLAS thread (results independent of --jobs) and a fixed string-hash seed:
@@ -67,6 +70,7 @@ COLUMNS = {
     "poisson": ["nu", "degree"] + COMMON,
     "dilation": ["dilation", "basis", "adaptive"] + COMMON,
     "min_neighbours": ["min_neighbours", "dilation"] + COMMON,
+    "quadrature": ["cells_x", "cells_y", "order", "n_quadrature", "points_per_node", "zero_energy_ratio"] + COMMON,
     "irregularity": ["kind", "jitter", "seed", "grading", "hole_radius", "min_node_distance"] + COMMON,
     "scale_offset": ["problem", "scale", "offset"] + COMMON,
     "snake_tau": ["tau", "method", "backend", "failed", "stage", "failure_kind", "reason", "converged",
@@ -255,6 +259,8 @@ def measure(scene, backend_name, exact, error_quadrature, bc_quadrature, max_dof
     model = result.model
     row.update(n_nodes=int(result.stats["n_nodes"]), dofs=int(result.stats["dofs"]),
                mean_neighbours=float(result.stats.get("mean_neighbours", NA)))
+    ratio = result.stats.get("zero_energy_ratio")                 # EFGM direct solves (kept by "quadrature")
+    row["zero_energy_ratio"] = NA if ratio is None else float(ratio)
     row["system_cond"] = system_condition(model, max_dofs)
     if backend_name == "efgm":
         row["moment_cond_max"] = moment_condition_max(model)
@@ -320,6 +326,11 @@ def build_cases(cfg, truth=None):
     for dil in m["dilations"]:
         for mn in m["values"]:
             cases.append({"sweep": "min_neighbours", "backend": "efgm", "dilation": dil, "min_neighbours": mn})
+    qd = cfg["quadrature"]
+    for order in qd["orders"]:
+        for cx in qd["cells_x"]:
+            cases.append({"sweep": "quadrature", "backend": "efgm", "order": order, "cells_x": cx,
+                          "cells_y": max(1, cx // qd["aspect"])})
     ir = cfg["irregularity"]
     variants = (("efgm", True), ("efgm", False), ("fem", None))
     for j in ir["jitter"]:
@@ -391,6 +402,15 @@ def run_min_neighbours(cfg, case):
     scene = cantilever_scene(cfg["cantilever"]["spacing"], efgm=efgm)
     row = {"min_neighbours": case["min_neighbours"], "dilation": case["dilation"],
            "method": f"efgm_dilation_{case['dilation']:g}"}
+    return [dict(row, **measure_cantilever(cfg, scene, "efgm"))]
+
+
+def run_quadrature(cfg, case):
+    cells = [case["cells_x"], case["cells_y"]]
+    scene = cantilever_scene(cfg["cantilever"]["spacing"], efgm={"quadrature": {"cells": cells, "order": case["order"]}})
+    n_q = int(np.prod(cells)) * case["order"] ** 2                 # every cell lies inside the rectangle
+    row = {"cells_x": case["cells_x"], "cells_y": case["cells_y"], "order": case["order"], "n_quadrature": n_q,
+           "points_per_node": n_q / len(scene.node_positions()), "method": f"efgm_order_{case['order']}"}
     return [dict(row, **measure_cantilever(cfg, scene, "efgm"))]
 
 
@@ -502,7 +522,8 @@ def run_kalman(cfg, case):
 
 
 RUNNERS = {"penalty": run_penalty, "poisson": run_poisson, "dilation": run_dilation,
-           "min_neighbours": run_min_neighbours, "irregularity": run_irregularity, "scale_offset": run_scale_offset,
+           "min_neighbours": run_min_neighbours, "quadrature": run_quadrature, "irregularity": run_irregularity,
+           "scale_offset": run_scale_offset,
            "snake_tau": run_snake_tau, "kalman": run_kalman}
 
 
@@ -616,6 +637,9 @@ def ranges_table(tables, cfg):
     m = cfg["min_neighbours"]
     rows += range_rows(tables["min_neighbours"], "min_neighbours", [m["metric"]], lambda k: m["comfortable"],
                        m["tolerance"], m["kind"], sweep="min_neighbours", condition="adaptive")
+    qd = cfg["quadrature"]
+    rows += range_rows(tables["quadrature"], "cells_x", [qd["metric"]], lambda k: qd["comfortable"], qd["tolerance"],
+                       qd["kind"], sweep="quadrature", condition=f"cells_y = cells_x / {qd['aspect']}")
     ir = cfg["irregularity"]
     t = tables["irregularity"]
     for kind, knob, comfortable in (("jitter", "jitter", 0.0), ("graded", "grading", 1.0), ("hole", "hole_radius", 0.0)):
@@ -734,6 +758,19 @@ def figure_dilation(df, out):
     _save(fig, out)
 
 
+def figure_quadrature(df, out):
+    plt = _plt()
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    for ax, y in zip(axes, ("energy_error", "l2_error", "zero_energy_ratio")):
+        _curves(ax, df, "points_per_node", y, "method")
+        ax.set_xlabel("quadrature points per node")
+    axes[2].axhline(1e-9, color="k", ls=":", lw=1, label="solver.zero_energy_ratio")
+    axes[0].legend(fontsize=7)
+    fig.suptitle("EFGM background quadrature from under- to over-integration (x = failed: the count or "
+                 "zero-energy check)", fontsize=10)
+    _save(fig, out)
+
+
 def figure_min_neighbours(df, out):
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
@@ -817,7 +854,7 @@ def figure_kalman(df, out):
 
 
 FIGURES = {"penalty": figure_penalty, "poisson": figure_poisson, "dilation": figure_dilation,
-           "min_neighbours": figure_min_neighbours, "irregularity": figure_irregularity,
+           "min_neighbours": figure_min_neighbours, "quadrature": figure_quadrature, "irregularity": figure_irregularity,
            "scale_offset": figure_scale_offset, "snake_tau": figure_snake, "kalman": figure_kalman}
 
 
@@ -867,15 +904,15 @@ def findings(tables, cfg):
     if len(paper):
         out.append("- poisson at the paper's nu = 0.47: energy error / its value at nu = 0.3: " + ", ".join(
             f"{m} x{paper.energy_error[m] / base.energy_error[m]:.3g}" for m in paper.index if m in base.index) + ".")
-    t = tables["dilation"]
-    for method, d in t.groupby("method", sort=True):
-        bad = d[d.failed]
-        if len(bad):
-            by = "; ".join(f"{k} at dilation {', '.join(f'{v:g}' for v in sorted(g.dilation))}"
-                           for k, g in bad.groupby(bad.stage + " " + bad.failure_kind, sort=True))
-        else:
-            by = "none"
-        out.append(f"- dilation, {method}: failures: {by}.")
+    for sweep, knob in (("dilation", "dilation"), ("quadrature", "cells_x")):
+        for method, d in tables[sweep].groupby("method", sort=True):
+            bad = d[d.failed]
+            if len(bad):
+                by = "; ".join(f"{k} at {knob} {', '.join(f'{v:g}' for v in sorted(g[knob]))}"
+                               for k, g in bad.groupby(bad.stage + " " + bad.failure_kind, sort=True))
+            else:
+                by = "none"
+            out.append(f"- {sweep}, {method}: failures: {by}.")
     t = tables["irregularity"]
     for (kind, method), d in t.groupby(["kind", "method"], sort=True):
         bad = d[d.failed]
@@ -944,7 +981,9 @@ def write_readme(out, tables, ranges, cfg, quick):
         "solution could not be evaluated at the error quadrature points —, evolve, filter), `failure_kind` (the "
         "exception class, or `divergence` for a snake) and `reason` (the message). Detection: `SingularMomentError` "
         "is raised by the MLS moment-matrix check (fewer neighbours than basis functions or cond > limit); "
-        "`NumericalError` by `meshfree.efgm.solve_linear` (singular LU factor, NaN/inf, relative residual > 1e-6); "
+        "`NumericalError` by `meshfree.efgm.solve_linear` (singular LU factor, NaN/inf, relative residual > 1e-6) and "
+        "by the under-integration checks of `meshfree.efgm` (fewer quadrature point-strains than DOFs; a softest mode "
+        "of (near) zero strain energy, `solver.zero_energy_ratio`); "
         "`divergence` is `meshfree.snake.SnakeRun.failure` (NaN or a boundary leaving the image).",
         "- Numeric columns are always finite. **-1 means not applicable / not available** (e.g. the metrics of a failed "
         "run, `alpha_factor` of a non-penalty method, the moment-matrix condition of FEM); every such column is >= 0 "
@@ -971,7 +1010,8 @@ def write_readme(out, tables, ranges, cfg, quick):
         f"{c['poisson']['comfortable']:g}; dilation: energy error <= {c['dilation']['tolerance']:g} x its value at "
         + ", ".join(f"dilation {v:g} ({b})" for b, v in c["dilation"]["comfortable"].items())
         + f"; min_neighbours: energy error <= {c['min_neighbours']['tolerance']:g} x its value at "
-        f"{c['min_neighbours']['comfortable']}; irregularity: energy error (worst seed) <= "
+        f"{c['min_neighbours']['comfortable']}; quadrature: energy error <= {c['quadrature']['tolerance']:g} x its "
+        f"value at cells_x = {c['quadrature']['comfortable']:g}; irregularity: energy error (worst seed) <= "
         f"{c['irregularity']['tolerance']:g} x its value on the regular grid; scale/offset: energy and L2 errors "
         f"within {100 * c['scale_offset']['tolerance']:g} % (+{c['scale_offset']['absolute']:g}) of the same method's "
         "values at scale 1, offset 0 (the problem is invariant, any change is an artefact); snake: converged and "
@@ -995,6 +1035,12 @@ def write_readme(out, tables, ranges, cfg, quick):
         "- poisson: plane strain, exact constraints (EFGM Lagrange, FEM strong Dirichlet) so that only the material "
         f"changes; EFGM quadratic at dilation {cfg['poisson']['quadratic_dilation']:g}.",
         "- dilation / min_neighbours: EFGM linear (and quadratic) basis, penalty 1e3 E/h; `fixed` = adaptive = false.",
+        "- quadrature: EFGM (linear basis, penalty, adaptive supports) on cells_x x cells_x / "
+        f"{cfg['quadrature']['aspect']} background cells with `order` Gauss points per direction (the paper's rule "
+        "gives 26 x 7 cells and ceil(sqrt(m)) + 2 points here); `points_per_node` = points / nodes; "
+        "`zero_energy_ratio` = meshfree.efgm.check_zero_energy's ratio (-1 when the run failed before it). Too "
+        "few points for K's rank fail in discretize (the count check); a rank-complete but marginal rule can "
+        "lose accuracy with a ratio far above the 1e-9 threshold, which only flags (near) zero-energy modes.",
         "- irregularity: `discretization.jitter` (interior nodes, seeds seed + k), graded nodes x = 48 s^g "
         "(explicit node list, 25 x 7), the regular grid without the nodes inside a disk at (24, 0) (the domain stays "
         "the full rectangle); EFGM adaptive on/off, FEM P1 on a Delaunay mesh of exactly the same nodes "
