@@ -17,7 +17,7 @@ import scipy.sparse.linalg as spla
 from . import aggregation, mls
 from .errors import NumericalError, SceneError, SingularMomentError
 from .materials import n_voigt
-from .quadrature import background_cells, grid_cells, piecewise_edges, tensor_rule
+from .quadrature import background_cells, cell_gauss, grid_cells, piecewise_edges
 from .results import PhaseTimer, Result, peak_rss_mb
 
 
@@ -625,7 +625,7 @@ def box_interface_quadrature(scene, order):
     lo, hi = scene.domain.bbox
     planes = region_planes(scene)
     eps = 1e-6 * h
-    ref, rw = tensor_rule(order, dim - 1)
+    per_tile = order ** (dim - 1)
     out = [[] for _ in range(4)]
     for k in range(dim):
         others = [a for a in range(dim) if a != k]
@@ -641,15 +641,14 @@ def box_interface_quadrature(scene, order):
             keep = (la != lb) & scene.domain.contains(below) & scene.domain.contains(above)
             if not keep.any():
                 continue
-            q = (tile_lo[keep][:, None, :] + ref[None] * tile_size[keep][:, None, :]).reshape(-1, dim - 1)
+            q, weights = cell_gauss(tile_lo[keep], tile_size[keep], order)
             pts = np.empty((len(q), dim))
             pts[:, others] = q
             pts[:, k] = c
             normal = np.zeros((int(keep.sum()), dim))
             normal[:, k] = np.where(la[keep] < lb[keep], 1.0, -1.0)       # from the smaller label's side
             sides = np.sort(np.stack([la[keep], lb[keep]], 1), axis=1)
-            weights = (rw[None] * np.prod(tile_size[keep], axis=1)[:, None]).reshape(-1)
-            found = (pts, weights, np.repeat(normal, len(rw), axis=0), np.repeat(sides, len(rw), axis=0))
+            found = (pts, weights, np.repeat(normal, per_tile, axis=0), np.repeat(sides, per_tile, axis=0))
             for lst, arr in zip(out, found):
                 lst.append(arr)
     if not out[0]:

@@ -15,7 +15,7 @@ Every geometry offers, with points first in every array:
 import numpy as np
 
 from .errors import SceneError
-from .quadrature import gauss_legendre, grid_cells, piecewise_edges, tensor_rule
+from .quadrature import cell_gauss, gauss_legendre, grid_cells, piecewise_edges, tensor_rule
 
 
 def build_geometry(spec, dim, source=None):
@@ -125,11 +125,8 @@ class Box(_Geometry):
         """Gauss cells of size about h. ``planes`` (one list of coordinates per axis): the box is first cut
         at them and each piece is divided into cells of about h, so that no cell straddles a plane."""
         if planes is not None and any(len(p) for p in planes):
-            cell_lo, cell_size = grid_cells([piecewise_edges(self.lo[k], self.hi[k], h, planes[k])
-                                             for k in range(self.dim)])
-            ref, rw = tensor_rule(order, self.dim)
-            pts = (cell_lo[:, None, :] + ref[None] * cell_size[:, None, :]).reshape(-1, self.dim)
-            return pts, (rw[None, :] * np.prod(cell_size, axis=1)[:, None]).reshape(-1)
+            return cell_gauss(*grid_cells([piecewise_edges(self.lo[k], self.hi[k], h, planes[k])
+                                           for k in range(self.dim)]), order)
         counts = np.array([_divisions(s, h) for s in self.size])
         size = self.size / counts
         ref, rw = tensor_rule(order, self.dim)

@@ -73,6 +73,15 @@ def grid_cells(edges):
     return lo, size
 
 
+def cell_gauss(cell_lo, cell_size, n):
+    """The n-point-per-direction tensor Gauss rule on every box cell (lower corners, sizes (c, d)):
+    points (c n^d, d), weights (c n^d,), cell by cell."""
+    d = cell_lo.shape[1]
+    ref, rw = tensor_rule(n, d)
+    pts = (cell_lo[:, None, :] + ref[None] * cell_size[:, None, :]).reshape(-1, d)
+    return pts, (rw[None, :] * np.prod(cell_size, axis=1)[:, None]).reshape(-1)
+
+
 def background_cells(domain, nodes, cells="paper", order="paper", planes=None):
     """Background-cell Gauss quadrature over ``domain``.
 
@@ -124,14 +133,13 @@ def _cut_background_cells(domain, nodes, lo, size, counts, order, planes):
 def _cell_rules(domain, cell_lo, cell_size, per_cell, order):
     """Tensor Gauss rules on the cells (lower corners, sizes (c, dim)) holding ``per_cell`` nodes each:
     n_Q = ceil(sqrt(m)) + 2 points per direction ('paper') or ``order``; the points inside the domain."""
-    dim = cell_lo.shape[1]
     n_q = np.ceil(np.sqrt(per_cell)).astype(int) + 2 if order == "paper" else np.full(per_cell.shape, int(order))
     all_pts, all_w = [], []
     for nq in np.unique(n_q):
         sel = np.nonzero(n_q == nq)[0]
-        ref, rw = tensor_rule(nq, dim)
-        all_pts.append((cell_lo[sel, None, :] + ref[None] * cell_size[sel, None, :]).reshape(-1, dim))
-        all_w.append((rw[None, :] * np.prod(cell_size[sel], axis=1)[:, None]).reshape(-1))
+        pts, w = cell_gauss(cell_lo[sel], cell_size[sel], nq)
+        all_pts.append(pts)
+        all_w.append(w)
     pts, w = np.concatenate(all_pts), np.concatenate(all_w)
     inside = domain.contains(pts)
     return pts[inside], w[inside]
