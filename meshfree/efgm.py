@@ -827,7 +827,8 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None, inf
     for "direct" when CG projects more than CG_GIVE_UP_ITERATIONS iterations
     (measured: the direct solve's fill grows with the nonzeros per row, so AMG wins first for EFGM -
     11.5 s vs 13.8 s at 3e5 DOFs, 2.5e7 nonzeros - while MUMPS stays faster for P1 at the same DOFs,
-    2.0 s vs 3.0 s, 5e6 nonzeros); a CG that does not converge falls back to the direct solve.
+    2.0 s vs 3.0 s, 5e6 nonzeros); a CG that does not converge, or stalls (CG_STALL_WINDOW), falls back
+    to the direct solve.
     Raises NumericalError if the solution is not finite or the relative residual exceeds 1e-6
     (an ill-conditioned system, e.g. a penalty far too large), and with ``definite=True`` (A should be
     positive definite) if MUMPS's LDL^T finds more negative pivots than there are multipliers: an
@@ -998,13 +999,26 @@ AMG_MIN_NNZ = 15_000_000
 # (see :func:`give_up_test`): a penalty far stiffer than the default (alpha_factor 1e5 on the block: 140
 # iterations, the residual falling fast and then slowly) gives up after CG_GIVE_UP_START iterations,
 # having spent the AMG setup and those iterations; from AMG_MIN_NNZ_3D on CG runs to convergence (a CG
-# that fails still falls back to the direct solve). studies/performance/solver_3d.py compares GAMG,
-# BoomerAMG, Jacobi and SSOR with MUMPS on the shell.
+# that fails or stalls, CG_STALL_WINDOW, still falls back to the direct solve).
+# studies/performance/solver_3d.py compares GAMG, BoomerAMG, Jacobi and SSOR with MUMPS on the shell.
 AMG_MIN_NNZ_3D = 60_000_000
 AMG_TRY_NNZ_3D = 4_000_000
 CG_GIVE_UP_ITERATIONS = 150
 CG_GIVE_UP_START = 20
 CG_GIVE_UP_WINDOW = 10
+# Every PETSc CG stops as stalled, and falls back to the direct solve, when its smallest residual so far has
+# fallen less than CG_STALL_FACTOR times in the last CG_STALL_WINDOW iterations (instead of running to 2000
+# iterations first). Worst reduction over 200 iterations, measured 2026-12-21 (running minimum of the true
+# residual): converging slowly, 3D block nu = 0.4999 at 1.3e3 / 3.7e3 DOFs 21 / 9.6 (676 / 778 iterations),
+# 2D cantilever nu = 0.4999 (plane strain) 894 (511); stalled, the 3D block with one Gauss point per cell
+# (zero-energy modes; 3.7e3 DOFs) 1.0 (flat from ~100 iterations on), which the rule stops after 247
+# iterations, and the 2D cantilever at nu = 0.499999 1.4 (not converged in 2000), stopped after 1222
+# (its first 200-iteration window below 2x). (The Ritz values of CG's
+# Lanczos process do not tell the two stalls apart: the smallest over the largest reaches 1e-7 on the
+# under-integrated block and 3e-6 at nu = 0.499999, against 3e-4 at nu = 0.4999 - so the stall goes to the
+# direct solve, whose zero-energy check names an under-integrated K.)
+CG_STALL_WINDOW = 200
+CG_STALL_FACTOR = 2.0
 
 
 def rigid_body_modes(nodes):
@@ -1211,19 +1225,23 @@ def set_rigid_body_near_null_space(M, nodes, PETSc, modes=None):
     M.setNearNullSpace(PETSc.NullSpace().create(vectors=vecs))
 
 
-def give_up_test(rtol, max_projected, start=CG_GIVE_UP_START, window=CG_GIVE_UP_WINDOW, dtol=1e4):
+def give_up_test(rtol, max_projected=None, start=CG_GIVE_UP_START, window=CG_GIVE_UP_WINDOW, dtol=1e4,
+                 stall_window=CG_STALL_WINDOW, stall_factor=CG_STALL_FACTOR):
     """A KSP convergence test (petsc4py callback) on the residual norms |r_k| (zero initial guess, so
     |r_0| = |b|): converged when |r_k| <= rtol |r_0|, diverged on NaN/inf, |r_k| > dtol |r_0| or the
-    KSP's maximum iterations, as PETSc's default test; and, from iteration ``start`` on, "diverged" (max
-    iterations) as soon as k plus the iterations left at the rate of the last ``window`` iterations,
+    KSP's maximum iterations, as PETSc's default test; "diverged" (max iterations) when the smallest
+    residual so far has fallen less than ``stall_factor`` times in the last ``stall_window`` iterations
+    (a stalled CG, see CG_STALL_WINDOW); and with ``max_projected``, from iteration ``start`` on, as soon as
+    k plus the iterations left at the rate of the last ``window`` iterations,
     log(rtol |r_0| / |r_k|) / log((|r_k| / |r_{k - window}|)^(1 / window)), exceeds ``max_projected``
     (a stalled residual projects infinitely many)."""
     from petsc4py import PETSc
     R = PETSc.KSP.ConvergedReason
-    norms = []
+    norms, best = [], []
 
     def test(ksp, its, rnorm):
         norms.append(float(rnorm))
+        best.append(min(best[-1], norms[-1]) if best else norms[-1])
         r0 = norms[0]
         if not np.isfinite(rnorm):
             return R.DIVERGED_NANORINF
@@ -1233,7 +1251,9 @@ def give_up_test(rtol, max_projected, start=CG_GIVE_UP_START, window=CG_GIVE_UP_
             return R.DIVERGED_DTOL
         if its >= ksp.getTolerances()[3]:
             return R.DIVERGED_MAX_IT
-        if its >= start and len(norms) > window:
+        if stall_window and len(best) > stall_window and best[-1] * stall_factor > best[-1 - stall_window]:
+            return R.DIVERGED_MAX_IT
+        if max_projected is not None and its >= start and len(norms) > window:
             ratio = rnorm / norms[-1 - window]
             left = np.inf if ratio >= 1 else np.log(rtol * r0 / rnorm) / (np.log(ratio) / window)
             if its + left > max_projected:
@@ -1318,8 +1338,8 @@ def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max
     preconditioner hides them; the true residual to 1e-10 took 56 there and 15 instead of 16 in 2D). The
     matrix is flagged SPD (CG assumes it anyway), which spares GAMG symmetrising its graph. With ``blocks``
     (the scipy CSR matrix of M; GAMG or aggregation), CG and the finest level run on block copies of it
-    (:func:`_block_fine_level`, :func:`_aggregation_levels`). With ``give_up`` (iterations), CG stops
-    early, unconverged, when it projects more (:func:`give_up_test`). ``pc_type="aggregation"`` is PCMG
+    (:func:`_block_fine_level`, :func:`_aggregation_levels`). CG stops early, unconverged, when it stalls
+    (CG_STALL_WINDOW), and with ``give_up`` (iterations) when it projects more (:func:`give_up_test`). ``pc_type="aggregation"`` is PCMG
     on ``prolongators`` (scipy, finest first; :func:`meshfree.aggregation.hierarchy`) with Galerkin coarse
     operators, the smoothers of ``options`` and LU on the coarsest level. ``modes``: the rigid-body modes
     of ``nodes`` if the caller has them (:func:`rigid_body_modes`)."""
@@ -1340,8 +1360,7 @@ def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max
         ksp.setTolerances(rtol=tol, atol=0.0, max_it=max_it)
         ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
         ksp.setFromOptions()
-        if give_up is not None:
-            ksp.setConvergenceTest(give_up_test(tol, give_up))
+        ksp.setConvergenceTest(give_up_test(tol, give_up))
         if pc_type == "aggregation":
             ksp.setUp()
             if blocks is not None:

@@ -439,6 +439,72 @@ def test_3d_cg_gives_up_early_on_a_stiff_penalty_not_on_the_default(monkeypatch)
         assert (info["solver"], info["fallback"]) == expect, (name, info)
 
 
+class _FakeKSP:
+    def getTolerances(self):
+        return (1e-10, 0.0, 1e4, 10 ** 5)
+
+
+def _stop(test, norms):
+    """The iteration at which the convergence test ``test`` stops on the residual norms, and its reason."""
+    from petsc4py import PETSc
+    for k, r in enumerate(norms):
+        reason = test(_FakeKSP(), k, r)
+        if reason != PETSc.KSP.ConvergedReason.ITERATING:
+            return k, reason
+    return None, None
+
+
+def test_stall_rule_stops_flat_residuals_not_slow_ones():
+    """give_up_test's stall rule on synthetic residuals: a residual that falls 1.8x per CG_STALL_WINDOW
+    iterations (its running minimum) stops at the end of the first window, diverged; one falling 2.5x per
+    window, with CG-like oscillations of 3x, runs to convergence (rtol 1e-10); a flat residual stops after
+    exactly one window."""
+    pytest.importorskip("petsc4py")
+    from petsc4py import PETSc
+    from meshfree import efgm
+    R, W = PETSc.KSP.ConvergedReason, efgm.CG_STALL_WINDOW
+    k = np.arange(100 * W)
+    slow_stall = 1.8 ** (-k / W)
+    slow_ok = 2.5 ** (-k / W) * np.where(k % 7 == 3, 3.0, 1.0)
+    assert _stop(efgm.give_up_test(1e-10), slow_stall) == (W, R.DIVERGED_MAX_IT)
+    at, reason = _stop(efgm.give_up_test(1e-10), slow_ok)
+    assert reason == R.CONVERGED_RTOL and abs(at - W * 10 / np.log10(2.5)) < 2, at
+    assert _stop(efgm.give_up_test(1e-10), np.ones(3 * W)) == (W, R.DIVERGED_MAX_IT)
+    assert _stop(efgm.give_up_test(1e-10, stall_window=0), np.ones(3 * W))[0] is None
+
+
+def test_stalled_cg_stops_early_and_the_direct_solve_names_the_quadrature():
+    """CG + aggregation on the under-integrated 3D block (examples/cantilever_3d.toml, h = 0.25, one Gauss
+    point per cell: zero-energy modes) stalls from ~100 iterations on (measured: residual flat); the stall
+    rule stops it after 233 (within CG_STALL_WINDOW + 50), not at 2000, and solve with solver.method = "cg"
+    falls back to the direct solve, whose zero-energy check raises NumericalError naming the quadrature.
+    Slow but steady convergence is not a stall: the same block at nu = 0.4999 takes 676 iterations (more
+    than 3 windows) and matches the direct solution."""
+    pytest.importorskip("petsc4py")
+    import copy
+    from pathlib import Path
+    from meshfree import efgm
+    from meshfree.errors import NumericalError
+    base = meshfree.Scene.from_toml(Path(__file__).parents[1] / "examples" / "cantilever_3d.toml") \
+        .with_overrides(spacing=0.25)
+    m = efgm.discretize(base.with_overrides(quadrature_order=1))
+    A, b = m.system()
+    report = {}
+    assert efgm._amg_cg_solve(A.tocsr(), b, m.nodes, 1e-10, report=report) is None
+    assert efgm.CG_STALL_WINDOW < report["iterations"] <= efgm.CG_STALL_WINDOW + 50, report
+    with pytest.raises(NumericalError, match=r"zero-energy mode .*quadrature\.order"):
+        efgm.solve(base.with_overrides(quadrature_order=1, solver__method="cg"))
+    raw = copy.deepcopy(base.raw)
+    raw["materials"][0]["nu"] = 0.4999
+    m = efgm.discretize(meshfree.Scene(raw, source=base.source))
+    A, b = m.system()
+    report = {}
+    x = efgm._amg_cg_solve(A.tocsr(), b, m.nodes, 1e-10, report=report)
+    assert x is not None and report["iterations"] > 3 * efgm.CG_STALL_WINDOW, report
+    ref, _ = efgm.solve_linear(A, b, method="direct")
+    assert np.linalg.norm(x - ref) < 1e-6 * np.linalg.norm(ref)
+
+
 def test_under_integrated_stiffness_is_detected_not_solved():
     """One Gauss point per cell on the clamped 3D block (examples/cantilever_3d.toml) leaves K with
     zero-energy modes beyond the rigid-body motions (19 at h = 0.25, by eigvalsh). At h = 0.5 there are
