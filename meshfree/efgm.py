@@ -855,7 +855,7 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None, inf
         if method == "direct" and G is None and nodes is not None and A.nnz >= AMG_TRY_NNZ_3D and wide_3d(A, dim):
             method, give_up = "cg", CG_GIVE_UP_ITERATIONS
     x = None
-    ran = {"requested": method, "solver": None, "iterations": 0, "fallback": False}
+    ran = {"requested": method, "solver": None, "iterations": 0, "fallback": False, "fallback_iterations": 0}
     if method == "cg" and G is None:
         petsc = {}
         x = _amg_cg_solve(A, b, nodes, tol, report=petsc, give_up=give_up)
@@ -869,6 +869,8 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None, inf
             if flag != 0:
                 x = None
         ran["fallback"] = x is None
+        if x is None:
+            ran["fallback_iterations"] = ran["iterations"]
     if x is None:
         factor = {}
         iterate = None
@@ -977,13 +979,14 @@ def superlu_inertia(S):
     return int(np.count_nonzero(lu.U.diagonal() < 0))
 
 
-def solver_info(requested, solver, iterations, fallback, relative_residual):
+def solver_info(requested, solver, iterations, fallback, relative_residual, fallback_iterations=0):
     """The ``stats["solver"]`` record of a solve, the same for both backends: the method requested
     ("auto" resolved to "cg" or "direct"), the solver that produced the solution ("mumps", "superlu",
     "cg_gamg", "cg_aggregation" or "cg_scipy"), its iterations (0 for direct solves), whether a CG that
-    failed fell back to the direct solve, and the relative residual |S x - rhs| / |rhs|."""
+    failed (did not converge, stalled or gave up) fell back to the direct solve and the iterations that CG
+    ran first (0 without a fallback), and the relative residual |S x - rhs| / |rhs|."""
     return {"requested": requested, "solver": solver, "iterations": int(iterations), "fallback": bool(fallback),
-            "relative_residual": float(relative_residual)}
+            "fallback_iterations": int(fallback_iterations), "relative_residual": float(relative_residual)}
 
 
 AMG_MIN_NNZ = 15_000_000

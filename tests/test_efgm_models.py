@@ -477,8 +477,8 @@ def test_stalled_cg_stops_early_and_the_direct_solve_names_the_quadrature():
     """CG + aggregation on the under-integrated 3D block (examples/cantilever_3d.toml, h = 0.25, one Gauss
     point per cell: zero-energy modes) stalls from ~100 iterations on (measured: residual flat); the stall
     rule stops it after 233 (within CG_STALL_WINDOW + 50), not at 2000, and solve with solver.method = "cg"
-    falls back to the direct solve, whose zero-energy check raises NumericalError naming the quadrature.
-    Slow but steady convergence is not a stall: the same block at nu = 0.4999 takes 676 iterations (more
+    falls back to the direct solve, whose zero-energy check raises NumericalError naming the quadrature
+    (with the check off, stats["solver"] records the CG's iterations before the fallback). Slow but steady convergence is not a stall: the same block at nu = 0.4999 takes 676 iterations (more
     than 3 windows) and matches the direct solution."""
     pytest.importorskip("petsc4py")
     import copy
@@ -494,6 +494,9 @@ def test_stalled_cg_stops_early_and_the_direct_solve_names_the_quadrature():
     assert efgm.CG_STALL_WINDOW < report["iterations"] <= efgm.CG_STALL_WINDOW + 50, report
     with pytest.raises(NumericalError, match=r"zero-energy mode .*quadrature\.order"):
         efgm.solve(base.with_overrides(quadrature_order=1, solver__method="cg"))
+    unchecked = efgm.solve(base.with_overrides(quadrature_order=1, solver__method="cg", solver__zero_energy_ratio=0))
+    ran = unchecked.stats["solver"]                     # the record keeps what the stalled CG spent
+    assert ran["fallback"] and ran["solver"] == "mumps" and ran["fallback_iterations"] == report["iterations"], ran
     raw = copy.deepcopy(base.raw)
     raw["materials"][0]["nu"] = 0.4999
     m = efgm.discretize(meshfree.Scene(raw, source=base.source))

@@ -345,7 +345,8 @@ def test_stats_schema_and_system_consistency(tmp_path):
         assert key in s
     assert s["backend"] == "fem" and tuple(s["timings"]) == PHASES
     e = meshfree.solve(sc, spacing=4.0).stats["solver"]                    # one record for both backends
-    assert set(s["solver"]) == set(e) == {"requested", "solver", "iterations", "fallback", "relative_residual"}
+    assert set(s["solver"]) == set(e) == {"requested", "solver", "iterations", "fallback", "fallback_iterations",
+                                             "relative_residual"}
     assert s["solver"]["requested"] == "direct" and s["solver"]["iterations"] == 0
     assert s["solver"]["relative_residual"] < 1e-12
     assert s["dofs"] == 2 * s["n_nodes"] == r.U.size

@@ -845,7 +845,10 @@ def solver_label(run):
     """'mumps', or 'cg_gamg, 16 its' (and ' (CG failed)' on a fallback), from a scaling run's record."""
     sv = run["solver"]
     text = sv["solver"] + (f", {sv['iterations']} its" if sv["iterations"] else "")
-    return text + (" (CG failed)" if sv["fallback"] else "")
+    if not sv["fallback"]:
+        return text
+    spent = sv.get("fallback_iterations")
+    return text + (f" (CG failed after {spent} its)" if spent else " (CG failed)")
 
 
 def growth_text(summary, key="scaling"):
