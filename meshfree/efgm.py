@@ -1332,7 +1332,7 @@ def _aggregation_levels(ksp, M, S, prolongators, PETSc, opts, prefix):
 
 
 def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max_it=2000, blocks=None,
-                 give_up=None, prolongators=None, modes=None):
+                 give_up=None, prolongators=None, modes=None, stall_window=None):
     """A ``configure`` for :func:`_petsc_solve`: CG with the PC ``pc_type`` and the PETSc ``options``
     (keys without prefix) under ``prefix``, the rigid-body near-null space of ``nodes`` (if given),
     relative tolerance ``tol`` on the true residual |b - A x| / |b| (PETSc's CG default, the preconditioned
@@ -1342,7 +1342,8 @@ def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max
     matrix is flagged SPD (CG assumes it anyway), which spares GAMG symmetrising its graph. With ``blocks``
     (the scipy CSR matrix of M; GAMG or aggregation), CG and the finest level run on block copies of it
     (:func:`_block_fine_level`, :func:`_aggregation_levels`). CG stops early, unconverged, when it stalls
-    (CG_STALL_WINDOW), and with ``give_up`` (iterations) when it projects more (:func:`give_up_test`). ``pc_type="aggregation"`` is PCMG
+    (``stall_window`` iterations, default CG_STALL_WINDOW; 0: never), and with ``give_up`` (iterations)
+    when it projects more (:func:`give_up_test`). ``pc_type="aggregation"`` is PCMG
     on ``prolongators`` (scipy, finest first; :func:`meshfree.aggregation.hierarchy`) with Galerkin coarse
     operators, the smoothers of ``options`` and LU on the coarsest level. ``modes``: the rigid-body modes
     of ``nodes`` if the caller has them (:func:`rigid_body_modes`)."""
@@ -1363,7 +1364,8 @@ def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max
         ksp.setTolerances(rtol=tol, atol=0.0, max_it=max_it)
         ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
         ksp.setFromOptions()
-        ksp.setConvergenceTest(give_up_test(tol, give_up))
+        ksp.setConvergenceTest(give_up_test(tol, give_up, stall_window=CG_STALL_WINDOW if stall_window is None
+                                            else stall_window))
         if pc_type == "aggregation":
             ksp.setUp()
             if blocks is not None:

@@ -46,13 +46,14 @@ def shell_system(h):
 
 
 def cg_run(A, b, nodes, pc_type, options, tol=1e-10, max_it=3000):
-    """CG with one preconditioner variant (meshfree.efgm.cg_configure): (x, seconds, iterations, reason);
+    """CG with one preconditioner variant (meshfree.efgm.cg_configure, without the stall rule: every
+    variant runs to convergence or max_it): (x, seconds, iterations, reason);
     the options are removed from PETSc's database afterwards, so variants do not leak into each other."""
     from petsc4py import PETSc
     report = {}
     t = time.perf_counter()
-    x = efgm._petsc_solve(A, b, efgm.cg_configure(nodes, tol, options, pc_type, "solver3d_", max_it),
-                          accept=lambda reason: True, report=report)
+    configure = efgm.cg_configure(nodes, tol, options, pc_type, "solver3d_", max_it, stall_window=0)
+    x = efgm._petsc_solve(A, b, configure, accept=lambda reason: True, report=report)
     seconds = time.perf_counter() - t
     opts = PETSc.Options()
     for key in options:
