@@ -8,9 +8,9 @@ import pytest
 from studies.output import REPO
 
 OUT = REPO / "results" / "_quick" / "extremes"
-SWEEPS = ("penalty", "poisson", "dilation", "min_neighbours", "quadrature", "irregularity", "scale_offset", "snake_tau",
+SWEEPS = ("penalty", "poisson", "cg", "dilation", "min_neighbours", "quadrature", "irregularity", "scale_offset", "snake_tau",
           "kalman")
-TEXT = ["method", "backend", "stage", "failure_kind", "reason", "constraint", "basis", "kind", "problem",
+TEXT = ["method", "backend", "stage", "failure_kind", "reason", "constraint", "basis", "kind", "problem", "solver",
         "sweep", "condition", "knob", "tolerance", "lo_limited_by", "hi_limited_by", "example"]
 EXPECTED_FAILURES = {"SingularMomentError", "NumericalError", "divergence", "KalmanError"}
 
@@ -97,6 +97,24 @@ def test_quadrature_sweep_names_under_integration(tables):
     assert (~high.failed).all() and high.zero_energy_ratio.between(3e-3, 2e-2).all(), high.zero_energy_ratio
     assert (high.energy_error < 0.05).all()
     assert np.allclose(t.points_per_node, t.n_quadrature / 175)
+
+
+def test_cg_sweep_converges_or_falls_back_to_the_direct_solution(tables):
+    """Quick sweep (nu = 0.3, 0.499999; plane strain, h = 1, 1274 DOFs): at nu = 0.3 CG + GAMG converges
+    in 10-40 iterations (measured 16 EFGM, 21 P1) to the direct solution within 1e-8; at nu = 0.499999
+    neither converges: EFGM's CG stalls and stops early (measured after 503 iterations, the stall rule),
+    P1's runs to the 2000-iteration limit, and both fall back to MUMPS, whose solution is the direct one."""
+    from meshfree import efgm
+    t = tables["cg"].set_index(["method", "nu"])
+    assert not t.failed.any()
+    for m in ("efgm", "fem_p1"):
+        easy, hard = t.loc[(m, 0.3)], t.loc[(m, 0.499999)]
+        assert easy.solver == "cg_gamg" and easy.fallback in (False, "False") and 10 <= easy.cg_iterations <= 40
+        assert easy.cg_difference < 1e-8
+        assert hard.solver == "mumps" and hard.fallback in (True, "True") and hard.cg_difference < 1e-12
+    stalled = t.loc[("efgm", 0.499999)]
+    assert efgm.CG_STALL_WINDOW < stalled.cg_iterations < 2000, stalled.cg_iterations
+    assert t.loc[("fem_p1", 0.499999)].cg_iterations <= 2000
 
 
 def test_volumetric_locking_of_p1(tables):

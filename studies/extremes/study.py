@@ -6,6 +6,8 @@ Sweeps (one CSV and one figure each, in ``results/extremes/``; ``results/_quick/
 * ``penalty``        penalty alpha_factor 1e0 .. 1e14 on the Timoshenko cantilever (h = 2), EFGM and FEM
   P1/P2, against EFGM Nitsche / Lagrange and FEM strong Dirichlet / Nitsche;
 * ``poisson``        nu = 0.3 .. 0.4999 in plane strain (volumetric locking), EFGM linear/quadratic, FEM P1/P2;
+* ``cg``             the CG solver (multigrid-preconditioned, stall rule, direct fallback) at nu = 0.3 .. 0.499999,
+  EFGM and FEM P1: iterations, fallbacks and the difference to the direct solution;
 * ``dilation``       EFGM support dilation 0.5 .. 6 with adaptive growth off and on;
 * ``min_neighbours`` the adaptive minimum neighbour count;
 * ``quadrature``     EFGM background cells 2 x 1 .. 48 x 12 with 1 .. 3 Gauss points per direction, down to
@@ -54,7 +56,7 @@ SNAKE_CONFIG = REPO / "studies" / "snake" / "config.toml"
 KALMAN_CONFIG = REPO / "studies" / "kalman" / "config.toml"
 NA = -1.0                     # "not applicable / not available" in numeric columns
 COND_CAP = 1e300              # condition number of a matrix singular to working precision
-SWEEPS = ("penalty", "poisson", "dilation", "min_neighbours", "quadrature", "irregularity", "scale_offset",
+SWEEPS = ("penalty", "poisson", "cg", "dilation", "min_neighbours", "quadrature", "irregularity", "scale_offset",
           "snake_tau", "kalman")
 # failures a run may legitimately end with; anything else (TypeError, IndexError...) is a bug and propagates
 FAILURES = (SceneError, NumericalError, np.linalg.LinAlgError, ValueError, RuntimeError, ArithmeticError)
@@ -68,6 +70,7 @@ COMMON = ["method", "backend", "failed", "stage", "failure_kind", "reason", "ene
 COLUMNS = {
     "penalty": ["alpha_factor", "constraint", "degree"] + COMMON,
     "poisson": ["nu", "degree"] + COMMON,
+    "cg": ["nu", "degree", "solver", "cg_iterations", "fallback", "cg_difference"] + COMMON,
     "dilation": ["dilation", "basis", "adaptive"] + COMMON,
     "min_neighbours": ["min_neighbours", "dilation"] + COMMON,
     "quadrature": ["cells_x", "cells_y", "order", "n_quadrature", "points_per_node", "zero_energy_ratio"] + COMMON,
@@ -78,7 +81,7 @@ COLUMNS = {
     "kalman": ["method", "snr_db", "q_factor", "q_ref", "q", "seeds", "failed", "stage", "failure_kind", "reason",
                "filtered_error", "filtered_error_sd", "smoothed_error", "zero_motion_error"],
 }
-TEXT = {"method", "backend", "stage", "failure_kind", "reason", "constraint", "basis", "kind", "problem"}
+TEXT = {"method", "backend", "stage", "failure_kind", "reason", "constraint", "basis", "kind", "problem", "solver"}
 
 
 # ============================================================================ configuration
@@ -247,8 +250,9 @@ def moment_condition_max(model):
     return c if np.isfinite(c) and c < COND_CAP else COND_CAP
 
 
-def measure(scene, backend_name, exact, error_quadrature, bc_quadrature, max_dofs):
-    """Solve a scene with one backend and measure it. Returns the COMMON metric columns."""
+def measure(scene, backend_name, exact, error_quadrature, bc_quadrature, max_dofs, keep=False):
+    """Solve a scene with one backend and measure it. Returns the COMMON metric columns (and with ``keep``
+    the solved Result as "result", for the caller to pop)."""
     row = blank_row()
     row.update(backend=backend_name, energy_error=NA, l2_error=NA, bc_error=NA, system_cond=NA,
                moment_cond_max=NA, n_nodes=NA, dofs=NA, mean_neighbours=NA)
@@ -257,6 +261,8 @@ def measure(scene, backend_name, exact, error_quadrature, bc_quadrature, max_dof
     except FAILURES as exc:
         return failure(row, _solve_stage(exc), exc)
     model = result.model
+    if keep:
+        row["result"] = result
     row.update(n_nodes=int(result.stats["n_nodes"]), dofs=int(result.stats["dofs"]),
                mean_neighbours=float(result.stats.get("mean_neighbours", NA)))
     ratio = result.stats.get("zero_energy_ratio")                 # EFGM direct solves (kept by "quadrature")
@@ -282,12 +288,13 @@ def measure(scene, backend_name, exact, error_quadrature, bc_quadrature, max_dof
     return row
 
 
-def measure_cantilever(cfg, scene, backend_name, scale=1.0, offset=0.0):
+def measure_cantilever(cfg, scene, backend_name, scale=1.0, offset=0.0, keep=False):
     c = cfg["cantilever"]
     dom = scene.domain
     quad = dom.conforming_quadrature(c["error_cell"] * scale, c["error_order"])
     bpts, bw, _, _ = dom.boundary_quadrature("left", c["error_cell"] * scale, c["error_order"])
-    return measure(scene, backend_name, cantilever_exact(scene, scale, offset), quad, (bpts, bw), c["cond_max_dofs"])
+    return measure(scene, backend_name, cantilever_exact(scene, scale, offset), quad, (bpts, bw), c["cond_max_dofs"],
+                   keep=keep)
 
 
 # ============================================================================ cases
@@ -317,6 +324,9 @@ def build_cases(cfg, truth=None):
     for nu in cfg["poisson"]["nu"]:
         for be, deg, basis in (("efgm", NA, "linear"), ("efgm", NA, "quadratic"), ("fem", 1, None), ("fem", 2, None)):
             cases.append({"sweep": "poisson", "backend": be, "degree": deg, "basis": basis, "nu": nu})
+    for nu in cfg["cg"]["nu"]:
+        for be, deg in (("efgm", NA), ("fem", 1)):
+            cases.append({"sweep": "cg", "backend": be, "degree": deg, "nu": nu})
     d = cfg["dilation"]
     for basis in d["bases"]:
         for adaptive in (False, True):
@@ -387,6 +397,29 @@ def run_poisson(cfg, case):
                                  fem={"degree": case["degree"]})
     row = {"nu": nu, "degree": case["degree"], "method": method_name(be, case["degree"], case["basis"])}
     return [dict(row, **measure_cantilever(cfg, scene, be))]
+
+
+def run_cg(cfg, case):
+    """The plane-strain cantilever solved by CG (``solver.method = "cg"``) and by the direct solve: the CG
+    run's metrics, what ran (the solver that produced the solution, the CG's iterations whether it converged
+    or fell back, the fallback) and |U_cg - U_direct| / |U_direct|."""
+    be, nu = case["backend"], case["nu"]
+    fem = {"degree": case["degree"]} if be == "fem" else None
+    scene = cantilever_scene(cfg["cg"]["spacing"], plane="strain", nu=nu, fem=fem)
+    row = {"nu": nu, "degree": case["degree"], "method": method_name(be, case["degree"]), "solver": "",
+           "cg_iterations": NA, "fallback": False, "cg_difference": NA}
+    out = measure_cantilever(cfg, scene.with_overrides(solver__method="cg"), be, keep=True)
+    result = out.pop("result", None)
+    if result is not None:
+        ran = result.stats["solver"]
+        row.update(solver=ran["solver"], fallback=bool(ran["fallback"]),
+                   cg_iterations=int(ran["fallback_iterations"] if ran["fallback"] else ran["iterations"]))
+        try:
+            direct = backend(be).solve(scene.with_overrides(solver__method="direct"))
+        except FAILURES as exc:
+            return [failure(dict(row, **out), "solve", exc)]
+        row["cg_difference"] = float(np.linalg.norm(result.U - direct.U) / np.linalg.norm(direct.U))
+    return [dict(row, **out)]
 
 
 def run_dilation(cfg, case):
@@ -521,7 +554,7 @@ def run_kalman(cfg, case):
     return rows
 
 
-RUNNERS = {"penalty": run_penalty, "poisson": run_poisson, "dilation": run_dilation,
+RUNNERS = {"penalty": run_penalty, "poisson": run_poisson, "cg": run_cg, "dilation": run_dilation,
            "min_neighbours": run_min_neighbours, "quadrature": run_quadrature, "irregularity": run_irregularity,
            "scale_offset": run_scale_offset,
            "snake_tau": run_snake_tau, "kalman": run_kalman}
@@ -630,6 +663,9 @@ def ranges_table(tables, cfg):
     q = cfg["poisson"]
     rows += range_rows(tables["poisson"], "nu", [q["metric"]], lambda k: q["comfortable"], q["tolerance"], q["kind"],
                        sweep="poisson", condition="plane strain")
+    g = cfg["cg"]
+    rows += range_rows(tables["cg"], "nu", [g["metric"]], lambda k: g["comfortable"], g["tolerance"], g["kind"],
+                       sweep="cg", condition=f"plane strain, penalty, h={g['spacing']:g}, solver.method = cg")
     d = cfg["dilation"]
     comf = {f"efgm_{b}_{a}": d["comfortable"][b] for b in d["comfortable"] for a in ("adaptive", "fixed")}
     rows += range_rows(tables["dilation"], "dilation", [d["metric"]], lambda k: comf[k[0]], d["tolerance"], d["kind"],
@@ -748,6 +784,23 @@ def figure_poisson(df, out):
     _save(fig, out)
 
 
+def figure_cg(df, out):
+    plt = _plt()
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    d = df.assign(incompressibility=0.5 - df.nu)
+    for ax, y in zip(axes, ("cg_iterations", "energy_error", "cg_difference")):
+        _curves(ax, d, "incompressibility", y, "method")
+        back = d[~d.failed & d.fallback.astype(bool) & (d[y] > 0)]
+        if len(back):
+            ax.plot(back.incompressibility, back[y], "o", ms=9, mfc="none", color="k", label="CG fell back to direct")
+        ax.invert_xaxis()
+        ax.set_xlabel("0.5 - nu")
+    axes[0].legend(fontsize=7)
+    fig.suptitle("CG (multigrid, stall rule, direct fallback) on the plane-strain cantilever towards "
+                 "incompressibility", fontsize=10)
+    _save(fig, out)
+
+
 def figure_dilation(df, out):
     plt = _plt()
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
@@ -853,7 +906,7 @@ def figure_kalman(df, out):
     _save(fig, out)
 
 
-FIGURES = {"penalty": figure_penalty, "poisson": figure_poisson, "dilation": figure_dilation,
+FIGURES = {"penalty": figure_penalty, "poisson": figure_poisson, "cg": figure_cg, "dilation": figure_dilation,
            "min_neighbours": figure_min_neighbours, "quadrature": figure_quadrature, "irregularity": figure_irregularity,
            "scale_offset": figure_scale_offset, "snake_tau": figure_snake, "kalman": figure_kalman}
 
@@ -904,6 +957,24 @@ def findings(tables, cfg):
     if len(paper):
         out.append("- poisson at the paper's nu = 0.47: energy error / its value at nu = 0.3: " + ", ".join(
             f"{m} x{paper.energy_error[m] / base.energy_error[m]:.3g}" for m in paper.index if m in base.index) + ".")
+    for method, d in tables["cg"].groupby("method", sort=True):
+        d = d[~d.failed].sort_values("nu")
+        if not len(d):
+            continue
+        conv = d[~d.fallback.astype(bool)]
+        back = d[d.fallback.astype(bool)]
+        text = (f"- cg, {method}: CG iterations {int(d.cg_iterations.iloc[0])} at nu = {d.nu.iloc[0]:g}"
+                + (f", {int(conv.cg_iterations.iloc[-1])} at nu = {conv.nu.iloc[-1]:g} (the last it converged at)"
+                   if len(conv) > 1 else ""))
+        lo, hi = (int(back.cg_iterations.min()), int(back.cg_iterations.max())) if len(back) else (0, 0)
+        text += (f"; from nu = {back.nu.iloc[0]:g} it stopped unconverged after {lo if lo == hi else f'{lo}-{hi}'} "
+                 "iterations and the direct solve took over" if len(back) else "; it never fell back")
+        if len(conv) >= 3:                # CG iterations ~ sqrt(condition) ~ (1 - 2 nu)^(-1/2) expected
+            slope = np.polyfit(np.log(0.5 - conv.nu.to_numpy(dtype=float)),
+                               np.log(conv.cg_iterations.to_numpy(dtype=float)), 1)[0]
+            text += f"; fitted iterations ~ (0.5 - nu)^{slope:.2f} where it converged"
+        text += f"; largest difference to the direct solution {d.cg_difference.max():.2g}."
+        out.append(text)
     for sweep, knob in (("dilation", "dilation"), ("quadrature", "cells_x")):
         for method, d in tables[sweep].groupby("method", sort=True):
             bad = d[d.failed]
@@ -1034,6 +1105,11 @@ def write_readme(out, tables, ranges, cfg, quick):
         "Nitsche (beta = 100 E/h), FEM strong Dirichlet and Nitsche.",
         "- poisson: plane strain, exact constraints (EFGM Lagrange, FEM strong Dirichlet) so that only the material "
         f"changes; EFGM quadratic at dilation {cfg['poisson']['quadratic_dilation']:g}.",
+        f"- cg: plane strain at h = {cfg['cg']['spacing']:g}, penalty clamp (1e3 E/h) on both backends, solved with "
+        "`solver.method = \"cg\"` (PETSc CG + GAMG with the rigid-body near-null space; a CG whose smallest residual "
+        "falls less than 2x in 200 iterations stops as stalled, and a CG that fails falls back to the direct solve) "
+        "and again directly; `solver` = what produced the solution, `cg_iterations` = the CG's iterations whether it "
+        "converged or fell back, `cg_difference` = |U_cg - U_direct| / |U_direct|.",
         "- dilation / min_neighbours: EFGM linear (and quadratic) basis, penalty 1e3 E/h; `fixed` = adaptive = false.",
         "- quadrature: EFGM (linear basis, penalty, adaptive supports) on cells_x x cells_x / "
         f"{cfg['quadrature']['aspect']} background cells with `order` Gauss points per direction (the paper's rule "
