@@ -771,34 +771,36 @@ def figure_penalty(df, out):
     _save(fig, out)
 
 
-def figure_poisson(df, out):
+def _against_incompressibility(df, out, columns, title, mark=None):
+    """Three panels of ``columns`` against 0.5 - nu (reversed: towards incompressibility), one curve per
+    method; ``mark(ax, d, y)`` adds to each panel."""
     plt = _plt()
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
     d = df.assign(incompressibility=0.5 - df.nu)
-    for ax, y in zip(axes, ("energy_error", "l2_error", "system_cond")):
+    for ax, y in zip(axes, columns):
         _curves(ax, d, "incompressibility", y, "method")
+        if mark is not None:
+            mark(ax, d, y)
         ax.invert_xaxis()
         ax.set_xlabel("0.5 - nu")
     axes[0].legend(fontsize=7)
-    fig.suptitle("Plane-strain cantilever towards incompressibility (volumetric locking)", fontsize=10)
+    fig.suptitle(title, fontsize=10)
     _save(fig, out)
+
+
+def figure_poisson(df, out):
+    _against_incompressibility(df, out, ("energy_error", "l2_error", "system_cond"),
+                               "Plane-strain cantilever towards incompressibility (volumetric locking)")
 
 
 def figure_cg(df, out):
-    plt = _plt()
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
-    d = df.assign(incompressibility=0.5 - df.nu)
-    for ax, y in zip(axes, ("cg_iterations", "energy_error", "cg_difference")):
-        _curves(ax, d, "incompressibility", y, "method")
+    def fallbacks(ax, d, y):
         back = d[~d.failed & d.fallback.astype(bool) & (d[y] > 0)]
         if len(back):
             ax.plot(back.incompressibility, back[y], "o", ms=9, mfc="none", color="k", label="CG fell back to direct")
-        ax.invert_xaxis()
-        ax.set_xlabel("0.5 - nu")
-    axes[0].legend(fontsize=7)
-    fig.suptitle("CG (multigrid, stall rule, direct fallback) on the plane-strain cantilever towards "
-                 "incompressibility", fontsize=10)
-    _save(fig, out)
+    _against_incompressibility(df, out, ("cg_iterations", "energy_error", "cg_difference"),
+                               "CG (multigrid, stall rule, direct fallback) on the plane-strain cantilever towards "
+                               "incompressibility", mark=fallbacks)
 
 
 def figure_dilation(df, out):
