@@ -1016,8 +1016,9 @@ CG_GIVE_UP_WINDOW = 10
 # 2D cantilever nu = 0.4999 (plane strain) 894 (511); stalled, the 3D block with one Gauss point per cell
 # (zero-energy modes; 3.7e3 DOFs) 1.0 (flat from ~100 iterations on), which the rule stops after 247
 # iterations, and the 2D cantilever at nu = 0.499999 1.4 (not converged in 2000), stopped after 1222
-# (its first 200-iteration window below 2x). (The Ritz values of CG's
-# Lanczos process do not tell the two stalls apart: the smallest over the largest reaches 1e-7 on the
+# (its first 200-iteration window below 2x; after 503 with the plane-strain clamp values of the extremes
+# study's cg sweep, results/extremes/cg.csv). (The Ritz values of CG's Lanczos process do not tell the
+# two stalls apart: the smallest over the largest reaches 1e-7 on the
 # under-integrated block and 3e-6 at nu = 0.499999, against 3e-4 at nu = 0.4999 - so the stall goes to the
 # direct solve, whose zero-energy check names an under-integrated K.)
 CG_STALL_WINDOW = 200
