@@ -1018,9 +1018,9 @@ CG_GIVE_UP_WINDOW = 10
 # iterations, and the 2D cantilever at nu = 0.499999 1.4 (not converged in 2000), stopped after 1222
 # (its first 200-iteration window below 2x; after 503 with the plane-strain clamp values of the extremes
 # study's cg sweep, results/extremes/cg.csv). (The Ritz values of CG's Lanczos process do not tell the
-# two stalls apart: the smallest over the largest reaches 1e-7 on the
-# under-integrated block and 3e-6 at nu = 0.499999, against 3e-4 at nu = 0.4999 - so the stall goes to the
-# direct solve, whose zero-energy check names an under-integrated K.)
+# two stalls apart: the smallest over the largest reaches 1e-7 on the under-integrated block and 3e-6 at
+# nu = 0.499999, against 3e-4 at nu = 0.4999 - so the stall goes to the direct solve, whose zero-energy
+# check names an under-integrated K.)
 CG_STALL_WINDOW = 200
 CG_STALL_FACTOR = 2.0
 
@@ -1333,7 +1333,7 @@ def _aggregation_levels(ksp, M, S, prolongators, PETSc, opts, prefix):
 
 
 def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max_it=2000, blocks=None,
-                 give_up=None, prolongators=None, modes=None, stall_window=None):
+                 give_up=None, prolongators=None, modes=None, stall_window=CG_STALL_WINDOW):
     """A ``configure`` for :func:`_petsc_solve`: CG with the PC ``pc_type`` and the PETSc ``options``
     (keys without prefix) under ``prefix``, the rigid-body near-null space of ``nodes`` (if given),
     relative tolerance ``tol`` on the true residual |b - A x| / |b| (PETSc's CG default, the preconditioned
@@ -1343,7 +1343,7 @@ def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max
     matrix is flagged SPD (CG assumes it anyway), which spares GAMG symmetrising its graph. With ``blocks``
     (the scipy CSR matrix of M; GAMG or aggregation), CG and the finest level run on block copies of it
     (:func:`_block_fine_level`, :func:`_aggregation_levels`). CG stops early, unconverged, when it stalls
-    (``stall_window`` iterations, default CG_STALL_WINDOW; 0: never), and with ``give_up`` (iterations)
+    (over ``stall_window`` iterations; 0: never), and with ``give_up`` (iterations)
     when it projects more (:func:`give_up_test`). ``pc_type="aggregation"`` is PCMG
     on ``prolongators`` (scipy, finest first; :func:`meshfree.aggregation.hierarchy`) with Galerkin coarse
     operators, the smoothers of ``options`` and LU on the coarsest level. ``modes``: the rigid-body modes
@@ -1365,8 +1365,7 @@ def cg_configure(nodes, tol, options, pc_type="gamg", prefix="mfbench_amg_", max
         ksp.setTolerances(rtol=tol, atol=0.0, max_it=max_it)
         ksp.setNormType(PETSc.KSP.NormType.UNPRECONDITIONED)
         ksp.setFromOptions()
-        ksp.setConvergenceTest(give_up_test(tol, give_up, stall_window=CG_STALL_WINDOW if stall_window is None
-                                            else stall_window))
+        ksp.setConvergenceTest(give_up_test(tol, give_up, stall_window=stall_window))
         if pc_type == "aggregation":
             ksp.setUp()
             if blocks is not None:
