@@ -47,6 +47,7 @@ import meshfree
 from meshfree.errors import NumericalError, SceneError
 from meshfree.exact import error_norms, timoshenko_cantilever
 from meshfree.provenance import provenance
+from studies import config as configuration
 from studies.output import REPO, atomic_write_text, results_dir, save_figure, write_csv, write_json
 
 HERE = Path(__file__).resolve().parent
@@ -94,11 +95,11 @@ def resolve(table, quick):
         if k.startswith("quick_"):
             continue
         out[k] = resolve(table.get(f"quick_{k}", v) if quick else v, quick)
-    return out
+    return configuration.Table(out, table.source, table.path) if isinstance(table, configuration.Table) else out
 
 
 def load_config(path, quick):
-    raw = tomllib.loads(Path(path).read_text())
+    raw = configuration.load(path, HERE / "config.toml")
     return raw, resolve(raw, quick)
 
 
@@ -1165,6 +1166,7 @@ def kalman_truth():
     return truth
 
 
+@configuration.command
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="python -m studies.extremes")
     parser.add_argument("--quick", action="store_true", help="small sweeps, written to results/_quick/extremes")

@@ -9,7 +9,6 @@ the whole plate and within a band around the interface.
 import argparse
 import sys
 import time
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +19,7 @@ import meshfree
 from meshfree import fibers
 from meshfree.expressions import Expression
 from meshfree.provenance import provenance
+from studies import config as configuration
 from studies.output import results_dir, save_figure, write_csv, write_json, atomic_write_text
 
 HERE = Path(__file__).resolve().parent
@@ -27,7 +27,7 @@ METHODS = ("efgm", "efgm_no_visibility", "fem_p1")
 
 
 def load_config(path=HERE / "config.toml"):
-    return tomllib.loads(Path(path).read_text())
+    return configuration.load(path, HERE / "config.toml", optional=("seed", "interfaces.**", "fields.**"))
 
 
 def fem_scene(cfg, nodes):
@@ -218,6 +218,7 @@ def write_readme(df, out, quick):
                  "verdict": "holds" if (e <= f and ec < fc) else "does not hold"}], out / "claims.json")
 
 
+@configuration.command
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="python -m studies.fiber_fitting")
     parser.add_argument("--quick", action="store_true")

@@ -6,7 +6,6 @@
 import argparse
 import sys
 import time
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +13,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from meshfree.provenance import provenance
+from studies import config as configuration
 from studies.output import REPO, atomic_write_text, results_dir, save_figure, write_csv, write_json
 
 from . import model as km
@@ -255,6 +255,7 @@ def write_readme(out, tables, mc, cfg, n_seeds, quick, truth_stats, q_used, sens
          "verdict": verdict(rr1, rc1, "equal")}], out / "claims.json")
 
 
+@configuration.command
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="python -m studies.kalman")
     parser.add_argument("--quick", action="store_true")
@@ -262,7 +263,8 @@ def main(argv=None):
     parser.add_argument("--backend", nargs="+", default=["efgm", "fem"], choices=["efgm", "fem"])
     parser.add_argument("--config", default=str(HERE / "config.toml"))
     args = parser.parse_args(argv)
-    cfg = tomllib.loads(Path(args.config).read_text())
+    cfg = configuration.load(args.config, HERE / "config.toml",
+                             alternatives={"filter.process_noise": ("string", "number")})
     n_seeds = args.seeds or cfg["montecarlo"]["quick_seeds" if args.quick else "seeds"]
     out = results_dir("kalman", args.quick)
     timings = {}

@@ -27,6 +27,7 @@ from meshfree import efgm, mls
 from meshfree.exact import error_norms, timoshenko_cantilever
 from meshfree.geometry import Box
 from meshfree.provenance import provenance
+from studies import config as configuration
 from studies.output import REPO, atomic_write_text, results_dir, save_figure, write_csv, write_json
 
 HERE = Path(__file__).resolve().parent
@@ -1149,6 +1150,7 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
     atomic_write_text(out / "README.md", text)
 
 
+@configuration.command
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="python -m studies.performance")
     parser.add_argument("--quick", action="store_true", help="small sizes, written to results/_quick/performance")
@@ -1156,7 +1158,8 @@ def main(argv=None):
     parser.add_argument("--report", action="store_true",
                         help="only rewrite README.md and the figure from the existing summary.json")
     args = parser.parse_args(argv)
-    cfg = tomllib.loads(Path(args.config).read_text())
+    cfg = configuration.load(args.config, HERE / "config.toml",
+                      optional=("accuracy.max_extrapolation", "problems.max_extrapolation", "problems.efgm_configs.**"))
     if args.report:
         out = results_dir("performance", args.quick)
         summary = json.loads((out / "summary.json").read_text())

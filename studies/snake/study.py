@@ -8,7 +8,6 @@ non-circular targets, bend or move to reach the true ring.
 import argparse
 import sys
 import time
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +19,7 @@ from tqdm import tqdm
 import meshfree
 from meshfree import gvf, images, snake
 from meshfree.provenance import provenance
+from studies import config as configuration
 from studies.output import atomic_write_text, results_dir, save_figure, write_csv, write_json
 
 HERE = Path(__file__).resolve().parent
@@ -285,12 +285,13 @@ def write_readme(df, out, quick, noise_ref):
                  "verdict": verdict}], out / "claims.json")
 
 
+@configuration.command
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="python -m studies.snake")
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--config", default=str(HERE / "config.toml"))
     args = parser.parse_args(argv)
-    cfg = tomllib.loads(Path(args.config).read_text())
+    cfg = configuration.load(args.config, HERE / "config.toml")
     out = results_dir("snake", args.quick)
     df, times, keep = evaluate(cfg, args.quick)
     df["noise_db"] = df["noise_db"].astype(str)

@@ -9,7 +9,6 @@ memory go to timings.csv.
 import argparse
 import sys
 import time
-import tomllib
 import traceback
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -19,6 +18,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from meshfree.provenance import provenance
+from studies import config as configuration
 from studies.output import REPO, atomic_write_text, results_dir, save_figure, write_csv, write_json
 
 from . import problems
@@ -254,13 +254,15 @@ def write_readme(out, runs, rates, acc, quick, cfg=None):
     atomic_write_text(out / "README.md", "\n".join(lines) + "\n")
 
 
+@configuration.command
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="python -m studies.tradeoff")
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--config", default=str(HERE / "config.toml"))
     args = parser.parse_args(argv)
-    cfg = tomllib.loads(Path(args.config).read_text())
+    cfg = configuration.load(args.config, HERE / "config.toml",
+                             optional=("problems.*", "problems.*.p1_extra_spacings", "configs.**", "problem_configs.**"))
     out = results_dir("tradeoff", args.quick)
     tasks = []
     for prob, pc in cfg["problems"].items():

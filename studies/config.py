@@ -1,0 +1,146 @@
+"""Study configuration files (``studies/<name>/config.toml``): read, checked against the study's own file,
+and failing with one line that names the file and the key.
+
+A configuration given with ``--config`` is checked against the study's shipped ``config.toml`` (the
+reference) before anything runs: every key of the reference must be there (except the optional ones: a
+study's ``optional`` patterns, every key of a ``[quick]`` table and every ``quick_*`` key), and every key
+present in both must hold the same kind of value - a number (an integer where the reference has one), a
+string, a boolean, a list (whose items are checked against the reference's items when those are all of one
+kind) or a table. Keys the reference does not have are not errors: some tables are open (named problem
+configurations, fibre fields). Tables read here are :class:`Table` dicts, whose missing keys raise
+:class:`ConfigError` naming the file and the key, so a key the check let through as optional but the study
+then needs still fails in one line. :func:`command` turns these errors, and the scene and numerical errors of
+the library, into one line on stderr and exit status 2 (3 for numerical trouble) for a study's ``main``.
+"""
+
+import fnmatch
+import functools
+import sys
+import tomllib
+from pathlib import Path
+
+from meshfree.errors import NumericalError, SceneError
+
+
+class ConfigError(KeyError):
+    """A study configuration that cannot be used; the message names the file and the key."""
+
+    def __str__(self):
+        return str(self.args[0]) if self.args else ""
+
+
+class Table(dict):
+    """A table of a configuration file: a dict whose missing keys raise :class:`ConfigError` naming the
+    file (``source``) and the key's dotted path."""
+
+    def __init__(self, items=(), source="configuration", path=""):
+        super().__init__(items)
+        self.source, self.path = source, path
+
+    def __missing__(self, key):
+        raise ConfigError(f"{self.source}: missing key {_join(self.path, key)}")
+
+
+def _join(path, key):
+    return f"{path}.{key}" if path else str(key)
+
+
+def _kind(value):
+    if isinstance(value, bool):
+        return "boolean"
+    if isinstance(value, (int, float)):
+        return "number"
+    if isinstance(value, str):
+        return "string"
+    if isinstance(value, list):
+        return "list"
+    if isinstance(value, dict):
+        return "table"
+    return type(value).__name__
+
+
+def _wrap(value, source, path):
+    if isinstance(value, dict):
+        return Table({k: _wrap(v, source, _join(path, k)) for k, v in value.items()}, source, path)
+    if isinstance(value, list):
+        return [_wrap(v, source, f"{path}[{i}]") for i, v in enumerate(value)]
+    return value
+
+
+def _matches(path, pattern):
+    """Dotted ``path`` against ``pattern``: segment by segment (fnmatch within a segment, so ``*`` does not
+    cross a dot); a final ``**`` matches the segments before it and anything below."""
+    keys, parts = path.split("."), pattern.split(".")
+    if parts[-1] == "**":
+        parts = parts[:-1]
+        keys = keys[:len(parts)]
+    return len(keys) == len(parts) and all(fnmatch.fnmatchcase(k, p) for k, p in zip(keys, parts))
+
+
+def _optional(path, patterns):
+    return path.rsplit(".", 1)[-1].startswith("quick_") or any(_matches(path, p) for p in ("quick.**",) + patterns)
+
+
+def _check_value(value, ref, source, path, patterns, alternatives, require):
+    allowed = alternatives.get(path, (_kind(ref),))
+    kind = _kind(value)
+    if kind not in allowed:
+        raise ConfigError(f"{source}: key {path} must be a {' or a '.join(allowed)}, got {kind} {value!r}")
+    if kind == "number" and isinstance(ref, int) and not isinstance(ref, bool) and allowed == ("number",) \
+            and not float(value).is_integer():
+        raise ConfigError(f"{source}: key {path} must be a whole number, got {value!r}")
+    if kind == "table" and _kind(ref) == "table":
+        _check_table(value, ref, source, path, patterns, alternatives, require)
+    elif kind == "list" and _kind(ref) == "list" and ref:
+        kinds = {_kind(r) for r in ref}
+        if len(kinds) == 1:                       # items of one kind: each item is checked against the first
+            for i, item in enumerate(value):
+                # list items (e.g. benchmark cases) may differ in their keys: no item key is required
+                _check_value(item, ref[0], source, f"{path}[{i}]", patterns, {}, require=False)
+
+
+def _check_table(table, ref, source, path, patterns, alternatives, require=True):
+    if require:
+        for key in ref:
+            p = _join(path, key)
+            if key not in table and not _optional(p, patterns):
+                raise ConfigError(f"{source}: missing key {p}")
+    for key, value in table.items():
+        if key in ref:
+            _check_value(value, ref[key], source, _join(path, key), patterns, alternatives, require)
+
+
+def load(path, reference=None, optional=(), alternatives=None):
+    """The configuration file ``path`` as a :class:`Table`, checked against ``reference`` (the study's shipped
+    config.toml; no check when ``path`` is that file). ``optional``: patterns of dotted key paths that may be
+    left out (fnmatch per segment; ``"configs.**"``: that key and every key below it, for open tables whose
+    entries a user may drop or change freely); ``alternatives``: {dotted path: kinds} for keys that take more than one kind of value
+    (e.g. {"filter.process_noise": ("number", "string")}). Raises :class:`ConfigError`."""
+    path = Path(path)
+    source = str(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise ConfigError(f"{source}: cannot read the configuration ({exc.strerror or exc})") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{source}: not valid TOML ({exc})") from None
+    if reference is not None and Path(reference).resolve() != path.resolve():
+        ref = tomllib.loads(Path(reference).read_text())
+        _check_table(raw, ref, source, "", tuple(optional), dict(alternatives or {}))
+    return _wrap(raw, source, "")
+
+
+def command(main):
+    """Decorator for a study's ``main``: a :class:`ConfigError` or a SceneError (bad input) becomes one line on
+    stderr and exit status 2, a NumericalError one line and status 3, instead of a traceback."""
+    @functools.wraps(main)
+    def guarded(*args, **kwargs):
+        try:
+            return main(*args, **kwargs)
+        except (ConfigError, SceneError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        except NumericalError as exc:
+            print(f"numerical error: {exc}", file=sys.stderr)
+            return 3
+    return guarded

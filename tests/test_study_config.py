@@ -1,0 +1,112 @@
+"""Study configuration files: checked against the study's shipped config.toml, errors in one line naming
+the file and the key (studies/config.py), and the study commands exit with status 2 and no traceback."""
+
+import pickle
+import re
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from studies import config as configuration
+
+REPO = Path(__file__).resolve().parents[1]
+STUDIES = ["kalman", "fiber_fitting", "snake", "tradeoff", "extremes", "performance"]
+PERF = REPO / "studies" / "performance" / "config.toml"
+
+
+def _write(tmp_path, text, name="my.toml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def _edited(tmp_path, old, new, study="performance"):
+    text = (REPO / "studies" / study / "config.toml").read_text()
+    assert old in text, old
+    return _write(tmp_path, text.replace(old, new, 1))
+
+
+def _error(path, **kw):
+    with pytest.raises(configuration.ConfigError) as err:
+        configuration.load(path, PERF, **kw)
+    message = str(err.value)
+    assert "\n" not in message and message.startswith(str(path)), message
+    return message
+
+
+@pytest.mark.parametrize("study", STUDIES)
+def test_every_shipped_config_passes_its_own_check(tmp_path, study):
+    """A copy of each study's config.toml (a different path, so the check runs) loads without error, as
+    the same tables."""
+    ref = REPO / "studies" / study / "config.toml"
+    copy = _write(tmp_path, ref.read_text())
+    cfg = configuration.load(copy, ref)
+    assert cfg == tomllib.loads(ref.read_text())
+    assert isinstance(cfg, configuration.Table)
+
+
+def test_missing_key_wrong_kind_whole_number_and_list_items_are_named(tmp_path):
+    assert _error(_edited(tmp_path, "spacings = [0.167, 0.1, 0.0625, 0.04, 0.035]",
+                          "spacingz = [0.1]")).endswith("missing key scaling_3d.spacings")
+    assert "key shape.points must be a number, got string '1e5'" in _error(
+        _edited(tmp_path, "points = 100000", 'points = "1e5"'))
+    assert "key repeats must be a whole number, got 2.5" in _error(_edited(tmp_path, "repeats = 5", "repeats = 2.5"))
+    msg = _error(_edited(tmp_path, "spacings = [0.5, 0.25, 0.125]\nsplu", 'spacings = [0.5, "x"]\nsplu'))
+    assert "key solvers.spacings[1] must be a number, got string 'x'" in msg
+    msg = _error(_edited(tmp_path, 'layout = "grid" }', 'layout = 3 }'))
+    assert re.search(r"key shape\.cases\[1\]\.layout must be a string, got number 3", msg), msg
+    assert "not valid TOML" in _error(_write(tmp_path, "seed = = 4\n"))
+    assert "cannot read" in _error(tmp_path / "absent.toml")
+
+
+def test_optional_keys_and_alternatives(tmp_path):
+    # [quick] keys, quick_* keys and a study's optional patterns may be left out; a number equal to a whole
+    # number is accepted where the reference has an integer; unknown keys are not errors (open tables)
+    text = PERF.read_text().replace("max_extrapolation = 10.0         # a target", "# (left out)", 1)
+    text = text.replace("baseline_points = 300\n", "").replace("seed = 4", "seed = 4.0\nextra = 1")
+    cfg = configuration.load(_write(tmp_path, text), PERF, optional=("accuracy.max_extrapolation",))
+    assert "max_extrapolation" not in cfg["accuracy"] and "baseline_points" not in cfg["quick"]
+    kalman = REPO / "studies" / "kalman" / "config.toml"
+    alt = {"filter.process_noise": ("string", "number")}
+    number = _write(tmp_path, kalman.read_text().replace('process_noise = "calibrate"', "process_noise = 1e-4"))
+    assert configuration.load(number, kalman, alternatives=alt)["filter"]["process_noise"] == 1e-4
+    boolean = _write(tmp_path, kalman.read_text().replace('process_noise = "calibrate"', "process_noise = true"))
+    with pytest.raises(configuration.ConfigError, match="filter.process_noise must be a string or a number"):
+        configuration.load(boolean, kalman, alternatives=alt)
+
+
+def test_tables_name_a_missing_key_and_survive_pickling():
+    cfg = configuration.load(PERF, PERF)
+    with pytest.raises(configuration.ConfigError) as err:
+        cfg["scaling"]["nope"]
+    assert str(err.value) == f"{PERF}: missing key scaling.nope"
+    assert cfg["shape"]["cases"][0].path == "shape.cases[0]"
+    back = pickle.loads(pickle.dumps(cfg))                 # the extremes study sends its tables to workers
+    assert back == cfg and back["scaling"].path == "scaling"
+    with pytest.raises(configuration.ConfigError, match="missing key scaling.nope"):
+        back["scaling"]["nope"]
+
+
+# per study: a line of its config.toml and the dotted key it sets
+REQUIRED = {"kalman": ("nx = 11", "plate.nx"), "fiber_fitting": ("size = [2.0, 1.0]", "domain.size"),
+            "snake": ("shape = [128, 128]", "image.shape"), "tradeoff": ("timing_repeats = 3", "timing_repeats"),
+            "extremes": ("cond_max_dofs = 2000", "cantilever.cond_max_dofs"),
+            "performance": ("large_repeats = 3", "large_repeats")}
+
+
+@pytest.mark.parametrize("study", STUDIES)
+def test_study_command_with_a_broken_config_exits_2_in_one_line_and_writes_nothing(tmp_path, study):
+    line, key = REQUIRED[study]
+    bad = _edited(tmp_path, line, "renamed_" + line, study)            # the study's own key is missing
+    out = REPO / "results" / "_quick" / study
+    before = {f: f.stat().st_mtime_ns for f in out.rglob("*")} if out.exists() else {}
+    p = subprocess.run([sys.executable, "-m", f"studies.{study}", "--quick", "--config", str(bad)], cwd=REPO,
+                       capture_output=True, text=True, timeout=300)
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2, p.stderr
+    assert lines == [f"error: {bad}: missing key {key}"], p.stderr
+    after = {f: f.stat().st_mtime_ns for f in out.rglob("*")} if out.exists() else {}
+    assert after == before
