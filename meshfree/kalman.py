@@ -43,7 +43,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg as sla
 
-__all__ = ["KalmanError", "kalman_filter", "rts_smoother"]
+__all__ = ["KalmanError", "filter_and_smooth", "kalman_filter", "rts_smoother"]
 
 _PSD_TOL = 1e-10
 _SYM_TOL = 1e-8
@@ -199,6 +199,15 @@ def rts_smoother(y, A, H, Q, R, x0, P0, u=None, *, return_loglik: bool = False):
     Returns (means (T, n), covariances (T, n, n)) [, log-likelihood] if ``return_loglik``; the last
     frame equals the filtered estimate.
     """
+    _, _, ms, Ps, loglik = filter_and_smooth(y, A, H, Q, R, x0, P0, u)
+    return (ms, Ps, loglik) if return_loglik else (ms, Ps)
+
+
+def filter_and_smooth(y, A, H, Q, R, x0, P0, u=None):
+    """Filtered and RTS-smoothed estimates from one forward pass (``kalman_filter`` then ``rts_smoother``
+    would run the filter twice); arguments as ``kalman_filter``. Returns (filtered means (T, n),
+    filtered covariances (T, n, n), smoothed means, smoothed covariances, log-likelihood), the same
+    numbers as the two functions."""
     y, A, H, Q, R, x0, P0, u = _validate(y, A, H, Q, R, x0, P0, u)
     mf, Pf, mp, Pp, loglik = _forward(y, A, H, Q, R, x0, P0, u)
     T, n = mf.shape
@@ -217,4 +226,4 @@ def rts_smoother(y, A, H, Q, R, x0, P0, u=None, *, return_loglik: bool = False):
             P = IGA @ Pf[t] @ IGA.T + G @ (Q[t] + Ps[t + 1]) @ G.T
         Ps[t] = 0.5 * (P + P.T)
         _check_state(t, ms[t], Ps[t], "smoothed")
-    return (ms, Ps, loglik) if return_loglik else (ms, Ps)
+    return mf, Pf, ms, Ps, loglik

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.stats import multivariate_normal
 
-from meshfree.kalman import KalmanError, kalman_filter, rts_smoother
+from meshfree.kalman import KalmanError, filter_and_smooth, kalman_filter, rts_smoother
 
 
 def random_spd(rng, n, shift=0.1):
@@ -144,6 +144,24 @@ def test_rts_smoother_equals_batch_joint_gaussian_solution():
     np.testing.assert_array_equal(Ps[-1], Pf[-1])
     assert ll == llf
     assert ll == pytest.approx(marginal_loglik(y, A, H, Q, R, x0, P0, u), rel=1e-10)
+
+
+def test_filter_and_smooth_is_the_filter_and_the_smoother_bit_for_bit():
+    """One forward pass for both (the Kalman study's run): the same numbers as kalman_filter and
+    rts_smoother, here with a missing frame, a partly observed one and an input."""
+    rng = np.random.default_rng(5)
+    A, H, Q, R, x0, P0 = cv_model(rng)
+    T = 12
+    u = 0.05 * rng.standard_normal((T - 1, 4))
+    y = simulate_model(rng, A, H, Q, R, x0, P0, T, u)
+    y[3] = np.nan
+    y[7, 0] = np.nan
+    mf, Pf, ms, Ps, ll = filter_and_smooth(y, A, H, Q, R, x0, P0, u=u)
+    for got, want in zip((mf, Pf, ll), kalman_filter(y, A, H, Q, R, x0, P0, u=u, return_loglik=True)):
+        np.testing.assert_array_equal(got, want)
+    for got, want in zip((ms, Ps, ll), rts_smoother(y, A, H, Q, R, x0, P0, u=u, return_loglik=True)):
+        np.testing.assert_array_equal(got, want)
+    assert np.isfinite(ll) and not np.array_equal(ms, mf)
 
 
 def test_missing_frame_skips_update():

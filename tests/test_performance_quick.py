@@ -35,7 +35,9 @@ def test_benchmark_quick_runs_and_fast_path_matches_loop():
     assert {"efgm", "fem", "loop"} <= set(df.backend)
     assert (df.seconds_median > 0).all()
     for method in ("efgm", "fem"):
-        assert summary["kalman"][method]["dofs"] == 132
+        k = summary["kalman"][method]
+        assert k["dofs"] == 132
+        assert 0 < k["filter_s"] < k["filter_and_smoother_s"]        # the smoother adds its backward pass
     # same-run time to accuracy on another problem (quick: the annulus, two levels per backend):
     # errors fall with refinement, and the ratios (or their bounds) are finite positive numbers
     ann = summary["problems"]["annulus"]

@@ -238,11 +238,18 @@ class FilterModel:
         ll = [self.log_likelihood(y, cfg, sigma2, q) for q in grid]
         return float(grid[int(np.argmax(ll))]), ll
 
+    def _to_nodes(self, X):
+        """States (frames, 2 n) -> displacements at the 66 nodes (frames, 66, 2)."""
+        return np.stack([self.Phi_nodes @ x[:self.n].reshape(-1, 2) for x in X])
+
+    def filter(self, y, cfg, sigma2, q):
+        """Filtered nodal displacements (frames, 66, 2) for measurements y (frames, 24): one filter pass."""
+        from meshfree.kalman import kalman_filter
+        return self._to_nodes(kalman_filter(*self._args(y, cfg, sigma2, q))[0])
+
     def run(self, y, cfg, sigma2, q):
-        """Filtered and RTS-smoothed nodal displacements (frames, 66, 2) for measurements y (frames, 24)."""
-        from meshfree.kalman import kalman_filter, rts_smoother
-        args = self._args(y, cfg, sigma2, q)
-        xf, _ = kalman_filter(*args)
-        xs, _ = rts_smoother(*args)
-        to_nodes = lambda X: np.stack([self.Phi_nodes @ x[:self.n].reshape(-1, 2) for x in X])
-        return to_nodes(xf), to_nodes(xs)
+        """Filtered and RTS-smoothed nodal displacements (frames, 66, 2) for measurements y (frames, 24),
+        from one forward pass."""
+        from meshfree.kalman import filter_and_smooth
+        xf, _, xs, _, _ = filter_and_smooth(*self._args(y, cfg, sigma2, q))
+        return self._to_nodes(xf), self._to_nodes(xs)

@@ -624,7 +624,8 @@ def memory_touch(gib=1.0):
 
 # ----------------------------------------------------------------------------- Kalman scene
 def bench_kalman(bench):
-    """State-space build (Eq. 21-25) and one filter + RTS pass of the 66-node Kalman scene, per backend."""
+    """State-space build (Eq. 21-25), one filter pass and one filter + RTS smoother pass (the Kalman study's
+    run: one forward pass for both) of the 66-node Kalman scene, per backend."""
     import tomllib as _toml
     from meshfree import statespace
     from studies.kalman import model as km
@@ -642,10 +643,14 @@ def bench_kalman(bench):
         m = fm.model
         Kt = (m.K + m.Kb).tocsr()
         s_ss, rep, _ = bench.time(lambda: statespace.discretize(m.M, m.C, Kt, dt, process_noise=1.0))
-        s_f, rep_f, _ = bench.time(lambda: fm.run(y, kcfg, sigma2, 1e-3))
-        bench.add("kalman_66_nodes", method, len(m.nodes), m.K.shape[0], m.K.nnz, "statespace", s_ss, rep)
-        bench.add("kalman_66_nodes", method, len(m.nodes), m.K.shape[0], m.K.nnz, "filter_and_smoother", s_f, rep_f)
-        out[method] = {"statespace_s": s_ss, "filter_and_smoother_s": s_f, "dofs": int(m.K.shape[0])}
+        s_f, rep_f, _ = bench.time(lambda: fm.filter(y, kcfg, sigma2, 1e-3))
+        s_fs, rep_fs, _ = bench.time(lambda: fm.run(y, kcfg, sigma2, 1e-3))
+        size = (len(m.nodes), m.K.shape[0], m.K.nnz)
+        bench.add("kalman_66_nodes", method, *size, "statespace", s_ss, rep)
+        bench.add("kalman_66_nodes", method, *size, "filter", s_f, rep_f)
+        bench.add("kalman_66_nodes", method, *size, "filter_and_smoother", s_fs, rep_fs)
+        out[method] = {"statespace_s": s_ss, "filter_s": s_f, "filter_and_smoother_s": s_fs,
+                       "dofs": int(m.K.shape[0])}
     return out
 
 
@@ -732,9 +737,11 @@ def ratio_table(summary):
     if m:
         lines += ["", f"memory write rate of this machine: new to a process {m['fresh_gb_per_s']:.2f} GB/s, "
                       f"just freed by it {m['recycled_gb_per_s']:.2f} GB/s ({m['gb']:.1f} GB blocks)"]
-    lines += ["", "Kalman 66-node scene: state-space build / one filter + RTS pass"]
+    lines += ["", "Kalman 66-node scene: state-space build / one filter pass / one filter + RTS smoother pass"]
     for method, k in summary.get("kalman", {}).items():
-        lines.append(f"  {method:<6}{k['statespace_s']:.3f} s / {k['filter_and_smoother_s']:.3f} s ({k['dofs']} dofs)")
+        f = f"{k['filter_s']:.3f} s" if "filter_s" in k else "-"          # summaries before 2026-12-21 lack it
+        lines.append(f"  {method:<6}{k['statespace_s']:.3f} s / {f} / {k['filter_and_smoother_s']:.3f} s "
+                     f"({k['dofs']} dofs)")
     return "\n".join(lines) + "\n"
 
 
@@ -801,9 +808,12 @@ def targets(summary):
                      big[-1]["peak_rss_mb"] <= 16 * 1024))
     k = summary.get("kalman", {})
     if k:
-        worst = max(v["statespace_s"] + v["filter_and_smoother_s"] for v in k.values())
+        # judged on what the target names, a filter pass; the smoother's backward pass is reported beside
+        one = lambda v: v.get("filter_s", v["filter_and_smoother_s"])
+        worst = max(v["statespace_s"] + one(v) for v in k.values())
         rows.append(("Kalman 66-node scene: state space + one filter pass well under 1 s",
-                     ", ".join(f"{m}: {v['statespace_s']:.2f} + {v['filter_and_smoother_s']:.2f} s" for m, v in k.items()),
+                     ", ".join(f"{m}: {v['statespace_s']:.2f} + {one(v):.2f} s (with the RTS smoother: "
+                               f"{v['statespace_s']:.2f} + {v['filter_and_smoother_s']:.2f} s)" for m, v in k.items()),
                      worst < 0.5))
     return rows
 
