@@ -114,8 +114,9 @@ def load(path, reference=None, optional=(), alternatives=None):
     """The configuration file ``path`` as a :class:`Table`, checked against ``reference`` (the study's shipped
     config.toml; no check when ``path`` is that file). ``optional``: patterns of dotted key paths that may be
     left out (fnmatch per segment; ``"configs.**"``: that key and every key below it, for open tables whose
-    entries a user may drop or change freely); ``alternatives``: {dotted path: kinds} for keys that take more than one kind of value
-    (e.g. {"filter.process_noise": ("number", "string")}). Raises :class:`ConfigError`."""
+    entries a user may drop or change freely); ``alternatives``: {dotted path: kinds} for keys that take
+    more than one kind of value (e.g. {"filter.process_noise": ("number", "string")}). Raises
+    :class:`ConfigError`."""
     path = Path(path)
     source = str(path)
     try:
