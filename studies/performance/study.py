@@ -1018,6 +1018,12 @@ What is measured:
   than the rest; the row "3D, CG + aggregation at every size" solves those sizes again with
   `solver.method = "cg"` (the others are the same runs) to show the spread of one algorithm. It is
   reported, not judged: the target stays on what a user gets by default.
+- **Kalman**: the 66-node anisotropic scene of `studies/kalman`, EFGM and P1 (132 DOFs, 264 states, 16
+  frames): the state-space build (`meshfree.statespace.discretize`, Eq. 21-25), one filter pass
+  (`meshfree.kalman.kalman_filter`, Joseph-form covariance updates) and the study's run, the filter and
+  the RTS smoother from one forward pass (`meshfree.kalman.filter_and_smooth`; until 2026-12-21 the study
+  ran the filter twice, once for each); medians of repeats. The target (state space and one filter
+  pass) is judged on the first two; the smoother's backward pass is reported beside.
 
 Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and the figure):
 {growth_2d}
