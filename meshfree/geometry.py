@@ -129,11 +129,9 @@ class Box(_Geometry):
                                            for k in range(self.dim)]), order)
         counts = np.array([_divisions(s, h) for s in self.size])
         size = self.size / counts
-        ref, rw = tensor_rule(order, self.dim)
         grids = np.meshgrid(*[np.arange(c) for c in counts], indexing="ij")
         corners = np.stack([g.ravel() for g in grids], 1) * size + self.lo
-        pts = (corners[:, None, :] + ref[None] * size).reshape(-1, self.dim)
-        return pts, np.tile(rw * np.prod(size), len(corners))
+        return cell_gauss(corners, np.broadcast_to(size, corners.shape), order)
 
 
 class _RadialShell(_Geometry):

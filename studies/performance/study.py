@@ -739,9 +739,8 @@ def ratio_table(summary):
                       f"just freed by it {m['recycled_gb_per_s']:.2f} GB/s ({m['gb']:.1f} GB blocks)"]
     lines += ["", "Kalman 66-node scene: state-space build / one filter pass / one filter + RTS smoother pass"]
     for method, k in summary.get("kalman", {}).items():
-        f = f"{k['filter_s']:.3f} s" if "filter_s" in k else "-"          # summaries before 2026-12-21 lack it
-        lines.append(f"  {method:<6}{k['statespace_s']:.3f} s / {f} / {k['filter_and_smoother_s']:.3f} s "
-                     f"({k['dofs']} dofs)")
+        lines.append(f"  {method:<6}{k['statespace_s']:.3f} s / {k['filter_s']:.3f} s / "
+                     f"{k['filter_and_smoother_s']:.3f} s ({k['dofs']} dofs)")
     return "\n".join(lines) + "\n"
 
 
@@ -809,10 +808,9 @@ def targets(summary):
     k = summary.get("kalman", {})
     if k:
         # judged on what the target names, a filter pass; the smoother's backward pass is reported beside
-        one = lambda v: v.get("filter_s", v["filter_and_smoother_s"])
-        worst = max(v["statespace_s"] + one(v) for v in k.values())
+        worst = max(v["statespace_s"] + v["filter_s"] for v in k.values())
         rows.append(("Kalman 66-node scene: state space + one filter pass well under 1 s",
-                     ", ".join(f"{m}: {v['statespace_s']:.2f} + {one(v):.2f} s (with the RTS smoother: "
+                     ", ".join(f"{m}: {v['statespace_s']:.2f} + {v['filter_s']:.2f} s (with the RTS smoother: "
                                f"{v['statespace_s']:.2f} + {v['filter_and_smoother_s']:.2f} s)" for m, v in k.items()),
                      worst < 0.5))
     return rows
@@ -856,7 +854,7 @@ def solver_label(run):
     text = sv["solver"] + (f", {sv['iterations']} its" if sv["iterations"] else "")
     if not sv["fallback"]:
         return text
-    spent = sv.get("fallback_iterations")
+    spent = sv["fallback_iterations"]
     return text + (f" (CG failed after {spent} its)" if spent else " (CG failed)")
 
 
@@ -1174,8 +1172,8 @@ def main(argv=None):
     parser.add_argument("--report", action="store_true",
                         help="only rewrite README.md and the figure from the existing summary.json")
     args = parser.parse_args(argv)
-    cfg = configuration.load(args.config, HERE / "config.toml",
-                      optional=("accuracy.max_extrapolation", "problems.max_extrapolation", "problems.efgm_configs.**"))
+    cfg = configuration.load(args.config, HERE / "config.toml", optional=(
+        "accuracy.max_extrapolation", "problems.max_extrapolation", "problems.efgm_configs.**"))
     if args.report:
         out = results_dir("performance", args.quick)
         summary = json.loads((out / "summary.json").read_text())
