@@ -15,7 +15,9 @@ measures each choice):
   candidates of a point are contiguous runs of cell-sorted nodes, one per cell of the leading axes,
   cut to the chord of the largest support ball (circles: about 2/3 fewer candidates than the
   enclosing box in 3D), filtered by each node's own support and sorted by node index, all in
-  whole-array operations;
+  whole-array operations; per-candidate values come from ``ndarray.take`` with intp indices (the
+  point of each candidate from one repeat, not one repeat per coordinate), the fastest NumPy gather
+  (3D: 1.1-1.35x faster shape functions than repeats and int32 fancy indexing, same bits);
 * the small symmetric moment matrices are stored entry-wise, ``A[a][b]`` an (n_points,) array, and
   factorised by an unrolled Cholesky over the basis axis (n_basis <= 10), which also gives the cheap
   bound cond_2(A) <= tr(A) tr(A^-1) (at most n_basis^2 times too large); only points whose bound
@@ -286,10 +288,17 @@ class _NodeGrid:
     def positions(first, length):
         """The flat candidate positions (row-major, no padding; increasing along each row) of the runs
         (first position, length) of :meth:`runs`."""
-        shift = first - (np.cumsum(length) - length)      # position - flat slot, per run
-        position = np.repeat(shift, length)
-        position += np.arange(len(position))
-        return position
+        # a running sum of steps: 1 within a run, and at each run's first slot the jump from the
+        # previous run's end (cheaper than repeating a per-run offset over short runs)
+        ends = np.cumsum(length)
+        used = length > 0
+        step = np.ones(int(ends[-1]) if len(ends) else 0, dtype=np.int64)
+        if not len(step):
+            return step
+        start, length, first = (ends - length)[used], length[used], first[used]
+        step[start[1:]] = first[1:] - (first[:-1] + length[:-1]) + 1
+        step[0] = first[0]
+        return np.cumsum(step, out=step)
 
 
 class _Support:
@@ -303,14 +312,14 @@ class _Support:
         self.reach = np.full(self.dim, rad.max()) if support == "circle" else rad.max(axis=0)
         self.uniform = bool(rad.min() == rad.max())
         self.node_scale = rad.max(axis=1)                           # support size used for the basis scaling
+        self.rad_axes = [np.ascontiguousarray(rad[:, d]) for d in range(rad.shape[1])]   # gather sources
         self._grid = None
 
     @property
     def grid(self):
         if self._grid is None:
             g = _NodeGrid(self.nodes, self.reach)
-            key_type = np.int32 if self.n < np.iinfo(np.int32).max else np.int64
-            g.sorted_index = g.order.astype(key_type)
+            g.sorted_index = g.order.astype(np.intp)
             g.sorted_coords = [c[g.order] for c in self.coords]
             g.sorted_rad = self.rad[g.order]
             g.sorted_rad2 = g.sorted_rad[:, 0] ** 2
@@ -323,50 +332,53 @@ class _Support:
         return self.grid.runs(points, self.reach, self.reach[0] if self.support == "circle" else None)
 
     def neighbours(self, points, labels=None, runs=None):
-        """index (m, width) node indices sorted per row (padding last, 0), mask, count, and the mean
-        number of candidates per point (to size the next block); ``runs`` the points' candidate runs if
-        already found (:meth:`runs`)."""
+        """index (m, width) node indices sorted per row (padding last, 0), mask, count, the mean number
+        of candidates per point (to size the next block), and the neighbours row by row without padding
+        (index[mask]); ``runs`` the points' candidate runs if already found (:meth:`runs`)."""
         g = self.grid
         m = len(points)
         total, first, length = self.runs(points) if runs is None else runs
         pos = g.positions(first, length)
+        row = np.repeat(np.arange(m, dtype=np.intp), total)          # the point of each candidate
         if self.support == "circle":
             d2 = 0.0
             for d in range(self.dim):
-                diff = np.repeat(points[:, d], total)
-                diff -= g.sorted_coords[d][pos]
+                diff = points[:, d].take(row)
+                diff -= g.sorted_coords[d].take(pos)
                 diff *= diff
                 d2 = d2 + diff
-            keep = d2 < (self.rad[0, 0] ** 2 if self.uniform else g.sorted_rad2[pos])
+            keep = d2 < (self.rad[0, 0] ** 2 if self.uniform else g.sorted_rad2.take(pos))
         else:
             keep = np.ones(len(pos), dtype=bool)
             for d in range(self.dim):
-                keep &= np.abs(np.repeat(points[:, d], total) - g.sorted_coords[d][pos]) < g.sorted_rad[pos, d]
+                keep &= np.abs(points[:, d].take(row) - g.sorted_coords[d].take(pos)) < g.sorted_rad[pos, d]
         if labels is not None:
-            keep &= ((g.sorted_bits[pos] >> np.repeat(labels, total)) & 1).astype(bool)
-        kept = np.concatenate(([0], np.cumsum(keep)))
-        ends = np.cumsum(total)
-        count = kept[ends] - kept[ends - total]
+            keep &= ((g.sorted_bits.take(pos) >> np.take(labels, row)) & 1).astype(bool)
+        row = row[keep]
+        count = np.bincount(row, minlength=m)
         # rows are contiguous runs of the flat candidates: with the key row * n + node, one stable sort
         # of the flat keys sorts the nodes within each row (timsort merges the cell-sorted runs), which
         # is cheaper than sorting a padded (m, width) array row by row
-        base = np.repeat(np.arange(m, dtype=np.int64) * self.n, count)
-        key = g.sorted_index[pos[keep]] + base
+        base = row.astype(np.int64)
+        base *= self.n
+        key = g.sorted_index.take(pos[keep]) + base
         key.sort(kind="stable")
         key -= base
         width = max(int(count.max()) if m else 0, 1)
         mask = np.arange(width) < count[:, None]
-        index = np.zeros((m, width), dtype=g.sorted_index.dtype)
+        index = np.zeros((m, width), dtype=np.intp)      # intp: the gathers by it are the fastest
         index[mask] = key
-        return index, mask, count, len(pos) / max(m, 1)
+        return index, mask, count, len(pos) / max(m, 1), key
 
     def weights(self, points, index, mask, weight, derivatives):
         """Weights w (m, k), their x-derivatives [dim x (m, k)] (or None), x - x_I [dim x (m, k)]."""
         dim = self.dim
-        diff = [points[:, d, None] - self.coords[d][index] for d in range(dim)]
+        diff = [_gather(self.coords[d], index) for d in range(dim)]
+        for d in range(dim):
+            np.subtract(points[:, d, None], diff[d], out=diff[d])
         maskf = mask.astype(float)
         if self.support == "circle":
-            rad = self.rad[0, 0] if self.uniform else self.rad[index, 0]
+            rad = self.rad[0, 0] if self.uniform else _gather(self.rad_axes[0], index)
             d2 = diff[0] * diff[0]
             for d in range(1, dim):
                 d2 = d2 + diff[d] * diff[d]
@@ -379,7 +391,7 @@ class _Support:
                 factor = np.where(dist > 0, dw / (dist * rad), 0.0)
             factor *= maskf
             return w, [factor * diff[d] for d in range(dim)], diff
-        rad = [self.rad[index, d] for d in range(dim)]
+        rad = [_gather(self.rad_axes[d], index) for d in range(dim)]
         wk, dwk = zip(*(_weight(np.abs(diff[d]) / rad[d], weight) for d in range(dim)))
         w = maskf
         for d in range(dim):
@@ -399,8 +411,14 @@ class _Support:
         """Local support size s (m,) scaling the basis: the largest support among the neighbours."""
         if self.uniform:
             return np.where(count > 0, self.node_scale[0], 1.0)
-        s = np.where(mask, self.node_scale[index], 0.0).max(axis=1)
+        s = np.where(mask, _gather(self.node_scale, index), 0.0).max(axis=1)
         return np.where(s > 0, s, 1.0)
+
+
+def _gather(values, index):
+    """values[index]; ndarray.take is the fastest gather for intp indices but casts any other index
+    type first (slower than plain indexing then)."""
+    return values.take(index) if index.dtype == np.intp else values[index]
 
 
 # ----------------------------------------------------------------------------- small dense algebra
@@ -605,17 +623,21 @@ def _block_job(sup, x, labels, runs, neighbours, *args):
     """One block of :func:`_evaluate_blocks`: its neighbours (index, mask, count; from the candidate
     ``runs``, or the given ``neighbours``), then :func:`_evaluate_block`. A pure function of its
     arguments, so blocks may run in worker threads (:func:`threads`)."""
-    index, mask, count = sup.neighbours(x, labels, runs)[:3] if neighbours is None else neighbours
-    return (index, mask, count) + _evaluate_block(sup, x, index, mask, count, *args)
+    if neighbours is None:
+        index, mask, count, _, cols = sup.neighbours(x, labels, runs)
+    else:
+        (index, mask, count), cols = neighbours, None
+    return (index, mask, count) + _evaluate_block(sup, x, index, mask, count, *args, cols=cols)
 
 
 def _evaluate_block(sup, x, index, mask, count, basis, weight, derivatives, condition_limit, need, nbas,
-                    n_values, values):
-    """One block's CSR-ordered columns (the node of each entry) and entries [phi, dphi_dx, ...] (see
-    :func:`_evaluate_blocks`), and its failing rows (block-local) with their condition numbers."""
-    flat = np.flatnonzero(mask)
-    cols = index.ravel()[flat]
-    entries = [np.empty(len(flat)) for _ in range(n_values)]
+                    n_values, values, cols=None):
+    """One block's CSR-ordered columns (the node of each entry; ``cols`` = index[mask] if known) and
+    entries [phi, dphi_dx, ...] (see :func:`_evaluate_blocks`), and its failing rows (block-local) with
+    their condition numbers."""
+    if cols is None:
+        cols = index[mask]
+    entries = [np.empty(len(cols)) for _ in range(n_values)]
     row_start = np.cumsum(count) - count
     bad, bad_cond = [], []
     for rows in _chunks(count):
@@ -632,7 +654,7 @@ def _evaluate_block(sup, x, index, mask, count, basis, weight, derivatives, cond
         out = ([phi] if values else []) + (dphi or [])
         if rows is None:
             for v, o in zip(entries, out):
-                v[:] = o.ravel()[flat]
+                v[:] = o[mk]
         else:
             sel = np.flatnonzero(mk)
             dest = (row_start[rows][:, None] + np.arange(mk.shape[1])).ravel()[sel]
@@ -823,7 +845,7 @@ def find_neighbours(nodes, points, radius, support="circle", *, point_labels=Non
     blocks = _Blocks(len(points))
     for start, stop in blocks:
         labels = None if point_labels is None else point_labels[start:stop]
-        index, mask, _, blocks.width = sup.neighbours(points[start:stop], labels)
+        index, mask, _, blocks.width, _ = sup.neighbours(points[start:stop], labels)
         parts.append((index, mask))
     width = max([p[0].shape[1] for p in parts], default=1)
     index = np.zeros((len(points), width), dtype=np.int64)
@@ -877,7 +899,7 @@ def _failing_points(sup, points, basis, weight, need, condition_limit, point_lab
     for start, stop in blocks:
         x = points[start:stop]
         labels = None if point_labels is None else point_labels[start:stop]
-        index, mask, count, blocks.width = sup.neighbours(x, labels)
+        index, mask, count, blocks.width, _ = sup.neighbours(x, labels)
         w, _, diff = sup.weights(x, index, mask, weight, False)
         A = _moment_matrix(w, _basis_list(diff, sup.scale(index, mask, count), basis))
         L, inv, ok = _cholesky(A)
