@@ -277,8 +277,8 @@ class _NodeGrid:
             xl = (points[:, -1:] - self.lo[-1]) / self.cell[-1]
             first_cell = np.clip(np.floor(xl - chord).astype(np.int64), lo[:, -1:], hi[:, -1:])
             last_cell = np.clip(np.floor(xl + chord).astype(np.int64), lo[:, -1:], hi[:, -1:])
-        first = self.start[base + first_cell]
-        length = self.start[base + last_cell + 1]
+        first = self.start.take(base + first_cell)
+        length = self.start.take(base + last_cell + 1)
         length -= first
         np.maximum(length, 0, out=length)           # an empty cut run (first cell past the last)
         length *= ok
@@ -354,14 +354,16 @@ class _Support:
                 keep &= np.abs(points[:, d].take(row) - g.sorted_coords[d].take(pos)) < g.sorted_rad[pos, d]
         if labels is not None:
             keep &= ((g.sorted_bits.take(pos) >> np.take(labels, row)) & 1).astype(bool)
-        row = row[keep]
+        kept = np.flatnonzero(keep)
+        row = row.take(kept)
         count = np.bincount(row, minlength=m)
         # rows are contiguous runs of the flat candidates: with the key row * n + node, one stable sort
         # of the flat keys sorts the nodes within each row (timsort merges the cell-sorted runs), which
         # is cheaper than sorting a padded (m, width) array row by row
         base = row.astype(np.int64)
         base *= self.n
-        key = g.sorted_index.take(pos[keep]) + base
+        key = g.sorted_index.take(pos.take(kept))
+        key += base
         key.sort(kind="stable")
         key -= base
         width = max(int(count.max()) if m else 0, 1)
@@ -657,9 +659,9 @@ def _evaluate_block(sup, x, index, mask, count, basis, weight, derivatives, cond
                 v[:] = o[mk]
         else:
             sel = np.flatnonzero(mk)
-            dest = (row_start[rows][:, None] + np.arange(mk.shape[1])).ravel()[sel]
+            dest = (row_start[rows][:, None] + np.arange(mk.shape[1])).ravel().take(sel)
             for v, o in zip(entries, out):
-                v[dest] = o.ravel()[sel]
+                v[dest] = o.ravel().take(sel)
     return cols, entries, bad, bad_cond
 
 
