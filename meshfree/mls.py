@@ -23,10 +23,12 @@ measures each choice):
   bound cond_2(A) <= tr(A) tr(A^-1) (at most n_basis^2 times too large); only points whose bound
   exceeds the limit get the exact SVD condition number, so the accept/reject decisions and the
   error messages are those of an SVD of every matrix;
-* points are processed in blocks (a loop over blocks of thousands of points, not over points); the
-  rows of a block are evaluated in chunks grouped by neighbour count, so a chunk is padded to its own
-  widest row (scattered nodes: the block's widest row is ~1.5-2x the mean), and the entries are
-  written straight into CSR order; the value and gradient matrices share one sparsity pattern;
+* points are processed in blocks (a loop over blocks of thousands of points, not over points): the
+  neighbour search in blocks of ~BLOCK_ENTRIES candidates, the evaluation in jobs of several such
+  blocks, whose rows are evaluated in chunks grouped by neighbour count, so a chunk is padded to its
+  own widest row (scattered nodes: the widest row is ~1.5-2x the mean; 2D, padded entries 1.08x the
+  real ones with jobs, 1.25x with one block per job), and the entries are written straight into CSR
+  order; the value and gradient matrices share one sparsity pattern;
 * with more than one thread (:func:`threads`), the calling thread finds each block's candidate runs,
   whose count sizes the next block, and worker threads do the rest of the blocks found; the blocks
   are cut as in one thread, so the entries are the same to the last bit. :func:`in_order` runs such
@@ -50,6 +52,11 @@ SUPPORTS = ("circle", "rectangle")
 
 # points x candidates handled per neighbour-search block (~1 MB temporaries)
 BLOCK_ENTRIES = 1 << 17
+# candidates per evaluation job: several neighbour-search blocks, so that the rows grouped by neighbour
+# count (below) pad less (2D scattered nodes: 1.08x padded entries instead of 1.25x); at most so large
+# that a problem makes MIN_JOBS jobs (for the worker threads)
+JOB_ENTRIES = 1 << 19
+MIN_JOBS = 8
 # padded entries per evaluation chunk (rows grouped by neighbour count), and the fewest rows per chunk
 EVAL_ENTRIES = 1 << 15
 MIN_CHUNK = 512
@@ -332,9 +339,19 @@ class _Support:
         return self.grid.runs(points, self.reach, self.reach[0] if self.support == "circle" else None)
 
     def neighbours(self, points, labels=None, runs=None):
-        """index (m, width) node indices sorted per row (padding last, 0), mask, count, the mean number
-        of candidates per point (to size the next block), and the neighbours row by row without padding
-        (index[mask]); ``runs`` the points' candidate runs if already found (:meth:`runs`)."""
+        """index (m, width) node indices sorted per row (padding last, 0), mask, count, and the mean
+        number of candidates per point (to size the next block); ``runs`` the points' candidate runs if
+        already found (:meth:`runs`)."""
+        count, key, mean = self.flat_neighbours(points, labels, runs)
+        width = max(int(count.max()) if len(count) else 0, 1)
+        mask = np.arange(width) < count[:, None]
+        index = np.zeros((len(count), width), dtype=np.intp)      # intp: the gathers by it are the fastest
+        index[mask] = key
+        return index, mask, count, mean
+
+    def flat_neighbours(self, points, labels=None, runs=None):
+        """The neighbours without padding: count (m,), the nodes row by row, each row ascending (the CSR
+        columns), and the mean number of candidates per point (see :meth:`neighbours`)."""
         g = self.grid
         m = len(points)
         total, first, length = self.runs(points) if runs is None else runs
@@ -366,11 +383,7 @@ class _Support:
         key += base
         key.sort(kind="stable")
         key -= base
-        width = max(int(count.max()) if m else 0, 1)
-        mask = np.arange(width) < count[:, None]
-        index = np.zeros((m, width), dtype=np.intp)      # intp: the gathers by it are the fastest
-        index[mask] = key
-        return index, mask, count, len(pos) / max(m, 1), key
+        return count, key, len(pos) / max(m, 1)
 
     def weights(self, points, index, mask, weight, derivatives):
         """Weights w (m, k), their x-derivatives [dim x (m, k)] (or None), x - x_I [dim x (m, k)]."""
@@ -622,44 +635,52 @@ def _check_moments(A, L, inv, ok, count, need, nbas, condition_limit):
 
 
 def _block_job(sup, x, labels, runs, neighbours, *args):
-    """One block of :func:`_evaluate_blocks`: its neighbours (index, mask, count; from the candidate
-    ``runs``, or the given ``neighbours``), then :func:`_evaluate_block`. A pure function of its
-    arguments, so blocks may run in worker threads (:func:`threads`)."""
+    """One job of :func:`_evaluate_blocks`: the neighbours of its points (from the candidate ``runs`` of
+    each of its neighbour-search blocks, a list of (first, stop, runs) with rows local to the job, or
+    the given ``neighbours`` (index, mask, count)), then :func:`_evaluate_block` over all its points. A
+    pure function of its arguments, so jobs may run in worker threads (:func:`threads`). Returns
+    (index, mask, count, cols, entries, failing rows, their condition numbers); index and mask are None
+    unless given."""
     if neighbours is None:
-        index, mask, count, _, cols = sup.neighbours(x, labels, runs)
+        parts = [sup.flat_neighbours(x[a:b], None if labels is None else labels[a:b], r) for a, b, r in runs]
+        count, cols = (np.concatenate(p) for p in zip(*(q[:2] for q in parts)))
+        index = mask = None
     else:
-        (index, mask, count), cols = neighbours, None
-    return (index, mask, count) + _evaluate_block(sup, x, index, mask, count, *args, cols=cols)
-
-
-def _evaluate_block(sup, x, index, mask, count, basis, weight, derivatives, condition_limit, need, nbas,
-                    n_values, values, cols=None):
-    """One block's CSR-ordered columns (the node of each entry; ``cols`` = index[mask] if known) and
-    entries [phi, dphi_dx, ...] (see :func:`_evaluate_blocks`), and its failing rows (block-local) with
-    their condition numbers."""
-    if cols is None:
+        index, mask, count = neighbours
         cols = index[mask]
+    return (index, mask, count) + _evaluate_block(sup, x, count, cols, *args)
+
+
+def _evaluate_block(sup, x, count, cols, basis, weight, derivatives, condition_limit, need, nbas,
+                    n_values, values):
+    """The entries [phi, dphi_dx, ...] of points ``x`` with ``count`` neighbours each, the nodes ``cols``
+    row by row (CSR order; see :func:`_evaluate_blocks`), and the failing rows (local) with their
+    condition numbers. Rows are evaluated in chunks grouped by count (:func:`_chunks`), each padded to
+    its own widest row; padded slots repeat the first entry's node and are masked out."""
     entries = [np.empty(len(cols)) for _ in range(n_values)]
     row_start = np.cumsum(count) - count
+    source = cols if len(cols) else np.zeros(1, dtype=np.intp)
     bad, bad_cond = [], []
     for rows in _chunks(count):
-        if rows is None:                                    # the whole block at once
-            xi, ix, mk, ct = x, index, mask, count
-        else:
-            width = max(int(count[rows[-1]]), 1)            # rows ascend by count
-            xi, ix, mk, ct = x[rows], index[rows, :width], mask[rows, :width], count[rows]
+        ct = count if rows is None else count[rows]
+        width = max(int(ct.max()) if len(ct) else 0, 1)
+        mk = np.arange(width) < ct[:, None]
+        offsets = (row_start if rows is None else row_start[rows])[:, None] + np.arange(width)
+        offsets[~mk] = 0
+        ix = source.take(offsets)
+        xi = x if rows is None else x[rows]
         phi, dphi, A, L, inv, ok = _evaluate(sup, xi, ix, mk, ct, basis, weight, derivatives)
         fail, cond = _check_moments(A, L, inv, ok, ct, need, nbas, condition_limit)
         if len(fail):
             bad.append(fail if rows is None else rows[fail])
             bad_cond.append(cond)
         out = ([phi] if values else []) + (dphi or [])
-        if rows is None:
+        sel = np.flatnonzero(mk)
+        if rows is None:                                    # the rows in order: the entries are contiguous
             for v, o in zip(entries, out):
-                v[:] = o[mk]
+                v[:] = o.ravel().take(sel)
         else:
-            sel = np.flatnonzero(mk)
-            dest = (row_start[rows][:, None] + np.arange(mk.shape[1])).ravel().take(sel)
+            dest = offsets.ravel().take(sel)
             for v, o in zip(entries, out):
                 v[dest] = o.ravel().take(sel)
     return cols, entries, bad, bad_cond
@@ -667,18 +688,21 @@ def _evaluate_block(sup, x, index, mask, count, basis, weight, derivatives, cond
 
 def _evaluate_blocks(nodes, points, rad, basis, weight, support, derivatives, condition_limit,
                      neighbours, point_labels, node_bits, need=None, failures=None, values=True):
-    """Generator over point blocks: yields (start, stop, index, mask, count, cols, entries) - the padded
-    neighbours (index, mask (m, k), count (m,)) and the entries in CSR order: cols the node of each
-    entry (row by row, ascending), entries [phi, dphi_dx, ...] of the same length ([dphi_dx, ...] with
-    ``values=False``: the shape function values are not kept). Raises SingularMomentError after the
+    """Generator over point blocks: yields (start, stop, index, mask, count, cols, entries) - the
+    neighbours (count (m,); the padded index and mask (m, k) only if ``neighbours`` were given, else
+    None) and the entries in CSR order: cols the node of each entry (row by row, ascending), entries
+    [phi, dphi_dx, ...] of the same length ([dphi_dx, ...] with ``values=False``: the shape function
+    values are not kept). A block is one job: several neighbour-search blocks (~BLOCK_ENTRIES
+    candidates each) evaluated together (~JOB_ENTRIES candidates), so that its rows grouped by count
+    pad little. Raises SingularMomentError after the
     last block if any point failed (the message counts all failing points, as a whole-array check
     would). A point fails with fewer than ``need`` (default: n_basis) neighbours; with a list
     ``failures``, the failing points are appended to it as (rows, condition numbers, counts) instead.
     With more than one thread (:func:`threads`), the calling thread finds each block's candidate runs
     (:meth:`_NodeGrid.runs`), whose mean count per point sizes the next block, and that many worker
-    threads do the rest of each block (the candidates' distances, the sorted neighbour lists, the shape
-    functions; NumPy releases the GIL inside its array operations); the blocks, and so every entry to
-    the last bit, are the same for any number of threads."""
+    threads do the rest of each job (the candidates' distances, the sorted neighbour lists, the shape
+    functions; NumPy releases the GIL inside its array operations); the blocks and jobs (sized from the
+    first block alone), and so every entry to the last bit, are the same for any number of threads."""
     dim = nodes.shape[1]
     nbas = n_basis(dim, basis)
     need = nbas if need is None else need
@@ -690,20 +714,34 @@ def _evaluate_blocks(nodes, points, rad, basis, weight, support, derivatives, co
     n_values = int(values) + dim * bool(derivatives)
     n_threads = threads() if len(points) > FIRST_BLOCK else 1
 
+    def job(group):
+        start, stop = group[0][0], group[-1][1]
+        x = points[start:stop]
+        labels = runs = given = None
+        if neighbours is None:
+            labels = None if point_labels is None else point_labels[start:stop]
+            runs = [(a - start, b - start, r) for a, b, r in group]
+        else:
+            given = (neighbours.index[start:stop], neighbours.mask[start:stop], neighbours.count[start:stop])
+        return (start, stop), _block_job, (sup, x, labels, runs, given, basis, weight, derivatives,
+                                           condition_limit, need, nbas, n_values, values)
+
     def jobs():
+        group, size, target = [], 0.0, None
         for start, stop in blocks:
-            x = points[start:stop]
-            labels = runs = given = None
+            runs = None
             if neighbours is None:
-                labels = None if point_labels is None else point_labels[start:stop]
-                runs = sup.runs(x)
-                blocks.width = float(runs[0].sum()) / max(len(x), 1)      # mean candidates per point
+                runs = sup.runs(points[start:stop])
+                blocks.width = float(runs[0].sum()) / max(stop - start, 1)      # mean candidates per point
             else:
-                given = (neighbours.index[start:stop], neighbours.mask[start:stop],
-                         neighbours.count[start:stop])
-                blocks.width = given[0].shape[1]
-            yield (start, stop), _block_job, (sup, x, labels, runs, given, basis, weight, derivatives,
-                                              condition_limit, need, nbas, n_values, values)
+                blocks.width = neighbours.index.shape[1]
+            if target is None:              # from the first block alone, so the same for any thread count
+                target = float(np.clip(blocks.width * len(points) / MIN_JOBS, BLOCK_ENTRIES, JOB_ENTRIES))
+            group.append((start, stop, runs))
+            size += blocks.width * (stop - start)
+            if size >= target or stop == len(points):
+                yield job(group)
+                group, size = [], 0.0
 
     for (start, stop), (index, mask, count, cols, entries, bad, cond) in in_order(jobs(), n_threads):
         for rows, c in zip(bad, cond):
@@ -746,8 +784,9 @@ def shape_blocks(nodes, points, radius, basis="linear", weight="cubic", support=
                  derivatives=True, condition_limit=1e12, neighbours=None, point_labels=None, node_bits=None,
                  values=True):
     """Block form of :func:`shape_functions`: an iterator over point blocks yielding (start, stop,
-    index, mask, count, cols, entries) - the padded neighbours and the CSR-ordered entries, without the
-    shape function values if ``values=False`` (see :func:`_evaluate_blocks`)."""
+    index, mask, count, cols, entries) - the neighbours (index and mask None unless ``neighbours`` were
+    given) and the CSR-ordered entries, without the shape function values if ``values=False`` (see
+    :func:`_evaluate_blocks`)."""
     _check_inputs(basis, support)
     nodes = np.asarray(nodes, dtype=float)
     points = np.asarray(points, dtype=float)
@@ -847,7 +886,7 @@ def find_neighbours(nodes, points, radius, support="circle", *, point_labels=Non
     blocks = _Blocks(len(points))
     for start, stop in blocks:
         labels = None if point_labels is None else point_labels[start:stop]
-        index, mask, _, blocks.width, _ = sup.neighbours(points[start:stop], labels)
+        index, mask, _, blocks.width = sup.neighbours(points[start:stop], labels)
         parts.append((index, mask))
     width = max([p[0].shape[1] for p in parts], default=1)
     index = np.zeros((len(points), width), dtype=np.int64)
@@ -901,7 +940,7 @@ def _failing_points(sup, points, basis, weight, need, condition_limit, point_lab
     for start, stop in blocks:
         x = points[start:stop]
         labels = None if point_labels is None else point_labels[start:stop]
-        index, mask, count, blocks.width, _ = sup.neighbours(x, labels)
+        index, mask, count, blocks.width = sup.neighbours(x, labels)
         w, _, diff = sup.weights(x, index, mask, weight, False)
         A = _moment_matrix(w, _basis_list(diff, sup.scale(index, mask, count), basis))
         L, inv, ok = _cholesky(A)
