@@ -65,6 +65,7 @@ FIRST_BLOCK = 2048
 # bound itself carries a rounding error ~ cond x eps)
 SAFETY = 1e-2
 CELLS_PER_REACH = 3
+TINY = np.finfo(float).tiny
 
 
 # worker threads of the shape-function evaluation (see _evaluate_blocks) and of the stiffness assembly
@@ -220,6 +221,13 @@ class Neighbours:
 
 
 # ----------------------------------------------------------------------------- neighbour search
+def _clamp(x, lo, hi):
+    """min(max(x, lo), hi) in place on the float array x (np.clip with array bounds is slower)."""
+    np.maximum(x, lo, out=x)
+    np.minimum(x, hi, out=x)
+    return x
+
+
 class _NodeGrid:
     """Nodes binned on a uniform grid (C order, last axis fastest) for fixed-reach candidate search.
 
@@ -255,8 +263,8 @@ class _NodeGrid:
         hi = np.floor((points + slack - self.lo) / self.cell)
         empty = np.any((hi < 0) | (lo > self.shape - 1), axis=1)
         top = (self.shape - 1).astype(float)
-        lo = np.clip(lo, 0, top).astype(np.int64)
-        hi = np.clip(hi, 0, top).astype(np.int64)
+        lo = _clamp(lo, 0.0, top).astype(np.int64)
+        hi = _clamp(hi, 0.0, top).astype(np.int64)
         span = np.where(empty[:, None], 0, hi - lo + 1).max(axis=0) if m else np.zeros(dim, dtype=np.int64)
         strides = np.cumprod(np.concatenate([self.shape[1:], [1]])[::-1])[::-1]
         # per leading axis d: cell coordinates (m, span_d), broadcast over the run grid (m, span_0, ...):
@@ -282,8 +290,8 @@ class _NodeGrid:
             chord = np.sqrt(np.maximum(r2 - g2, 0.0))
             chord *= 1.0 / self.cell[-1]
             xl = (points[:, -1:] - self.lo[-1]) / self.cell[-1]
-            first_cell = np.clip(np.floor(xl - chord).astype(np.int64), lo[:, -1:], hi[:, -1:])
-            last_cell = np.clip(np.floor(xl + chord).astype(np.int64), lo[:, -1:], hi[:, -1:])
+            first_cell = _clamp(np.floor(xl - chord), lo[:, -1:], hi[:, -1:]).astype(np.int64)
+            last_cell = _clamp(np.floor(xl + chord), lo[:, -1:], hi[:, -1:]).astype(np.int64)
         first = self.start.take(base + first_cell)
         length = self.start.take(base + last_cell + 1)
         length -= first
@@ -402,8 +410,10 @@ class _Support:
             w *= maskf
             if not derivatives:
                 return w, None, diff
-            with np.errstate(invalid="ignore", divide="ignore"):
-                factor = np.where(dist > 0, dw / (dist * rad), 0.0)
+            # dw/dr = 0 at r = 0 (both weights), so a node at the point gets 0 / tiny = 0
+            factor = np.maximum(dist, TINY)
+            factor *= rad
+            np.divide(dw, factor, out=factor)
             factor *= maskf
             return w, [factor * diff[d] for d in range(dim)], diff
         rad = [_gather(self.rad_axes[d], index) for d in range(dim)]
