@@ -221,6 +221,19 @@ class Neighbours:
 
 
 # ----------------------------------------------------------------------------- neighbour search
+def _segment_ids(lengths):
+    """np.repeat(np.arange(len(lengths)), lengths) (intp) as a running sum of the steps at the segments'
+    first slots, which is ~3x faster than repeat for segments of tens of slots."""
+    ends = np.cumsum(lengths)
+    ids = np.zeros(int(ends[-1]) if len(ends) else 0, dtype=np.intp)
+    if len(ids):
+        used = np.flatnonzero(lengths)
+        ids[(ends - lengths)[used[1:]]] = np.diff(used)
+        ids[0] = used[0]
+        np.cumsum(ids, out=ids)
+    return ids
+
+
 def _clamp(x, lo, hi):
     """min(max(x, lo), hi) in place on the float array x (np.clip with array bounds is slower)."""
     np.maximum(x, lo, out=x)
@@ -364,7 +377,7 @@ class _Support:
         m = len(points)
         total, first, length = self.runs(points) if runs is None else runs
         pos = g.positions(first, length)
-        row = np.repeat(np.arange(m, dtype=np.intp), total)          # the point of each candidate
+        row = _segment_ids(total)                                     # the point of each candidate
         if self.support == "circle":
             d2 = 0.0
             for d in range(self.dim):
