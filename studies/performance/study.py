@@ -914,10 +914,15 @@ def loop_text(summary, target=40.0):
             f"while the vectorised cost grows with the neighbours ({nbrs['2d']:.0f} -> {nbrs['3d']:.0f}; "
             f"{ours['2d']:.2f} -> {ours['3d']:.2f} us per point, one thread). {target:.0f}x in 3D needs "
             f"{loop['3d'] / target:.1f} us per point in one thread. In a phase split of the 3D scattered case "
-            "(cProfile and timers, 2026-12-18, one thread, 1e5 points, 20000 nodes, 13.6 us per point) the "
-            "vectorised evaluation alone (weights, moment matrices, solves, gradients) took ~35 % (~4.8 us), "
-            "the neighbour search (candidate runs, distances, sorted rows) ~42 % (~5.7 us), the CSR output "
-            "and the block bookkeeping the rest: either one uses about the whole budget. Reaching it would take "
+            "(timers around each phase, 2026-12-22, one thread, 1e5 points, 20000 nodes, 12.8 us per point) the "
+            "vectorised evaluation alone (weights, moment matrices, solves, gradients) took ~36 % (~4.6 us), the "
+            "neighbour search (candidate runs 13 %, distances and sorted rows 31 %) ~44 % (~5.7 us), the chunks' "
+            "gathers and scatters into CSR order ~16 %: the neighbour search alone uses the whole budget. Tried "
+            "on the way there (same process, interleaved, 2026-12-22): per-candidate gathers with take on intp "
+            "indices (kept: 1.09-1.13x) and running sums instead of repeats (kept: 1.04x), evaluation jobs of several search "
+            "blocks so rows grouped by count pad less (kept: 1 thread 1.01-1.07x, 2 threads 1.07-1.19x); the "
+            "padded arrays stored neighbour-major (0.77-1.04x) and the evaluation over stacked basis arrays with "
+            "einsum (0.54-0.80x) were slower. Reaching it would take "
             "a compiled per-point kernel, outside the NumPy/SciPy core the issue asks for, so the 3D ratio is "
             "reported as missed.")
 
@@ -969,11 +974,16 @@ What is measured:
   default threads (`meshfree.mls.threads()`: `MESHFREE_THREADS`, else the cores, at most 4; here
   {summary.get('threads', 1)}), whose entries are the same to the last bit, and the issue's per-point targets
   (2 cores) are judged on that time. The calling thread finds each block's candidate runs (their
-  count sizes the next block, as in one thread), worker threads do the rest of the blocks found. The
-  gain is modest and moves with the host (2026-12-17, same process, medians of 5-9, one thread against
-  two, in three runs: 2D scattered 1.11-1.36x, 3D scattered 1.11-1.16x): two threads burn ~1.6 cores
-  for it, each point costing ~1.5x the CPU time it takes in one thread (the GIL between NumPy calls,
-  and the two cores' shared caches).
+  count sizes the next block, as in one thread), worker threads do the rest of each job of blocks. The
+  gain is modest and moves with the host: before the jobs of several blocks (2026-12-22, same process,
+  medians of 5) 1.13-1.26x in 2D and 3D, with them 1.38x in 2D scattered (2.55 against 1.85 us per
+  point). The limit is the GIL between NumPy calls, not the library's structure: two threads each
+  evaluating half of the points on their own gained only 1.23-1.37x, where two processes ran side by
+  side at full speed each. Splitting the points between this process and one worker process
+  (forkserver, results through shared memory) measured 1.46x against 1.29x for two threads in the
+  same run (2D scattered); the transfer of the results (page faults of fresh shared memory: ~0.05 of
+  0.31 s) takes much of the gain, and worker processes bring start-up, fork-after-MPI and
+  user-script import hazards, so the library keeps threads.
   {loop_text(summary)}
 - **Assembly**: K of the cantilever with shape functions included, against dolfinx P1 `assemble_matrix` at equal DOFs,
   EFGM in one thread (the target); also with the default threads (reported: the "K+shape, N thr" column;
