@@ -16,8 +16,9 @@ measures each choice):
   cut to the chord of the largest support ball (circles: about 2/3 fewer candidates than the
   enclosing box in 3D), filtered by each node's own support and sorted by node index, all in
   whole-array operations; per-candidate values come from ``ndarray.take`` with intp indices (the
-  point of each candidate from one repeat, not one repeat per coordinate), the fastest NumPy gather
-  (3D: 1.1-1.35x faster shape functions than repeats and int32 fancy indexing, same bits);
+  point of each candidate from a running sum of steps, :func:`_segment_ids`, not a repeat per
+  coordinate), the fastest NumPy gather (1.09-1.13x faster shape functions than repeats and int32
+  fancy indexing, then 1.04x from the running sum; same bits);
 * the small symmetric moment matrices are stored entry-wise, ``A[a][b]`` an (n_points,) array, and
   factorised by an unrolled Cholesky over the basis axis (n_basis <= 10), which also gives the cheap
   bound cond_2(A) <= tr(A) tr(A^-1) (at most n_basis^2 times too large); only points whose bound
