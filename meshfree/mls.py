@@ -31,8 +31,8 @@ measures each choice):
   real ones with jobs, 1.25x with one block per job), and the entries are written straight into CSR
   order; the value and gradient matrices share one sparsity pattern;
 * with more than one thread (:func:`threads`), the calling thread finds each block's candidate runs,
-  whose count sizes the next block, and worker threads do the rest of the blocks found; the blocks
-  are cut as in one thread, so the entries are the same to the last bit. :func:`in_order` runs such
+  whose count sizes the next block, and worker threads do the rest of each job of blocks; blocks and
+  jobs are cut as in one thread, so the entries are the same to the last bit. :func:`in_order` runs such
   jobs; the stiffness assembly (:func:`meshfree.efgm.stiffness_matrix`) runs its blocks with it too.
 """
 
@@ -410,9 +410,10 @@ class _Support:
     def weights(self, points, index, mask, weight, derivatives):
         """Weights w (m, k), their x-derivatives [dim x (m, k)] (or None), x - x_I [dim x (m, k)]."""
         dim = self.dim
-        diff = [_gather(self.coords[d], index) for d in range(dim)]
+        diff = []
         for d in range(dim):
-            np.subtract(points[:, d, None], diff[d], out=diff[d])
+            xd = _gather(self.coords[d], index)
+            diff.append(np.subtract(points[:, d, None], xd, out=xd))
         maskf = mask.astype(float)
         if self.support == "circle":
             rad = self.rad[0, 0] if self.uniform else _gather(self.rad_axes[0], index)
@@ -667,7 +668,8 @@ def _block_job(sup, x, labels, runs, neighbours, *args):
     unless given."""
     if neighbours is None:
         parts = [sup.flat_neighbours(x[a:b], None if labels is None else labels[a:b], r) for a, b, r in runs]
-        count, cols = (np.concatenate(p) for p in zip(*(q[:2] for q in parts)))
+        count = np.concatenate([p[0] for p in parts])
+        cols = np.concatenate([p[1] for p in parts])
         index = mask = None
     else:
         index, mask, count = neighbours
