@@ -23,6 +23,9 @@ def test_benchmark_quick_runs_and_fast_path_matches_loop():
         # vectorised shape functions and gradients equal the per-point loop to rounding
         assert s["max_abs_difference_vs_loop"] < 1e-10, name
         assert 15 <= s["mean_neighbours"] <= 70, name
+        # the k-d tree bound counts the same neighbours (random points: none exactly at a support's edge)
+        assert abs(s["kdtree_mean_neighbours"] - s["mean_neighbours"]) < 1e-12, name
+        assert s["loop_over_kdtree_count"] > 0 and s["search_us_per_point"] > 0, name
         # timed also with the library's default threads (when > 1): the same entries to the last bit
         assert s.get("threads", 1) == summary["threads"] or summary["threads"] == 1, name
         if summary["threads"] > 1:
@@ -151,6 +154,22 @@ def test_loop_text_states_the_3d_budget_from_the_run():
     assert "150 us in 2D, 194 us in 3D" in text and "3.70 -> 14.80 us" in text
     assert f"40x in 3D needs {194.0 / 40:.1f} us per point in one thread" in text
     assert loop_text({"shape": {"2d_grid": shape["2d_scattered"]}}) == ""      # one dimension: nothing to say
+
+
+def test_kdtree_text_states_the_bound_from_the_run():
+    """The k-d tree sentence quotes each case's count time and its loop ratio, and says whether the lowest
+    ratio is below the target; summaries without the k-d tree timings (older runs) get no sentence."""
+    from studies.performance.study import kdtree_text
+    shape = {"2d_scattered": {"kdtree_count_us_per_point": 1.74, "loop_over_kdtree_count": 60.3,
+                              "search_us_per_point": 1.5},
+             "3d_scattered": {"kdtree_count_us_per_point": 6.65, "loop_over_kdtree_count": 35.2,
+                              "search_us_per_point": 7.1}}
+    text = kdtree_text({"shape": shape})
+    assert "3d_scattered 6.65 us (35x the loop; the library's search alone 7.10 us)" in text
+    assert "the lowest is 35x, so no implementation" in text
+    shape["3d_scattered"]["loop_over_kdtree_count"] = 41.0
+    assert "leaves room for 40x" in kdtree_text({"shape": shape})
+    assert kdtree_text({"shape": {"2d_grid": {"us_per_point": 2.0}}}) == ""
 
 
 def test_problems_run_the_efgm_configuration_named_for_them():

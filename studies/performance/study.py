@@ -164,8 +164,12 @@ def bench_shape(cfg, bench, n_points, n_loop, rng, threads=1):
             with mls.using_threads(threads):
                 return mls.shape_functions(nodes, points, radius)
 
+        # two lower bounds on any neighbour search: SciPy's compiled k-d tree only counting each point's
+        # neighbours (no lists), and the library's own search alone (padded lists)
         fs = {"efgm": lambda: mls.shape_functions(nodes, points, radius),
-              "loop": lambda: loop_shape_functions(nodes, sub, radius)}
+              "loop": lambda: loop_shape_functions(nodes, sub, radius),
+              "kdtree_count": lambda: cKDTree(nodes).query_ball_point(points, radius, return_length=True),
+              "search": lambda: mls.find_neighbours(nodes, points, radius)}
         if threads > 1:
             fs["threads"] = threaded
         timed = bench.time_interleaved(fs)
@@ -176,11 +180,19 @@ def bench_shape(cfg, bench, n_points, n_loop, rng, threads=1):
         bench.add(name, "loop", n, n_loop, lPhi.nnz, "shape_functions", lsec, lrep)
         Psub, gsub = mls.shape_functions(nodes, sub, radius)
         diff = max(abs(Psub - lPhi).max(), *(abs(a - b).max() * radius for a, b in zip(gsub, lgrads)))
+        ksec, krep, kcount = timed["kdtree_count"]
+        bench.add(name, "kdtree_count", n, n_points, int(kcount.sum()), "neighbour_search", ksec, krep)
+        ssec, srep, found = timed["search"]
+        bench.add(name, "efgm", n, n_points, int(found.mask.sum()), "neighbour_search", ssec, srep)
         out[case["name"]] = {"us_per_point": 1e6 * sec / n_points, "loop_us_per_point": 1e6 * lsec / n_loop,
                              "speedup_vs_loop": (lsec / n_loop) / (sec / n_points),
                              "mean_neighbours": Phi.nnz / n_points, "points": n_points, "nodes": n,
                              "loop_points": n_loop,
-                             "max_abs_difference_vs_loop": float(diff)}
+                             "max_abs_difference_vs_loop": float(diff),
+                             "search_us_per_point": 1e6 * ssec / n_points,
+                             "kdtree_count_us_per_point": 1e6 * ksec / n_points,
+                             "kdtree_mean_neighbours": float(kcount.mean()),
+                             "loop_over_kdtree_count": (lsec / n_loop) / (ksec / n_points)}
         if threads > 1:                      # the library's default on this machine: both cores
             tsec, trep, (tPhi, tgrads) = timed["threads"]
             bench.add(name, f"efgm_{threads}_threads", n, n_points, tPhi.nnz, "shape_functions", tsec, trep)
@@ -660,11 +672,18 @@ def ratio_table(summary):
     shape = summary["shape"]
     threads = max((s.get("threads", 1) for s in shape.values()), default=1)
     more = f"{f'{threads} threads':>12}" if threads > 1 else ""
-    lines.append(f"{'shape functions':<22}{'us/point':>10}{'loop us/pt':>12}{'speed-up':>10}{'nbrs':>7}{more}")
+    lines.append(f"{'shape functions':<22}{'us/point':>10}{'loop us/pt':>12}{'speed-up':>10}{'nbrs':>7}{more}"
+                 f"{'search':>9}{'kd count':>10}{'loop/kd':>9}")
     for name, s in shape.items():
         extra = f"{s['us_per_point_threads']:>12.2f}" if "us_per_point_threads" in s else ""
+        if "kdtree_count_us_per_point" in s:
+            extra += (f"{s['search_us_per_point']:>9.2f}{s['kdtree_count_us_per_point']:>10.2f}"
+                      f"{s['loop_over_kdtree_count']:>8.0f}x")
         lines.append(f"{name:<22}{s['us_per_point']:>10.2f}{s['loop_us_per_point']:>12.1f}"
                      f"{s['speedup_vs_loop']:>9.0f}x{s['mean_neighbours']:>7.1f}{extra}")
+    if any("kdtree_count_us_per_point" in s for s in shape.values()):
+        lines.append("  (search: meshfree.mls.find_neighbours alone; kd count: scipy cKDTree build + "
+                     "query_ball_point(return_length=True), counts only, one thread)")
     asm_threads = max((a.get("threads", 1) for a in summary["assembly"].values()), default=1)
     more = f"{f'K+shape, {asm_threads} thr':>17}" if asm_threads > 1 else ""
     lines += ["", f"{'assembly (EFGM/FEM)':<22}{'dofs':>8}{'K+shape':>10}{'K only':>9}{'discretize':>12}{more}"]
@@ -924,7 +943,23 @@ def loop_text(summary, target=40.0):
             "padded arrays stored neighbour-major (0.77-1.04x) and the evaluation over stacked basis arrays with "
             "einsum (0.54-0.80x) were slower. Reaching it would take "
             "a compiled per-point kernel, outside the NumPy/SciPy core the issue asks for, so the 3D ratio is "
-            "reported as missed.")
+            "reported as missed." + kdtree_text(summary, target))
+
+
+def kdtree_text(summary, target=40.0):
+    """The bound SciPy's compiled k-d tree puts on the loop ratio, with this run's numbers."""
+    cases = {k: v for k, v in summary["shape"].items() if "kdtree_count_us_per_point" in v}
+    if not cases:
+        return ""
+    each = "; ".join(f"{k} {v['kdtree_count_us_per_point']:.2f} us ({v['loop_over_kdtree_count']:.0f}x the loop; "
+                     f"the library's search alone {v['search_us_per_point']:.2f} us)" for k, v in cases.items())
+    low = min(v["loop_over_kdtree_count"] for v in cases.values())
+    verdict = (f"so no implementation whose neighbour search is SciPy's k-d tree can reach {target:.0f}x on "
+               "every case" if low < target else
+               f"so the k-d tree alone leaves room for {target:.0f}x on every case in this run")
+    return (" Measured in this run: SciPy's compiled k-d tree (cKDTree build and query_ball_point with "
+            f"return_length, one thread), only counting each point's neighbours (no lists, no shape functions): "
+            f"{each}; the lowest is {low:.0f}x, {verdict}.")
 
 
 def write_readme(out, summary, cfg):
