@@ -941,8 +941,15 @@ def loop_text(summary, target=40.0):
             "indices (kept: 1.09-1.13x) and running sums instead of repeats (kept: 1.04x), evaluation jobs of several search "
             "blocks so rows grouped by count pad less (kept: 1 thread 1.01-1.07x, 2 threads 1.07-1.19x); the "
             "padded arrays stored neighbour-major (0.77-1.04x) and the evaluation over stacked basis arrays with "
-            "einsum (0.54-0.80x) were slower. Reaching it would take "
-            "a compiled per-point kernel, outside the NumPy/SciPy core the issue asks for, so the 3D ratio is "
+            "einsum (0.54-0.80x) were slower. A compiled per-point kernel does not reach it either: "
+            "studies/performance/experiments/compiled_kernel.py (numba 0.56, not a dependency of the library; the "
+            "same cell grid and chord cuts, the moments accumulated with the weights, fastmath, one thread) ran, "
+            "interleaved with the library and the loop in one process (2026-12-22, medians of 5, two runs), at "
+            "3.08-3.24 / 2.57-2.68 us per point in 2D (scattered / grid) and 12.79-13.20 / 10.10-10.50 us in 3D, "
+            "against the library's 3.78-3.94 / 3.26-3.28 and 13.97-14.15 / 11.00-11.75 us: 51-65x the loop in 2D "
+            "but 17-21x in 3D, where the library made 16-19x. So on this host the loop costs only ~20x what a "
+            "straightforward compiled kernel needs for 60-neighbour MLS with gradients; more would take SIMD-level "
+            "tuning or several cores, beyond the NumPy/SciPy core the issue asks for, and the 3D ratio is "
             "reported as missed." + kdtree_text(summary, target))
 
 
