@@ -941,16 +941,16 @@ def loop_text(summary, target=40.0):
             "indices (kept: 1.09-1.13x) and running sums instead of repeats (kept: 1.04x), evaluation jobs of several search "
             "blocks so rows grouped by count pad less (kept: 1 thread 1.01-1.07x, 2 threads 1.07-1.19x); the "
             "padded arrays stored neighbour-major (0.77-1.04x) and the evaluation over stacked basis arrays with "
-            "einsum (0.54-0.80x) were slower. A compiled per-point kernel does not reach it either: "
-            "studies/performance/experiments/compiled_kernel.py (numba 0.56, not a dependency of the library; the "
-            "same cell grid and chord cuts, the moments accumulated with the weights, fastmath, one thread) ran, "
-            "interleaved with the library and the loop in one process (2026-12-22, medians of 5, two runs), at "
-            "3.08-3.24 / 2.57-2.68 us per point in 2D (scattered / grid) and 12.79-13.20 / 10.10-10.50 us in 3D, "
-            "against the library's 3.78-3.94 / 3.26-3.28 and 13.97-14.15 / 11.00-11.75 us: 51-65x the loop in 2D "
-            "but 17-21x in 3D, where the library made 16-19x. So on this host the loop costs only ~20x what a "
-            "straightforward compiled kernel needs for 60-neighbour MLS with gradients; more would take SIMD-level "
-            "tuning or several cores, beyond the NumPy/SciPy core the issue asks for, and the 3D ratio is "
-            "reported as missed." + kdtree_text(summary, target))
+            "einsum (0.54-0.80x) were slower. A compiled per-point kernel comes closer but does not reach it in one "
+            "thread: studies/performance/experiments/compiled_kernel.py (numba 0.56, not a dependency of the "
+            "library; the same cell grid and chord cuts, the moments accumulated with the weights, fastmath, one "
+            "thread), interleaved with the library and the loop in one process (2026-12-22, medians of 5), ran in "
+            "its straightforward form (small arrays for the moment matrix; 4 runs) at 3.1-3.3 / 2.6-3.6 us per "
+            "point in 2D (scattered / grid) and 12.8-13.6 / 10.1-10.5 us in 3D: 51-81x the loop in 2D, 16-21x in "
+            "3D, where the library made 15-19x. With the 3D moment matrix, its factor and the right-hand sides "
+            "in scalars (2 runs) it ran at 8.7-9.0 / 6.6-6.7 us: 25-32x. So 40x in 3D would take a compiled "
+            "kernel tuned further (SIMD) or both cores, beyond the NumPy/SciPy core the issue asks for, and the "
+            "3D ratio is reported as missed." + kdtree_text(summary, target))
 
 
 def kdtree_text(summary, target=40.0):

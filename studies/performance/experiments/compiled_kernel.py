@@ -4,7 +4,9 @@ the problem. Linear basis, cubic weight, circular supports of one radius, one th
 cases. The kernel finds each point's neighbours on the same cell grid as meshfree.mls (cell = radius / 3,
 runs along the last axis cut to the ball's chord), sorts them by node (insertion sort of the short row),
 accumulates the moment matrix while it evaluates the weights, factorises it (Cholesky) and solves for the
-values and gradients, writing CSR rows in one pass; fastmath, no bounds checks.
+values and gradients, writing CSR rows in one pass; fastmath, no bounds checks. Two kernels: a
+straightforward one (the moment matrix and its factor in small arrays; 2D and 3D) and, for 3D, one that keeps
+the moment matrix, its factor and the right-hand sides in scalars (registers) instead.
 
 Needs numba, which the project does not install (Debian: ``apt-get install python3-numba``, 0.56.4 works
 with Debian's numpy 1.24). Run: ``.venv/bin/python -m studies.performance.experiments.compiled_kernel``.
@@ -85,9 +87,9 @@ def _kernel(points, nodesT, snodes, order, start, lo, cell, shape, radius, width
     nbs = dim + 1
     r2 = radius * radius
     inv_r = 1.0 / radius
-    cols = np.empty(cap, np.int64)
+    cols = np.empty(cap, np.int32)
     vals = np.empty((dim + 1, cap))
-    indptr = np.zeros(m + 1, np.int64)
+    indptr = np.zeros(m + 1, np.int32)
     buf = np.empty(width, np.int64)
     P = np.empty((nbs, width))
     w = np.empty(width)
@@ -193,17 +195,131 @@ def _solve(L, b, x, n):
         x[r] = s / L[r, r]
 
 
-def shape_functions_numba(nodes, points, radius, cap_per_point=120):
+@nb.njit(**FM)
+def _chol4(a00, a01, a02, a03, a11, a12, a13, a22, a23, a33):
+    """Cholesky factor of a symmetric 4x4 matrix as scalars: the off-diagonal entries and the reciprocal
+    diagonal."""
+    i0 = 1.0 / np.sqrt(a00)
+    l10, l20, l30 = a01 * i0, a02 * i0, a03 * i0
+    i1 = 1.0 / np.sqrt(a11 - l10 * l10)
+    l21, l31 = (a12 - l20 * l10) * i1, (a13 - l30 * l10) * i1
+    i2 = 1.0 / np.sqrt(a22 - l20 * l20 - l21 * l21)
+    l32 = (a23 - l30 * l20 - l31 * l21) * i2
+    i3 = 1.0 / np.sqrt(a33 - l30 * l30 - l31 * l31 - l32 * l32)
+    return l10, l20, l30, l21, l31, l32, i0, i1, i2, i3
+
+
+@nb.njit(**FM)
+def _solve4(L, b0, b1, b2, b3):
+    l10, l20, l30, l21, l31, l32, i0, i1, i2, i3 = L
+    y0 = b0 * i0
+    y1 = (b1 - l10 * y0) * i1
+    y2 = (b2 - l20 * y0 - l21 * y1) * i2
+    y3 = (b3 - l30 * y0 - l31 * y1 - l32 * y2) * i3
+    x3 = y3 * i3
+    x2 = (y2 - l32 * x3) * i2
+    x1 = (y1 - l21 * x2 - l31 * x3) * i1
+    x0 = (y0 - l10 * x1 - l20 * x2 - l30 * x3) * i0
+    return x0, x1, x2, x3
+
+
+@nb.njit(**FM)
+def _kernel_3d(points, nodesT, snodes, order, start, lo, cell, shape, radius, width, cap):
+    """The 3D kernel with the moment matrix, the factor and the right-hand sides in scalars (registers)
+    instead of small arrays, and the basis stored per coordinate."""
+    m = points.shape[0]
+    r2 = radius * radius
+    inv_r = 1.0 / radius
+    cols = np.empty(cap, np.int32)
+    vals = np.empty((4, cap))
+    indptr = np.zeros(m + 1, np.int32)
+    buf = np.empty(width, np.int64)
+    p1, p2, p3 = np.empty(width), np.empty(width), np.empty(width)
+    w, f, Pg = np.empty(width), np.empty(width), np.empty(width)
+    pos = 0
+    for i in range(m):
+        x = points[i]
+        k = _search(x, snodes, start, lo, cell, shape, r2, buf)
+        for a in range(k):
+            buf[a] = order[buf[a]]
+        for a in range(1, k):
+            v = buf[a]
+            b = a - 1
+            while b >= 0 and buf[b] > v:
+                buf[b + 1] = buf[b]
+                b -= 1
+            buf[b + 1] = v
+        a00 = a01 = a02 = a03 = a11 = a12 = a13 = a22 = a23 = a33 = 0.0
+        x0, x1, x2 = x[0], x[1], x[2]
+        for a in range(k):
+            node = buf[a]
+            q1 = (nodesT[0, node] - x0) * inv_r
+            q2 = (nodesT[1, node] - x1) * inv_r
+            q3 = (nodesT[2, node] - x2) * inv_r
+            rr = np.sqrt(q1 * q1 + q2 * q2 + q3 * q3)
+            qq = max(1.0 - rr, 0.0)
+            h = max(0.5 - rr, 0.0)
+            wa = 4.0 / 3.0 * (qq * qq * qq - 4.0 * h * h * h)
+            f[a] = 4.0 * (qq * qq - 4.0 * h * h) * inv_r / max(rr, 1e-300)      # dw/dx_d = f q_d
+            p1[a], p2[a], p3[a], w[a] = q1, q2, q3, wa
+            a00 += wa
+            a01 += wa * q1
+            a02 += wa * q2
+            a03 += wa * q3
+            a11 += wa * q1 * q1
+            a12 += wa * q1 * q2
+            a13 += wa * q1 * q3
+            a22 += wa * q2 * q2
+            a23 += wa * q2 * q3
+            a33 += wa * q3 * q3
+        L = _chol4(a00, a01, a02, a03, a11, a12, a13, a22, a23, a33)
+        g0, g1, g2, g3 = _solve4(L, 1.0, 0.0, 0.0, 0.0)
+        r0 = r1 = r2_ = r3 = s0 = s1 = s2 = s3 = t0 = t1 = t2 = t3 = 0.0
+        for a in range(k):
+            pg = g0 + g1 * p1[a] + g2 * p2[a] + g3 * p3[a]
+            Pg[a] = pg
+            cols[pos + a] = buf[a]
+            vals[0, pos + a] = w[a] * pg
+            fp = f[a] * pg                                  # -(dA_d gamma) = -sum dw_d Pg p
+            u = fp * p1[a]
+            r0 -= u
+            r1 -= u * p1[a]
+            r2_ -= u * p2[a]
+            r3 -= u * p3[a]
+            u = fp * p2[a]
+            s0 -= u
+            s1 -= u * p1[a]
+            s2 -= u * p2[a]
+            s3 -= u * p3[a]
+            u = fp * p3[a]
+            t0 -= u
+            t1 -= u * p1[a]
+            t2 -= u * p2[a]
+            t3 -= u * p3[a]
+        d0 = _solve4(L, r0, r1 + inv_r, r2_, r3)
+        d1 = _solve4(L, s0, s1, s2 + inv_r, s3)
+        d2 = _solve4(L, t0, t1, t2, t3 + inv_r)
+        for a in range(k):
+            fp = f[a] * Pg[a]
+            wa = w[a]
+            vals[1, pos + a] = fp * p1[a] + wa * (d0[0] + d0[1] * p1[a] + d0[2] * p2[a] + d0[3] * p3[a])
+            vals[2, pos + a] = fp * p2[a] + wa * (d1[0] + d1[1] * p1[a] + d1[2] * p2[a] + d1[3] * p3[a])
+            vals[3, pos + a] = fp * p3[a] + wa * (d2[0] + d2[1] * p1[a] + d2[2] * p2[a] + d2[3] * p3[a])
+        pos += k
+        indptr[i + 1] = pos
+    return indptr, cols[:pos], vals[:, :pos]
+
+
+def shape_functions_compiled(nodes, points, radius, registers=False, cap_per_point=120):
+    """(Phi, [dPhi/dx_k]) as CSR, like meshfree.mls.shape_functions for these cases; ``registers``: the
+    3D kernel with its small algebra in scalars."""
     n, dim = nodes.shape
     g = mls._NodeGrid(nodes, np.full(dim, radius))
-    snodes = np.ascontiguousarray(nodes[g.order].T)
-    nodesT = np.ascontiguousarray(nodes.T)
-    indptr, cols, vals = _kernel(points, nodesT, snodes, g.order.astype(np.int64), g.start, g.lo, g.cell, g.shape,
-                                 radius, 1024, cap_per_point * len(points))
-    shape = (len(points), n)
-    cols = cols.astype(np.int32)
-    indptr = indptr.astype(np.int32)
-    mats = [mls._csr(vals[j], cols, indptr, shape, True) for j in range(dim + 1)]
+    kernel = _kernel_3d if registers else _kernel
+    indptr, cols, vals = kernel(points, np.ascontiguousarray(nodes.T), np.ascontiguousarray(nodes[g.order].T),
+                                g.order.astype(np.int64), g.start, g.lo, g.cell, g.shape, radius, 1024,
+                                cap_per_point * len(points))
+    mats = [mls._csr(vals[j], cols, indptr, (len(points), n), True) for j in range(dim + 1)]
     return mats[0], mats[1:]
 
 
@@ -217,14 +333,17 @@ def main():
     for case in cases:
         nodes, pts, r = shape_case(case, 100000, rng)
         sub = pts[:1000]
-        P0, G0 = mls.shape_functions(nodes, pts, r)
-        P1, G1 = shape_functions_numba(nodes, pts, r)
-        err = max(abs(P0 - P1).max(), *(abs(a - b).max() * r for a, b in zip(G0, G1)))
-        if not err < 1e-10:
-            sys.exit(f"compiled_kernel: {case['name']}: differs from meshfree.mls by {err:.3g}")
-        fs = {"numpy": lambda: mls.shape_functions(nodes, pts, r),
-              "numba": lambda: shape_functions_numba(nodes, pts, r),
+        fs = {"library": lambda: mls.shape_functions(nodes, pts, r),
+              "compiled": lambda: shape_functions_compiled(nodes, pts, r),
               "loop": lambda: loop_shape_functions(nodes, sub, r)}
+        if case["dim"] == 3:
+            fs["registers"] = lambda: shape_functions_compiled(nodes, pts, r, registers=True)
+        P0, G0 = fs["library"]()
+        for k in set(fs) - {"library", "loop"}:
+            P1, G1 = fs[k]()
+            err = max(abs(P0 - P1).max(), *(abs(a - b).max() * r for a, b in zip(G0, G1)))
+            if not err < 1e-10:
+                sys.exit(f"compiled_kernel: {case['name']} ({k}): differs from meshfree.mls by {err:.3g}")
         t = {k: [] for k in fs}
         for rep in range(5):
             for k in (list(fs) if rep % 2 == 0 else list(fs)[::-1]):
@@ -232,9 +351,8 @@ def main():
                 fs[k]()
                 t[k].append(time.perf_counter() - t0)
         us = {k: 1e6 * np.median(v) / (len(sub) if k == "loop" else len(pts)) for k, v in t.items()}
-        print(f"{case['name']:<14} us per point: library {us['numpy']:6.2f}, compiled {us['numba']:6.2f}, "
-              f"loop {us['loop']:6.1f}; loop / library {us['loop'] / us['numpy']:5.1f}x, "
-              f"loop / compiled {us['loop'] / us['numba']:5.1f}x; max difference {err:.1e}", flush=True)
+        print(f"{case['name']:<14} us per point (loop / it): " + ", ".join(
+            f"{k} {v:.2f}" + ("" if k == "loop" else f" ({us['loop'] / v:.1f}x)") for k, v in us.items()), flush=True)
 
 
 if __name__ == "__main__":
