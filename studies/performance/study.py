@@ -945,10 +945,10 @@ def loop_text(summary, target=40.0):
             "thread: studies/performance/experiments/compiled_kernel.py (numba 0.56, not a dependency of the "
             "library; the same cell grid and chord cuts, the moments accumulated with the weights, fastmath, one "
             "thread), interleaved with the library and the loop in one process (2026-12-22, medians of 5), ran in "
-            "its straightforward form (small arrays for the moment matrix; 4 runs) at 3.1-3.3 / 2.6-3.6 us per "
-            "point in 2D (scattered / grid) and 12.8-13.6 / 10.1-10.5 us in 3D: 51-81x the loop in 2D, 16-21x in "
-            "3D, where the library made 15-19x. With the 3D moment matrix, its factor and the right-hand sides "
-            "in scalars (2 runs) it ran at 8.7-9.0 / 6.6-6.7 us: 25-32x. So 40x in 3D would take a compiled "
+            "its straightforward form (small arrays for the moment matrix; 5 runs) at 3.1-3.3 / 2.6-3.6 us per "
+            "point in 2D (scattered / grid) and 12.8-15.1 / 10.1-10.6 us in 3D: 51-81x the loop in 2D, 15-21x in "
+            "3D, where the library made 14-19x. With the 3D moment matrix, its factor and the right-hand sides "
+            "in scalars (3 runs) it ran at 8.7-9.3 / 6.6-6.7 us: 25-32x. So 40x in 3D would take a compiled "
             "kernel tuned further (SIMD) or both cores, beyond the NumPy/SciPy core the issue asks for, and the "
             "3D ratio is reported as missed." + kdtree_text(summary, target))
 

@@ -82,6 +82,22 @@ def _search(x, snodes, start, lo, cell, shape, r2, out):
 
 
 @nb.njit(**FM)
+def _neighbours(x, snodes, order, start, lo, cell, shape, r2, buf):
+    """The neighbours of x as node numbers in buf[:k], ascending (insertion sort of the short row); k."""
+    k = _search(x, snodes, start, lo, cell, shape, r2, buf)
+    for a in range(k):
+        buf[a] = order[buf[a]]
+    for a in range(1, k):
+        v = buf[a]
+        b = a - 1
+        while b >= 0 and buf[b] > v:
+            buf[b + 1] = buf[b]
+            b -= 1
+        buf[b + 1] = v
+    return k
+
+
+@nb.njit(**FM)
 def _kernel(points, nodesT, snodes, order, start, lo, cell, shape, radius, width, cap):
     m, dim = points.shape
     nbs = dim + 1
@@ -102,16 +118,7 @@ def _kernel(points, nodesT, snodes, order, start, lo, cell, shape, radius, width
     pos = 0
     for i in range(m):
         x = points[i]
-        k = _search(x, snodes, start, lo, cell, shape, r2, buf)
-        for a in range(k):
-            buf[a] = order[buf[a]]
-        for a in range(1, k):
-            v = buf[a]
-            b = a - 1
-            while b >= 0 and buf[b] > v:
-                buf[b + 1] = buf[b]
-                b -= 1
-            buf[b + 1] = v
+        k = _neighbours(x, snodes, order, start, lo, cell, shape, r2, buf)
         for p in range(nbs):
             for q in range(nbs):
                 A[p, q] = 0.0
@@ -239,16 +246,7 @@ def _kernel_3d(points, nodesT, snodes, order, start, lo, cell, shape, radius, wi
     pos = 0
     for i in range(m):
         x = points[i]
-        k = _search(x, snodes, start, lo, cell, shape, r2, buf)
-        for a in range(k):
-            buf[a] = order[buf[a]]
-        for a in range(1, k):
-            v = buf[a]
-            b = a - 1
-            while b >= 0 and buf[b] > v:
-                buf[b + 1] = buf[b]
-                b -= 1
-            buf[b + 1] = v
+        k = _neighbours(x, snodes, order, start, lo, cell, shape, r2, buf)
         a00 = a01 = a02 = a03 = a11 = a12 = a13 = a22 = a23 = a33 = 0.0
         x0, x1, x2 = x[0], x[1], x[2]
         for a in range(k):
