@@ -164,8 +164,8 @@ def bench_shape(cfg, bench, n_points, n_loop, rng, threads=1):
             with mls.using_threads(threads):
                 return mls.shape_functions(nodes, points, radius)
 
-        # two lower bounds on any neighbour search: SciPy's compiled k-d tree only counting each point's
-        # neighbours (no lists), and the library's own search alone (padded lists)
+        # the neighbour search on its own: SciPy's compiled k-d tree only counting each point's neighbours
+        # (no lists; the least any implementation built on it pays), and the library's search (padded lists)
         fs = {"efgm": lambda: mls.shape_functions(nodes, points, radius),
               "loop": lambda: loop_shape_functions(nodes, sub, radius),
               "kdtree_count": lambda: cKDTree(nodes).query_ball_point(points, radius, return_length=True),
