@@ -49,6 +49,8 @@ def _search(x, snodes, start, lo, cell, shape, r2, out):
                 dx = x[0] - snodes[0, p]
                 dy = x[1] - snodes[1, p]
                 if dx * dx + dy * dy < r2:
+                    if n == out.shape[0]:
+                        raise ValueError("compiled_kernel: more neighbours than the row buffer")
                     out[n] = p
                     n += 1
     else:
@@ -76,15 +78,20 @@ def _search(x, snodes, start, lo, cell, shape, r2, out):
                     dy = x[1] - snodes[1, p]
                     dz = x[2] - snodes[2, p]
                     if dx * dx + dy * dy + dz * dz < r2:
+                        if n == out.shape[0]:
+                            raise ValueError("compiled_kernel: more neighbours than the row buffer")
                         out[n] = p
                         n += 1
     return n
 
 
 @nb.njit(**FM)
-def _neighbours(x, snodes, order, start, lo, cell, shape, r2, buf):
-    """The neighbours of x as node numbers in buf[:k], ascending (insertion sort of the short row); k."""
+def _neighbours(x, snodes, order, start, lo, cell, shape, r2, buf, room):
+    """The neighbours of x as node numbers in buf[:k], ascending (insertion sort of the short row); k.
+    ``room``: the entries left in the output (bounds are not checked in these kernels, so here)."""
     k = _search(x, snodes, start, lo, cell, shape, r2, buf)
+    if k > room:
+        raise ValueError("compiled_kernel: more entries than cap_per_point x points")
     for a in range(k):
         buf[a] = order[buf[a]]
     for a in range(1, k):
@@ -118,7 +125,7 @@ def _kernel(points, nodesT, snodes, order, start, lo, cell, shape, radius, width
     pos = 0
     for i in range(m):
         x = points[i]
-        k = _neighbours(x, snodes, order, start, lo, cell, shape, r2, buf)
+        k = _neighbours(x, snodes, order, start, lo, cell, shape, r2, buf, cap - pos)
         for p in range(nbs):
             for q in range(nbs):
                 A[p, q] = 0.0
@@ -246,7 +253,7 @@ def _kernel_3d(points, nodesT, snodes, order, start, lo, cell, shape, radius, wi
     pos = 0
     for i in range(m):
         x = points[i]
-        k = _neighbours(x, snodes, order, start, lo, cell, shape, r2, buf)
+        k = _neighbours(x, snodes, order, start, lo, cell, shape, r2, buf, cap - pos)
         a00 = a01 = a02 = a03 = a11 = a12 = a13 = a22 = a23 = a33 = 0.0
         x0, x1, x2 = x[0], x[1], x[2]
         for a in range(k):
