@@ -945,10 +945,10 @@ def loop_text(summary, target=40.0):
             "thread: studies/performance/experiments/compiled_kernel.py (numba 0.56, not a dependency of the "
             "library; the same cell grid and chord cuts, the moments accumulated with the weights, fastmath, one "
             "thread), interleaved with the library and the loop in one process (2026-12-22, medians of 5), ran in "
-            "its straightforward form (small arrays for the moment matrix; 5 runs) at 3.1-3.3 / 2.6-3.6 us per "
+            "its straightforward form (small arrays for the moment matrix; 6 runs) at 3.1-4.0 / 2.6-3.6 us per "
             "point in 2D (scattered / grid) and 12.8-15.1 / 10.1-10.6 us in 3D: 51-81x the loop in 2D, 15-21x in "
             "3D, where the library made 14-19x. With the 3D moment matrix, its factor and the right-hand sides "
-            "in scalars (3 runs) it ran at 8.7-9.3 / 6.6-6.7 us: 25-32x. So 40x in 3D would take a compiled "
+            "in scalars (4 runs) it ran at 8.7-9.3 / 6.6-7.2 us: 23-32x. So 40x in 3D would take a compiled "
             "kernel tuned further (SIMD) or both cores, beyond the NumPy/SciPy core the issue asks for, and the "
             "3D ratio is reported as missed." + kdtree_text(summary, target))
 
@@ -1009,7 +1009,8 @@ What is measured:
 - **Shape functions**: `meshfree.mls.shape_functions` (values and gradients, linear basis, cubic weight, circles)
   against `loop_shape_functions` in `study.py`, a per-point Python loop with the same formulas (k-d tree query,
   moment matrix, solves); the maximum difference between the two is in `summary.json`. The loop (on
-  {loop_points} points), the vectorised evaluation and the threaded one are timed
+  {loop_points} points), the vectorised evaluation, the threaded one and two timings of the neighbour
+  search alone (the library's `find_neighbours`, and SciPy's k-d tree only counting) are timed
   interleaved, round by round (one warm-up each, then the median of each over the rounds), so that the host's
   drift moves their ratios less. Every comparison
   (the loop, dolfinx) runs EFGM in one thread; the shape functions are also timed with the library's
