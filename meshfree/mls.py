@@ -661,7 +661,7 @@ def _check_moments(A, L, inv, ok, count, need, nbas, condition_limit):
 
 def _block_job(sup, x, labels, runs, neighbours, *args):
     """One job of :func:`_evaluate_blocks`: the neighbours of its points (from the candidate ``runs`` of
-    each of its neighbour-search blocks, a list of (first, stop, runs) with rows local to the job, or
+    each of its neighbour-search blocks, a list of (start, stop, runs) with rows local to the job, or
     the given ``neighbours`` (index, mask, count)), then :func:`_evaluate_block` over all its points. A
     pure function of its arguments, so jobs may run in worker threads (:func:`threads`). Returns
     (index, mask, count, cols, entries, failing rows, their condition numbers); index and mask are None
