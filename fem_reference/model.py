@@ -36,6 +36,26 @@ from .meshing import build_mesh
 
 
 # ----------------------------------------------------------------------------- Voigt helpers
+def symmetrised(K):
+    """(K + K^T) / 2 as CSR on the union of the two sparsity patterns, explicit zeros kept. scipy's sum
+    drops the entries that cancel to exactly 0.0, and which ones do depends on the rounding of the compiled
+    form kernels (FMA contraction differs between CPUs): P2 stiffness matrices of the same mesh counted
+    0.1-0.3 % fewer nonzeros on one machine than on another. Here the stored pattern, and so the reported
+    nnz, is dolfinx's sparsity pattern whatever the rounding."""
+    K = sp.csr_matrix(K)
+    K.sort_indices()
+    T = K.T.tocsr()
+    T.sort_indices()
+    if np.array_equal(K.indptr, T.indptr) and np.array_equal(K.indices, T.indices):
+        S = K.copy()
+        S.data = 0.5 * (K.data + T.data)
+        return S
+    Kc, Tc = K.tocoo(), T.tocoo()
+    S = sp.coo_matrix((0.5 * np.concatenate([Kc.data, Tc.data]),
+                       (np.concatenate([Kc.row, Tc.row]), np.concatenate([Kc.col, Tc.col]))), shape=K.shape)
+    return S.tocsr()                  # duplicates summed, zeros kept
+
+
 def eps_voigt(u, dim):
     """Engineering strain in the Voigt order of meshfree.materials."""
     if dim == 2:
@@ -260,8 +280,7 @@ class FEMModel:
 
     def _assemble(self):
         n = self.dofs
-        self.K = compat.assemble_matrix(self.forms["K"])
-        self.K = (0.5 * (self.K + self.K.T)).tocsr()
+        self.K = symmetrised(compat.assemble_matrix(self.forms["K"]))
         self.f = self.load_vector(0.0)
         self.Kb = compat.assemble_matrix(self.forms["Kb"]) if self.forms["Kb"] is not None else sp.csr_matrix((n, n))
         if self.forms["Rb"] is not None:

@@ -383,3 +383,23 @@ def test_gmsh_file_scene_patch(tmp_path):
     exact = VectorField(expr, 2, {})(r.model.nodes, 0.0)
     assert r.model.n_nodes == len(sc.domain.vertices)
     assert np.max(np.abs(r.U.reshape(-1, 2) - exact)) <= 1e-12 * np.max(np.abs(exact))
+
+
+def test_symmetrised_keeps_the_sparsity_pattern():
+    """(K + K^T) / 2 keeps the entries that cancel to exactly 0.0 (scipy's sum drops them, and which cancel
+    depends on the CPU's rounding of the form kernels), on equal and on different patterns; the P2
+    stiffness matrix then stores dolfinx's whole pattern, exactly symmetric."""
+    import scipy.sparse as sp
+    from fem_reference import compat
+    from fem_reference.model import symmetrised
+    K = sp.csr_matrix(np.array([[2.0, 1.0, 0.0], [-1.0, 3.0, 4.0], [0.0, -4.0, 5.0]]))
+    S = symmetrised(K)
+    assert S.nnz == K.nnz == 7 and np.count_nonzero(S.data == 0.0) == 4
+    assert np.array_equal(S.toarray(), np.diag([2.0, 3.0, 5.0]))
+    U = sp.csr_matrix(np.array([[1.0, 2.0], [0.0, 1.0]]))          # patterns differ: their union
+    SU = symmetrised(U)
+    assert SU.nnz == 4 and np.array_equal(SU.toarray(), [[1.0, 1.0], [1.0, 1.0]])
+    model = fem_reference.discretize(meshfree.Scene.from_toml(CANTILEVER), spacing=2.0, degree=2)
+    raw = compat.assemble_matrix(model.forms["K"])
+    assert model.K.nnz == raw.nnz and abs(model.K - model.K.T).max() == 0.0
+    assert abs(model.K - 0.5 * (raw + raw.T)).max() == 0.0
