@@ -33,11 +33,29 @@ def package_versions():
     return versions
 
 
+def cpu():
+    """The CPU's model name and the instruction sets that change floating-point rounding (OpenBLAS picks
+    its kernels by CPU model; compiled form kernels use FMA where it exists): the same code and seeds
+    give byte-identical tables on one CPU, and may differ in the last digits on another."""
+    model, flags = platform.processor() or "unknown", set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name":
+                model = value.strip()
+            elif key.strip() == "flags":
+                flags = set(value.split())
+                break
+    except OSError:
+        pass
+    return {"model": model, "simd": [f for f in ("fma", "avx2", "avx512f") if f in flags]}
+
+
 def provenance(seed=None, scene=None, parameters=None, timestamp=True):
     """Dict with commit, versions, machine, seed and parameters (JSON-serialisable)."""
     rec = {"commit": git_commit(), "versions": package_versions(),
            "machine": {"node": platform.node(), "platform": platform.platform(), "processor": platform.machine(),
-                       "cpus": os.cpu_count()},
+                       "cpus": os.cpu_count(), "cpu": cpu()},
            "seed": seed}
     if scene is not None:
         rec["scene"] = scene

@@ -79,7 +79,10 @@ def write_report(root, ran, quick):
               f"- commit `{prov['commit']}`",
               f"- numpy {v.get('numpy')}, scipy {v.get('scipy')}, dolfinx {v.get('dolfinx')}, gmsh {v.get('gmsh')}, "
               f"petsc4py {v.get('petsc4py')}, python {v.get('python')}",
-              f"- machine: {prov['machine']['platform']}, {prov['machine']['cpus']} CPUs",
+              f"- machine: {prov['machine']['platform']}, {prov['machine']['cpus']} CPUs"
+              + (f" ({cpu['model']}; {', '.join(cpu['simd']) or 'no FMA/AVX2'}: tables are byte-identical for the "
+                 f"same seeds on one CPU, and may differ in the last digits on another)"
+                 if (cpu := prov["machine"].get("cpu")) else ""),
               "- seeds: in each study's `config.toml` and `provenance.json`",
               "- run time per study: " + ", ".join(f"{k} {ran[k]:.1f} s" for k in STUDIES if k in ran), ""]
     text = "\n".join(lines) + "\n"

@@ -148,6 +148,10 @@ def test_cli_solve_writes_vtu_and_summary(tmp_path):
     assert summary["stats"]["dofs"] == 2 * summary["stats"]["n_nodes"]
     assert set(summary["stats"]["timings"]) == set(meshfree.PHASES)
     assert summary["provenance"]["versions"]["numpy"]
+    cpu = summary["provenance"]["machine"]["cpu"]             # rounding depends on the CPU: it is recorded
+    assert cpu["model"] and set(cpu["simd"]) <= {"fma", "avx2", "avx512f"}
+    flags = next((l for l in open("/proc/cpuinfo") if l.startswith("flags")), "").split()
+    assert ("fma" in cpu["simd"]) == ("fma" in flags)
     mesh = meshio.read(out / "displacement.vtu")
     tip = np.argmax(mesh.points[:, 0] - np.abs(mesh.points[:, 1]))
     # tip deflection of the coarse run within 2 % of the exact 0.00889
