@@ -38,10 +38,11 @@ from .meshing import build_mesh
 # ----------------------------------------------------------------------------- Voigt helpers
 def symmetrised(K):
     """(K + K^T) / 2 as CSR on the union of the two sparsity patterns, explicit zeros kept. scipy's sum
-    drops the entries that cancel to exactly 0.0, and which ones do depends on the rounding of the compiled
-    form kernels (FMA contraction differs between CPUs): P2 stiffness matrices of the same mesh counted
-    0.1-0.3 % fewer nonzeros on one machine than on another. Here the stored pattern, and so the reported
-    nnz, is dolfinx's sparsity pattern whatever the rounding."""
+    drops the entries that cancel to exactly 0.0, and which ones do hangs on the last bit of the rounding:
+    the P2 stiffness matrices of the trade-off study counted 0.1-0.3 % fewer nonzeros on this machine
+    (re-provisioned 2026-12-22, the same package versions) than in the committed results made before
+    (cantilever h = 2: 27416 against 27454). Here the stored pattern, and so the reported nnz, is
+    dolfinx's sparsity pattern (27460) whatever the rounding."""
     K = sp.csr_matrix(K)
     K.sort_indices()
     T = K.T.tocsr()
