@@ -948,9 +948,14 @@ def loop_text(summary, target=40.0):
             "its straightforward form (small arrays for the moment matrix; 6 runs) at 3.1-4.0 / 2.6-3.6 us per "
             "point in 2D (scattered / grid) and 12.8-15.1 / 10.1-10.6 us in 3D: 51-81x the loop in 2D, 15-21x in "
             "3D, where the library made 14-19x. With the 3D moment matrix, its factor and the right-hand sides "
-            "in scalars (4 runs) it ran at 8.7-9.3 / 6.6-7.2 us: 23-32x. So 40x in 3D would take a compiled "
-            "kernel tuned further (SIMD) or both cores, beyond the NumPy/SciPy core the issue asks for, and the "
-            "3D ratio is reported as missed." + kdtree_text(summary, target))
+            "in scalars (4 runs) it ran at 8.7-9.3 / 6.6-7.2 us: 23-32x. On both cores (the scalars kernel in "
+            "two threads, each on half of the points, writing into one output NumPy allocates; the same entries "
+            "to the last bit; 2026-12-22, the default environment, medians of 7, 3 runs) it ran at 6.7-7.0 / "
+            "4.4-5.3 us per point in 3D against its 8.6-12.6 / 7.2-8.5 in one thread, with the loop in the same "
+            "runs at 210-394 us per point: 31-57x (scattered) and 48-67x (grid), the spread mostly the loop's "
+            "own. So 40x in 3D takes a compiled kernel on both cores, and even then not on scattered nodes when "
+            "the loop runs at its fastest; that is beyond the NumPy/SciPy core the issue asks for, and the 3D "
+            "ratio is reported as missed." + kdtree_text(summary, target))
 
 
 def kdtree_text(summary, target=40.0):

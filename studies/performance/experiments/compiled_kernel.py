@@ -6,7 +6,9 @@ runs along the last axis cut to the ball's chord), sorts them by node (insertion
 accumulates the moment matrix while it evaluates the weights, factorises it (Cholesky) and solves for the
 values and gradients, writing CSR rows in one pass; fastmath, no bounds checks. Two kernels: a
 straightforward one (the moment matrix and its factor in small arrays; 2D and 3D) and, for 3D, one that keeps
-the moment matrix, its factor and the right-hand sides in scalars (registers) instead.
+the moment matrix, its factor and the right-hand sides in scalars (registers) instead. The fastest of them
+(registers in 3D) also runs on both cores ("2 threads": two halves of the points, the same entries to the
+last bit, checked), the issue's machine, against the loop in one thread.
 
 Needs numba, which the project does not install (Debian: ``apt-get install python3-numba``, 0.56.4 works
 with Debian's numpy 1.24). Run: ``.venv/bin/python -m studies.performance.experiments.compiled_kernel``.
@@ -15,6 +17,7 @@ and checks that the kernel's values and gradients equal the library's to 1e-10.
 """
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -26,7 +29,7 @@ except ImportError:                                      # pragma: no cover - op
 from meshfree import mls
 from studies.performance.study import loop_shape_functions, shape_case
 
-FM = dict(cache=True, fastmath=True, boundscheck=False)
+FM = dict(cache=True, fastmath=True, boundscheck=False, nogil=True)     # nogil: two threads run it at once
 
 
 @nb.njit(**FM)
@@ -105,14 +108,13 @@ def _neighbours(x, snodes, order, start, lo, cell, shape, r2, buf, room):
 
 
 @nb.njit(**FM)
-def _kernel(points, nodesT, snodes, order, start, lo, cell, shape, radius, width, cap):
+def _kernel(points, nodesT, snodes, order, start, lo, cell, shape, radius, width, cols, vals, indptr, pos, end):
+    """CSR rows of ``points`` written to cols / vals from position ``pos`` on (at most up to ``end``);
+    indptr[i + 1] the end of row i; returns the end of the last row."""
     m, dim = points.shape
     nbs = dim + 1
     r2 = radius * radius
     inv_r = 1.0 / radius
-    cols = np.empty(cap, np.int32)
-    vals = np.empty((dim + 1, cap))
-    indptr = np.zeros(m + 1, np.int32)
     buf = np.empty(width, np.int64)
     P = np.empty((nbs, width))
     w = np.empty(width)
@@ -122,10 +124,9 @@ def _kernel(points, nodesT, snodes, order, start, lo, cell, shape, radius, width
     g = np.empty(nbs)
     rhs = np.empty(nbs)
     Pg = np.empty(width)
-    pos = 0
     for i in range(m):
         x = points[i]
-        k = _neighbours(x, snodes, order, start, lo, cell, shape, r2, buf, cap - pos)
+        k = _neighbours(x, snodes, order, start, lo, cell, shape, r2, buf, end - pos)
         for p in range(nbs):
             for q in range(nbs):
                 A[p, q] = 0.0
@@ -192,7 +193,7 @@ def _kernel(points, nodesT, snodes, order, start, lo, cell, shape, radius, width
                 vals[1 + d, pos + a] = dw[d, a] * Pg[a] + w[a] * s
         pos += k
         indptr[i + 1] = pos
-    return indptr, cols[:pos], vals[:, :pos]
+    return pos
 
 
 @nb.njit(**FM)
@@ -238,22 +239,18 @@ def _solve4(L, b0, b1, b2, b3):
 
 
 @nb.njit(**FM)
-def _kernel_3d(points, nodesT, snodes, order, start, lo, cell, shape, radius, width, cap):
+def _kernel_3d(points, nodesT, snodes, order, start, lo, cell, shape, radius, width, cols, vals, indptr, pos, end):
     """The 3D kernel with the moment matrix, the factor and the right-hand sides in scalars (registers)
-    instead of small arrays, and the basis stored per coordinate."""
+    instead of small arrays, and the basis stored per coordinate (outputs as in :func:`_kernel`)."""
     m = points.shape[0]
     r2 = radius * radius
     inv_r = 1.0 / radius
-    cols = np.empty(cap, np.int32)
-    vals = np.empty((4, cap))
-    indptr = np.zeros(m + 1, np.int32)
     buf = np.empty(width, np.int64)
     p1, p2, p3 = np.empty(width), np.empty(width), np.empty(width)
     w, f, Pg = np.empty(width), np.empty(width), np.empty(width)
-    pos = 0
     for i in range(m):
         x = points[i]
-        k = _neighbours(x, snodes, order, start, lo, cell, shape, r2, buf, cap - pos)
+        k = _neighbours(x, snodes, order, start, lo, cell, shape, r2, buf, end - pos)
         a00 = a01 = a02 = a03 = a11 = a12 = a13 = a22 = a23 = a33 = 0.0
         x0, x1, x2 = x[0], x[1], x[2]
         for a in range(k):
@@ -312,19 +309,53 @@ def _kernel_3d(points, nodesT, snodes, order, start, lo, cell, shape, radius, wi
             vals[3, pos + a] = fp * p3[a] + wa * (d2[0] + d2[1] * p1[a] + d2[2] * p2[a] + d2[3] * p3[a])
         pos += k
         indptr[i + 1] = pos
-    return indptr, cols[:pos], vals[:, :pos]
+    return pos
 
 
-def shape_functions_compiled(nodes, points, radius, registers=False, cap_per_point=120):
+@nb.njit(**FM)
+def _move_down(cols, vals, src, dst, n):
+    """Entries src .. src + n moved to dst .. dst + n (dst <= src: a forward copy is safe)."""
+    for a in range(n):
+        cols[dst + a] = cols[src + a]
+        for j in range(vals.shape[0]):
+            vals[j, dst + a] = vals[j, src + a]
+
+
+def shape_functions_compiled(nodes, points, radius, registers=False, cap_per_point=120, threads=1):
     """(Phi, [dPhi/dx_k]) as CSR, like meshfree.mls.shape_functions for these cases; ``registers``: the
-    3D kernel with its small algebra in scalars."""
+    3D kernel with its small algebra in scalars; ``threads``: the points split into that many contiguous
+    parts, each run by the kernel in its own thread (it releases the GIL), the CSR parts joined in order
+    (the same entries to the last bit)."""
     n, dim = nodes.shape
+    m = len(points)
     g = mls._NodeGrid(nodes, np.full(dim, radius))
     kernel = _kernel_3d if registers else _kernel
-    indptr, cols, vals = kernel(points, np.ascontiguousarray(nodes.T), np.ascontiguousarray(nodes[g.order].T),
-                                g.order.astype(np.int64), g.start, g.lo, g.cell, g.shape, radius, 1024,
-                                cap_per_point * len(points))
-    mats = [mls._csr(vals[j], cols, indptr, (len(points), n), True) for j in range(dim + 1)]
+    args = (np.ascontiguousarray(nodes.T), np.ascontiguousarray(nodes[g.order].T), g.order.astype(np.int64),
+            g.start, g.lo, g.cell, g.shape, radius, 1024)
+    # outputs allocated by NumPy (large arrays get its transparent-huge-page advice, as the library's do);
+    # part j writes from cut_j * cap_per_point on, then the parts are moved down to close the gaps
+    cols = np.empty(cap_per_point * m, np.int32)
+    vals = np.empty((dim + 1, cap_per_point * m))
+    indptr = np.zeros(m + 1, np.int32)
+    cuts = np.linspace(0, m, threads + 1).astype(int)
+
+    def part(j):
+        a, b = cuts[j], cuts[j + 1]
+        return kernel(np.ascontiguousarray(points[a:b]), *args, cols, vals, indptr[a:], cap_per_point * a,
+                      cap_per_point * b)
+
+    if threads == 1:
+        ends = [part(0)]
+    else:
+        with ThreadPoolExecutor(threads) as pool:
+            ends = list(pool.map(part, range(threads)))
+    size = ends[0]
+    for j in range(1, threads):
+        a, b, src = cuts[j], cuts[j + 1], cap_per_point * cuts[j]
+        _move_down(cols, vals, src, size, ends[j] - src)
+        indptr[a + 1:b + 1] -= src - size
+        size += ends[j] - src
+    mats = [mls._csr(vals[j, :size], cols[:size], indptr, (m, n), True) for j in range(dim + 1)]
     return mats[0], mats[1:]
 
 
@@ -343,12 +374,19 @@ def main():
               "loop": lambda: loop_shape_functions(nodes, sub, r)}
         if case["dim"] == 3:
             fs["registers"] = lambda: shape_functions_compiled(nodes, pts, r, registers=True)
+        # both cores (the issue's machine): the fastest kernel on two halves of the points, two threads
+        fs["2 threads"] = lambda: shape_functions_compiled(nodes, pts, r, registers=case["dim"] == 3, threads=2)
         P0, G0 = fs["library"]()
         for k in set(fs) - {"library", "loop"}:
             P1, G1 = fs[k]()
             err = max(abs(P0 - P1).max(), *(abs(a - b).max() * r for a, b in zip(G0, G1)))
             if not err < 1e-10:
                 sys.exit(f"compiled_kernel: {case['name']} ({k}): differs from meshfree.mls by {err:.3g}")
+        one = fs["registers" if case["dim"] == 3 else "compiled"]()
+        two = fs["2 threads"]()
+        if not all(np.array_equal(a.indptr, b.indptr) and np.array_equal(a.indices, b.indices)
+                   and np.array_equal(a.data, b.data) for a, b in zip([one[0]] + one[1], [two[0]] + two[1])):
+            sys.exit(f"compiled_kernel: {case['name']}: two threads differ from one")
         t = {k: [] for k in fs}
         for rep in range(5):
             for k in (list(fs) if rep % 2 == 0 else list(fs)[::-1]):
