@@ -35,7 +35,6 @@ from . import compat
 from .meshing import build_mesh
 
 
-# ----------------------------------------------------------------------------- Voigt helpers
 def symmetrised(K):
     """(K + K^T) / 2 as CSR on the union of the two sparsity patterns, explicit zeros kept. scipy's sum
     drops the entries that cancel to exactly 0.0, and which ones do hangs on the last bit of the rounding:
@@ -57,6 +56,7 @@ def symmetrised(K):
     return S.tocsr()                  # duplicates summed, zeros kept
 
 
+# ----------------------------------------------------------------------------- Voigt helpers
 def eps_voigt(u, dim):
     """Engineering strain in the Voigt order of meshfree.materials."""
     if dim == 2:

@@ -35,8 +35,9 @@ def package_versions():
 
 def cpu():
     """The CPU's model name and the instruction sets that change floating-point rounding (numerical
-    libraries choose CPU-specific kernels: OpenBLAS by CPU model, NumPy's SIMD loops by instruction set): the same code and seeds
-    give byte-identical tables on one CPU, and may differ in the last digits on another."""
+    libraries choose CPU-specific kernels: OpenBLAS by CPU model, NumPy's SIMD loops by instruction
+    set): the same code and seeds give byte-identical tables on one CPU, and may differ in the last
+    digits on another."""
     model, flags = platform.processor() or "unknown", set()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
