@@ -324,8 +324,8 @@ def _move_down(cols, vals, src, dst, n):
 def shape_functions_compiled(nodes, points, radius, registers=False, cap_per_point=120, threads=1):
     """(Phi, [dPhi/dx_k]) as CSR, like meshfree.mls.shape_functions for these cases; ``registers``: the
     3D kernel with its small algebra in scalars; ``threads``: the points split into that many contiguous
-    parts, each run by the kernel in its own thread (it releases the GIL), the CSR parts joined in order
-    (the same entries to the last bit)."""
+    parts, each run by the kernel in its own thread (it releases the GIL) into its own region of one
+    output, the regions then moved down to close the gaps (the same entries to the last bit)."""
     n, dim = nodes.shape
     m = len(points)
     g = mls._NodeGrid(nodes, np.full(dim, radius))
