@@ -377,13 +377,12 @@ def main():
         # both cores (the machine): the fastest kernel on two halves of the points, two threads
         fs["2 threads"] = lambda: shape_functions_compiled(nodes, pts, r, registers=case["dim"] == 3, threads=2)
         P0, G0 = fs["library"]()
-        for k in set(fs) - {"library", "loop"}:
-            P1, G1 = fs[k]()
+        got = {k: fs[k]() for k in fs if k not in ("library", "loop")}
+        for k, (P1, G1) in got.items():
             err = max(abs(P0 - P1).max(), *(abs(a - b).max() * r for a, b in zip(G0, G1)))
             if not err < 1e-10:
                 sys.exit(f"compiled_kernel: {case['name']} ({k}): differs from meshfree.mls by {err:.3g}")
-        one = fs["registers" if case["dim"] == 3 else "compiled"]()
-        two = fs["2 threads"]()
+        one, two = got["registers" if case["dim"] == 3 else "compiled"], got["2 threads"]
         if not all(np.array_equal(a.indptr, b.indptr) and np.array_equal(a.indices, b.indices)
                    and np.array_equal(a.data, b.data) for a, b in zip([one[0]] + one[1], [two[0]] + two[1])):
             sys.exit(f"compiled_kernel: {case['name']}: two threads differ from one")
