@@ -387,7 +387,7 @@ def test_gmsh_file_scene_patch(tmp_path):
 
 def test_symmetrised_keeps_the_sparsity_pattern():
     """(K + K^T) / 2 keeps the entries that cancel to exactly 0.0 (scipy's sum drops them, and which cancel
-    depends on the CPU's rounding of the form kernels), on equal and on different patterns; the P2
+    hangs on the last bit of the rounding), on equal and on different patterns; the P2
     stiffness matrix then stores dolfinx's whole pattern, exactly symmetric."""
     import scipy.sparse as sp
     from fem_reference import compat
