@@ -941,21 +941,23 @@ def loop_text(summary, target=40.0):
             "indices (kept: 1.09-1.13x) and running sums instead of repeats (kept: 1.04x), evaluation jobs of several search "
             "blocks so rows grouped by count pad less (kept: 1 thread 1.01-1.07x, 2 threads 1.07-1.19x); the "
             "padded arrays stored neighbour-major (0.77-1.04x) and the evaluation over stacked basis arrays with "
-            "einsum (0.54-0.80x) were slower. A compiled per-point kernel comes closer but does not reach it in one "
-            "thread: studies/performance/experiments/compiled_kernel.py (numba 0.56, not a dependency of the "
+            "einsum (0.54-0.80x) were slower. A compiled per-point kernel comes closer but in one thread reaches it "
+            "only on grid nodes: studies/performance/experiments/compiled_kernel.py (numba 0.56, not a dependency of the "
             "library; the same cell grid and chord cuts, the moments accumulated with the weights, fastmath, one "
             "thread), interleaved with the library and the loop in one process (2026-12-22, medians of 5), ran in "
             "its straightforward form (small arrays for the moment matrix; 6 runs) at 3.1-4.0 / 2.6-3.6 us per "
             "point in 2D (scattered / grid) and 12.8-15.1 / 10.1-10.6 us in 3D: 51-81x the loop in 2D, 15-21x in "
             "3D, where the library made 14-19x. With the 3D moment matrix, its factor and the right-hand sides "
-            "in scalars (4 runs) it ran at 8.7-9.3 / 6.6-7.2 us: 23-32x. On both cores (the scalars kernel in "
-            "two threads, each on half of the points, writing into one output NumPy allocates; the same entries "
-            "to the last bit; 2026-12-22, the default environment, medians of 7, 3 runs) it ran at 6.7-7.0 / "
-            "4.4-5.3 us per point in 3D against its 8.6-12.6 / 7.2-8.5 in one thread, with the loop in the same "
-            "runs at 210-394 us per point: 31-57x (scattered) and 48-67x (grid), the spread mostly the loop's "
-            "own. So 40x in 3D takes a compiled kernel on both cores, and even then not on scattered nodes when "
-            "the loop runs at its fastest; that is beyond the NumPy/SciPy core the issue asks for, and the 3D "
-            "ratio is reported as missed." + kdtree_text(summary, target))
+            "in scalars (4 runs) it ran at 8.7-9.3 / 6.6-7.2 us: 23-32x (outputs then allocated by numba, in 4 KB "
+            "pages). On both cores (the scalars kernel in "
+            "two threads, each on half of the points, writing into one output NumPy allocates, which gets "
+            "transparent huge pages; the same entries to the last bit), the experiment's command in the default "
+            "environment (2026-12-22, medians of 5, 3 runs) gave 4.4-5.3 / 3.4-3.8 us per point in 3D, 42-46x / "
+            "53-59x the loop (191-225 us per point in the same runs), with 6.3-8.3 / 4.0-4.2 us (25-32x / 48-50x) "
+            "in one thread on the same outputs; in a slower host phase before (3 runs, medians of 7) two threads took 6.7-7.0 / "
+            "4.4-5.3 us, 31-57x / 48-67x against a loop at 210-394 us. So 40x in 3D takes a compiled kernel on "
+            "both cores, with little margin on scattered nodes; that is beyond the NumPy/SciPy core the issue "
+            "asks for, and the 3D ratio is reported as missed." + kdtree_text(summary, target))
 
 
 def kdtree_text(summary, target=40.0):
