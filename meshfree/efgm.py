@@ -127,8 +127,9 @@ def stiffness_matrix(grads, c, weights, block=1 << 17):
     S_IJ = sum_q w_q grad phi_I grad phi_J^T, and K_IJ = lambda S_IJ + mu (S_IJ^T + tr(S_IJ) I): dim^2
     multiplications per pair of neighbours and point instead of nv dim^2 (9 against 54 in 3D, 4 against 12
     in 2D; K's assembly measured 2.2x faster in 3D, 1.7x in 2D). Lame parameters that vary over the points
-    take two such products, of sqrt(w lambda) and sqrt(w mu) grad phi (both must be >= 0); K stays
-    exactly symmetric.
+    take two such products, of sqrt(w lambda) and sqrt(w mu) grad phi (both must be >= 0), unless they
+    take at most MAX_MATERIAL_GROUPS distinct pairs (regions of constant material): then one product per
+    material over its points. K stays exactly symmetric.
     Falls back to the product with D and explicit symmetrisation if some C_q is not positive definite.
     The blocks' products run in :func:`meshfree.mls.threads` worker threads (scipy's sparse products
     release the GIL) and are summed in the blocks' order, so K is the same to the last bit for any
@@ -149,6 +150,13 @@ def stiffness_matrix(grads, c, weights, block=1 << 17):
             symmetric = bool(np.all(np.isfinite(L))) and bool(np.all(weights >= 0))
         except np.linalg.LinAlgError:
             symmetric = False
+    group = None
+    if lame is not None and np.ndim(lame[0]) > 0:
+        values, group = np.unique(np.stack(lame, 1), axis=0, return_inverse=True)
+        if len(values) <= MAX_MATERIAL_GROUPS:
+            lame, group = (values[:, 0], values[:, 1]), group.reshape(-1)
+        else:
+            group = None
     ip, ix = grads[0].indptr, grads[0].indices
     count = np.diff(ip)
     # points in the order of their first neighbour (rows are sorted), so that consecutive blocks touch
@@ -163,19 +171,20 @@ def stiffness_matrix(grads, c, weights, block=1 << 17):
 
     def part(start, stop):                   # one block's rows of K (a pure function: worker threads)
         if order is None:
-            rows = np.arange(start, stop)
+            points = np.arange(start, stop)
             pos = slice(ip[start], ip[stop])
             local = ip[start:stop + 1] - ip[start]
         else:
-            rows = order[start:stop]
-            local = np.concatenate([[0], np.cumsum(count[rows])])
-            pos = np.repeat(ip[rows] - local[:-1], count[rows]) + np.arange(local[-1])
+            points = order[start:stop]
+            local = np.concatenate([[0], np.cumsum(count[points])])
+            pos = np.repeat(ip[points] - local[:-1], count[points]) + np.arange(local[-1])
         cols = ix[pos]
-        rows = np.repeat(rows, count[rows])
+        rows = np.repeat(points, count[points])
         g = [x.data[pos] for x in grads]
         n0, n1 = int(cols.min()), int(cols.max()) + 1            # the nodes (rows of K) this block touches
         if lame is not None:
-            return n0 * dim, _isotropic_block(g, weights[rows], lame, rows, cols, local, n0, n1, n, dim)
+            return n0 * dim, _isotropic_block(g, weights[rows], lame, rows, cols, local, n0, n1, n, dim,
+                                              None if group is None else group[points])
         if symmetric:
             root_w = np.sqrt(weights[rows])
             left = right = _strain_blocks([gk * root_w for gk in g], dim, L if c.ndim == 2 else L[rows])
@@ -226,20 +235,25 @@ def _isotropic_lame(c, dim, rtol=1e-12):
     return lam, mu
 
 
+MAX_MATERIAL_GROUPS = 8           # piecewise constant Lame parameters with at most this many values: one
+                                  # Gram product per material (see _isotropic_block), else two over all points
 COMBINE_BLOCKS = 1 << 13          # dim x dim blocks of K combined at a time (~0.6 MB in 3D)
 
 
-def _isotropic_block(g, w, lame, rows, cols, local, n0, n1, n, dim):
+def _isotropic_block(g, w, lame, rows, cols, local, n0, n1, n, dim, group=None):
     """One quadrature block's rows n0 .. n1 of K for isotropic material (see :func:`stiffness_matrix`):
     g the gradient values at the block's entries, w their points' weights, rows the point of each entry,
-    cols its node, local the block's CSR row pointer. CSR, rows relative to n0 * dim."""
+    cols its node, local the block's CSR row pointer. Lame parameters: scalars, per-point arrays, or with
+    ``group`` (the material of each of the block's points) per-material arrays indexed by it. CSR, rows
+    relative to n0 * dim."""
     lam, mu = lame
-    shape = ((len(local) - 1), (n1 - n0) * dim)
+    width = (n1 - n0) * dim
 
-    def gram(scale):                                   # blocks sum_q scale_q grad phi_I grad phi_J^T
+    def gram(scale, g, cols, local):                   # blocks sum_q scale_q grad phi_I grad phi_J^T
         G = np.stack(g, -1)[:, None, :] * np.sqrt(scale)[:, None, None]
-        SL = sp.bsr_matrix((G, cols - n0, local), shape=shape)
-        SR = sp.bsr_matrix((G, cols, local), shape=shape[:1] + (n * dim,))
+        m = len(local) - 1
+        SL = sp.bsr_matrix((G, cols - n0, local), shape=(m, width))
+        SR = sp.bsr_matrix((G, cols, local), shape=(m, n * dim))
         return _sorted(SL.T @ SR)
 
     def shear(B, factor):                              # blocks factor (S_IJ^T + tr(S_IJ) I) of B = S's
@@ -247,8 +261,7 @@ def _isotropic_block(g, w, lame, rows, cols, local, n0, n1, n, dim):
         K[:, np.arange(dim), np.arange(dim)] += factor * np.trace(B, axis1=1, axis2=2)[:, None]
         return K
 
-    if np.ndim(lam) == 0:
-        S = gram(w)
+    def combine(S, lam, mu):
         # K = lambda S + mu (S^T + tr I), written over S's blocks in pieces that stay in cache, the same
         # operations in the same order as the whole-array form, which allocated two more arrays of S's
         # size (fresh memory for every quadrature block). K from the gradients, one thread, same
@@ -260,8 +273,34 @@ def _isotropic_block(g, w, lame, rows, cols, local, n0, n1, n, dim):
             K += lam * b
             b[...] = K
         return S.tocsr()
-    S, M = gram(w * lam[rows]), gram(w * mu[rows])
+
+    if group is not None:
+        # piecewise constant: one product per material over its points with its scalar lambda and mu,
+        # the parts summed in material order (each exactly symmetric, so the sum is too): one product's
+        # multiplications where per-point parameters take two over all points (bimaterial disc, 3164
+        # DOFs, 2026-12-22: the assembly's products 0.11 -> 0.06 s)
+        K = None
+        for k, pos, sub in _material_groups(group, local):
+            part = combine(gram(w[pos], [gk[pos] for gk in g], cols[pos], sub), float(lam[k]), float(mu[k]))
+            K = part if K is None else K + part
+        return K
+    if np.ndim(lam) == 0:
+        return combine(gram(w, g, cols, local), lam, mu)
+    S, M = gram(w * lam[rows], g, cols, local), gram(w * mu[rows], g, cols, local)
     return S.tocsr() + sp.bsr_matrix((shear(M.data, 1.0), M.indices, M.indptr), shape=M.shape).tocsr()
+
+
+def _material_groups(group, local):
+    """For each material k present in ``group`` (one per point of a CSR row pointer ``local``), in
+    ascending order: k, the positions of its points' entries, and their own row pointer."""
+    count = np.diff(local)
+    for k in np.unique(group):
+        pts = np.flatnonzero(group == k)
+        sub_count = count[pts]
+        sub = np.zeros(len(pts) + 1, dtype=local.dtype)
+        np.cumsum(sub_count, out=sub[1:])
+        pos = np.repeat(local[:-1][pts] - sub[:-1], sub_count) + np.arange(sub[-1])
+        yield int(k), pos, sub
 
 
 def _sum_row_windows(parts, starts, n_rows):

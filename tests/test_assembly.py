@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from meshfree import mls
+from meshfree import efgm, mls
 from meshfree.efgm import _isotropic_lame, _sum_row_windows, material_operator, stiffness_matrix, strain_operator
 
 
@@ -44,8 +44,8 @@ def anisotropic(dim, rng):
 @pytest.mark.parametrize("block", [1 << 17, 37])
 def test_stiffness_matches_reference_and_is_exactly_symmetric(dim, block):
     """Every path of stiffness_matrix: isotropic uniform (one Gram product), isotropic with Lame
-    parameters varying per point (two), uniform over the points but given per point, and anisotropic
-    (Cholesky factor of C), uniform or per point."""
+    parameters varying per point (two) or piecewise constant (one per material), uniform over the points
+    but given per point, and anisotropic (Cholesky factor of C), uniform or per point."""
     grads, w, rng = gradients(dim)
     c = isotropic(dim)
     q = len(w)
@@ -54,7 +54,9 @@ def test_stiffness_matches_reference_and_is_exactly_symmetric(dim, block):
     aniso = anisotropic(dim, rng)
     mixed = np.repeat(c[None], q, axis=0)
     mixed[q // 2] = aniso                                      # one anisotropic point: general path
-    cases = [(c, "uniform"), (c[None] * scale, "varying"), (nu_varies, "varying"),
+    materials = np.array([isotropic(dim, E, nu) for E, nu in ((1.0, 0.3), (10.0, 0.25), (3.0, 0.45))])
+    pieces = materials[rng.integers(0, 3, q)]                  # piecewise constant: one product per material
+    cases = [(c, "uniform"), (c[None] * scale, "varying"), (nu_varies, "varying"), (pieces, "varying"),
              (np.repeat(c[None], q, axis=0), "uniform"), (aniso, None), (aniso[None] * scale, None), (mixed, None)]
     for cc, lame in cases:
         found = _isotropic_lame(cc, dim)
@@ -69,6 +71,36 @@ def test_stiffness_matches_reference_and_is_exactly_symmetric(dim, block):
             row = np.repeat(np.arange(K.shape[0]), np.diff(K.indptr))
             step = np.diff(K.indices.astype(np.int64))
             assert np.all((step > 0) | (np.diff(row) > 0))      # sorted rows, as PETSc takes them
+
+
+def test_piecewise_constant_lame_parameters_take_one_product_per_material(monkeypatch):
+    """Points of three materials, interleaved: the grouped path runs once per block (4 blocks), the
+    blocks together see all three materials, and K matches the reference, exactly symmetric; with more
+    materials than MAX_MATERIAL_GROUPS the two products over all points run instead."""
+    grads, w, rng = gradients(2, seed=4)
+    q = len(w)
+    calls = []
+    original = efgm._material_groups
+
+    def counted(group, local):
+        calls.append(np.unique(group))
+        return original(group, local)
+
+    monkeypatch.setattr(efgm, "_material_groups", counted)
+    materials = np.array([isotropic(2, E, nu) for E, nu in ((1.0, 0.3), (10.0, 0.25), (3.0, 0.45))])
+    which = np.where(np.arange(q) < q // 2, rng.integers(0, 2, q), 2)       # material 2 only in the second half
+    cc = materials[which]
+    K = stiffness_matrix(grads, cc, w, block=100)
+    R = reference(grads, cc, w)
+    assert np.abs(K.toarray() - R).max() <= 1e-13 * np.abs(R).max()
+    assert (K - K.T).nnz == 0 or np.abs((K - K.T).data).max() == 0.0
+    assert len(calls) == 4 and set(np.concatenate(calls)) == {0, 1, 2}
+    many = np.array([isotropic(2, 1.0 + k, 0.3) for k in range(efgm.MAX_MATERIAL_GROUPS + 1)])
+    calls.clear()
+    cm = many[np.arange(q) % len(many)]
+    K = stiffness_matrix(grads, cm, w, block=100)
+    R = reference(grads, cm, w)
+    assert not calls and np.abs(K.toarray() - R).max() <= 1e-13 * np.abs(R).max()
 
 
 def test_stiffness_indefinite_material_falls_back_to_symmetrised_product():
