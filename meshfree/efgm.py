@@ -808,10 +808,16 @@ def discretize(scene, **overrides):
     with timer.phase("discretize"):
         e = scene.discretization["efgm"]
         node_bits = node_region_bits(scene, nodes) if e["visibility"] else None
+        # the quadrature points' regions, found once: visibility, the material at each point and a
+        # second evaluation of the shape functions all need them (point location in a gmsh mesh: the
+        # bimaterial disc at 3164 DOFs spent ~0.02 s per call)
+        qlabels = scene.region_index(qpts)
         sample = np.concatenate([qpts, nodes] + bpts)
         labels = None
+        if node_bits is not None:
+            labels = np.concatenate([qlabels, scene.region_index(sample[len(qpts):])])
         if iq is not None:                        # the interface points, seen from each of their sides
-            labels = np.concatenate([scene.region_index(sample), iq[3][:, 0], iq[3][:, 1]])
+            labels = np.concatenate([labels, iq[3][:, 0], iq[3][:, 1]])
             sample = np.concatenate([sample, iq[0], iq[0]])
         # the first check of the supports evaluates the shape functions at the quadrature points; their
         # values only for a mass matrix (body forces evaluate their own), K needs the gradients
@@ -821,17 +827,17 @@ def discretize(scene, **overrides):
         model = EFGMModel(scene, nodes, radius, node_bits, timer)
         model.quadrature = (qpts, qw)
         if grads is None:                                 # the supports grew: evaluate with the final ones
-            Phi, grads = model.shape(qpts, derivatives=True, values=values)
+            Phi, grads = model.shape(qpts, derivatives=True, values=values, labels=qlabels)
         entries = grads[0].nnz
     with timer.phase("assemble"):
-        model.K = stiffness_matrix(grads, stiffness_at(scene, qpts), qw)
+        model.K = stiffness_matrix(grads, stiffness_at(scene, qpts, qlabels), qw)
         del grads                                         # freed before the loads, constraints and solve
         model.f = assemble_loads(scene, model)
         model.Kb, model.Rb, model.G, model.g = assemble_constraints(scene, model)
         if iq is not None:
             model.Kb = (model.Kb + interface_terms(scene, model, iq)).tocsr()
         if scene.is_dynamic:
-            rho = scene.density_at(qpts)
+            rho = scene.density_at(qpts, qlabels)
             Ms = (Phi.T @ sp.diags(rho * qw) @ Phi).tocsr()
             model.M = sp.kron(Ms, sp.identity(dim), format="csr")
             l1, l2 = scene.dynamics["rayleigh"]

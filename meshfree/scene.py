@@ -502,9 +502,10 @@ class Scene:
             nodes = self.domain.jitter_nodes(nodes, d["spacing"], d["jitter"] or 0.25, d["seed"])
         return nodes
 
-    def density_at(self, points):
-        """Mass density at points (n_points,)."""
-        labels = self.region_index(points)
+    def density_at(self, points, labels=None):
+        """Mass density at points (n_points,); ``labels`` their region indices if known (default
+        :meth:`region_index`)."""
+        labels = self.region_index(points) if labels is None else np.asarray(labels)
         rho = np.empty(len(points))
         for k, name in enumerate(self.region_names):
             mask = labels == k
