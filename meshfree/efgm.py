@@ -152,9 +152,12 @@ def stiffness_matrix(grads, c, weights, block=1 << 17):
             symmetric = False
     group = None
     if lame is not None and np.ndim(lame[0]) > 0:
-        values, group = np.unique(np.stack(lame, 1), axis=0, return_inverse=True)
-        if len(values) <= MAX_MATERIAL_GROUPS:
-            lame, group = (values[:, 0], values[:, 1]), group.reshape(-1)
+        # the distinct (lambda, mu) pairs, from the distinct values of each (np.unique over rows sorts
+        # structured elements: 15-17 ms at 27e3 points where this takes 2.5)
+        (lam_values, lam_code), (mu_values, mu_code) = (np.unique(x, return_inverse=True) for x in lame)
+        pairs, group = np.unique(lam_code.reshape(-1) * len(mu_values) + mu_code.reshape(-1), return_inverse=True)
+        if len(pairs) <= MAX_MATERIAL_GROUPS:
+            lame, group = (lam_values[pairs // len(mu_values)], mu_values[pairs % len(mu_values)]), group.reshape(-1)
         else:
             group = None
     ip, ix = grads[0].indptr, grads[0].indices
