@@ -813,12 +813,13 @@ def discretize(scene, **overrides):
         node_bits = node_region_bits(scene, nodes) if e["visibility"] else None
         # the quadrature points' regions, found once: visibility, the material at each point and a
         # second evaluation of the shape functions all need them (point location in a gmsh mesh: the
-        # bimaterial disc at 3164 DOFs spent ~0.02 s per call)
-        qlabels = scene.region_index(qpts)
+        # bimaterial disc at 3164 DOFs spent ~0.02 s per call); without regions no array is kept
+        qlabels = scene.region_index(qpts) if scene.regions else None
         sample = np.concatenate([qpts, nodes] + bpts)
         labels = None
         if node_bits is not None:
-            labels = np.concatenate([qlabels, scene.region_index(sample[len(qpts):])])
+            labels = scene.region_index(sample) if qlabels is None else \
+                np.concatenate([qlabels, scene.region_index(sample[len(qpts):])])
         if iq is not None:                        # the interface points, seen from each of their sides
             labels = np.concatenate([labels, iq[3][:, 0], iq[3][:, 1]])
             sample = np.concatenate([sample, iq[0], iq[0]])

@@ -71,6 +71,37 @@ def test_rectangle_measure_contains_and_names(rect):
         rect.in_region(pts, "nope")
 
 
+def brute_force_barycentric(g, pts):
+    """Barycentric coordinates of every point in every cell (m, cells, dim + 1), by dense solves."""
+    corners = g.vertices[g.cells]                                # (c, d + 1, d)
+    J = (corners[:, 1:] - corners[:, :1]).transpose(0, 2, 1)
+    lam = np.einsum("cij,mcj->mci", np.linalg.inv(J), pts[:, None, :] - corners[None, :, 0])
+    return np.concatenate([1.0 - lam.sum(-1, keepdims=True), lam], -1)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_point_location_against_brute_force(rect, tmp_path, dim):
+    """locate: a found cell contains the point (barycentric coordinates >= -1e-9, from dense solves over
+    all cells); a point not found lies in no cell (all cells' minimum coordinate < 0); vertices and
+    facet midpoints (points on shared facets) are found."""
+    if dim == 2:
+        g = rect
+    else:
+        path = tmp_path / "box.geo"
+        path.write_text(BOX_GEO)
+        g = GmshGeometry(path, 3)
+    rng = np.random.default_rng(7)
+    lo, hi = g.bbox
+    pts = np.concatenate([lo - 0.1 + (hi - lo + 0.2) * rng.random((400, dim)), g.vertices,
+                          g.vertices[g.cells[:, :2]].mean(1)])
+    cells = g.locate(pts)
+    lam = brute_force_barycentric(g, pts)
+    found = cells >= 0
+    assert np.all(lam[np.flatnonzero(found), cells[found]].min(-1) >= -1e-9)
+    assert np.all(lam[~found].min(-1).max(-1) < 0.0)
+    assert found[400:].all() and 0 < found[:400].sum() < 400
+
+
 def test_rectangle_boundary_quadrature(rect):
     """Boundary weights sum to the side lengths and the perimeter 6 to 1e-12; normals are the outward
     axis vectors; one segment per facet; divergence theorem sum w x.n = dim |Omega| to 1e-12."""
