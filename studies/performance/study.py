@@ -1054,7 +1054,12 @@ What is measured:
   defaults). The bimaterial runs `efgm_interface`: visibility and the symmetric Nitsche coupling of the
   two sides on the interface facets (`meshfree.efgm.interface_terms`), since shape functions shared
   across the interface cannot bend there (energy error ~h^0.5: 0.091 at the finest spacing, where the
-  coupled method reaches ~0.002; `studies/tradeoff`, tests/test_bimaterial.py).
+  coupled method reaches ~0.002; `studies/tradeoff`, tests/test_bimaterial.py). Its two materials are
+  assembled one Gram product per material (`meshfree.efgm.MAX_MATERIAL_GROUPS`), its quadrature points'
+  regions are found once, and point location in its gmsh mesh works on flat arrays: each step made
+  the EFGM solve at 3164 DOFs faster, 1.22x, 1.08-1.17x and 1.08-1.18x (2026-12-22, medians of 7, the
+  old and new code alternating); the bench's ratios were 0.44 / 1.28 before them and 0.29 / 0.64 with
+  the first two (c3b0e14, a faster host phase).
   Each is also compared at the finest accuracy both backends reach within their runs (the larger of
   the two smallest errors, per norm), a measured ratio with no extrapolation: on the 3D sphere neither
   backend reaches the fixed targets at the spacings run.
