@@ -111,7 +111,7 @@ def material_operator(c, weights):
     return sp.bmat(blocks, format="csr")
 
 
-def stiffness_matrix(grads, c, weights, block=1 << 17):
+def stiffness_matrix(grads, c, weights, block=None):
     """K = sum_q w_q B_q^T C_q B_q (dofs, dofs) CSR, dof = node * dim + component.
 
     grads: dim CSR (q, n) shape-function gradients at the quadrature points, c (nv, nv) or (q, nv, nv),
@@ -119,9 +119,10 @@ def stiffness_matrix(grads, c, weights, block=1 << 17):
     :func:`material_operator`, computed without them: with C_q = L_q L_q^T (Cholesky) each quadrature
     point contributes blocks S_qI = sqrt(w_q) L_q^T B_qI (nv x dim, one per neighbour I), and K = S^T S
     is one block-sparse (BSR) product in which K_IJ and K_JI are the same sums of the same products,
-    so K is exactly symmetric. Quadrature points are taken in blocks of ``block`` to bound memory; each
-    block's product covers only the rows of the nodes it touches, and the blocks are summed row window
-    by row window (:func:`_sum_row_windows`).
+    so K is exactly symmetric. Quadrature points are taken in blocks of ``block`` (default
+    :func:`assembly_block`: from the number of points alone) to bound memory and to share the work among
+    threads; each block's product covers only the rows of the nodes it touches, and the blocks are summed
+    row window by row window (:func:`_sum_row_windows`).
     Isotropic C_q = lambda_q m m^T + mu_q diag(2 (normal), 1 (shear)) (detected from ``c``) takes a
     cheaper product: with G_qI = sqrt(w_q) grad phi_I (1 x dim blocks), S = G^T G has the blocks
     S_IJ = sum_q w_q grad phi_I grad phi_J^T, and K_IJ = lambda S_IJ + mu (S_IJ^T + tr(S_IJ) I): dim^2
@@ -137,6 +138,7 @@ def stiffness_matrix(grads, c, weights, block=1 << 17):
     """
     dim = len(grads)
     q, n = grads[0].shape
+    block = assembly_block(q) if block is None else int(block)
     grads = [sp.csr_matrix(g) for g in grads]
     if not _same_pattern(grads):
         grads = _common_pattern(grads)
@@ -204,6 +206,23 @@ def stiffness_matrix(grads, c, weights, block=1 << 17):
     if not symmetric:
         K = 0.5 * (K + K.T)
     return K.tocsr()
+
+
+ASSEMBLY_BLOCKS = 8               # quadrature blocks of K's assembly: about this many, of MIN_ASSEMBLY_BLOCK
+MIN_ASSEMBLY_BLOCK = 2048         # to MAX_ASSEMBLY_BLOCK points each (see assembly_block)
+MAX_ASSEMBLY_BLOCK = 1 << 17
+
+
+def assembly_block(q):
+    """Quadrature points per block of :func:`stiffness_matrix` for ``q`` points: q / ASSEMBLY_BLOCKS, within
+    [MIN_ASSEMBLY_BLOCK, MAX_ASSEMBLY_BLOCK]. A function of q alone, so the blocks, and K to the last bit,
+    are the same for any number of threads. Several blocks let threads share problems of a few 1e4
+    points, which one block of 2^17 left to one thread: K alone, medians of 5, 2026-12-22, one / two
+    threads, 2^17 against q / 8 points: 3D shell (54270 points, 7161 DOFs) 1.12 / 1.11 s against 1.20 /
+    0.67 s, 2D cantilever h = 0.125 (336493 points) 1.00 / 0.61 s against 0.93 / 0.50 s. Whole solves in
+    two threads (medians of 5, alternating): cantilever h = 0.25 0.70 -> 0.61 s, bimaterial disc h = 0.05
+    0.26 -> 0.23 s, shell h = 0.32 1.08 -> 0.92 s, Kirsch plate h = 0.125 0.29 -> 0.25 s."""
+    return int(np.clip(-(-q // ASSEMBLY_BLOCKS), MIN_ASSEMBLY_BLOCK, MAX_ASSEMBLY_BLOCK))
 
 
 def _sorted(P):

@@ -154,12 +154,13 @@ def test_isotropic_detection_covers_plane_stress_and_rejects_negative_lame_param
 @pytest.mark.parametrize("dim", [2, 3])
 def test_stiffness_is_the_same_bit_for_bit_in_any_number_of_threads(dim):
     """The quadrature blocks' products run in worker threads and are summed in the blocks' order: every
-    path (isotropic uniform and varying, anisotropic, indefinite) gives the same CSR arrays in 1, 2 and 3
-    threads, over many blocks whose node windows overlap (points in random order)."""
+    path (isotropic uniform, varying and piecewise constant, anisotropic, indefinite) gives the same CSR
+    arrays in 1, 2 and 3 threads, over many blocks whose node windows overlap (points in random order)."""
     grads, w, rng = gradients(dim, seed=4)
     c = isotropic(dim)
     q = len(w)
-    cases = [c, c[None] * rng.uniform(0.5, 2.0, q)[:, None, None], anisotropic(dim, rng),
+    pieces = np.array([isotropic(dim, E, 0.3) for E in (1.0, 4.0)])[rng.integers(0, 2, q)]
+    cases = [c, c[None] * rng.uniform(0.5, 2.0, q)[:, None, None], pieces, anisotropic(dim, rng),
              c - 3.0 * np.eye(len(c))]
     for cc in cases:
         out = {}
@@ -172,6 +173,25 @@ def test_stiffness_is_the_same_bit_for_bit_in_any_number_of_threads(dim):
             <= 1e-13 * np.abs(R).max()
         for n in (2, 3):
             assert all(np.array_equal(a, b) for a, b in zip(out[1], out[n]))
+
+
+def test_default_assembly_blocks_follow_the_number_of_points_alone(monkeypatch):
+    """assembly_block: q / 8 points within [MIN, MAX]; the default blocks (8 of 50 points here, the
+    minimum lowered) give K equal to the reference and the same CSR arrays in 1 and 2 threads."""
+    assert efgm.assembly_block(100) == efgm.MIN_ASSEMBLY_BLOCK
+    assert efgm.assembly_block(54270) == 6784
+    assert efgm.assembly_block(10 ** 8) == efgm.MAX_ASSEMBLY_BLOCK
+    monkeypatch.setattr(efgm, "MIN_ASSEMBLY_BLOCK", 16)
+    grads, w, _ = gradients(2, seed=5)
+    assert efgm.assembly_block(len(w)) == 50
+    c = isotropic(2)
+    out = {}
+    for n in (1, 2):
+        with mls.using_threads(n):
+            out[n] = stiffness_matrix(grads, c, w)
+    R = reference(grads, c, w)
+    assert np.abs(out[1].toarray() - R).max() <= 1e-13 * np.abs(R).max()
+    assert all(np.array_equal(getattr(out[1], a), getattr(out[2], a)) for a in ("indptr", "indices", "data"))
 
 
 @pytest.mark.parametrize("dim", [2, 3])
