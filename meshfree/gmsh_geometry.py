@@ -243,9 +243,10 @@ class _SimplexLocator:
 
     def _barycentric_min(self, p, c):
         """The smallest barycentric coordinate of each point p in its simplex c, lam_i = sum_j Jinv_ij
-        (p_j - v0_j) and 1 - sum_i lam_i, component by component on flat arrays (the bimaterial disc's
-        27171 quadrature points in its 3019 triangles, 2026-12-22: 7.3-7.6 ms where an einsum over the
-        gathered (points, d, d) blocks and reductions over the short axis took 18-27 ms; the same cells)."""
+        (p_j - v0_j) and 1 - sum_i lam_i, component by component on flat arrays. Location, 2026-12-22: the
+        bimaterial disc's 27171 quadrature points in its 3019 triangles 6.6 ms, a 3D ball's 1.5e5 points
+        in 37818 tetrahedra 205 ms, where an einsum over the gathered (points, d, d) blocks, reductions
+        over the short axis and a mask over all points per round took 18-27 and 429 ms; the same cells."""
         d = [p[:, j] - v0.take(c) for j, v0 in enumerate(self._v0)]
         lam_min = total = None
         for row in self._jinv:
