@@ -1058,8 +1058,9 @@ What is measured:
   assembled one Gram product per material (`meshfree.efgm.MAX_MATERIAL_GROUPS`), its quadrature points'
   regions are found once, and point location in its gmsh mesh works on flat arrays: each step made
   the EFGM solve at 3164 DOFs faster, 1.22x, 1.08-1.17x and 1.08-1.18x (2026-12-22, medians of 7, the
-  old and new code alternating); the bench's ratios were 0.44 / 1.28 before them and 0.29 / 0.64 with
-  the first two (c3b0e14, a faster host phase).
+  old and new code alternating); the bench's ratios were 0.44 / 1.28 before them, 0.29 / 0.64 with
+  the first two (c3b0e14, a fast host phase) and 0.33 / 0.72 with all three and the assembly's blocks
+  of q / 8 points (d442788, a slow phase).
   Each is also compared at the finest accuracy both backends reach within their runs (the larger of
   the two smallest errors, per norm), a measured ratio with no extrapolation: on the 3D sphere neither
   backend reaches the fixed targets at the spacings run.
