@@ -181,8 +181,7 @@ def stiffness_matrix(grads, c, weights, block=None):
             local = ip[start:stop + 1] - ip[start]
         else:
             points = order[start:stop]
-            local = np.concatenate([[0], np.cumsum(count[points])])
-            pos = np.repeat(ip[points] - local[:-1], count[points]) + np.arange(local[-1])
+            local, pos = _row_entries(ip[points], count[points])
         cols = ix[pos]
         rows = np.repeat(points, count[points])
         g = [x.data[pos] for x in grads]
@@ -206,6 +205,16 @@ def stiffness_matrix(grads, c, weights, block=None):
     if not symmetric:
         K = 0.5 * (K + K.T)
     return K.tocsr()
+
+
+def _row_entries(start, count):
+    """Rows of a CSR matrix taken out as a smaller CSR: for rows whose entries begin at ``start`` (their
+    indptr values) and number ``count``, the new row pointer (len + 1, int64) and the positions of their
+    entries in the old arrays, row by row."""
+    count = np.asarray(count, dtype=np.int64)
+    pointer = np.zeros(len(count) + 1, dtype=np.int64)
+    np.cumsum(count, out=pointer[1:])
+    return pointer, np.repeat(np.asarray(start, dtype=np.int64) - pointer[:-1], count) + np.arange(pointer[-1])
 
 
 ASSEMBLY_BLOCKS = 8               # quadrature blocks of K's assembly: about this many, of MIN_ASSEMBLY_BLOCK
@@ -318,10 +327,7 @@ def _material_groups(group, local):
     count = np.diff(local)
     for k in np.unique(group):
         pts = np.flatnonzero(group == k)
-        sub_count = count[pts]
-        sub = np.zeros(len(pts) + 1, dtype=local.dtype)
-        np.cumsum(sub_count, out=sub[1:])
-        pos = np.repeat(local[:-1][pts] - sub[:-1], sub_count) + np.arange(sub[-1])
+        sub, pos = _row_entries(local[:-1][pts], count[pts])
         yield int(k), pos, sub
 
 
@@ -378,9 +384,8 @@ def _pattern_positions(K, B):
     rows_b = np.repeat(np.arange(B.shape[0], dtype=np.int64), np.diff(B.indptr))
     keys_b = rows_b * n + B.indices                          # ascending: B is canonical
     rows = np.unique(rows_b)                                 # K's entries in the rows B touches
-    start, length = K.indptr[rows].astype(np.int64), np.diff(K.indptr)[rows].astype(np.int64)
-    offset = np.cumsum(length) - length
-    idx = np.repeat(start - offset, length) + np.arange(int(length.sum()), dtype=np.int64)
+    length = np.diff(K.indptr)[rows].astype(np.int64)
+    _, idx = _row_entries(K.indptr[rows], length)
     keys_k = np.repeat(rows, length) * n + K.indices[idx]   # ascending: K's rows are sorted
     loc = np.searchsorted(keys_k, keys_b)
     if np.any(loc >= len(keys_k)) or np.any(keys_k[loc] != keys_b):      # the second only when all in range
