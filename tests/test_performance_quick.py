@@ -8,6 +8,8 @@ import json
 import numpy as np
 import pandas as pd
 
+import meshfree
+
 from studies.output import REPO
 
 
@@ -189,3 +191,32 @@ def test_problems_run_the_efgm_configuration_named_for_them():
     fem = runs[runs.backend == "fem"].energy.to_numpy()
     assert np.allclose(efgm, [0.0177, 0.0116], rtol=0.02)
     assert np.all(efgm < 0.5 * fem)                        # P1: 0.041 and ~0.03 on the same meshes
+
+
+def test_problem_spacings_add_the_bench_extra_spacings():
+    """The bench runs each problem at the trade-off spacings plus its own finer ones (P1 also the trade-off
+    p1_extra_spacings); --quick keeps the two coarsest trade-off spacings for both backends."""
+    from studies.performance.study import problem_spacings
+    p = {"spacings": [0.4, 0.2, 0.1], "p1_extra_spacings": [0.05]}
+    pcfg = {"efgm_extra_spacings": {"annulus": [0.07]}, "p1_extra_spacings": {"annulus": [0.01]}}
+    assert problem_spacings(pcfg, p, "annulus", False) == ([0.4, 0.2, 0.1, 0.07], [0.4, 0.2, 0.1, 0.05, 0.01])
+    assert problem_spacings(pcfg, p, "kirsch", False) == ([0.4, 0.2, 0.1], [0.4, 0.2, 0.1, 0.05])
+    assert problem_spacings({}, p, "annulus", True) == ([0.4, 0.2], [0.4, 0.2])
+
+
+def test_extra_annulus_spacing_reaches_both_targets_by_measurement():
+    """The finest EFGM spacing the bench adds for the annulus reaches both time-to-accuracy targets, so its
+    times to them are measured, not extrapolated (2026-12-22: energy 4.37e-3, L2 4.08e-5 at h = 0.05,
+    7916 DOFs; the trade-off's finest, 0.1, stops at 1.19e-2 / 2.06e-4)."""
+    import tomllib
+    from studies.performance.study import error_norms
+    from studies.tradeoff import problems as tp
+    from studies.tradeoff.study import overrides_of
+    cfg = tomllib.loads((REPO / "studies" / "performance" / "config.toml").read_text())["problems"]
+    tcfg = tomllib.loads((REPO / "studies" / "tradeoff" / "config.toml").read_text())
+    h = min(cfg["efgm_extra_spacings"]["annulus"])
+    prob = tp.build("annulus", tcfg, REPO / "results" / "_cache" / "tradeoff")
+    scene = prob.scene(h).with_overrides(**overrides_of(tcfg, "annulus", "efgm"))
+    e = error_norms(meshfree.solve(scene), prob.u, prob.strain, prob.c, *prob.quadrature(scene))
+    assert e["energy"] < 0.9 * cfg["energy_target"] and e["l2"] < 0.5 * cfg["l2_target"]
+    assert np.isclose(e["energy"], 4.37e-3, rtol=0.02) and np.isclose(e["l2"], 4.08e-5, rtol=0.02)

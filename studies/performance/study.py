@@ -467,6 +467,17 @@ def ratio_text(pr, norm):
 
 
 # ----------------------------------------------------------------------------- other problems
+def problem_spacings(pcfg, p, name, quick):
+    """(EFGM, P1) spacings of problem ``name``: its trade-off table ``p``'s spacings (P1 also its
+    p1_extra_spacings), then this config's ``[problems]`` efgm_extra_spacings / p1_extra_spacings for it;
+    --quick: the two coarsest trade-off spacings for both."""
+    if quick:
+        return p["spacings"][:2], p["spacings"][:2]
+    extra = {k: list(pcfg.get(k, {}).get(name, [])) for k in ("efgm_extra_spacings", "p1_extra_spacings")}
+    return (list(p["spacings"]) + extra["efgm_extra_spacings"],
+            list(p["spacings"]) + list(p.get("p1_extra_spacings", [])) + extra["p1_extra_spacings"])
+
+
 def bench_problems(pcfg, bench, quick):
     """Time to accuracy, everything included, on the trade-off study's problems with exact solutions
     (studies/tradeoff: Kirsch plate, pressurised annulus, bimaterial disc, 3D spherical shell), measured
@@ -482,8 +493,7 @@ def bench_problems(pcfg, bench, quick):
     for name in pcfg["quick_names"] if quick else pcfg["names"]:
         prob = tp.build(name, tcfg, cache)
         p = tcfg["problems"][name]
-        efgm_h = p["spacings"][:2] if quick else p["spacings"]
-        fem_h = p["spacings"][:2] if quick else p["spacings"] + p.get("p1_extra_spacings", [])
+        efgm_h, fem_h = problem_spacings(pcfg, p, name, quick)
         config = pcfg.get("efgm_configs", {}).get(name, "efgm")
         efgm = overrides_of(tcfg, name, config)
         scenes = ([("efgm", h, prob.scene(h).with_overrides(**efgm)) for h in efgm_h]
@@ -1049,7 +1059,9 @@ What is measured:
   at most `max_extrapolation` ({MAX_EXTRAPOLATION:g}) times the finest run's DOFs. A target further out has
   no estimate; the ratio is then bounded by the finest run that missed it ("> x": EFGM's finest run alone
   took x times FEM's time to the target; "< x" the other way round).
-  The other problems are those of `studies/tradeoff` (its spacings; P1 also its `p1_extra_spacings`),
+  The other problems are those of `studies/tradeoff` (its spacings; P1 also its `p1_extra_spacings`; each
+  backend also the finer spacings of this config's `[problems] efgm_extra_spacings` and `p1_extra_spacings`,
+  so that the targets are measured where a few more solves reach them),
   EFGM in the trade-off configuration `[problems] efgm_configs` names (default `efgm`, the paper's
   defaults). The bimaterial runs `efgm_interface`: visibility and the symmetric Nitsche coupling of the
   two sides on the interface facets (`meshfree.efgm.interface_terms`), since shape functions shared
@@ -1239,7 +1251,8 @@ def main(argv=None):
                         help="only rewrite README.md and the figure from the existing summary.json")
     args = parser.parse_args(argv)
     cfg = configuration.load(args.config, HERE / "config.toml", optional=(
-        "accuracy.max_extrapolation", "problems.max_extrapolation", "problems.efgm_configs.**"))
+        "accuracy.max_extrapolation", "problems.max_extrapolation", "problems.efgm_configs.**",
+        "problems.efgm_extra_spacings.**", "problems.p1_extra_spacings.**"))
     if args.report:
         out = results_dir("performance", args.quick)
         summary = json.loads((out / "summary.json").read_text())
