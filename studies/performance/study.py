@@ -1072,7 +1072,8 @@ What is measured:
   the EFGM solve at 3164 DOFs faster, 1.22x, 1.08-1.17x and 1.08-1.18x (2026-12-22, medians of 7, the
   old and new code alternating); the bench's ratios were 0.44 / 1.28 before them, 0.29 / 0.64 with
   the first two (c3b0e14, a fast host phase) and 0.33 / 0.72 with all three and the assembly's blocks
-  of q / 8 points (d442788, a slow phase).
+  of q / 8 points (d442788, a slow phase; its L2 time extrapolated); with the finer spacing
+  0.035 run (6cafb24) both are measured: 0.30 / 1.02 (EFGM reaches 8.0e-5 at 6326 DOFs in 0.55 s).
   Each is also compared at the finest accuracy both backends reach within their runs (the larger of
   the two smallest errors, per norm), a measured ratio with no extrapolation: on the 3D sphere neither
   backend reaches the fixed targets at the spacings run.
