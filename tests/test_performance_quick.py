@@ -63,6 +63,10 @@ def test_benchmark_quick_runs_and_fast_path_matches_loop():
             assert "error" not in r and r["dofs"] > 0 and r["repeats"] >= 1, (key, r)
             assert 0 < r["reference"]["dofs"] and 0 < r["reference_us_per_dof"] < 1e5, (key, r["reference"])
             assert 0 < r["reference"]["total_after"] < 1e3, (key, r["reference"])
+            # the warm-up paid the one-time imports: the first timed solve imports nothing (the 3D warm-up
+            # solves on SuperLU, so without the worker's own petsc4py import the first 3D solve paid PETSc's
+            # initialisation: 0.46 s against 0.16 s at h = 0.25, 2026-12-22)
+            assert r["first_solve_imports"] == [], (key, r["first_solve_imports"])
             for timings in (r["timings"], r["timings_first"]):
                 phases = sum(v for k, v in timings.items() if k != "total")
                 assert 0 < phases <= timings["total"] * (1 + 1e-9), (key, timings)

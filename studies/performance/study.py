@@ -518,7 +518,11 @@ from meshfree.results import reset_rss_high_water
 def scene_at(h):
     return meshfree.Scene.from_toml({path!r}).with_overrides(spacing=h, **{overrides!r})
 scene, small = scene_at({h!r}), scene_at({warm_h!r})
-meshfree.solve(small)                          # warm-up at a small size: imports, PETSc initialisation
+meshfree.solve(small)                          # warm-up at a small size: imports, first calls
+try:                                           # PETSc's initialisation (~0.35 s), which a warm-up small enough
+    from petsc4py import PETSc                 # for SuperLU (the 3D block at h = 0.5) skips
+except ImportError:
+    pass
 def reference(n=3):                            # the small solve again: this process's speed of the moment
     out = []
     for _ in range(n):
@@ -531,8 +535,11 @@ repeats = {reps}                               # solves after the first one at t
 runs, peak = [], None
 reset_rss_high_water()
 for i in range(1 + repeats):
+    loaded = set(sys.modules)
     t = time.perf_counter()
     r = meshfree.solve(scene)
+    if i == 0:                                 # modules the first solve imported: one-time costs it paid
+        first_imports = sorted(set(sys.modules) - loaded)
     runs.append(dict(r.stats["timings"], total=time.perf_counter() - t))
     stats = {{k: r.stats[k] for k in ("n_nodes", "dofs", "nnz", "n_quadrature", "solver")}}
     del r                                      # freed before the next solve: one solve's memory at a time
@@ -542,6 +549,7 @@ for i in range(1 + repeats):
 after = reference()[1]                         # recorded only: after a large solve it can run slower
 median = lambda rs: {{k: float(np.median([x[k] for x in rs])) for k in rs[0]}}
 print(json.dumps({{"timings": median(runs[1:]), "timings_first": runs[0], **stats, "peak_rss_mb": peak,
+                  "first_solve_imports": first_imports,
                   "repeats": len(runs) - 1, "reference": {{"dofs": ref_dofs, "total": float(np.median(ref)),
                                                          "total_after": float(np.median(after))}}}}))
 """
@@ -550,9 +558,10 @@ print(json.dumps({{"timings": median(runs[1:]), "timings_first": runs[0], **stat
 def bench_scaling(spacings, bench, scene=CANTILEVER, large_repeats=3, warmup_spacing=1.0, overrides=None, tag=""):
     """Cost per DOF of one EFGM solve of the scene file ``scene`` at each spacing, everything included,
     each size in its own process. Every process
-    first solves the problem once at ``warmup_spacing`` (small), so that one-time costs (imports, PETSc
-    initialisation, first calls: ~1 s, 2x the discretize phase at 3e5 DOFs when timed cold) are not
-    charged to any size. Then it solves at its size once ("first": a user's single solve, which touches
+    first solves the problem once at ``warmup_spacing`` (small) and imports petsc4py, so that one-time
+    costs (imports, PETSc initialisation, first calls: ~1 s, 2x the discretize phase at 3e5 DOFs when
+    timed cold) are not charged to any size; each record lists the modules its first timed solve
+    imported (``first_solve_imports``, empty when the warm-up covered them). Then it solves at its size once ("first": a user's single solve, which touches
     fresh memory) and again, ``bench.repeats`` times up to ``single_above_dofs`` DOFs and ``large_repeats``
     times above ("repeated": the median; memory recycled within the process, as in a time loop or a sweep:
     a flatness figure rests on every size's median, not on one sample of the largest). Both are
@@ -1077,8 +1086,11 @@ What is measured:
   Each is also compared at the finest accuracy both backends reach within their runs (the larger of
   the two smallest errors, per norm), a measured ratio with no extrapolation: on the 3D sphere neither
   backend reaches the fixed targets at the spacings run.
-- **Cost per DOF**: each size in its own process, after a warm-up solve at a small spacing (imports, PETSc
-  initialisation). The process solves at its size once, the **first solve** (what a user's single solve
+- **Cost per DOF**: each size in its own process, after a warm-up solve at a small spacing and the import of
+  petsc4py (imports, PETSc initialisation; the 3D warm-up at h = 0.5 solves on SuperLU, so until 2026-12-22,
+  when the worker began to import petsc4py itself, the first 3D solve at the smallest size paid PETSc's
+  initialisation, ~0.3 s: at h = 0.25 0.46 s against 0.16 s, and the 3D first-solve spread, +-11 to +-14 %
+  in the runs before, was flattered by it). The process solves at its size once, the **first solve** (what a user's single solve
   costs; peak RSS is taken after it), and then again: the **repeated solves** (median of
   {cfg['repeats']} up to {cfg['single_above_dofs']} DOFs, of {cfg['large_repeats']} above), whose memory the process has just freed.
   Both are reported at every size, and each flatness figure compares like with like; the target is judged
