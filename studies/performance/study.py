@@ -1151,9 +1151,9 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   h = 0.035), and the solve: CG + aggregation's iterations grow from 44 (h = 0.167, the CG row) to 65, and
   its cost per nonzero and iteration (setup included) from 2.3 to 3.2 ns once K outgrows the caches
   (6cafb24 bench). That puts the judged spread on the target's edge: max/min 1.73 (+-27 %, d442788),
-  2.05 (+-34 %, 6cafb24), and 2.31 and 2.10 (+-40 %, +-35 %) in two reruns of the 3D sizes alone
-  (2026-12-22, `bench_scaling` with this config's spacings, one process per size as here): the 3D
-  flatness target is not met reliably. Without the smallest size (1225 nodes) the spread is +-12 to
+  2.05 (+-34 %, 6cafb24), 2.31 and 2.10 (+-40 %, +-35 %) in two reruns of the 3D sizes alone
+  (2026-12-22, `bench_scaling` with this config's spacings, one process per size as here) and 2.13
+  (+-36 %, the bench after the worker's petsc4py import): the 3D flatness target is not met reliably. Without the smallest size (1225 nodes) the spread is +-12 to
   +-17 % in the same runs. 3D EFGM's GAMG aggregates without smoothing the prolongator and without squaring the
   graph (`meshfree.efgm.AMG_OPTIONS_3D`, for 3D rows of 200 nonzeros or more, so not for the P1
   reference): a 3D row already couples ~600 nodes, and the smoothed prolongator's
