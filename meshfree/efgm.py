@@ -210,11 +210,11 @@ def stiffness_matrix(grads, c, weights, block=None):
 def _row_entries(start, count):
     """Rows of a CSR matrix taken out as a smaller CSR: for rows whose entries begin at ``start`` (their
     indptr values) and number ``count``, the new row pointer (len + 1, int64) and the positions of their
-    entries in the old arrays, row by row."""
+    entries in the old arrays, row by row (:func:`meshfree.mls.run_positions`)."""
     count = np.asarray(count, dtype=np.int64)
     pointer = np.zeros(len(count) + 1, dtype=np.int64)
     np.cumsum(count, out=pointer[1:])
-    return pointer, np.repeat(np.asarray(start, dtype=np.int64) - pointer[:-1], count) + np.arange(pointer[-1])
+    return pointer, mls.run_positions(np.asarray(start, dtype=np.int64), count)
 
 
 ASSEMBLY_BLOCKS = 8               # quadrature blocks of K's assembly: about this many, of MIN_ASSEMBLY_BLOCK

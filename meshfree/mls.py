@@ -242,6 +242,23 @@ def _clamp(x, lo, hi):
     return x
 
 
+def run_positions(first, length):
+    """The flat positions of runs of consecutive positions (first, length): run after run, each
+    increasing, none for empty runs (int64). The candidates of :meth:`_NodeGrid.runs`, and the entries
+    of CSR rows (first = indptr[row], length = row count)."""
+    # a running sum of steps: 1 within a run, and at each run's first slot the jump from the
+    # previous run's end (cheaper than repeating a per-run offset over short runs)
+    ends = np.cumsum(length)
+    used = length > 0
+    step = np.ones(int(ends[-1]) if len(ends) else 0, dtype=np.int64)
+    if not len(step):
+        return step
+    start, length, first = (ends - length)[used], length[used], first[used]
+    step[start[1:]] = first[1:] - (first[:-1] + length[:-1]) + 1
+    step[0] = first[0]
+    return np.cumsum(step, out=step)
+
+
 class _NodeGrid:
     """Nodes binned on a uniform grid (C order, last axis fastest) for fixed-reach candidate search.
 
@@ -313,22 +330,6 @@ class _NodeGrid:
         length *= ok
         return length.sum(axis=1), first.ravel(), length.ravel()
 
-    @staticmethod
-    def positions(first, length):
-        """The flat candidate positions (row-major, no padding; increasing along each row) of the runs
-        (first position, length) of :meth:`runs`."""
-        # a running sum of steps: 1 within a run, and at each run's first slot the jump from the
-        # previous run's end (cheaper than repeating a per-run offset over short runs)
-        ends = np.cumsum(length)
-        used = length > 0
-        step = np.ones(int(ends[-1]) if len(ends) else 0, dtype=np.int64)
-        if not len(step):
-            return step
-        start, length, first = (ends - length)[used], length[used], first[used]
-        step[start[1:]] = first[1:] - (first[:-1] + length[:-1]) + 1
-        step[0] = first[0]
-        return np.cumsum(step, out=step)
-
 
 class _Support:
     """Node data for repeated neighbour searches and weight evaluations with fixed supports."""
@@ -377,7 +378,7 @@ class _Support:
         g = self.grid
         m = len(points)
         total, first, length = self.runs(points) if runs is None else runs
-        pos = g.positions(first, length)
+        pos = run_positions(first, length)
         row = _segment_ids(total)                                     # the point of each candidate
         if self.support == "circle":
             d2 = 0.0
