@@ -208,12 +208,12 @@ class _SimplexLocator:
         J = (corners[:, 1:, :] - corners[:, :1, :]).transpose(0, 2, 1)   # columns v_i - v_0
         det = np.linalg.det(J)
         good = np.abs(det) > 1e-14 * self.size ** d
-        self.Jinv = np.full_like(J, np.nan)
-        self.Jinv[good] = np.linalg.inv(J[good])
+        Jinv = np.full_like(J, np.nan)
+        Jinv[good] = np.linalg.inv(J[good])
         self.J = J
         self.v0 = corners[:, 0, :]
         self._v0 = [np.ascontiguousarray(self.v0[:, j]) for j in range(d)]            # gather sources
-        self._jinv = [[np.ascontiguousarray(self.Jinv[:, i, j]) for j in range(d)] for i in range(d)]
+        self._jinv = [[np.ascontiguousarray(Jinv[:, i, j]) for j in range(d)] for i in range(d)]
         self.abs_det = np.abs(det)
 
     def locate(self, points, tol=1e-10):
