@@ -534,13 +534,13 @@ ref_dofs, ref = reference()
 repeats = {reps}                               # solves after the first one at this size
 runs, peak = [], None
 reset_rss_high_water()
+loaded = set(sys.modules)
 for i in range(1 + repeats):
-    loaded = set(sys.modules)
     t = time.perf_counter()
     r = meshfree.solve(scene)
+    runs.append(dict(r.stats["timings"], total=time.perf_counter() - t))
     if i == 0:                                 # modules the first solve imported: one-time costs it paid
         first_imports = sorted(set(sys.modules) - loaded)
-    runs.append(dict(r.stats["timings"], total=time.perf_counter() - t))
     stats = {{k: r.stats[k] for k in ("n_nodes", "dofs", "nnz", "n_quadrature", "solver")}}
     del r                                      # freed before the next solve: one solve's memory at a time
     if peak is None:
@@ -561,9 +561,9 @@ def bench_scaling(spacings, bench, scene=CANTILEVER, large_repeats=3, warmup_spa
     first solves the problem once at ``warmup_spacing`` (small) and imports petsc4py, so that one-time
     costs (imports, PETSc initialisation, first calls: ~1 s, 2x the discretize phase at 3e5 DOFs when
     timed cold) are not charged to any size; each record lists the modules its first timed solve
-    imported (``first_solve_imports``, empty when the warm-up covered them). Then it solves at its size once ("first": a user's single solve, which touches
-    fresh memory) and again, ``bench.repeats`` times up to ``single_above_dofs`` DOFs and ``large_repeats``
-    times above ("repeated": the median; memory recycled within the process, as in a time loop or a sweep:
+    imported (``first_solve_imports``, empty when the warm-up covered them). Then it solves at its size
+    once ("first": a user's single solve, which touches fresh memory) and again, ``bench.repeats``
+    times up to ``single_above_dofs`` DOFs and ``large_repeats`` times above ("repeated": the median; memory recycled within the process, as in a time loop or a sweep:
     a flatness figure rests on every size's median, not on one sample of the largest). Both are
     recorded at every size, so the two flatness figures each compare like with like. Each process also
     times the small solve 3 times before its runs (the reference: median), so that each size's cost can
@@ -1153,8 +1153,8 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   (6cafb24 bench). That puts the judged spread on the target's edge: max/min 1.73 (+-27 %, d442788),
   2.05 (+-34 %, 6cafb24), 2.31 and 2.10 (+-40 %, +-35 %) in two reruns of the 3D sizes alone
   (2026-12-22, `bench_scaling` with this config's spacings, one process per size as here) and 2.13
-  (+-36 %, the bench after the worker's petsc4py import): the 3D flatness target is not met reliably. Without the smallest size (1225 nodes) the spread is +-12 to
-  +-17 % in the same runs. 3D EFGM's GAMG aggregates without smoothing the prolongator and without squaring the
+  (+-36 %, the bench after the worker's petsc4py import): the 3D flatness target is not met reliably.
+  Without the smallest size (1225 nodes) the spread is +-12 to +-17 % in the same runs. 3D EFGM's GAMG aggregates without smoothing the prolongator and without squaring the
   graph (`meshfree.efgm.AMG_OPTIONS_3D`, for 3D rows of 200 nonzeros or more, so not for the P1
   reference): a 3D row already couples ~600 nodes, and the smoothed prolongator's
   extra product with K made the setup 35-45 % of setup + solve for no fewer iterations (2026-12-17, same
