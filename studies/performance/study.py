@@ -937,8 +937,9 @@ def growth_text(summary, key="scaling"):
     return "\n".join(lines)
 
 
-def loop_text(summary, target=40.0):
-    """Why the loop ratio falls from 2D to 3D, with this run's numbers (one thread)."""
+def loop_text(summary, target=40.0, per_point=((2, 3.0), (3, 15.0))):
+    """Why the loop ratio falls from 2D to 3D, with this run's numbers (one thread). ``per_point``: the
+    issue's per-point targets (us), which with ``target`` imply the loop cost the issue presumed."""
     by_dim = {}
     for name, v in summary["shape"].items():
         by_dim.setdefault(name[:2], []).append(v)
@@ -951,7 +952,11 @@ def loop_text(summary, target=40.0):
             f"k-d tree query and small solves per point: {loop['2d']:.0f} us in 2D, {loop['3d']:.0f} us in 3D), "
             f"while the vectorised cost grows with the neighbours ({nbrs['2d']:.0f} -> {nbrs['3d']:.0f}; "
             f"{ours['2d']:.2f} -> {ours['3d']:.2f} us per point, one thread). {target:.0f}x in 3D needs "
-            f"{loop['3d'] / target:.1f} us per point in one thread. In a phase split of the 3D scattered case "
+            f"{loop['3d'] / target:.1f} us per point in one thread. The issue's per-point targets ("
+            + ", ".join(f"{lim:g} us in {d}D" for d, lim in per_point)
+            + f") taken with {target:.0f}x presume a loop of at least "
+            + " and ".join(f"{lim * target:.0f} us per point in {d}D" for d, lim in per_point)
+            + f"; this loop costs {loop['2d']:.0f} and {loop['3d']:.0f} us. In a phase split of the 3D scattered case "
             "(timers around each phase, 2026-12-22, one thread, 1e5 points, 20000 nodes, 12.8 us per point) the "
             "vectorised evaluation alone (weights, moment matrices, solves, gradients) took ~36 % (~4.6 us), the "
             "neighbour search (candidate runs 13 %, distances and sorted rows 31 %) ~44 % (~5.7 us), the chunks' "
