@@ -158,3 +158,22 @@ def test_aggregation_diagnostic_compares_on_scattered_sphere_nodes():
     out = compare("sphere", 0.5, repeats=1)
     assert out["aggregation"]["ran"] == "aggregation" and out["gamg"]["ran"] == "gamg"
     assert out["difference"] < 1e-7, out
+
+
+def test_aggregation_variants_diagnostic_runs_the_library_setup():
+    """`python -m studies.performance.aggregation_3d --variants` on the block at h = 0.2 (2178 DOFs): its
+    default variant is the library's solve (the same iterations as _amg_cg_solve), every variant converges,
+    the two-level variant has one coarse level, aggregates of 2 spacings make more coarse DOFs than of 3,
+    and two SOR sweeps a level take fewer iterations than one."""
+    pytest.importorskip("petsc4py")
+    from studies.performance import aggregation_3d as diag
+    nodes, A, b = _block(0.2)
+    report = {}
+    efgm._amg_cg_solve(A, b, nodes, 1e-10, report=report)
+    out = diag.variants("block", 0.2)
+    v = out["variants"]
+    assert set(v) == set(diag.VARIANTS) and all(r["converged"] for r in v.values()), v
+    assert v["default"]["iterations"] == report["iterations"]
+    assert len(v["two levels (LU on the first coarse level)"]["coarse_dofs"]) == 1
+    assert v["aggregates of 2 spacings"]["coarse_dofs"][0] > v["default"]["coarse_dofs"][0]
+    assert v["two SOR sweeps a level"]["iterations"] < v["default"]["iterations"]

@@ -1,6 +1,7 @@
 """Geometric aggregation (the library's 3D EFGM CG preconditioner) against GAMG, same process.
 
     python -m studies.performance.aggregation_3d [--problem block|sphere] [--spacing 0.0625] [--repeats 3]
+    python -m studies.performance.aggregation_3d --variants [--spacing 0.1 0.0625]
 
 Both run through ``meshfree.efgm._amg_cg_solve`` with the same CG (true residual 1e-10) and the same block
 copies of K (SBAIJ for CG's products, BAIJ on the finest level); only the hierarchy differs:
@@ -8,7 +9,9 @@ copies of K (SBAIJ for CG's products, BAIJ on the finest level); only the hierar
 rigid-body modes per aggregate, PCMG with Galerkin coarse operators and LU on the coarsest level) or
 ``"gamg"`` (PETSc's GAMG with ``meshfree.efgm.AMG_OPTIONS_3D``). ``block`` is the clamped cantilever of
 ``examples/cantilever_3d.toml`` (grid nodes), ``sphere`` the thick shell of the trade-off study
-(scattered nodes of a curved domain, outer surface penalty-clamped). Diagnostic; not part of ``make bench``.
+(scattered nodes of a curved domain, outer surface penalty-clamped). ``--variants`` runs the aggregation
+alone under variants of its hierarchy and cycle (:data:`VARIANTS`) to see what sets its iterations.
+Diagnostic; not part of ``make bench``.
 The measurements behind the library's choice are in results/performance/README.md.
 """
 
@@ -19,7 +22,7 @@ import tomllib
 import numpy as np
 
 import meshfree
-from meshfree import efgm
+from meshfree import aggregation, efgm
 
 from .study import REPO
 
@@ -60,18 +63,62 @@ def compare(problem, spacing, tol=1e-10, repeats=3):
     return out
 
 
+# name: (keyword arguments of meshfree.aggregation.hierarchy, PETSc options over the library's)
+VARIANTS = {
+    "default": ({}, {}),
+    "two levels (LU on the first coarse level)": ({"max_levels": 1}, {}),
+    "W-cycle": ({}, {"pc_mg_cycle_type": "w"}),
+    "aggregates of 2 spacings": ({"box": 2}, {}),
+    "two SOR sweeps a level": ({}, {"mg_levels_ksp_max_it": 2}),
+}
+
+
+def variants(problem, spacing, tol=1e-10):
+    """Setup + solve time (once each, after one warm-up solve), iterations and coarse sizes of the
+    aggregation CG under each of VARIANTS, through the library's own CG set-up
+    (:func:`meshfree.efgm.cg_configure`, block copies of K, the same true-residual test); each variant has
+    its own options prefix, since PETSc's options outlive the solve."""
+    model = efgm.discretize(problem_scene(problem, spacing))
+    A, b = model.system()
+    A = A.tocsr()
+    efgm._amg_cg_solve(A, b, model.nodes, tol)                                   # warm-up
+    modes = efgm.rigid_body_modes(model.nodes)
+    base = {k: v for k, v in efgm.amg_options(A, model.nodes.shape[1]).items() if not k.startswith("pc_gamg_")}
+    out = {"dofs": A.shape[0], "nnz": A.nnz, "variants": {}}
+    for i, (name, (hierarchy_kw, extra)) in enumerate(VARIANTS.items()):
+        report = {}
+        t = time.perf_counter()
+        prolongators = aggregation.hierarchy(model.nodes, modes.T.copy(), **hierarchy_kw)
+        configure = efgm.cg_configure(model.nodes, tol, {**base, **extra}, pc_type="aggregation", blocks=A,
+                                      prefix=f"mfbench_variant{i}_", prolongators=prolongators, modes=modes)
+        x = efgm._petsc_solve(A, b, configure, accept=lambda reason: reason > 0, report=report)
+        out["variants"][name] = {"seconds": time.perf_counter() - t, "iterations": report.get("iterations"),
+                                 "converged": x is not None, "coarse_dofs": [P.shape[1] for P in prolongators]}
+    return out
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="python -m studies.performance.aggregation_3d")
     parser.add_argument("--problem", choices=("block", "sphere"), default="block")
-    parser.add_argument("--spacing", type=float, default=0.0625)
+    parser.add_argument("--spacing", type=float, nargs="+", default=[0.0625])
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--variants", action="store_true", help="the aggregation under VARIANTS")
     args = parser.parse_args(argv)
-    out = compare(args.problem, args.spacing, repeats=args.repeats)
-    print(f"{args.problem} h={args.spacing}: {out['dofs']} DOFs, {out['nnz']} nonzeros")
-    for name in METHODS:
-        r = out[name]
-        print(f"  {name:12s} {r['seconds']:7.2f} s (median of {args.repeats})  {r['iterations']} iterations")
-    print(f"  |x_aggregation - x_gamg| / |x_gamg| = {out['difference']:.1e}")
+    if args.variants:
+        for spacing in args.spacing:
+            out = variants(args.problem, spacing)
+            print(f"{args.problem} h={spacing}: {out['dofs']} DOFs, {out['nnz']} nonzeros")
+            for name, r in out["variants"].items():
+                print(f"  {name:44s} {r['seconds']:7.2f} s  {r['iterations']} iterations"
+                      f"{'' if r['converged'] else ' (not converged)'}  coarse DOFs {r['coarse_dofs']}")
+        return 0
+    for spacing in args.spacing:
+        out = compare(args.problem, spacing, repeats=args.repeats)
+        print(f"{args.problem} h={spacing}: {out['dofs']} DOFs, {out['nnz']} nonzeros")
+        for name in METHODS:
+            r = out[name]
+            print(f"  {name:12s} {r['seconds']:7.2f} s (median of {args.repeats})  {r['iterations']} iterations")
+        print(f"  |x_aggregation - x_gamg| / |x_gamg| = {out['difference']:.1e}")
     return 0
 
 

@@ -1217,7 +1217,15 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   nodes of the penalty-clamped sphere (3.2e4 DOFs) both crawl, 26.5 s and 348 against 27.0 s and 350
   (the give-up rule sends it to MUMPS). With the aggregation, Chebyshev/Jacobi levels on the SBAIJ copy
   took 104 (degree 2) and 80 (degree 3) iterations, 12.9 and 13.9 s against 9.0 s at 5.6e4 DOFs, and
-  forward/backward SOR 72 against 51 at 1.5e4 DOFs (2.1 s against 2.0 s). The MUMPS orderings in 3D
+  forward/backward SOR 72 against 51 at 1.5e4 DOFs (2.1 s against 2.0 s). Nor does the hierarchy set
+  the growth of the iterations with the size (`python -m studies.performance.aggregation_3d --variants
+  --spacing 0.1 0.0625`, 2026-12-22, same process, setup + solve once each, 1.5e4 / 5.6e4 DOFs): the
+  default took 51 / 56 iterations (1.59 / 7.01 s), two levels with LU on the first coarse level 51 / 55
+  (1.46 / 7.06 s), a W-cycle 51 / 56 (1.47 / 7.17 s), aggregates of 2 spacings (8 grid nodes, one level
+  more) 50 / 55 (1.77 / 9.09 s); two SOR sweeps a level 36 / 39 (1.68 / 7.55 s), the same 0.7 of the
+  default's iterations at both sizes. The two-level method converges as fast as the whole hierarchy,
+  so the iterations grow with the finest level's smoothing and tentative aggregates, not the coarse
+  levels. The MUMPS orderings in 3D
   (2026-12-17, same process; this build has no METIS, and its default picks PORD): AMF factors the block
   18-34 % faster (1.5e4 DOFs 3.3 s against 5.0 s; 5.6e4 DOFs 32 s against 40 s, with 28 % more fill) but
   the shell 3-4 % slower and the 2D cantilever within the noise, so the default stays. On the block
