@@ -5,6 +5,7 @@ solution with no more iterations than GAMG."""
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
 from meshfree import aggregation, efgm
 from meshfree.errors import NumericalError
@@ -68,7 +69,6 @@ def test_galerkin_operators_are_the_block_products_on_every_level():
     of a random symmetric matrix with 3 x 3 blocks (node blocks (3, 6), then (6, 6)), equal to the plain
     product to 1e-13 with sorted rows; a prolongator whose columns are not whole 6-blocks takes the CSR
     product and gives the same."""
-    import scipy.sparse as sp
     nodes = grid(9, 9, 9)
     prolongators = aggregation.hierarchy(nodes, efgm.rigid_body_modes(nodes).T.copy(), coarse_dofs=10)
     assert len(prolongators) == 2
@@ -177,3 +177,13 @@ def test_aggregation_variants_diagnostic_runs_the_library_setup():
     assert len(v["two levels (LU on the first coarse level)"]["coarse_dofs"]) == 1
     assert v["aggregates of 2 spacings"]["coarse_dofs"][0] > v["default"]["coarse_dofs"][0]
     assert v["two SOR sweeps a level"]["iterations"] < v["default"]["iterations"]
+    # the smoothed prolongator keeps the rigid-body modes' coarse space: P_s has P's shape, more entries
+    P = aggregation.hierarchy(nodes, efgm.rigid_body_modes(nodes).T.copy())[0]
+    Ps = diag.smoothed_prolongator(P, A)
+    assert Ps.shape == P.shape and Ps.nnz > 3 * P.nnz
+    # (I - w D^-1 A) with w = 4 / (3 rho): its spectrum lies in [-1/3, 1), so it shrinks a random vector
+    d = A.diagonal()
+    x = np.random.default_rng(0).standard_normal(A.shape[0])
+    y = diag.smoothed_prolongator(sp.csr_matrix(x[:, None]), A).toarray().ravel()
+    norm = lambda v: np.linalg.norm(np.sqrt(d) * v)             # the D^1/2 norm, where the operator is symmetric
+    assert norm(y) <= norm(x) * (1 + 1e-6) and norm(y) < 0.99 * norm(x), (norm(y), norm(x))

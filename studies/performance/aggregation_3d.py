@@ -10,7 +10,8 @@ rigid-body modes per aggregate, PCMG with Galerkin coarse operators and LU on th
 ``"gamg"`` (PETSc's GAMG with ``meshfree.efgm.AMG_OPTIONS_3D``). ``block`` is the clamped cantilever of
 ``examples/cantilever_3d.toml`` (grid nodes), ``sphere`` the thick shell of the trade-off study
 (scattered nodes of a curved domain, outer surface penalty-clamped). ``--variants`` runs the aggregation
-alone under variants of its hierarchy and cycle (:data:`VARIANTS`) to see what sets its iterations.
+alone under variants of its hierarchy, smoother and cycle (:data:`VARIANTS`) to see what sets its
+iterations (``--alpha-factor``: the block's penalty factor).
 Diagnostic; not part of ``make bench``.
 The measurements behind the library's choice are in results/performance/README.md.
 """
@@ -20,6 +21,8 @@ import time
 import tomllib
 
 import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 import meshfree
 from meshfree import aggregation, efgm
@@ -30,10 +33,17 @@ BLOCK = REPO / "examples" / "cantilever_3d.toml"
 METHODS = ("aggregation", "gamg")
 
 
-def problem_scene(problem, spacing):
-    """The scene of ``problem`` ("block" or "sphere") at ``spacing``."""
+def problem_scene(problem, spacing, alpha_factor=None):
+    """The scene of ``problem`` ("block" or "sphere") at ``spacing``; ``alpha_factor`` (block only): the
+    clamp's penalty factor instead of the scene's (alpha = alpha_factor E / h)."""
     if problem == "block":
-        return meshfree.Scene.from_toml(BLOCK).with_overrides(spacing=spacing)
+        scene = meshfree.Scene.from_toml(BLOCK).with_overrides(spacing=spacing)
+        if alpha_factor is not None:
+            (clamp,) = scene.constraints
+            clamp["alpha_factor"] = float(alpha_factor)
+        return scene
+    if alpha_factor is not None:
+        raise ValueError("--alpha-factor: only for --problem block")
     from studies.tradeoff import problems
     cfg = tomllib.loads((REPO / "studies" / "tradeoff" / "config.toml").read_text())
     return problems.sphere(cfg).scene(spacing)
@@ -63,32 +73,44 @@ def compare(problem, spacing, tol=1e-10, repeats=3):
     return out
 
 
-# name: (keyword arguments of meshfree.aggregation.hierarchy, PETSc options over the library's)
+# name: (keyword arguments of meshfree.aggregation.hierarchy, PETSc options over the library's, whether the
+# finest prolongator is smoothed: smoothed aggregation on the finest level, see smoothed_prolongator)
 VARIANTS = {
-    "default": ({}, {}),
-    "two levels (LU on the first coarse level)": ({"max_levels": 1}, {}),
-    "W-cycle": ({}, {"pc_mg_cycle_type": "w"}),
-    "aggregates of 2 spacings": ({"box": 2}, {}),
-    "two SOR sweeps a level": ({}, {"mg_levels_ksp_max_it": 2}),
+    "default": ({}, {}, False),
+    "two levels (LU on the first coarse level)": ({"max_levels": 1}, {}, False),
+    "W-cycle": ({}, {"pc_mg_cycle_type": "w"}, False),
+    "aggregates of 2 spacings": ({"box": 2}, {}, False),
+    "two SOR sweeps a level": ({}, {"mg_levels_ksp_max_it": 2}, False),
+    "smoothed finest prolongator": ({}, {}, True),
 }
 
 
-def variants(problem, spacing, tol=1e-10):
+def smoothed_prolongator(P, A, omega=4.0 / 3.0):
+    """The damped-Jacobi smoothed prolongator (I - w D^-1 A) P of smoothed aggregation, w = omega / rho,
+    rho the largest eigenvalue of D^-1/2 A D^-1/2 (Lanczos, 1e-3)."""
+    s = sp.diags(1.0 / np.sqrt(A.diagonal()))
+    rho = float(spla.eigsh(s @ A @ s, k=1, which="LA", tol=1e-3, return_eigenvectors=False)[0])
+    return sp.csr_matrix(P - (omega / rho) * (s @ (s @ (A @ P))))
+
+
+def variants(problem, spacing, tol=1e-10, alpha_factor=None):
     """Setup + solve time (once each, after one warm-up solve), iterations and coarse sizes of the
     aggregation CG under each of VARIANTS, through the library's own CG set-up
     (:func:`meshfree.efgm.cg_configure`, block copies of K, the same true-residual test); each variant has
     its own options prefix, since PETSc's options outlive the solve."""
-    model = efgm.discretize(problem_scene(problem, spacing))
+    model = efgm.discretize(problem_scene(problem, spacing, alpha_factor))
     A, b = model.system()
     A = A.tocsr()
     efgm._amg_cg_solve(A, b, model.nodes, tol)                                   # warm-up
     modes = efgm.rigid_body_modes(model.nodes)
     base = {k: v for k, v in efgm.amg_options(A, model.nodes.shape[1]).items() if not k.startswith("pc_gamg_")}
     out = {"dofs": A.shape[0], "nnz": A.nnz, "variants": {}}
-    for i, (name, (hierarchy_kw, extra)) in enumerate(VARIANTS.items()):
+    for i, (name, (hierarchy_kw, extra, smooth)) in enumerate(VARIANTS.items()):
         report = {}
         t = time.perf_counter()
         prolongators = aggregation.hierarchy(model.nodes, modes.T.copy(), **hierarchy_kw)
+        if smooth:
+            prolongators[0] = smoothed_prolongator(prolongators[0], A)
         configure = efgm.cg_configure(model.nodes, tol, {**base, **extra}, pc_type="aggregation", blocks=A,
                                       prefix=f"mfbench_variant{i}_", prolongators=prolongators, modes=modes)
         x = efgm._petsc_solve(A, b, configure, accept=lambda reason: reason > 0, report=report)
@@ -103,11 +125,16 @@ def main(argv=None):
     parser.add_argument("--spacing", type=float, nargs="+", default=[0.0625])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--variants", action="store_true", help="the aggregation under VARIANTS")
+    parser.add_argument("--alpha-factor", type=float, default=None,
+                        help="with --variants on the block: the clamp's penalty factor (scene: 1e3)")
     args = parser.parse_args(argv)
+    if args.alpha_factor is not None and not (args.variants and args.problem == "block"):
+        parser.error("--alpha-factor: only with --variants on --problem block")
     if args.variants:
         for spacing in args.spacing:
-            out = variants(args.problem, spacing)
-            print(f"{args.problem} h={spacing}: {out['dofs']} DOFs, {out['nnz']} nonzeros")
+            out = variants(args.problem, spacing, alpha_factor=args.alpha_factor)
+            factor = "" if args.alpha_factor is None else f", alpha_factor {args.alpha_factor:g}"
+            print(f"{args.problem} h={spacing}{factor}: {out['dofs']} DOFs, {out['nnz']} nonzeros")
             for name, r in out["variants"].items():
                 print(f"  {name:44s} {r['seconds']:7.2f} s  {r['iterations']} iterations"
                       f"{'' if r['converged'] else ' (not converged)'}  coarse DOFs {r['coarse_dofs']}")

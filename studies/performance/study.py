@@ -1220,12 +1220,18 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   forward/backward SOR 72 against 51 at 1.5e4 DOFs (2.1 s against 2.0 s). Nor does the hierarchy set
   the growth of the iterations with the size (`python -m studies.performance.aggregation_3d --variants
   --spacing 0.1 0.0625`, 2026-12-22, same process, setup + solve once each, 1.5e4 / 5.6e4 DOFs): the
-  default took 51 / 56 iterations (1.59 / 7.01 s), two levels with LU on the first coarse level 51 / 55
-  (1.46 / 7.06 s), a W-cycle 51 / 56 (1.47 / 7.17 s), aggregates of 2 spacings (8 grid nodes, one level
-  more) 50 / 55 (1.77 / 9.09 s); two SOR sweeps a level 36 / 39 (1.68 / 7.55 s), the same 0.7 of the
-  default's iterations at both sizes. The two-level method converges as fast as the whole hierarchy,
-  so the iterations grow with the finest level's smoothing and tentative aggregates, not the coarse
-  levels. The MUMPS orderings in 3D
+  default took 51 / 56 iterations (1.52 / 6.92 s), two levels with LU on the first coarse level 51 / 55
+  (1.59 / 6.96 s), a W-cycle 51 / 56 (1.46 / 6.63 s), aggregates of 2 spacings (8 grid nodes, one level
+  more) 50 / 55 (1.79 / 8.67 s), the finest prolongator smoothed (damped Jacobi, smoothed aggregation on
+  the finest level) 50 / 55 (3.56 / 17.55 s); two SOR sweeps a level 36 / 39 (1.74 / 7.98 s), the same
+  0.7 of the default's iterations at both sizes. The two-level method converges as fast as the whole
+  hierarchy and a better coarse space buys nothing, so the growth is in what the finest level's smoothing
+  leaves. Part of it is the clamp's penalty, alpha = 1e3 E / h, which stiffens with the refinement
+  (same command with `--alpha-factor`, same session): at a fixed alpha = 1.6e7 (factor 1600 at h = 0.1,
+  the default 1e3 at h = 0.0625) 53 / 56 iterations, at a fixed alpha = 1e7 (the default at h = 0.1,
+  factor 625 at h = 0.0625) 51 / 54, at factor 100 on both 47 / 52: of the 5 more iterations from 1.5e4
+  to 5.6e4 DOFs about 2 come from alpha growing as 1 / h, 3 from the size. The penalty is the paper's
+  boundary condition, so the benchmark keeps it. The MUMPS orderings in 3D
   (2026-12-17, same process; this build has no METIS, and its default picks PORD): AMF factors the block
   18-34 % faster (1.5e4 DOFs 3.3 s against 5.0 s; 5.6e4 DOFs 32 s against 40 s, with 28 % more fill) but
   the shell 3-4 % slower and the 2D cantilever within the noise, so the default stays. On the block
