@@ -1,10 +1,13 @@
 """Command line: ``mfbench solve SCENE.toml --backend efgm|fem --out DIR``.
 
 Writes ``DIR/displacement.vtu`` (nodes with the displacement evaluated at them; mesh cells for FEM),
-``DIR/summary.json`` (Result.stats plus provenance) and, for FEM, ``DIR/displacement.xdmf``. Output is
-written to a temporary folder beside DIR and moved into place only when complete, so a failed run
-leaves nothing half-written. Bad input prints one line and exits with status 2; a detected numerical
-failure exits with status 3.
+``DIR/summary.json`` (Result.stats plus provenance) and, for FEM, ``DIR/displacement.xdmf`` (+ .h5).
+Output is written to a temporary folder beside DIR and moved into place only when complete, so a failed
+run leaves nothing half-written. DIR is checked before the solve: an existing DIR is replaced only when it
+holds nothing but files this command writes (so a folder of other files, the working folder or one of its
+parents is never deleted), and a DIR that cannot be written is refused. Bad input prints one line and
+exits with status 2 (a support too small for the moment matrix included: its remedy is the scene's
+dilation); a detected numerical failure exits with status 3.
 """
 
 import argparse
@@ -53,7 +56,51 @@ def _write_vtu(result, path):
     meshio.write(str(path), meshio.Mesh(pts, cells, point_data={"displacement": d3}))
 
 
-def cmd_solve(args):
+# the files cmd_solve writes: an existing --out folder holding anything else is not replaced
+OUTPUT_FILES = frozenset({"displacement.vtu", "summary.json", "displacement.xdmf", "displacement.h5"})
+
+
+def _output_folder(text):
+    """The --out folder, checked before any work: refused (SceneError, key --out) when it is empty, the
+    working folder or one of its parents, an existing non-folder, or a folder holding files this command
+    does not write (they would be deleted when it is replaced)."""
+    if not text.strip():
+        raise SceneError("empty output folder", key="--out")
+    out = Path(text)
+    here, target = Path.cwd().resolve(), out.resolve()
+    if target == here or target in here.parents:
+        raise SceneError(f"{text!r} is the working folder or one of its parents: replacing it would delete it; "
+                         "name a new folder", key="--out")
+    parent = next((p for p in out.absolute().parents if p.exists()), None)
+    if parent is not None and not parent.is_dir():
+        raise SceneError(f"{text!r}: {str(parent)!r} is not a folder", key="--out")
+    if out.exists() or out.is_symlink():
+        if not out.is_dir() or out.is_symlink():
+            raise SceneError(f"{text!r} exists and is not a folder", key="--out")
+        foreign = sorted(p.name for p in out.iterdir() if p.name not in OUTPUT_FILES or not p.is_file())
+        if foreign:
+            more = f" and {len(foreign) - 3} more" if len(foreign) > 3 else ""
+            raise SceneError(f"{text!r} holds files mfbench did not write ({', '.join(foreign[:3])}{more}); it "
+                             "would be replaced: name a new folder or remove them", key="--out")
+    return out
+
+
+def _staging_folder(out):
+    """A new hidden folder beside ``out`` (its parents made), with the umask's permissions (mkdtemp makes
+    0700); SceneError (key --out) when it cannot be made."""
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    except OSError as exc:
+        raise SceneError(f"cannot write {str(out)!r}: {exc.strerror or exc}", key="--out") from None
+    umask = os.umask(0)
+    os.umask(umask)
+    tmp.chmod(0o777 & ~umask)
+    return tmp
+
+
+def _scene(args):
+    """The scene file with the --set overrides; an error in an overridden value names the --set items."""
     scene = Scene.from_toml(args.scene)
     overrides = {}
     for item in args.set or []:
@@ -61,13 +108,21 @@ def cmd_solve(args):
             raise SceneError(f"--set expects KEY=VALUE, got {item!r}", key="--set")
         k, v = item.split("=", 1)
         overrides[k.strip()] = _parse_value(v.strip())
-    scene = scene.with_overrides(**overrides)
-    backend = _backend(args.backend)
-    result = backend.solve(scene)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
+        return scene.with_overrides(**overrides)
+    except SceneError as exc:
+        if not overrides:
+            raise
+        raise SceneError(exc.message, key=exc.key, source=f"{exc.source} with --set {' '.join(args.set)}") from None
+
+
+def cmd_solve(args):
+    scene = _scene(args)
+    out = _output_folder(args.out)
+    backend = _backend(args.backend)
+    tmp = _staging_folder(out)
+    try:
+        result = backend.solve(scene)
         _write_vtu(result, tmp / "displacement.vtu")
         if args.backend == "fem":
             backend.write_xdmf(result, tmp / "displacement.xdmf")
@@ -75,6 +130,7 @@ def cmd_solve(args):
                    "provenance": provenance(scene=scene.summary())}
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
         if out.exists():
+            _output_folder(str(out))            # still only this command's files
             shutil.rmtree(out)
         os.replace(tmp, out)
     except BaseException:

@@ -585,7 +585,7 @@ def support_radii(scene, nodes, sample_points, node_bits=None, n_shape=0, values
                                            values=values, **labels)
         return out if n_shape else out[0]
     except SingularMomentError as exc:
-        raise SingularMomentError(str(exc), point=exc.point, n_neighbours=exc.n_neighbours,
+        raise SingularMomentError(exc.message, point=exc.point, n_neighbours=exc.n_neighbours,
                                   key="discretization.efgm.dilation", source=scene.source) from None
 
 

@@ -9,6 +9,7 @@ class SceneError(ValueError):
     """A scene description is malformed or asks for something that cannot be built."""
 
     def __init__(self, message, *, key=None, source=None):
+        self.message = message            # without the source and key prefix
         self.key = key
         self.source = source
         where = ""

@@ -123,9 +123,12 @@ class Scene:
     def from_toml(cls, path):
         path = Path(path)
         try:
-            text = path.read_text()
+            text = path.read_text(encoding="utf-8")
         except OSError as exc:
             raise SceneError(f"cannot read scene file: {exc.strerror}", source=str(path)) from None
+        except UnicodeDecodeError as exc:
+            raise SceneError(f"not a UTF-8 text file (byte {exc.start}): a scene is TOML text",
+                             source=str(path)) from None
         try:
             raw = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:

@@ -138,6 +138,53 @@ def test_cli_bad_input_one_line_exit_2_no_output(tmp_path):
     assert not out.exists() and [x.name for x in tmp_path.iterdir()] == ["bad.toml"]
 
 
+def _one_line_error(p, *needles):
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(lines) == 1 and "Traceback" not in p.stderr, p.stderr
+    assert all(n in lines[0] for n in needles), (lines[0], needles)
+
+
+def test_cli_out_folder_is_checked_before_the_solve_and_never_deletes_foreign_files(tmp_path):
+    """--out "" or "." (the working folder), a parent of it, an existing file, a path under a file, an
+    unwritable place and a folder holding other files: one line naming --out, exit 2, nothing deleted or
+    left behind. A folder holding only this command's files is replaced (a rerun)."""
+    (tmp_path / "keep.txt").write_text("keep")
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "thesis.tex").write_text("mine")
+    cli = [sys.executable, "-m", "meshfree.cli", "solve", str(ROOT / "examples" / "cantilever.toml"),
+           "--set", "spacing=8.0", "--out"]
+    run = lambda out: subprocess.run(cli + [out], capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    for out, needle in (("", "empty output folder"), (".", "working folder"), ("..", "working folder"),
+                        ("keep.txt", "not a folder"), ("keep.txt/sub/x", "is not a folder"),
+                        ("/proc/mfbench_x", "cannot write"), ("data", "thesis.tex")):
+        _one_line_error(run(out), "[--out]", needle)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["data", "keep.txt"]
+    assert (tmp_path / "keep.txt").read_text() == "keep" and [p.name for p in data.iterdir()] == ["thesis.tex"]
+    for _ in range(2):                                   # new, then replaced: only mfbench's files in it
+        p = run("run")
+        assert p.returncode == 0, p.stderr
+    assert sorted(p.name for p in (tmp_path / "run").iterdir()) == ["displacement.vtu", "summary.json"]
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (tmp_path / "run").stat().st_mode & 0o777 == 0o777 & ~umask     # not mkdtemp's 0700
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["data", "keep.txt", "run"]    # no staging left
+
+
+def test_cli_names_set_overrides_and_rejects_binary_scene_files(tmp_path):
+    p = run_cli("solve", "examples/cantilever.toml", "--out", str(tmp_path / "o"), "--set", "spacing=-2")
+    _one_line_error(p, "examples/cantilever.toml with --set spacing=-2", "[discretization.spacing]")
+    f = tmp_path / "binary.toml"
+    f.write_bytes(b"name = \"x\"\n\xff\xfe\x00garbage")
+    _one_line_error(run_cli("solve", str(f), "--out", str(tmp_path / "o")), str(f), "UTF-8")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["binary.toml"]
+    # a support too small for the moment matrix: named once, with the key, exit 2 (a scene problem)
+    p = run_cli("solve", "examples/cantilever.toml", "--out", str(tmp_path / "o"), "--set", "spacing=4.0",
+                "--set", "discretization.efgm.dilation=0.9", "--set", "discretization.efgm.adaptive=false")
+    _one_line_error(p, "[discretization.efgm.dilation] ", "moment matrix")
+    assert "[discretization.efgm]" not in p.stderr
+
+
 def test_cli_solve_writes_vtu_and_summary(tmp_path):
     import json
     import meshio
