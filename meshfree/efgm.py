@@ -769,8 +769,36 @@ def assemble_loads(scene, model, t=0.0):
     return f
 
 
+# A penalty whose diagonal in the rows it touches exceeds K's by more than 1 / eps (4.5e15) leaves K's share of
+# those rows below round-off: the penalty block alone is singular on the boundary nodes' supports (fewer
+# independent boundary conditions than DOFs there), so K must fix the rest, and without it the solve returns
+# wrong displacements with a residual at round-off. Measured on the Timoshenko cantilever (h = 2, where the
+# ratio is 1.17 alpha_factor): tip deflection 0.0095168 for alpha_factor 1e12 to 1e16, 0.00950 at 1e17,
+# 0.00955 at 1e18, 0.0080 at 1e20, -0.17 at 1e25, -1.8e4 at 1e30, every residual ~2e-16 (2026-12-22). The
+# bound is the round-off one, not fitted to this: it refuses 1e16 there, which still gave 6 digits.
+PENALTY_ROUNDOFF_RATIO = 1.0 / np.finfo(float).eps
+
+
+def check_penalty_scale(P, K, key):
+    """NumericalError (naming ``key``, the constraint's alpha or alpha_factor) when the penalty matrix P's
+    diagonal exceeds K's by more than PENALTY_ROUNDOFF_RATIO in a row P touches (or is not finite)."""
+    d_p = P.diagonal()
+    rows = d_p != 0
+    if not rows.any():
+        return
+    d_k = np.abs(K.diagonal()[rows])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = float(np.max(np.where(d_k > 0, np.abs(d_p[rows]) / d_k, np.inf)))
+    if not ratio <= PENALTY_ROUNDOFF_RATIO:
+        raise NumericalError(f"[{key}] ill-conditioned penalty system: the penalty is {ratio:.2e} times K's diagonal "
+                             f"in the constrained rows, beyond 1/eps = {PENALTY_ROUNDOFF_RATIO:.1e}, so K's share of "
+                             "them is lost to round-off (wrong displacements at a small residual); lower it "
+                             "(default alpha_factor 1e3)")
+
+
 def assemble_constraints(scene, model):
-    """Penalty and Nitsche terms (Kb, Rb) and Lagrange constraints (G, g)."""
+    """Penalty and Nitsche terms (Kb, Rb) and Lagrange constraints (G, g). A penalty too large for K in
+    double precision raises NumericalError (:func:`check_penalty_scale`)."""
     dim, ndof = scene.dim, model.dofs
     h = scene.discretization["spacing"]
     Kb = sp.csr_matrix((ndof, ndof))
@@ -792,7 +820,9 @@ def assemble_constraints(scene, model):
         ubar_cm = ubar.T.reshape(-1)
         if method == "penalty":
             alpha = c["alpha"] if c["alpha"] is not None else c["alpha_factor"] * scene.E_max / h
-            Kb = Kb + alpha * (Nphi.T @ sp.diags(wP) @ Nphi)
+            P = alpha * (Nphi.T @ sp.diags(wP) @ Nphi)
+            check_penalty_scale(P, model.K, f"constraints[{i}].{'alpha' if c['alpha'] is not None else 'alpha_factor'}")
+            Kb = Kb + P
             Rb = Rb + alpha * (Nphi.T @ (wP * ubar_cm))
         elif method == "nitsche":
             cmat = stiffness_at(scene, pts)
@@ -973,7 +1003,7 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None, inf
     if not np.all(np.isfinite(x)):
         raise NumericalError("solution contains NaN or inf: the system is singular or ill-conditioned")
     res = np.linalg.norm(S @ x - rhs) / max(np.linalg.norm(rhs), 1e-300)
-    if res > 1e-6:
+    if not res <= 1e-6:                                   # NaN too
         raise NumericalError(f"relative residual {res:.2e} > 1e-6: the system is ill-conditioned")
     if info is not None:
         info.update(solver_info(**ran, relative_residual=res))

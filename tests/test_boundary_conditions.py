@@ -44,6 +44,20 @@ def test_penalty_overconstrains_beyond_its_window(setup):
     assert penalty_gap(setup, 1e8) > 10 * best
 
 
+def test_penalty_beyond_round_off_is_detected_not_solved(setup):
+    """A penalty more than 1/eps times K's diagonal drowns K's share of the constrained rows: on the
+    coarse cantilever (h = 2) alpha_factor 1e30 gave a tip deflection of -1.8e4 (exact 0.0089) at a
+    residual of 2e-16 with exit 0 before. Now a NumericalError naming the key; 1e15 still solves and keeps
+    the overconstrained plateau's deflection (0.0095168 from 1e12 to 1e16, measured)."""
+    base = cantilever(spacing=2.0)
+    tip = lambda r: r.displacement([[48.0, 0.0]])[0, 1]
+    plateau = tip(meshfree.solve(with_constraint_method(base, "penalty", alpha_factor=1e12)))
+    assert abs(tip(meshfree.solve(with_constraint_method(base, "penalty", alpha_factor=1e15))) / plateau - 1) < 1e-5
+    for key, value in (("alpha_factor", 1e30), ("alpha_factor", 1e300), ("alpha", 1e300)):
+        with pytest.raises(meshfree.NumericalError, match=rf"\[constraints\[0\]\.{key}\] ill-conditioned penalty"):
+            meshfree.solve(with_constraint_method(base, "penalty", **{key: value}))
+
+
 @pytest.mark.parametrize("beta", [1.0, 0.1])
 def test_unstable_nitsche_is_detected_not_solved(setup, beta):
     """Symmetric Nitsche needs beta above a trace-inverse constant of the shape functions. On the
