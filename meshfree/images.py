@@ -57,8 +57,8 @@ def _render(shape, inside: Callable[[np.ndarray, np.ndarray], np.ndarray],
     s = int(supersample)
     if s < 1:
         raise ValueError("supersample must be >= 1")
-    if blur_sigma < 0:
-        raise ValueError("blur_sigma must be >= 0")
+    if not blur_sigma >= 0 or not np.isfinite(blur_sigma):            # NaN too
+        raise ValueError(f"blur_sigma must be finite and >= 0, got {blur_sigma!r}")
     # sub-pixel sample offsets, centred in each pixel [i - 1/2, i + 1/2]
     off = (np.arange(s) + 0.5) / s - 0.5
     y = (np.arange(rows)[:, None] + off[None, :]).reshape(-1, 1)   # (rows*s, 1)

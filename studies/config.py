@@ -13,8 +13,10 @@ then needs still fails in one line. :func:`command` turns these errors, and the 
 the library, into one line on stderr and exit status 2 (3 for numerical trouble) for a study's ``main``.
 """
 
+import argparse
 import fnmatch
 import functools
+import math
 import sys
 import tomllib
 from pathlib import Path
@@ -86,6 +88,8 @@ def _check_value(value, ref, source, path, patterns, alternatives, require):
     kind = _kind(value)
     if kind not in allowed:
         raise ConfigError(f"{source}: key {path} must be a {' or a '.join(allowed)}, got {kind} {value!r}")
+    if kind == "number" and not math.isfinite(value) and (_kind(ref) != "number" or math.isfinite(ref)):
+        raise ConfigError(f"{source}: key {path} must be a finite number, got {value!r}")
     if kind == "number" and isinstance(ref, int) and not isinstance(ref, bool) and allowed == ("number",) \
             and not float(value).is_integer():
         raise ConfigError(f"{source}: key {path} must be a whole number, got {value!r}")
@@ -131,15 +135,52 @@ def load(path, reference=None, optional=(), alternatives=None):
     return _wrap(raw, source, "")
 
 
+def choice(table, key, choices):
+    """``table[key]`` (a string), which must be one of ``choices``; else ConfigError naming file and key."""
+    value = table[key]
+    if value not in choices:
+        raise ConfigError(f"{table.source}: key {_join(table.path, key)} must be one of "
+                          f"{', '.join(map(repr, choices))}, got {value!r}")
+    return value
+
+
+def positive_int(text):
+    """argparse type: a whole number >= 1 (``--seeds``, ``--jobs``)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {value}")
+    return value
+
+
+def _library_errors():
+    """The library's own errors for bad arguments (ValueError subclasses beside SceneError)."""
+    from meshfree.gvf import GVFError
+    from meshfree.kalman import KalmanError
+    from meshfree.statespace import StateSpaceError
+    return GVFError, KalmanError, StateSpaceError
+
+
 def command(main):
-    """Decorator for a study's ``main``: a :class:`ConfigError` or a SceneError (bad input) becomes one line on
-    stderr and exit status 2, a NumericalError one line and status 3, instead of a traceback."""
+    """Decorator for a study's ``main``: a :class:`ConfigError`, a SceneError or another error the library
+    raises for bad arguments (GVF, Kalman, state space) becomes one line on stderr and exit status 2, a
+    NumericalError one line and status 3, instead of a traceback. The study's outputs are staged
+    (:func:`studies.output.staged_results`): written to results/ only when ``main`` returns 0, so a run
+    that fails leaves the previous results as they were."""
+    from .output import staged_results
+
     @functools.wraps(main)
     def guarded(*args, **kwargs):
         try:
-            return main(*args, **kwargs)
-        except (ConfigError, SceneError) as exc:
-            print(f"error: {exc}", file=sys.stderr)
+            with staged_results() as stage:
+                code = main(*args, **kwargs)
+                stage.publish = code == 0
+                return code
+        except (ConfigError, SceneError) + _library_errors() as exc:
+            kind = "" if isinstance(exc, (ConfigError, SceneError)) else f"{type(exc).__name__}: "
+            print(f"error: {kind}{exc}", file=sys.stderr)
             return 2
         except NumericalError as exc:
             print(f"numerical error: {exc}", file=sys.stderr)

@@ -1,21 +1,79 @@
 """Writing a study's outputs: atomic files, tidy CSV, PNG + PDF figures, provenance, README.
 
 Every file is written to a temporary name in the same folder and moved into place with os.replace, so
-an interrupted run never leaves a half-written table. Tables hold no timings or timestamps (those go
+an interrupted run never leaves a half-written table; a study run (its ``main`` under
+:func:`studies.config.command`) writes into a staging copy of its results folder, published only when it
+succeeds (:func:`staged_results`). Tables hold no timings or timestamps (those go
 to ``timings.json``), so the same seeds give byte-identical CSVs.
 """
 
+import contextlib
 import json
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
 
 
+class _Stage:
+    """The staging folders of one study run: {final folder: staging folder}; ``publish`` set by the caller."""
+
+    def __init__(self):
+        self.folders = {}
+        self.publish = False
+
+    def folder(self, final):
+        if final not in self.folders:
+            final.parent.mkdir(parents=True, exist_ok=True)
+            staging = Path(tempfile.mkdtemp(prefix=f".{final.name}.staging.", dir=final.parent))
+            if final.is_dir():                        # the study may read (and keep) its earlier outputs
+                shutil.copytree(final, staging, dirs_exist_ok=True)
+            self.folders[final] = staging
+        return self.folders[final]
+
+    def finish(self):
+        for final, staging in self.folders.items():
+            if self.publish:
+                for path in sorted(staging.rglob("*")):
+                    if path.is_file():
+                        target = final / path.relative_to(staging)
+                        target.parent.mkdir(parents=True, exist_ok=True)
+                        os.replace(path, target)
+            shutil.rmtree(staging, ignore_errors=True)
+
+
+_STAGE = None
+
+
+@contextlib.contextmanager
+def staged_results():
+    """While active, :func:`results_dir` hands out a hidden staging folder beside each results folder (a
+    copy of it); on exit the staged files replace the results when the caller set ``publish`` (the study
+    returned 0), else they are dropped, so a failed run leaves the previous results whole. Nested use (a
+    study's main called from another guarded main) joins the outer stage."""
+    global _STAGE
+    if _STAGE is not None:
+        yield _STAGE
+        return
+    _STAGE = stage = _Stage()
+    try:
+        yield stage
+    except BaseException:
+        stage.publish = False
+        raise
+    finally:
+        _STAGE = None
+        stage.finish()
+
+
 def results_dir(name, quick):
-    """results/<name> for full runs, results/_quick/<name> (not committed) for quick runs."""
+    """results/<name> for full runs, results/_quick/<name> (not committed) for quick runs; while
+    :func:`staged_results` is active, its staging folder for that path."""
     path = REPO / "results" / ("_quick" if quick else "") / name
+    if _STAGE is not None and name:
+        return _STAGE.folder(path)
     path.mkdir(parents=True, exist_ok=True)
     return path
 

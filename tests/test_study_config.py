@@ -8,6 +8,7 @@ import sys
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from studies import config as configuration
@@ -110,3 +111,84 @@ def test_study_command_with_a_broken_config_exits_2_in_one_line_and_writes_nothi
     assert lines == [f"error: {bad}: missing key {key}"], p.stderr
     after = {f: f.stat().st_mtime_ns for f in out.rglob("*")} if out.exists() else {}
     assert after == before
+
+
+def _run_study(study, *args):
+    return subprocess.run([sys.executable, "-m", f"studies.{study}", "--quick", *args], cwd=REPO,
+                          capture_output=True, text=True, timeout=300)
+
+
+@pytest.mark.parametrize("study,line,new,message", [
+    ("snake", "blur_sigma = 1.5 ", "blur_sigma = nan ", "key image.blur_sigma must be a finite number, got nan"),
+    ("snake", 'quick_names = ["circle"', 'quick_names = ["circel"', "key targets.quick_names[0] must be one of"),
+    ("snake", "mu = 0.2", "mu = -0.2", "key gvf.mu must be > 0, got -0.2"),
+    ("kalman", 'process_noise = "calibrate"', 'process_noise = "calibrat"',
+     "key filter.process_noise must be one of 'calibrate', got 'calibrat'"),
+    ("kalman", "process_noise = \"calibrate\"", "process_noise = -1.0", "key filter.process_noise must be >= 0"),
+    ("kalman", "snr_db = 2.912", "snr_db = inf", "key measurement.snr_db must be a finite number, got inf"),
+    # values that make an invalid scene: named by the configuration keys they come from
+    ("kalman", "nu = 0.47 ", "nu = 0.7 ", "key material: Poisson's ratio"),
+    ("kalman", "spacing = 0.14285714285714285", "spacing = -0.14", "key plate.nx, plate.ny, plate.spacing:"),
+])
+def test_study_values_the_type_check_cannot_judge_are_named_before_any_work(tmp_path, study, line, new, message):
+    """Each used to run on (NaN blur as no blur, an unknown target as the non-convex one) or fail with a
+    traceback after work had started; now one line naming the file and the key, exit 2, no output."""
+    bad = _edited(tmp_path, line, new, study)
+    out = REPO / "results" / "_quick" / study
+    before = {f: f.stat().st_mtime_ns for f in out.rglob("*")} if out.exists() else {}
+    p = _run_study(study, "--config", str(bad))
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(lines) == 1 and "Traceback" not in p.stderr, p.stderr
+    assert lines[0].startswith(f"error: {bad}: ") and message in lines[0], lines[0]
+    assert ({f: f.stat().st_mtime_ns for f in out.rglob("*")} if out.exists() else {}) == before
+
+
+@pytest.mark.parametrize("study,option", [("kalman", "--seeds"), ("tradeoff", "--jobs"), ("extremes", "--jobs")])
+def test_counts_below_one_are_usage_errors(study, option):
+    p = _run_study(study, option, "0")
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert p.stderr.strip().splitlines()[-1].endswith(f"argument {option}: expected a whole number >= 1, got 0")
+    assert configuration.positive_int("3") == 3
+
+
+def test_study_outputs_are_published_only_when_the_study_succeeds(tmp_path, monkeypatch):
+    """A guarded main writes into a staging copy of its results folder: its files replace the results
+    only when it returns 0; on an exception or a non-zero return the results stay as they were and no
+    staging folder is left. The staging copy starts with the earlier results (a study may read them)."""
+    from studies import output
+    monkeypatch.setattr(output, "REPO", tmp_path)
+    final = tmp_path / "results" / "_quick" / "demo"
+    final.mkdir(parents=True)
+    (final / "old.csv").write_text("old\n")
+
+    def study(code, fail=False):
+        @configuration.command
+        def main():
+            out = output.results_dir("demo", True)
+            assert out != final and (out / "old.csv").read_text() == "old\n"
+            output.write_csv(__import__("pandas").DataFrame({"a": [code]}), out / "table.csv")
+            (out / "old.csv").write_text("rewritten\n")
+            if fail:
+                raise configuration.ConfigError("my.toml: key x must be a number")
+            return code
+        return main()
+
+    assert study(1) == 1 and study(0, fail=True) == 2
+    assert sorted(p.name for p in final.iterdir()) == ["old.csv"] and (final / "old.csv").read_text() == "old\n"
+    assert study(0) == 0
+    assert (final / "old.csv").read_text() == "rewritten\n" and (final / "table.csv").read_text() == "a\n0\n"
+    assert sorted(p.name for p in final.parent.iterdir()) == ["demo"]          # no staging folder left
+    assert output.results_dir("demo", True) == final                          # outside a study: the folder
+
+
+def test_kalman_runs_with_one_backend(tmp_path, monkeypatch):
+    """`--backend efgm` (or fem) used to fail in the figures (KeyError 'fem_mean') after writing five
+    tables; now it runs, with that backend's tables and figures (written under tmp_path here)."""
+    from studies import output
+    from studies.kalman import study
+    monkeypatch.setattr(output, "REPO", tmp_path)
+    assert study.main(["--quick", "--seeds", "1", "--backend", "fem"]) == 0
+    out = tmp_path / "results" / "_quick" / "kalman"
+    table = __import__("pandas").read_csv(out / "table1.csv")
+    assert "fem_mean" in table and "efgm_mean" not in table
+    assert np.isfinite(table.fem_mean).all() and (out / "sensitivity_q.png").exists()

@@ -1170,11 +1170,9 @@ def kalman_truth():
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="python -m studies.extremes")
     parser.add_argument("--quick", action="store_true", help="small sweeps, written to results/_quick/extremes")
-    parser.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
+    parser.add_argument("--jobs", type=configuration.positive_int, default=2, help="worker processes (default 2)")
     parser.add_argument("--config", default=str(HERE / "config.toml"))
     args = parser.parse_args(argv)
-    if args.jobs < 1:
-        parser.error("--jobs must be >= 1")
     raw_cfg, cfg = load_config(args.config, args.quick)
     out = results_dir("extremes", args.quick)
     t0 = time.perf_counter()

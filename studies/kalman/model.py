@@ -72,6 +72,25 @@ def base_scene(cfg, anisotropic, name):
     }
 
 
+# the configuration keys each scene key comes from (for errors in a scene built from the configuration)
+SCENE_KEY_SOURCES = {"geometry": "plate.nx, plate.ny, plate.spacing", "discretization": "plate, truth",
+                     "regions": "plate", "materials": "material", "plane": "material.plane",
+                     "dynamics": "dynamics.rayleigh", "constraints": "filter.alpha"}
+
+
+def config_scene(cfg, raw):
+    """meshfree.Scene of ``raw``, a scene built from the configuration ``cfg``; a SceneError becomes a
+    ConfigError naming the configuration file and the keys the offending scene key comes from."""
+    from studies.config import ConfigError
+    try:
+        return meshfree.Scene.from_dict(raw)
+    except meshfree.SceneError as exc:
+        top = str(exc.key or "").split(".")[0].split("[")[0]
+        keys = SCENE_KEY_SOURCES.get(top, "its values")
+        raise ConfigError(f"{getattr(cfg, 'source', 'configuration')}: key {keys}: {exc.message} "
+                          f"(in the scene it builds: [{exc.key}])") from None
+
+
 def hat(ys, j):
     """Piecewise-linear hat function of node j along an edge with node ordinates ys (callable(points, t))."""
     def f(points, t=0.0):
@@ -91,7 +110,7 @@ def model_scene(cfg, anisotropic, values=None):
     raw["discretization"]["fem"] = {"mesh": "nodes", "degree": 1}
     raw["constraints"] = [{"boundary": e, "method": "penalty", "alpha": cfg["filter"]["alpha"],
                            "value": (values or {}).get(e, 0.0)} for e in EDGES]
-    return meshfree.Scene.from_dict(raw)
+    return config_scene(cfg, raw)
 
 
 def truth_scene(cfg):
@@ -101,7 +120,7 @@ def truth_scene(cfg):
                              "fem": {"degree": cfg["truth"]["degree"], "mesh": "gmsh"}}
     raw["loads"] = [{"kind": "traction", "boundary": "left", "value": [-1.0, 0.0]},
                     {"kind": "traction", "boundary": "right", "value": [1.0, 0.0]}]
-    return meshfree.Scene.from_dict(raw)
+    return config_scene(cfg, raw)
 
 
 def load_profile(cfg, t):

@@ -76,6 +76,8 @@ def figure_errors(tables, published, out):
         fr = d.frame.astype(int)
         ours = ax.twinx()
         for method, color in (("efgm", "tab:blue"), ("fem", "tab:red")):
+            if f"{method}_mean" not in d:                # a run of one backend (--backend)
+                continue
             ours.errorbar(fr, d[f"{method}_mean"], yerr=d[f"{method}_sd"], color=color, marker="o", ms=4,
                           capsize=2, label=f"{method.upper()} (ours, right axis)")
             p = published[(published.table == table) & (published.method == method) & (published.frame != "total")]
@@ -137,14 +139,14 @@ def figure_sensitivity(sens, q_used, out):
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
     for table in sorted(sens.table.unique()):
         d = sens[sens.table == table]
-        e = d[d.method == "efgm"].set_index("q").total_mean
-        f = d[d.method == "fem"].set_index("q").total_mean
         label = f"Table {table} ({'anisotropic' if TABLES[table] else 'isotropic'})"
-        axes[0].loglog(e.index, e, "o-", label=f"EFGM, {label}")
-        axes[0].loglog(f.index, f, "s--", label=f"FEM, {label}")
-        axes[1].semilogx(e.index, e / f, "o-", label=label)
-        for m, mk in (("efgm", "o"), ("fem", "s")):
-            axes[0].axvline(q_used[(table, m)], color="0.8", lw=0.8)
+        curves = {m: d[d.method == m].set_index("q").total_mean for m in ("efgm", "fem") if (d.method == m).any()}
+        for m, style in (("efgm", "o-"), ("fem", "s--")):
+            if m in curves:                              # a run of one backend (--backend) has one
+                axes[0].loglog(curves[m].index, curves[m], style, label=f"{m.upper()}, {label}")
+                axes[0].axvline(q_used[(table, m)], color="0.8", lw=0.8)
+        if len(curves) == 2:
+            axes[1].semilogx(curves["efgm"].index, curves["efgm"] / curves["fem"], "o-", label=label)
     axes[1].axhline(1.0, color="k", lw=0.8)
     axes[1].axhline(0.66, color="0.55", ls=":", label="paper, anisotropic")
     axes[0].set_xlabel("process-noise level q")
@@ -259,12 +261,18 @@ def write_readme(out, tables, mc, cfg, n_seeds, quick, truth_stats, q_used, sens
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="python -m studies.kalman")
     parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--seeds", type=int, default=None)
+    parser.add_argument("--seeds", type=configuration.positive_int, default=None)
     parser.add_argument("--backend", nargs="+", default=["efgm", "fem"], choices=["efgm", "fem"])
     parser.add_argument("--config", default=str(HERE / "config.toml"))
     args = parser.parse_args(argv)
     cfg = configuration.load(args.config, HERE / "config.toml",
                              alternatives={"filter.process_noise": ("string", "number")})
+    qn = cfg["filter"]["process_noise"]
+    if isinstance(qn, str):
+        configuration.choice(cfg["filter"], "process_noise", ("calibrate",))
+    elif not qn >= 0:
+        raise configuration.ConfigError(f"{cfg.source}: key filter.process_noise must be >= 0 or \"calibrate\", "
+                                        f"got {qn!r}")
     n_seeds = args.seeds or cfg["montecarlo"]["quick_seeds" if args.quick else "seeds"]
     out = results_dir("kalman", args.quick)
     timings = {}

@@ -48,7 +48,7 @@ def target_geometry(cfg, target):
     elif target == "ellipse":
         img = images.annulus_image(shape, tuple(c), ri, ro, im["blur_sigma"], ellipse=tuple(t["ellipse"]))
         inner, outer = images.true_contours(tuple(c), ri, ro, ellipse=tuple(t["ellipse"]), n_points=1440)
-    else:
+    else:                                                  # "nonconvex" (TARGETS, checked on load)
         k, a = t["lobes"], t["amplitude"]
         r_in = lambda th: ri * (1 + a * np.cos(k * th))
         r_out = lambda th: ro * (1 + a * np.cos(k * th))
@@ -285,6 +285,23 @@ def write_readme(df, out, quick, noise_ref):
                  "verdict": verdict}], out / "claims.json")
 
 
+TARGETS = ("circle", "shifted", "ellipse", "nonconvex")
+
+
+def check_values(cfg):
+    """Values the type check of the configuration cannot judge: target names, a non-negative blur and a
+    positive GVF mu (ConfigError naming the file and key)."""
+    for key in ("names", "quick_names"):
+        for i, name in enumerate(cfg["targets"].get(key, [])):
+            if name not in TARGETS:
+                raise configuration.ConfigError(f"{cfg.source}: key targets.{key}[{i}] must be one of "
+                                                f"{', '.join(map(repr, TARGETS))}, got {name!r}")
+    for table, key, ok, what in (("image", "blur_sigma", lambda v: v >= 0, ">= 0"),
+                                 ("gvf", "mu", lambda v: v > 0, "> 0")):
+        if not ok(cfg[table][key]):
+            raise configuration.ConfigError(f"{cfg.source}: key {table}.{key} must be {what}, got {cfg[table][key]!r}")
+
+
 @configuration.command
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="python -m studies.snake")
@@ -292,6 +309,7 @@ def main(argv=None):
     parser.add_argument("--config", default=str(HERE / "config.toml"))
     args = parser.parse_args(argv)
     cfg = configuration.load(args.config, HERE / "config.toml")
+    check_values(cfg)
     out = results_dir("snake", args.quick)
     df, times, keep = evaluate(cfg, args.quick)
     df["noise_db"] = df["noise_db"].astype(str)

@@ -258,7 +258,7 @@ def write_readme(out, runs, rates, acc, quick, cfg=None):
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="python -m studies.tradeoff")
     parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--jobs", type=configuration.positive_int, default=2)
     parser.add_argument("--config", default=str(HERE / "config.toml"))
     args = parser.parse_args(argv)
     cfg = configuration.load(args.config, HERE / "config.toml",
