@@ -399,7 +399,9 @@ def discretize(scene, **overrides):
 
 def solve(scene, **overrides):
     """Static FEM solve of ``scene``: returns :class:`meshfree.results.Result`."""
-    model = discretize(scene, **overrides)
+    scene = scene.with_overrides(**overrides)
+    scene.check_static()
+    model = discretize(scene)
     timer = model.timer
     with timer.phase("solve"):
         A, b = model.system()

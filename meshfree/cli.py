@@ -159,6 +159,10 @@ def main(argv=None):
     except NumericalError as exc:
         print(f"numerical error in {args.scene}: {exc}", file=sys.stderr)
         return 3
+    except MemoryError:
+        print(f"out of memory solving {args.scene}: the scene is too large for this machine (coarser spacing?)",
+              file=sys.stderr)
+        return 3
 
 
 if __name__ == "__main__":

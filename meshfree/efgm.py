@@ -1593,7 +1593,9 @@ def check_zero_energy(model, v):
 
 def solve(scene, **overrides):
     """Static EFGM solve of ``scene``: returns :class:`meshfree.results.Result`."""
-    model = discretize(scene, **overrides)
+    scene = scene.with_overrides(**overrides)
+    scene.check_static()
+    model = discretize(scene)
     timer = model.timer
     with timer.phase("solve"), model.system_in_place() as (A, b):
         ran = {}

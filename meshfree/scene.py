@@ -141,6 +141,13 @@ class Scene:
             raise SceneError(f"a scene must be a dict, got {type(d).__name__}", source=source)
         return cls(copy.deepcopy(d), source=source)
 
+    def check_static(self):
+        """SceneError (key constraints) for a scene without constraints: a static solve needs them to fix
+        the rigid-body motions (K is singular without; the solve used to fail as 'ill-conditioned')."""
+        if not self.constraints:
+            raise SceneError("a static solve needs [[constraints]] that fix the rigid-body motions; this scene "
+                             "has none", key="constraints", source=self.source)
+
     def with_overrides(self, **overrides):
         """A new scene with keys replaced. Keys are dotted paths ('discretization.efgm.dilation')
         given with '__' for '.', or shortcuts (spacing, dilation, basis, degree, quadrature_order...)."""

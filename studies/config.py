@@ -185,4 +185,7 @@ def command(main):
         except NumericalError as exc:
             print(f"numerical error: {exc}", file=sys.stderr)
             return 3
+        except MemoryError:
+            print("out of memory: a case is too large for this machine", file=sys.stderr)
+            return 3
     return guarded

@@ -185,6 +185,28 @@ def test_cli_names_set_overrides_and_rejects_binary_scene_files(tmp_path):
     assert "[discretization.efgm]" not in p.stderr
 
 
+def test_cli_names_a_static_scene_without_constraints_and_running_out_of_memory(tmp_path):
+    """No [[constraints]]: K is singular, which used to surface as 'relative residual 5.39 ...
+    ill-conditioned'; now named as the missing constraints, for both backends (exit 2). A MemoryError
+    (a spacing far too fine) is one line, exit 3 (run under a 1.5 GB address-space limit)."""
+    text = (ROOT / "examples" / "cantilever.toml").read_text()
+    start = text.index("[[constraints]]")
+    end = text.find("\n[", start + 1)
+    f = tmp_path / "free.toml"
+    f.write_text(text[:start] + (text[end + 1:] if end >= 0 else ""))
+    assert meshfree.Scene.from_toml(f).constraints == []
+    for backend in ("efgm", "fem"):
+        p = run_cli("solve", str(f), "--backend", backend, "--out", str(tmp_path / "o"), "--set", "spacing=4.0")
+        _one_line_error(p, str(f), "[constraints]", "fix the rigid-body motions")
+    code = ("import resource, sys; resource.setrlimit(resource.RLIMIT_AS, (1500 << 20, 1500 << 20)); "
+            "from meshfree.cli import main; sys.exit(main(sys.argv[1:]))")
+    p = subprocess.run([sys.executable, "-c", code, "solve", "examples/cantilever.toml", "--out", str(tmp_path / "o"),
+                        "--set", "spacing=0.001"], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 3 and len(lines) == 1 and lines[0].startswith("out of memory"), p.stderr
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["free.toml"]
+
+
 def test_cli_solve_writes_vtu_and_summary(tmp_path):
     import json
     import meshio
