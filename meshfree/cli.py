@@ -11,11 +11,14 @@ dilation); a detected numerical failure exits with status 3.
 """
 
 import argparse
+import contextlib
 import json
 import os
 import shutil
+import signal
 import sys
 import tempfile
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +26,31 @@ import numpy as np
 from .errors import NumericalError, SceneError
 from .provenance import provenance
 from .scene import Scene
+
+
+@contextlib.contextmanager
+def terminate_as_exit(on_terminate=None):
+    """While active (in the main thread), SIGTERM does not kill the process outright: without
+    ``on_terminate`` it raises SystemExit(143), so that ``finally`` clauses (the staging folder) run; with
+    it, it calls ``on_terminate()`` (which removes what the run had staged) and exits at once with 143
+    (a SystemExit would wait in a process pool's shutdown for every queued case). The previous handler is
+    restored after."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        if on_terminate is None:
+            raise SystemExit(128 + signum)
+        try:
+            on_terminate()
+        finally:
+            os._exit(128 + signum)
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _parse_value(text):
@@ -152,7 +180,11 @@ def main(argv=None):
                    help="override a scene key, e.g. --set spacing=1.0 --set discretization.efgm.dilation=2.5")
     args = parser.parse_args(argv)
     try:
-        return cmd_solve(args)
+        with terminate_as_exit():
+            return cmd_solve(args)
+    except KeyboardInterrupt:
+        print("interrupted: nothing written", file=sys.stderr)
+        return 130
     except SceneError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -21,6 +21,7 @@ import sys
 import tomllib
 from pathlib import Path
 
+from meshfree.cli import terminate_as_exit
 from meshfree.errors import NumericalError, SceneError
 
 
@@ -163,6 +164,16 @@ def _library_errors():
     return GVFError, KalmanError, StateSpaceError
 
 
+def abort_study():
+    """On SIGTERM: stop the study's worker processes and drop its staging folders."""
+    import multiprocessing
+    from .output import drop_stage
+    for child in multiprocessing.active_children():
+        child.terminate()
+    drop_stage()
+    print("terminated: no results written", file=sys.stderr)
+
+
 def command(main):
     """Decorator for a study's ``main``: a :class:`ConfigError`, a SceneError or another error the library
     raises for bad arguments (GVF, Kalman, state space) becomes one line on stderr and exit status 2, a
@@ -174,10 +185,13 @@ def command(main):
     @functools.wraps(main)
     def guarded(*args, **kwargs):
         try:
-            with staged_results() as stage:
+            with terminate_as_exit(abort_study), staged_results() as stage:
                 code = main(*args, **kwargs)
                 stage.publish = code == 0
                 return code
+        except KeyboardInterrupt:
+            print("interrupted: no results written", file=sys.stderr)
+            return 130
         except (ConfigError, SceneError) + _library_errors() as exc:
             kind = "" if isinstance(exc, (ConfigError, SceneError)) else f"{type(exc).__name__}: "
             print(f"error: {kind}{exc}", file=sys.stderr)

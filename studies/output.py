@@ -28,6 +28,7 @@ class _Stage:
         if final not in self.folders:
             final.parent.mkdir(parents=True, exist_ok=True)
             staging = Path(tempfile.mkdtemp(prefix=f".{final.name}.staging.", dir=final.parent))
+            staging.chmod(0o777 & ~_umask())
             if final.is_dir():                        # the study may read (and keep) its earlier outputs
                 shutil.copytree(final, staging, dirs_exist_ok=True)
             self.folders[final] = staging
@@ -68,6 +69,35 @@ def staged_results():
         stage.finish()
 
 
+def drop_stage():
+    """Remove the active stage's staging folders (a run being terminated); the results stay as they were."""
+    if _STAGE is not None:
+        _STAGE.publish = False
+        for staging in _STAGE.folders.values():
+            shutil.rmtree(staging, ignore_errors=True)
+
+
+def published(path):
+    """Where ``path`` (inside a staging folder of :func:`results_dir`, or not) is published."""
+    path = Path(path)
+    if _STAGE is not None:
+        for final, staging in _STAGE.folders.items():
+            if path == staging or staging in path.parents:
+                return final / path.relative_to(staging)
+    return path
+
+
+def _umask():
+    umask = os.umask(0)
+    os.umask(umask)
+    return umask
+
+
+def _umask_mode():
+    """The mode of a new file under the process's umask (mkstemp makes 0600, mkdtemp 0700)."""
+    return 0o666 & ~_umask()
+
+
 def results_dir(name, quick):
     """results/<name> for full runs, results/_quick/<name> (not committed) for quick runs; while
     :func:`staged_results` is active, its staging folder for that path."""
@@ -84,6 +114,7 @@ def atomic_write_text(path, text):
     try:
         with os.fdopen(fd, "w") as fh:
             fh.write(text)
+        os.chmod(tmp, _umask_mode())                  # mkstemp makes 0600
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -108,6 +139,7 @@ def save_figure(fig, path_stem):
         os.close(fd)
         try:
             fig.savefig(tmp, dpi=150, bbox_inches="tight", metadata=meta)
+            os.chmod(tmp, _umask_mode())
             os.replace(tmp, stem.with_suffix(f".{ext}"))
         except BaseException:
             if os.path.exists(tmp):

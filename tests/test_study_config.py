@@ -1,8 +1,10 @@
 """Study configuration files: checked against the study's shipped config.toml, errors in one line naming
 the file and the key (studies/config.py), and the study commands exit with status 2 and no traceback."""
 
+import os
 import pickle
 import re
+import signal
 import subprocess
 import sys
 import tomllib
@@ -192,3 +194,50 @@ def test_kalman_runs_with_one_backend(tmp_path, monkeypatch):
     table = __import__("pandas").read_csv(out / "table1.csv")
     assert "fem_mean" in table and "efgm_mean" not in table
     assert np.isfinite(table.fem_mean).all() and (out / "sensitivity_q.png").exists()
+
+
+def test_staged_files_get_the_umask_mode_and_published_names_the_results_folder(tmp_path, monkeypatch):
+    from studies import output
+    monkeypatch.setattr(output, "REPO", tmp_path)
+    seen = {}
+
+    @configuration.command
+    def main():
+        out = output.results_dir("demo", True)
+        output.atomic_write_text(out / "a.txt", "x\n")
+        seen["published"] = output.published(out / "a.txt")
+        return 0
+    assert main() == 0
+    final = tmp_path / "results" / "_quick" / "demo"
+    assert seen["published"] == final / "a.txt"
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (final / "a.txt").stat().st_mode & 0o777 == 0o666 & ~umask          # not mkstemp's 0600
+
+
+STUDY_SLEEPS = """
+import sys, time
+from studies import config as configuration, output
+output.REPO = __import__("pathlib").Path(sys.argv[1])
+@configuration.command
+def main():
+    out = output.results_dir("demo", True)
+    output.atomic_write_text(out / "partial.csv", "a\\n")
+    print("staged", flush=True)
+    time.sleep(60)
+    return 0
+sys.exit(main())
+"""
+
+
+@pytest.mark.parametrize("sig,code,line", [(signal.SIGTERM, 143, "terminated: no results written"),
+                                           (signal.SIGINT, 130, "interrupted: no results written")])
+def test_a_terminated_or_interrupted_study_leaves_no_staging_folder(tmp_path, sig, code, line):
+    p = subprocess.Popen([sys.executable, "-c", STUDY_SLEEPS, str(tmp_path)], cwd=REPO, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    assert p.stdout.readline().strip() == "staged"
+    assert any(x.name.startswith(".demo.staging.") for x in (tmp_path / "results" / "_quick").iterdir())
+    p.send_signal(sig)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == code and err.strip().splitlines() == [line], err
+    assert list((tmp_path / "results" / "_quick").iterdir()) == []

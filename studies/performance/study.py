@@ -28,7 +28,7 @@ from meshfree.exact import error_norms, timoshenko_cantilever
 from meshfree.geometry import Box
 from meshfree.provenance import provenance
 from studies import config as configuration
-from studies.output import REPO, atomic_write_text, results_dir, save_figure, write_csv, write_json
+from studies.output import REPO, atomic_write_text, published, results_dir, save_figure, write_csv, write_json
 
 HERE = Path(__file__).resolve().parent
 CANTILEVER = REPO / "examples" / "cantilever.toml"
@@ -1295,7 +1295,7 @@ def main(argv=None):
         summary = json.loads((out / "summary.json").read_text())
         figure(summary, out)
         write_readme(out, summary, cfg)
-        print(f"wrote {(out / 'README.md').relative_to(REPO)}")
+        print(f"wrote {published(out / 'README.md').relative_to(REPO)}")
         return 0
     q = cfg["quick"] if args.quick else {}
     # every comparison runs EFGM in one thread, as dolfinx runs in one process; the shape functions are
@@ -1360,5 +1360,5 @@ def _run(args, cfg, q, threads):
     print("\ntargets:")
     for t, m, ok in targets(summary):
         print(f"  [{'-' if ok is None else ('x' if ok else ' ')}] {t}: {m}")
-    print(f"wrote {out.relative_to(REPO)} in {summary['wall_seconds']:.0f} s")
+    print(f"wrote {published(out).relative_to(REPO)} in {summary['wall_seconds']:.0f} s")
     return 0
