@@ -136,6 +136,67 @@ def load(path, reference=None, optional=(), alternatives=None):
     return _wrap(raw, source, "")
 
 
+# Value rules (:func:`check_rules`): name -> (test of one number or string, what it asks for)
+RULES = {
+    "positive": (lambda v: v > 0, "> 0"),
+    "nonnegative": (lambda v: v >= 0, ">= 0"),
+    "count": (lambda v: float(v).is_integer() and v >= 1, "a whole number >= 1"),
+    "fraction": (lambda v: 0 < v < 1, "in (0, 1)"),
+    "poisson": (lambda v: -1 < v < 0.5, "in (-1, 0.5)"),
+}
+
+
+def _leaves(value, path, shown):
+    """(matching path, shown path, value) of every value below ``value``; a list of tables is walked with
+    its items' keys (matching path without the index, shown with it), other lists are leaves."""
+    if isinstance(value, dict):
+        for k, v in value.items():
+            yield from _leaves(v, _join(path, k), _join(shown, k))
+    elif isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
+        for i, v in enumerate(value):
+            yield from _leaves(v, path, f"{shown}[{i}]")
+    else:
+        yield path, shown, value
+
+
+def _scalars(value):
+    if isinstance(value, list):
+        for v in value:
+            yield from _scalars(v)
+    else:
+        yield value
+
+
+def check_rules(cfg, rules):
+    """Check the values of the configuration ``cfg`` (a :class:`Table` from :func:`load`) that the kind
+    check cannot judge. ``rules``: {pattern: rule or tuple of rules}; patterns as for ``optional`` (dotted,
+    fnmatch per segment, ``**`` at the end), and a pattern also covers the ``quick_`` form of its last
+    key. A rule is a name of RULES (applied to a number, or to every number of a list, nested lists
+    too), "nonempty" (a non-empty list), or a tuple of the allowed values (a value, or every item of a
+    list). Raises ConfigError naming the file and the first offending key."""
+    source = getattr(cfg, "source", "configuration")
+    for path, shown, value in _leaves(cfg, "", ""):
+        head, _, last = path.rpartition(".")
+        plain = _join(head, last[len("quick_"):]) if last.startswith("quick_") else path
+        for pattern, wanted in rules.items():
+            if not (_matches(path, pattern) or _matches(plain, pattern)):
+                continue
+            for rule in (wanted if isinstance(wanted, list) else [wanted]):
+                if rule == "nonempty":
+                    if path == plain and isinstance(value, list) and not value:
+                        raise ConfigError(f"{source}: key {shown} must not be empty")
+                elif isinstance(rule, tuple):
+                    for v in _scalars(value):
+                        if v not in rule:
+                            raise ConfigError(f"{source}: key {shown} must be one of {', '.join(map(repr, rule))}"
+                                              f", got {v!r}")
+                else:
+                    test, what = RULES[rule]
+                    for v in _scalars(value):
+                        if not (isinstance(v, (int, float)) and not isinstance(v, bool) and test(v)):
+                            raise ConfigError(f"{source}: key {shown} must be {what}, got {v!r}")
+
+
 def choice(table, key, choices):
     """``table[key]`` (a string), which must be one of ``choices``; else ConfigError naming file and key."""
     value = table[key]

@@ -129,7 +129,7 @@ def _run_study(study, *args):
     ("kalman", "process_noise = \"calibrate\"", "process_noise = -1.0", "key filter.process_noise must be >= 0"),
     ("kalman", "snr_db = 2.912", "snr_db = inf", "key measurement.snr_db must be a finite number, got inf"),
     # values that make an invalid scene: named by the configuration keys they come from
-    ("kalman", "nu = 0.47 ", "nu = 0.7 ", "key material: Poisson's ratio"),
+    ("kalman", "nu = 0.47 ", "nu = 0.7 ", "key material.nu: Poisson's ratio"),
     ("kalman", "spacing = 0.14285714285714285", "spacing = -0.14", "key plate.nx, plate.ny, plate.spacing:"),
 ])
 def test_study_values_the_type_check_cannot_judge_are_named_before_any_work(tmp_path, study, line, new, message):
@@ -143,6 +143,46 @@ def test_study_values_the_type_check_cannot_judge_are_named_before_any_work(tmp_
     assert p.returncode == 2 and len(lines) == 1 and "Traceback" not in p.stderr, p.stderr
     assert lines[0].startswith(f"error: {bad}: ") and message in lines[0], lines[0]
     assert ({f: f.stat().st_mtime_ns for f in out.rglob("*")} if out.exists() else {}) == before
+
+
+@pytest.mark.parametrize("study,line,new,message", [
+    ("tradeoff", "quick_spacings = [4.0, 2.0]", "quick_spacings = [-1.0]",
+     "key problems.cantilever.quick_spacings must be > 0, got -1.0"),
+    ("tradeoff", "[problems.kirsch]", "[problems.foo]", "key problems.foo: unknown problem"),
+    ("tradeoff", "ri = 1.0\nro = 2.0\np = 10.0\nE = 1000.0\nnu = 0.3\nspacings = [0.4",
+     "ri = 3.0\nro = 2.0\np = 10.0\nE = 1000.0\nnu = 0.3\nspacings = [0.4", "key problems.annulus.ri must be below"),
+    ("tradeoff", '"efgm_dilation_1.5" = {dilation = 1.5}', '"efgm_dilation_1.5" = {dilatoin = 1.5}',
+     "key configs.efgm_dilation_1.5.dilatoin: unknown override"),
+    ("tradeoff", 'configs = ["efgm", "efgm_quadratic", "fem_p1", "fem_p2"]', 'configs = ["efgm", "efgm_typo"]',
+     "key quick.configs[1]: 'efgm_typo' is not a configuration"),
+    ("tradeoff", "timing_repeats = 3", "timing_repeats = 0", "key timing_repeats must be a whole number >= 1"),
+    ("extremes", 'metric = "l2_error"', 'metric = "l3_error"', "key penalty.metric must be one of 'l2_error'"),
+    ("extremes", "aspect = 4", "aspect = 0", "key quadrature.aspect must be > 0, got 0"),
+    ("extremes", 'target = "circle"', 'target = "squircle"', "key snake_tau.target must be one of"),
+    ("fiber_fitting", "band = 0.1", "band = -0.1", "key evaluation.band must be > 0, got -0.1"),
+    ("fiber_fitting", 'straight = "1.0"', 'straight = "1.0 +"', "key interfaces.straight: cannot parse"),
+    ("fiber_fitting", "quick_node_grids = [[4, 2], [8, 4]]", "quick_node_grids = []",
+     "key sweep.quick_node_grids must not be empty"),
+    ("performance", 'layout = "grid" }', 'layout = "hexagonal" }', "key shape.cases[1].layout must be one of"),
+    ("performance", 'efgm_configs = {bimaterial = "efgm_interface"}', 'efgm_configs = {bimaterial = "efgm_x"}',
+     "key problems.efgm_configs.bimaterial: 'efgm_x' is not a configuration"),
+    ("performance", 'scene = "examples/cantilever.toml"', 'scene = "examples/nonexistent.toml"',
+     "key scaling.scene: no such file"),
+])
+def test_nonsense_values_of_the_other_studies_are_named_before_any_work(tmp_path, study, line, new, message):
+    """Values that pass the kind check but cannot be run (second audit, 2026-12-22): each used to run on
+    silently, fail after the work with a traceback, or name a scene key instead of the configuration's."""
+    bad = _edited(tmp_path, line, new, study)
+    if study == "performance":
+        with pytest.raises(configuration.ConfigError) as err:
+            from studies.performance.study import check_values
+            check_values(configuration.load(bad, PERF, optional=("problems.efgm_configs.**",)))
+        lines = [f"error: {err.value}"]
+    else:
+        p = _run_study(study, "--config", str(bad))
+        lines = p.stderr.strip().splitlines()
+        assert p.returncode == 2 and len(lines) == 1 and "Traceback" not in p.stderr, p.stderr
+    assert lines[0].startswith(f"error: {bad}: ") and message in lines[0], lines[0]
 
 
 @pytest.mark.parametrize("study,option", [("kalman", "--seeds"), ("tradeoff", "--jobs"), ("extremes", "--jobs")])

@@ -98,8 +98,36 @@ def resolve(table, quick):
     return configuration.Table(out, table.source, table.path) if isinstance(table, configuration.Table) else out
 
 
+RULES = {"cantilever.spacing": "positive", "cantilever.error_cell": "positive", "cantilever.error_order": "count",
+         "cantilever.cond_max_dofs": "count", "*.kind": ("ratio", "deviation"), "*.tolerance": "positive",
+         "*.snr_tolerance": "positive", "*.q_tolerance": "positive", "*.absolute": "nonnegative",
+         "penalty.alpha_factors": ["nonempty", "positive"], "penalty.fem_degrees": (1, 2),
+         "penalty.comfortable": "positive", "poisson.nu": ["nonempty", "poisson"], "poisson.comfortable": "poisson",
+         "poisson.quadratic_dilation": "positive", "cg.spacing": "positive", "cg.nu": ["nonempty", "poisson"],
+         "cg.comfortable": "poisson", "dilation.values": ["nonempty", "positive"],
+         "dilation.bases": ("linear", "quadratic"), "dilation.comfortable.*": "positive",
+         "min_neighbours.values": "nonnegative", "min_neighbours.dilations": "positive",
+         "min_neighbours.comfortable": "nonnegative", "quadrature.cells_x": ["nonempty", "count"],
+         "quadrature.aspect": "positive", "quadrature.orders": "count", "quadrature.comfortable": "count",
+         "irregularity.jitter": "nonnegative", "irregularity.seeds": "count", "irregularity.grading": "positive",
+         "irregularity.hole_radius": "nonnegative", "scale_offset.scales": "positive",
+         "scale_offset.patch_spacing": "positive", "snake_tau.tau": ["nonempty", "positive"],
+         "snake_tau.target": ("circle", "shifted", "ellipse", "nonconvex"), "snake_tau.deformation": "nonnegative",
+         "snake_tau.comfortable": "positive", "kalman.q_factors": "positive", "kalman.seeds": "count"}
+
+
+def check_values(raw):
+    """RULES, and each sweep's metric one of the columns the shipped configuration names for it."""
+    configuration.check_rules(raw, RULES)
+    shipped = tomllib.loads((HERE / "config.toml").read_text())
+    for sweep, table in raw.items():
+        if isinstance(table, dict) and "metric" in table and sweep in shipped:
+            configuration.choice(table, "metric", (shipped[sweep]["metric"],))
+
+
 def load_config(path, quick):
     raw = configuration.load(path, HERE / "config.toml")
+    check_values(raw)
     return raw, resolve(raw, quick)
 
 

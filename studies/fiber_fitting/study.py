@@ -26,8 +26,32 @@ HERE = Path(__file__).resolve().parent
 METHODS = ("efgm", "efgm_no_visibility", "fem_p1")
 
 
+RULES = {"domain.size": "positive", "sweep.node_grids": ["nonempty", "count"], "evaluation.grid": "count",
+         "evaluation.band": "positive", "representation.names": ["nonempty", ("doubled", "raw")],
+         "efgm.dilation": "positive", "efgm.basis": ("linear", "quadratic")}
+
+
 def load_config(path=HERE / "config.toml"):
-    return configuration.load(path, HERE / "config.toml", optional=("seed", "interfaces.**", "fields.**"))
+    cfg = configuration.load(path, HERE / "config.toml", optional=("seed", "interfaces.**", "fields.**"))
+    configuration.check_rules(cfg, RULES)
+    for key in ("node_grids", "quick_node_grids"):
+        if key in cfg["sweep"] and not cfg["sweep"][key]:
+            raise configuration.ConfigError(f"{cfg.source}: key sweep.{key} must not be empty")
+        for i, grid in enumerate(cfg["sweep"].get(key, [])):
+            if len(grid) != 2 or min(grid) < 2:
+                raise configuration.ConfigError(f"{cfg.source}: key sweep.{key}[{i}] must be [nx, ny] with at least "
+                                                f"2 nodes each, got {grid!r}")
+    for key in ("grid", "quick_grid"):
+        if key in cfg["evaluation"] and (len(cfg["evaluation"][key]) != 2 or min(cfg["evaluation"][key]) < 2):
+            raise configuration.ConfigError(f"{cfg.source}: key evaluation.{key} must be [nx, ny] with at least 2 "
+                                            f"points each, got {cfg['evaluation'][key]!r}")
+    for where, table in [("interfaces", cfg["interfaces"])] + [(f"fields.{k}", v) for k, v in cfg["fields"].items()]:
+        for key, text in table.items():
+            try:
+                Expression(text)                            # parsed and checked; evaluated later
+            except meshfree.SceneError as exc:
+                raise configuration.ConfigError(f"{cfg.source}: key {where}.{key}: {exc.message}") from None
+    return cfg
 
 
 def fem_scene(cfg, nodes):

@@ -78,6 +78,12 @@ SCENE_KEY_SOURCES = {"geometry": "plate.nx, plate.ny, plate.spacing", "discretiz
                      "dynamics": "dynamics.rayleigh", "constraints": "filter.alpha"}
 
 
+MATERIAL_KEY_SOURCES = {"nu": "material.nu", "E": "material.isotropic_E", "E_f": "material.E_fiber",
+                        "E_fiber": "material.E_fiber", "E_cf": "material.E_cross", "E_cross": "material.E_cross",
+                        "density": "material.density", "fiber_angle": "material.left_fiber_angle, "
+                        "material.right_fiber_angle"}
+
+
 def config_scene(cfg, raw):
     """meshfree.Scene of ``raw``, a scene built from the configuration ``cfg``; a SceneError becomes a
     ConfigError naming the configuration file and the keys the offending scene key comes from."""
@@ -85,8 +91,10 @@ def config_scene(cfg, raw):
     try:
         return meshfree.Scene.from_dict(raw)
     except meshfree.SceneError as exc:
-        top = str(exc.key or "").split(".")[0].split("[")[0]
-        keys = SCENE_KEY_SOURCES.get(top, "its values")
+        key = str(exc.key or "")
+        top, last = key.split(".")[0].split("[")[0], key.rsplit(".", 1)[-1]
+        keys = MATERIAL_KEY_SOURCES.get(last) if top == "materials" else None
+        keys = keys or SCENE_KEY_SOURCES.get(top, "its values")
         raise ConfigError(f"{getattr(cfg, 'source', 'configuration')}: key {keys}: {exc.message} "
                           f"(in the scene it builds: [{exc.key}])") from None
 

@@ -1279,6 +1279,32 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
     atomic_write_text(out / "README.md", text)
 
 
+RULES = {"repeats": "count", "large_repeats": "count", "single_above_dofs": "count", "shape.points": "count",
+         "shape.baseline_points": "count", "shape.cases.dim": (2, 3), "shape.cases.nodes": "count",
+         "shape.cases.neighbours": "count", "shape.cases.layout": ("grid", "scattered"),
+         "*.spacings": ["nonempty", "positive"], "quick.*_spacings": ["nonempty", "positive"], "accuracy.*_spacings": "positive",
+         "problems.*_extra_spacings.*": "positive", "*.warmup_spacing": "positive", "solvers.splu_max_dofs": "count",
+         "*.energy_target": "fraction", "*.l2_target": "fraction", "*.max_extrapolation": "positive",
+         "problems.repeats": "count", "quick.repeats": "count", "quick.points": "count",
+         "quick.baseline_points": "count", "problems.names": ("kirsch", "annulus", "bimaterial", "sphere", "cantilever")}
+
+
+def check_values(cfg):
+    """RULES, the scaling scenes present, and the trade-off configurations [problems] efgm_configs names
+    defined in studies/tradeoff/config.toml (ConfigError naming the file and key)."""
+    configuration.check_rules(cfg, RULES)
+    for table in ("scaling", "scaling_3d"):
+        scene = Path(cfg[table]["scene"])
+        if not (scene if scene.is_absolute() else REPO / scene).is_file():
+            raise configuration.ConfigError(f"{cfg.source}: key {table}.scene: no such file {str(scene)!r}")
+    tcfg = tomllib.loads((REPO / "studies" / "tradeoff" / "config.toml").read_text())
+    for problem, name in cfg["problems"].get("efgm_configs", {}).items():
+        known = set(tcfg["configs"]) | set(tcfg.get("problem_configs", {}).get(problem, {}))
+        if name not in known:
+            raise configuration.ConfigError(f"{cfg.source}: key problems.efgm_configs.{problem}: {name!r} is not a "
+                                            "configuration of studies/tradeoff/config.toml for that problem")
+
+
 @configuration.command
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="python -m studies.performance")
@@ -1290,6 +1316,7 @@ def main(argv=None):
     cfg = configuration.load(args.config, HERE / "config.toml", optional=(
         "accuracy.max_extrapolation", "problems.max_extrapolation", "problems.efgm_configs.**",
         "problems.efgm_extra_spacings.**", "problems.p1_extra_spacings.**"))
+    check_values(cfg)
     if args.report:
         out = results_dir("performance", args.quick)
         summary = json.loads((out / "summary.json").read_text())

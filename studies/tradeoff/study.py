@@ -254,6 +254,48 @@ def write_readme(out, runs, rates, acc, quick, cfg=None):
     atomic_write_text(out / "README.md", "\n".join(lines) + "\n")
 
 
+PROBLEMS = ("cantilever", "kirsch", "annulus", "bimaterial", "sphere")      # problems.build
+RULES = {"epsilons": ["nonempty", "fraction"], "timing_repeats": "count",
+         "problems.*.spacings": ["nonempty", "positive"], "problems.*.p1_extra_spacings": "positive",
+         "problems.*.E*": "positive", "problems.*.nu*": "poisson",
+         "problems.*.a": "positive", "problems.*.b": "positive", "problems.*.L": "positive",
+         "problems.*.ri": "positive", "problems.*.ro": "positive"}
+
+
+def check_values(cfg):
+    """Values the kind check cannot judge (ConfigError naming the file and key): RULES, known problem
+    names, inner radii below outer ones, every configuration named in [quick] and [sphere] defined, and
+    every configuration's override keys known (their values are checked by the scene on each run)."""
+    configuration.check_rules(cfg, RULES)
+    src = cfg.source
+    for name, pc in cfg["problems"].items():
+        if name not in PROBLEMS:
+            raise configuration.ConfigError(f"{src}: key problems.{name}: unknown problem; known: {', '.join(PROBLEMS)}")
+        for inner, outer in (("ri", "ro"), ("a", "b")):
+            if inner in pc and outer in pc and not pc[inner] < pc[outer]:
+                raise configuration.ConfigError(f"{src}: key problems.{name}.{inner} must be below "
+                                                f"problems.{name}.{outer}, got {pc[inner]!r} >= {pc[outer]!r}")
+    defined = set(cfg["configs"]) | {c for t in cfg.get("problem_configs", {}).values() for c in t}
+    for table, names in (("quick", cfg["quick"]["configs"]), ("sphere", cfg["sphere"]["configs"]),
+                         ("configs", list(cfg["configs"]))):
+        for i, name in enumerate(names):
+            if name not in defined:
+                raise configuration.ConfigError(f"{src}: key {table}.configs[{i}]: {name!r} is not a configuration "
+                                                "of [configs] or [problem_configs]")
+        kinds = {name.startswith("fem") for name in names}       # the study compares the two (fem_* names)
+        if kinds != {True, False}:
+            raise configuration.ConfigError(f"{src}: key {table}{'' if table == 'configs' else '.configs'}: needs "
+                                            "at least one EFGM and one FEM (fem_*) configuration to compare")
+    from meshfree.scene import OVERRIDE_SHORTCUTS
+    tables = [("configs", cfg["configs"])] + [(f"problem_configs.{p}", t) for p, t in cfg.get("problem_configs", {}).items()]
+    for where, table in tables:
+        for name, overrides in table.items():
+            for key in overrides:                         # a shortcut or a dotted scene path; values at run time
+                if key not in OVERRIDE_SHORTCUTS and "." not in key and "__" not in key:
+                    raise configuration.ConfigError(f"{src}: key {where}.{name}.{key}: unknown override; shortcuts: "
+                                                    f"{', '.join(sorted(OVERRIDE_SHORTCUTS))} (or a dotted scene key)")
+
+
 @configuration.command
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="python -m studies.tradeoff")
@@ -263,6 +305,7 @@ def main(argv=None):
     args = parser.parse_args(argv)
     cfg = configuration.load(args.config, HERE / "config.toml",
                              optional=("problems.*", "problems.*.p1_extra_spacings", "configs.**", "problem_configs.**"))
+    check_values(cfg)
     out = results_dir("tradeoff", args.quick)
     tasks = []
     for prob, pc in cfg["problems"].items():
