@@ -577,6 +577,9 @@ def support_radii(scene, nodes, sample_points, node_bits=None, n_shape=0, values
     if sample_labels is None and node_bits is not None:
         sample_labels = scene.region_index(sample_points)
     labels = {} if node_bits is None else {"point_labels": sample_labels, "node_bits": node_bits}
+    if e["min_neighbours"] > len(nodes):
+        raise SceneError(f"asks for {e['min_neighbours']} neighbours per point, more than the {len(nodes)} nodes",
+                         key="discretization.efgm.min_neighbours", source=scene.source)
     try:
         out = mls.adaptive_shape_functions(nodes, sample_points, e["dilation"] * spacing, n_shape, basis=e["basis"],
                                            weight=e["weight"], support=e["support"], adaptive=e["adaptive"],
@@ -957,6 +960,9 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None, inf
         method = "cg" if (G is None and A.nnz >= (AMG_MIN_NNZ if dim < 3 else AMG_MIN_NNZ_3D)) else "direct"
         if method == "direct" and G is None and nodes is not None and A.nnz >= AMG_TRY_NNZ_3D and wide_3d(A, dim):
             method, give_up = "cg", CG_GIVE_UP_ITERATIONS
+    if not (np.all(np.isfinite(S.data)) and np.all(np.isfinite(rhs))):
+        raise NumericalError("the system has non-finite entries (overflow: a penalty alpha or modulus near the "
+                             "float limit?)")
     x = None
     ran = {"requested": method, "solver": None, "iterations": 0, "fallback": False, "fallback_iterations": 0}
     if method == "cg" and G is None:
@@ -1002,8 +1008,12 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None, inf
                 iterate(lu.solve)
     if not np.all(np.isfinite(x)):
         raise NumericalError("solution contains NaN or inf: the system is singular or ill-conditioned")
-    res = np.linalg.norm(S @ x - rhs) / max(np.linalg.norm(rhs), 1e-300)
-    if not res <= 1e-6:                                   # NaN too
+    with np.errstate(over="ignore", invalid="ignore"):
+        res = np.linalg.norm(S @ x - rhs) / max(np.linalg.norm(rhs), 1e-300)
+    if not np.isfinite(res):
+        raise NumericalError("the residual overflows: the system's entries are near the float limit (a penalty "
+                             "alpha or modulus far too large?)")
+    if not res <= 1e-6:
         raise NumericalError(f"relative residual {res:.2e} > 1e-6: the system is ill-conditioned")
     if info is not None:
         info.update(solver_info(**ran, relative_residual=res))

@@ -12,6 +12,7 @@ import tomllib
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from .errors import SceneError
 from .expressions import VectorField
@@ -42,6 +43,12 @@ OVERRIDE_SHORTCUTS = {
     **{k: f"discretization.efgm.{k}" for k in EFGM_DEFAULTS},
     **{f"quadrature_{k}": f"discretization.efgm.quadrature.{k}" for k in QUADRATURE_DEFAULTS},
 }
+
+
+# Largest elastic modulus a scene takes: far above any material (1e12 Pa is diamond's order) in any unit
+# system the studies use, and far enough below the float limit (1.8e308) that stiffness and penalty
+# products stay finite (E = 1e308 overflowed K to inf and broke the FEM form compilation).
+MAX_MODULUS = 1e100
 
 
 def _is_number(v):
@@ -90,8 +97,10 @@ class _Reader:
             self.fail(full, f"must be a finite number, got {v!r}")
         if kind == "positive" and not (_is_number(v) and v > 0):
             self.fail(full, f"must be a positive number, got {v!r}")
-        if kind == "int" and not (isinstance(v, int) and not isinstance(v, bool)):
+        if kind in ("int", "natural") and not (isinstance(v, int) and not isinstance(v, bool)):
             self.fail(full, f"must be an integer, got {v!r}")
+        if kind == "natural" and v < 0:
+            self.fail(full, f"must be an integer >= 0, got {v!r}")
         if kind == "bool" and not isinstance(v, bool):
             self.fail(full, f"must be true or false, got {v!r}")
         if kind == "string" and not isinstance(v, str):
@@ -296,16 +305,16 @@ class Scene:
             if model == "isotropic":
                 rd.no_unknown(m, {"region", "model", "E", "nu", "density"}, path)
                 spec["E"] = rd.get(m, "E", path, "number", required=True)
-                if spec["E"] <= 0:
-                    rd.fail(f"{path}.E", f"must be > 0, got {spec['E']}")
+                if not 0 < spec["E"] <= MAX_MODULUS:
+                    rd.fail(f"{path}.E", f"must be > 0 and <= {MAX_MODULUS:g}, got {spec['E']}")
             else:
                 allowed = {"region", "model", "E_fiber", "E_cross", "nu", "density", "shear_modulus"}
                 allowed |= {"fiber_angle"} if self.dim == 2 else {"fiber"}
                 rd.no_unknown(m, allowed, path)
                 for key in ("E_fiber", "E_cross"):
                     spec[key] = rd.get(m, key, path, "number", required=True)
-                    if spec[key] <= 0:
-                        rd.fail(f"{path}.{key}", f"must be > 0, got {spec[key]}")
+                    if not 0 < spec[key] <= MAX_MODULUS:
+                        rd.fail(f"{path}.{key}", f"must be > 0 and <= {MAX_MODULUS:g}, got {spec[key]}")
                 g = rd.get(m, "shear_modulus", path, "positive")
                 if g is not None:
                     spec["shear_modulus"] = g
@@ -425,15 +434,25 @@ class Scene:
             if nodes not in ("grid", "jittered"):
                 rd.fail("discretization.nodes", "must be 'grid', 'jittered' or a list of node coordinates")
         else:
-            arr = np.asarray(nodes, dtype=float) if isinstance(nodes, (list, np.ndarray)) else None
+            try:
+                arr = np.asarray(nodes, dtype=float) if isinstance(nodes, (list, np.ndarray)) else None
+            except (TypeError, ValueError):              # ragged lists, strings
+                arr = None
             if arr is None or arr.ndim != 2 or arr.shape[1] != self.dim or len(arr) < self.dim + 1 \
                     or not np.all(np.isfinite(arr)):
-                rd.fail("discretization.nodes", f"must be a list of [{'x, y' if self.dim == 2 else 'x, y, z'}] points")
+                rd.fail("discretization.nodes", f"must be a list of at least {self.dim + 1} "
+                        f"[{'x, y' if self.dim == 2 else 'x, y, z'}] points of finite numbers")
+            extent = float(np.ptp(arr, axis=0).max())
+            pairs = cKDTree(arr).query_pairs(max(extent, 1e-300) * 1e-9, output_type="ndarray")
+            if len(pairs):
+                i, j = sorted(int(k) for k in pairs[np.lexsort(pairs.T[::-1])[0]])
+                rd.fail(f"discretization.nodes[{j}]", f"coincides with node {i} (closer than 1e-9 of the node set's "
+                        f"extent; {len(pairs)} such pairs): coincident nodes make the MLS moment matrices singular")
             nodes = arr
         jitter = rd.get(d, "jitter", "discretization", "number", default=0.0)
         if not 0 <= jitter < 0.5:
             rd.fail("discretization.jitter", "must be in [0, 0.5) (fraction of spacing)")
-        seed = rd.get(d, "seed", "discretization", "int", default=0)
+        seed = rd.get(d, "seed", "discretization", "natural", default=0)
         e = rd.table(d, "efgm", "discretization.efgm")
         rd.no_unknown(e, set(EFGM_DEFAULTS) | {"quadrature"}, "discretization.efgm")
         ep = "discretization.efgm"
@@ -448,9 +467,9 @@ class Scene:
         efgm["interface_beta"] = rd.get(e, "interface_beta", ep, "positive", default=EFGM_DEFAULTS["interface_beta"])
         if efgm["interface"] != "none":
             self._check_interfaces(rd, efgm)
-        efgm["min_neighbours"] = rd.get(e, "min_neighbours", ep, "int", default=0)
+        efgm["min_neighbours"] = rd.get(e, "min_neighbours", ep, "natural", default=0)
         efgm["condition_limit"] = rd.get(e, "condition_limit", ep, "positive", default=1e10)
-        efgm["max_growth_steps"] = rd.get(e, "max_growth_steps", ep, "int", default=12)
+        efgm["max_growth_steps"] = rd.get(e, "max_growth_steps", ep, "natural", default=12)
         efgm["growth_factor"] = rd.get(e, "growth_factor", ep, "positive", default=1.2)
         if efgm["growth_factor"] <= 1:
             rd.fail(f"{ep}.growth_factor", "must be > 1")
@@ -469,7 +488,7 @@ class Scene:
             rd.fail(f"{qp}.order", "must be 'paper' or an integer 1..20 (Gauss points per direction)")
         quad["order"] = order
         quad["scheme"] = rd.get(q, "scheme", qp, "string", default="background", choices=("background", "conforming"))
-        quad["boundary_order"] = rd.get(q, "boundary_order", qp, "int", default=0)
+        quad["boundary_order"] = rd.get(q, "boundary_order", qp, "natural", default=0)
         efgm["quadrature"] = quad
         f = rd.table(d, "fem", "discretization.fem")
         rd.no_unknown(f, set(FEM_DEFAULTS), "discretization.fem")

@@ -4,6 +4,7 @@ import copy
 import os
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -238,3 +239,44 @@ def test_cli_fem_backend_writes_xdmf_and_cells(tmp_path):
     tip = np.argmax(mesh.points[:, 0] - np.abs(mesh.points[:, 1]))
     # coarse P1 (h = 4, 2 elements through the depth) is stiff: measured 0.73 of the exact 0.00889
     assert 0.6 < mesh.point_data["displacement"][tip, 1] / 0.0088857 < 0.9
+
+
+def _cantilever_raw(**discretization):
+    raw = tomllib.loads((ROOT / "examples" / "cantilever.toml").read_text())
+    raw["discretization"].update(discretization)
+    return raw
+
+
+@pytest.mark.parametrize("edit,key,needle", [
+    (lambda r: r["discretization"].update(nodes=[[0.0, 0.0], [1.0], [2.0, 0.0], [3.0, 1.0]]),
+     "discretization.nodes", "finite numbers"),                                     # ragged
+    (lambda r: r["discretization"].update(nodes=[["a", 1.0], [1.0, 0.0], [2.0, 0.0], [3.0, 1.0]]),
+     "discretization.nodes", "finite numbers"),
+    (lambda r: r["discretization"].update(nodes=[[1.0, 0.0], [2.0, 0.5], [1.0, 1e-12], [3.0, 1.0]]),
+     "discretization.nodes[2]", "coincides with node 0"),
+    (lambda r: r["discretization"].update(seed=-7), "discretization.seed", ">= 0"),
+    (lambda r: r["discretization"]["efgm"].update(max_growth_steps=-3), "discretization.efgm.max_growth_steps", ">= 0"),
+    (lambda r: r["discretization"]["efgm"].setdefault("quadrature", {}).update(boundary_order=-2),
+     "discretization.efgm.quadrature.boundary_order", ">= 0"),
+    (lambda r: r["materials"][0].update(E=1e308), "materials[0].E", "<= 1e+100"),
+])
+def test_scene_values_that_used_to_fail_late_are_named(edit, key, needle):
+    """Second audit (2026-12-22): ragged or non-numeric node lists were a ValueError traceback, coincident
+    nodes a 'singular system' at the solve, negative counts a traceback inside the library, E = 1e308 an
+    overflow (EFGM) or a failed form compilation (FEM)."""
+    raw = _cantilever_raw()
+    edit(raw)
+    with pytest.raises(meshfree.SceneError) as err:
+        meshfree.Scene.from_dict(raw, source="c.toml")
+    assert f"[{key}]" in str(err.value) and needle in str(err.value), str(err.value)
+
+
+def test_too_many_neighbours_and_an_overflowing_penalty_are_named():
+    scene = meshfree.Scene.from_dict(_cantilever_raw(spacing=4.0))
+    with pytest.raises(meshfree.SceneError, match=r"\[discretization\.efgm\.min_neighbours\] asks for 100000"):
+        meshfree.solve(scene, **{"discretization.efgm.min_neighbours": 100000})
+    raw = _cantilever_raw(spacing=4.0)
+    raw["constraints"][0]["alpha"] = 1e300
+    import fem_reference
+    with pytest.raises(meshfree.NumericalError, match="overflows|non-finite"):          # FEM: no round-off check
+        fem_reference.solve(meshfree.Scene.from_dict(raw))
