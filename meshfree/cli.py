@@ -129,7 +129,6 @@ def _staging_folder(out):
 
 def _scene(args):
     """The scene file with the --set overrides; an error in an overridden value names the --set items."""
-    scene = Scene.from_toml(args.scene)
     overrides = {}
     for item in args.set or []:
         if "=" not in item:
@@ -137,9 +136,9 @@ def _scene(args):
         k, v = item.split("=", 1)
         overrides[k.strip()] = _parse_value(v.strip())
     try:
-        return scene.with_overrides(**overrides)
+        return Scene.from_toml(args.scene, **overrides)            # overrides applied before the check
     except SceneError as exc:
-        if not overrides:
+        if not overrides or exc.message.startswith(("cannot read scene file", "not a UTF-8", "invalid TOML")):
             raise
         raise SceneError(exc.message, key=exc.key, source=f"{exc.source} with --set {' '.join(args.set)}") from None
 

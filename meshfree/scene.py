@@ -112,6 +112,22 @@ class _Reader:
         return v
 
 
+def apply_overrides(raw, overrides, source=None):
+    """A copy of the scene tables ``raw`` with ``overrides`` ({dotted path, '__' path or shortcut: value})
+    set; SceneError when a path crosses a value that is not a table."""
+    raw = copy.deepcopy(raw)
+    for key, value in overrides.items():
+        path = OVERRIDE_SHORTCUTS.get(key, key.replace("__", "."))
+        table = raw
+        parts = path.split(".")
+        for p in parts[:-1]:
+            table = table.setdefault(p, {})
+            if not isinstance(table, dict):
+                raise SceneError("override path crosses a non-table", key=path, source=source)
+        table[parts[-1]] = value
+    return raw
+
+
 class Scene:
     """A validated scene. Attributes: ``name, dim, plane, geometry, regions, materials, loads,
     constraints, dynamics, discretization`` (normalised dicts) plus ``raw`` (the input dict) and
@@ -129,7 +145,18 @@ class Scene:
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_toml(cls, path):
+    def from_toml(cls, path, **overrides):
+        """The scene of a TOML file; ``overrides`` (as for :meth:`with_overrides`) are applied to the file's
+        tables before they are checked, so an override can replace a value the file gets wrong."""
+        path = Path(path)
+        raw = cls.read_toml(path)
+        if overrides:
+            raw = apply_overrides(raw, overrides, str(path))
+        return cls(raw, source=path)
+
+    @staticmethod
+    def read_toml(path):
+        """The tables of a TOML scene file, unchecked; SceneError naming the file if it cannot be read."""
         path = Path(path)
         try:
             text = path.read_text(encoding="utf-8")
@@ -139,10 +166,9 @@ class Scene:
             raise SceneError(f"not a UTF-8 text file (byte {exc.start}): a scene is TOML text",
                              source=str(path)) from None
         try:
-            raw = tomllib.loads(text)
+            return tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
             raise SceneError(f"invalid TOML: {exc}", source=str(path)) from None
-        return cls(raw, source=path)
 
     @classmethod
     def from_dict(cls, d, source=None):
@@ -162,17 +188,7 @@ class Scene:
         given with '__' for '.', or shortcuts (spacing, dilation, basis, degree, quadrature_order...)."""
         if not overrides:
             return self
-        raw = copy.deepcopy(self.raw)
-        for key, value in overrides.items():
-            path = OVERRIDE_SHORTCUTS.get(key, key.replace("__", "."))
-            table = raw
-            parts = path.split(".")
-            for p in parts[:-1]:
-                table = table.setdefault(p, {})
-                if not isinstance(table, dict):
-                    raise SceneError("override path crosses a non-table", key=path, source=self.source)
-            table[parts[-1]] = value
-        return Scene(raw, source=self.source)
+        return Scene(apply_overrides(self.raw, overrides, self.source), source=self.source)
 
     # ------------------------------------------------------------------ parsing
     def _parse(self, raw):

@@ -2,6 +2,7 @@
 
 import copy
 import os
+import shutil
 import subprocess
 import sys
 import tomllib
@@ -175,6 +176,14 @@ def test_cli_out_folder_is_checked_before_the_solve_and_never_deletes_foreign_fi
 def test_cli_names_set_overrides_and_rejects_binary_scene_files(tmp_path):
     p = run_cli("solve", "examples/cantilever.toml", "--out", str(tmp_path / "o"), "--set", "spacing=-2")
     _one_line_error(p, "examples/cantilever.toml with --set spacing=-2", "[discretization.spacing]")
+    # --set is applied before the check, so it can repair a value the file gets wrong
+    fixable = tmp_path / "fixable.toml"
+    fixable.write_text((ROOT / "examples" / "cantilever.toml").read_text().replace("spacing = ", "spacing = -", 1))
+    assert run_cli("solve", str(fixable), "--out", str(tmp_path / "o")).returncode == 2
+    p = run_cli("solve", str(fixable), "--out", str(tmp_path / "fixed"), "--set", "spacing=8.0")
+    assert p.returncode == 0, p.stderr
+    shutil.rmtree(tmp_path / "fixed")
+    fixable.unlink()
     f = tmp_path / "binary.toml"
     f.write_bytes(b"name = \"x\"\n\xff\xfe\x00garbage")
     _one_line_error(run_cli("solve", str(f), "--out", str(tmp_path / "o")), str(f), "UTF-8")
