@@ -266,9 +266,13 @@ class Scene:
             names.add(name)
             box = r.get("box")
             if box is None:
-                if self.geometry["kind"] == "gmsh" and name in self.domain.region_names:
-                    self.regions.append({"name": name, "box": None})
-                    continue
+                if self.geometry["kind"] == "gmsh":
+                    if name in self.domain.region_names:
+                        self.regions.append({"name": name, "box": None})
+                        continue
+                    known = ", ".join(map(repr, self.domain.region_names)) or "none"
+                    rd.fail(f"{path}.name", f"no physical group {name!r} of dimension {self.dim} in the gmsh file "
+                            f"(known: {known}); or give the region a box")
                 rd.fail(f"{path}.box", "missing key")
             ok = (isinstance(box, list) and len(box) == self.dim
                   and all(isinstance(b, list) and len(b) == 2 and all(_is_number(x) for x in b) and b[0] < b[1]

@@ -4,6 +4,7 @@ Without the gmsh module the tests are skipped, except in CI (CI=true), where it 
 """
 
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -195,3 +196,18 @@ def test_efgm_patch_test_on_gmsh_scene(rect_geo):
     pts = sc.domain.sample_points(300)
     exact = VectorField(expr, 2, {})(pts, 0.0)
     assert np.max(np.abs(r.displacement(pts) - exact)) < 1e-4 * np.max(np.abs(exact))
+
+
+def test_a_region_missing_from_the_gmsh_file_is_named_with_the_known_ones(tmp_path):
+    """Used to say '[regions[0].box] missing key'; now names the region and the file's physical groups."""
+    import shutil
+    import meshfree
+    ex = Path(__file__).resolve().parents[1] / "examples"
+    shutil.copy(ex / "two_layers.geo", tmp_path / "two_layers.geo")
+    text = (ex / "two_layers.toml").read_text()
+    assert 'name = "soft"' in text
+    (tmp_path / "s.toml").write_text(text.replace('name = "soft"', 'name = "sfot"', 1))
+    with pytest.raises(meshfree.SceneError) as err:
+        meshfree.Scene.from_toml(tmp_path / "s.toml")
+    msg = str(err.value)
+    assert "[regions[0].name] no physical group 'sfot'" in msg and "'soft', 'stiff'" in msg, msg
