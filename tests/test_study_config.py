@@ -131,21 +131,6 @@ def _run_study(study, *args):
     # values that make an invalid scene: named by the configuration keys they come from
     ("kalman", "nu = 0.47 ", "nu = 0.7 ", "key material.nu: Poisson's ratio"),
     ("kalman", "spacing = 0.14285714285714285", "spacing = -0.14", "key plate.nx, plate.ny, plate.spacing:"),
-])
-def test_study_values_the_type_check_cannot_judge_are_named_before_any_work(tmp_path, study, line, new, message):
-    """Each used to run on (NaN blur as no blur, an unknown target as the non-convex one) or fail with a
-    traceback after work had started; now one line naming the file and the key, exit 2, no output."""
-    bad = _edited(tmp_path, line, new, study)
-    out = REPO / "results" / "_quick" / study
-    before = {f: f.stat().st_mtime_ns for f in out.rglob("*")} if out.exists() else {}
-    p = _run_study(study, "--config", str(bad))
-    lines = p.stderr.strip().splitlines()
-    assert p.returncode == 2 and len(lines) == 1 and "Traceback" not in p.stderr, p.stderr
-    assert lines[0].startswith(f"error: {bad}: ") and message in lines[0], lines[0]
-    assert ({f: f.stat().st_mtime_ns for f in out.rglob("*")} if out.exists() else {}) == before
-
-
-@pytest.mark.parametrize("study,line,new,message", [
     ("tradeoff", "quick_spacings = [4.0, 2.0]", "quick_spacings = [-1.0]",
      "key problems.cantilever.quick_spacings must be > 0, got -1.0"),
     ("tradeoff", "[problems.kirsch]", "[problems.foo]", "key problems.foo: unknown problem"),
@@ -169,9 +154,11 @@ def test_study_values_the_type_check_cannot_judge_are_named_before_any_work(tmp_
     ("performance", 'scene = "examples/cantilever.toml"', 'scene = "examples/nonexistent.toml"',
      "key scaling.scene: no such file"),
 ])
-def test_nonsense_values_of_the_other_studies_are_named_before_any_work(tmp_path, study, line, new, message):
-    """Values that pass the kind check but cannot be run (second audit, 2026-12-22): each used to run on
-    silently, fail after the work with a traceback, or name a scene key instead of the configuration's."""
+def test_values_the_kind_check_cannot_judge_are_named_before_any_work(tmp_path, study, line, new, message):
+    """Values that pass the kind check but cannot be run (audits of 2026-12-22): each used to run on
+    silently (NaN blur as no blur, an unknown target as the non-convex one), fail after the work with a
+    traceback, or name a scene key instead of the configuration's; now one line naming the file and the
+    key, exit 2, no output (the performance study's check is called directly: its start-up is slow)."""
     bad = _edited(tmp_path, line, new, study)
     if study == "performance":
         with pytest.raises(configuration.ConfigError) as err:
@@ -179,9 +166,12 @@ def test_nonsense_values_of_the_other_studies_are_named_before_any_work(tmp_path
             check_values(configuration.load(bad, PERF, optional=("problems.efgm_configs.**",)))
         lines = [f"error: {err.value}"]
     else:
+        out = REPO / "results" / "_quick" / study
+        before = {f: f.stat().st_mtime_ns for f in out.rglob("*")} if out.exists() else {}
         p = _run_study(study, "--config", str(bad))
         lines = p.stderr.strip().splitlines()
         assert p.returncode == 2 and len(lines) == 1 and "Traceback" not in p.stderr, p.stderr
+        assert ({f: f.stat().st_mtime_ns for f in out.rglob("*")} if out.exists() else {}) == before
     assert lines[0].startswith(f"error: {bad}: ") and message in lines[0], lines[0]
 
 
