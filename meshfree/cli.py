@@ -25,7 +25,7 @@ import numpy as np
 
 from .errors import NumericalError, SceneError
 from .provenance import provenance
-from .scene import Scene
+from .scene import Scene, apply_overrides
 
 
 @contextlib.contextmanager
@@ -135,11 +135,12 @@ def _scene(args):
             raise SceneError(f"--set expects KEY=VALUE, got {item!r}", key="--set")
         k, v = item.split("=", 1)
         overrides[k.strip()] = _parse_value(v.strip())
-    try:
-        return Scene.from_toml(args.scene, **overrides)            # overrides applied before the check
+    raw = Scene.read_toml(args.scene)
+    if not overrides:
+        return Scene(raw, source=args.scene)
+    try:                                      # overrides applied before the check: they can repair a value
+        return Scene(apply_overrides(raw, overrides, args.scene), source=args.scene)
     except SceneError as exc:
-        if not overrides or exc.message.startswith(("cannot read scene file", "not a UTF-8", "invalid TOML")):
-            raise
         raise SceneError(exc.message, key=exc.key, source=f"{exc.source} with --set {' '.join(args.set)}") from None
 
 

@@ -145,14 +145,9 @@ class Scene:
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_toml(cls, path, **overrides):
-        """The scene of a TOML file; ``overrides`` (as for :meth:`with_overrides`) are applied to the file's
-        tables before they are checked, so an override can replace a value the file gets wrong."""
-        path = Path(path)
-        raw = cls.read_toml(path)
-        if overrides:
-            raw = apply_overrides(raw, overrides, str(path))
-        return cls(raw, source=path)
+    def from_toml(cls, path):
+        """The scene of a TOML file (:meth:`read_toml`, then checked)."""
+        return cls(cls.read_toml(path), source=Path(path))
 
     @staticmethod
     def read_toml(path):

@@ -159,12 +159,13 @@ def _leaves(value, path, shown):
         yield path, shown, value
 
 
-def _scalars(value):
+def _scalars(value, shown):
+    """(shown path, value) of a value, or of every item of a list (nested lists too)."""
     if isinstance(value, list):
-        for v in value:
-            yield from _scalars(v)
+        for i, v in enumerate(value):
+            yield from _scalars(v, f"{shown}[{i}]")
     else:
-        yield value
+        yield shown, value
 
 
 def check_rules(cfg, rules):
@@ -173,7 +174,7 @@ def check_rules(cfg, rules):
     fnmatch per segment, ``**`` at the end), and a pattern also covers the ``quick_`` form of its last
     key. A rule is a name of RULES (applied to a number, or to every number of a list, nested lists
     too), "nonempty" (a non-empty list), or a tuple of the allowed values (a value, or every item of a
-    list). Raises ConfigError naming the file and the first offending key."""
+    list). Raises ConfigError naming the file and the first offending key (and list item)."""
     source = getattr(cfg, "source", "configuration")
     for path, shown, value in _leaves(cfg, "", ""):
         head, _, last = path.rpartition(".")
@@ -186,15 +187,15 @@ def check_rules(cfg, rules):
                     if path == plain and isinstance(value, list) and not value:
                         raise ConfigError(f"{source}: key {shown} must not be empty")
                 elif isinstance(rule, tuple):
-                    for v in _scalars(value):
+                    for where, v in _scalars(value, shown):
                         if v not in rule:
-                            raise ConfigError(f"{source}: key {shown} must be one of {', '.join(map(repr, rule))}"
+                            raise ConfigError(f"{source}: key {where} must be one of {', '.join(map(repr, rule))}"
                                               f", got {v!r}")
                 else:
                     test, what = RULES[rule]
-                    for v in _scalars(value):
+                    for where, v in _scalars(value, shown):
                         if not (isinstance(v, (int, float)) and not isinstance(v, bool) and test(v)):
-                            raise ConfigError(f"{source}: key {shown} must be {what}, got {v!r}")
+                            raise ConfigError(f"{source}: key {where} must be {what}, got {v!r}")
 
 
 def choice(table, key, choices):

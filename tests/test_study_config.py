@@ -132,7 +132,7 @@ def _run_study(study, *args):
     ("kalman", "nu = 0.47 ", "nu = 0.7 ", "key material.nu: Poisson's ratio"),
     ("kalman", "spacing = 0.14285714285714285", "spacing = -0.14", "key plate.nx, plate.ny, plate.spacing:"),
     ("tradeoff", "quick_spacings = [4.0, 2.0]", "quick_spacings = [-1.0]",
-     "key problems.cantilever.quick_spacings must be > 0, got -1.0"),
+     "key problems.cantilever.quick_spacings[0] must be > 0, got -1.0"),
     ("tradeoff", "[problems.kirsch]", "[problems.foo]", "key problems.foo: unknown problem"),
     ("tradeoff", "ri = 1.0\nro = 2.0\np = 10.0\nE = 1000.0\nnu = 0.3\nspacings = [0.4",
      "ri = 3.0\nro = 2.0\np = 10.0\nE = 1000.0\nnu = 0.3\nspacings = [0.4", "key problems.annulus.ri must be below"),

@@ -112,13 +112,15 @@ RULES = {"cantilever.spacing": "positive", "cantilever.error_cell": "positive", 
          "irregularity.jitter": "nonnegative", "irregularity.seeds": "count", "irregularity.grading": "positive",
          "irregularity.hole_radius": "nonnegative", "scale_offset.scales": "positive",
          "scale_offset.patch_spacing": "positive", "snake_tau.tau": ["nonempty", "positive"],
-         "snake_tau.target": ("circle", "shifted", "ellipse", "nonconvex"), "snake_tau.deformation": "nonnegative",
+         "snake_tau.deformation": "nonnegative",
          "snake_tau.comfortable": "positive", "kalman.q_factors": "positive", "kalman.seeds": "count"}
 
 
 def check_values(raw):
-    """RULES, and each sweep's metric one of the columns the shipped configuration names for it."""
-    configuration.check_rules(raw, RULES)
+    """RULES, the snake's target one of the snake study's, and each sweep's metric one of the columns the
+    shipped configuration names for it."""
+    from studies.snake.study import TARGETS
+    configuration.check_rules(raw, {**RULES, "snake_tau.target": TARGETS})
     shipped = tomllib.loads((HERE / "config.toml").read_text())
     for sweep, table in raw.items():
         if isinstance(table, dict) and "metric" in table and sweep in shipped:

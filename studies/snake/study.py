@@ -286,20 +286,8 @@ def write_readme(df, out, quick, noise_ref):
 
 
 TARGETS = ("circle", "shifted", "ellipse", "nonconvex")
-
-
-def check_values(cfg):
-    """Values the type check of the configuration cannot judge: target names, a non-negative blur and a
-    positive GVF mu (ConfigError naming the file and key)."""
-    for key in ("names", "quick_names"):
-        for i, name in enumerate(cfg["targets"].get(key, [])):
-            if name not in TARGETS:
-                raise configuration.ConfigError(f"{cfg.source}: key targets.{key}[{i}] must be one of "
-                                                f"{', '.join(map(repr, TARGETS))}, got {name!r}")
-    for table, key, ok, what in (("image", "blur_sigma", lambda v: v >= 0, ">= 0"),
-                                 ("gvf", "mu", lambda v: v > 0, "> 0")):
-        if not ok(cfg[table][key]):
-            raise configuration.ConfigError(f"{cfg.source}: key {table}.{key} must be {what}, got {cfg[table][key]!r}")
+# values the kind check of the configuration cannot judge (studies.config.check_rules)
+RULES = {"targets.names": TARGETS, "image.blur_sigma": "nonnegative", "gvf.mu": "positive"}
 
 
 @configuration.command
@@ -309,7 +297,7 @@ def main(argv=None):
     parser.add_argument("--config", default=str(HERE / "config.toml"))
     args = parser.parse_args(argv)
     cfg = configuration.load(args.config, HERE / "config.toml")
-    check_values(cfg)
+    configuration.check_rules(cfg, RULES)
     out = results_dir("snake", args.quick)
     df, times, keep = evaluate(cfg, args.quick)
     df["noise_db"] = df["noise_db"].astype(str)
