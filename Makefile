@@ -6,7 +6,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 DEB_PACKAGES := python3-dolfinx python3-gmsh python3-meshio python3-scipy python3-pandas \
   python3-matplotlib python3-pytest python3-venv python3-tqdm libopenblas0-pthread \
-  python3-mpmath python3-skimage python3-markdown
+  python3-mpmath python3-skimage python3-markdown python3-wheel
 STAMP := $(VENV)/.installed
 
 .PHONY: install test reproduce bench clean-venv test-debian13 study-fiber
