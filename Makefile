@@ -9,7 +9,7 @@ DEB_PACKAGES := python3-dolfinx python3-gmsh python3-meshio python3-scipy python
   python3-mpmath python3-skimage python3-markdown python3-wheel
 STAMP := $(VENV)/.installed
 
-.PHONY: install test reproduce bench clean-venv test-debian13 study-fiber
+.PHONY: install test reproduce bench clean-venv test-fresh test-debian12 test-debian13 study-fiber
 
 install: $(STAMP)
 
@@ -35,6 +35,15 @@ bench: install
 clean-venv:
 	rm -rf $(VENV)
 
-# FEM test subset on Debian 13 (dolfinx 0.9, numpy 2) in a debootstrap chroot (as root; ~3 GB).
+# `make test` from a clean clone of the committed HEAD in a fresh minimal Debian root (as root;
+# debootstrap, ~3 GB per release in /var/tmp/mfbench-RELEASE): RELEASE=bookworm|trixie.
+# FRESH_ARGS adds options of scripts/fresh_debian.sh: --reproduce [--quick], --ref REF, --reuse.
+test-fresh:
+	@test -n "$(RELEASE)" || { echo "usage: make test-fresh RELEASE=bookworm|trixie" >&2; exit 2; }
+	bash scripts/fresh_debian.sh $(FRESH_ARGS) $(RELEASE)
+
+test-debian12:
+	bash scripts/fresh_debian.sh $(FRESH_ARGS) bookworm
+
 test-debian13:
-	bash scripts/debian13.sh
+	bash scripts/fresh_debian.sh $(FRESH_ARGS) trixie
