@@ -52,11 +52,22 @@ def cpu():
     return {"model": model, "simd": [f for f in ("fma", "avx2", "avx512f") if f in flags]}
 
 
+def os_release():
+    """The operating system's release from os-release(5): {"pretty_name", "version_id"} (None where absent).
+    The Debian release sets the versions of numpy, SciPy, PETSc and dolfinx (Debian 12 and 13 ship
+    different ones), which can change the last digits of the tables."""
+    try:
+        fields = platform.freedesktop_os_release()
+    except OSError:                                   # neither /etc/os-release nor /usr/lib/os-release
+        fields = {}
+    return {"pretty_name": fields.get("PRETTY_NAME"), "version_id": fields.get("VERSION_ID")}
+
+
 def provenance(seed=None, scene=None, parameters=None, timestamp=True):
     """Dict with commit, versions, machine, seed and parameters (JSON-serialisable)."""
     rec = {"commit": git_commit(), "versions": package_versions(),
            "machine": {"node": platform.node(), "platform": platform.platform(), "processor": platform.machine(),
-                       "cpus": os.cpu_count(), "cpu": cpu()},
+                       "cpus": os.cpu_count(), "cpu": cpu(), "os": os_release()},
            "seed": seed}
     if scene is not None:
         rec["scene"] = scene
