@@ -21,6 +21,10 @@ _FUNCTIONS = {
     "arcsin": np.arcsin, "arccos": np.arccos, "sinh": np.sinh, "cosh": np.cosh, "tanh": np.tanh,
     "minimum": np.minimum, "maximum": np.maximum, "where": np.where,
 }
+# the number of arguments each function takes (NumPy's ufuncs also accept an ``out`` array, which would
+# let an expression overwrite the coordinates)
+_ARITY = {name: 1 for name in _FUNCTIONS}
+_ARITY.update(arctan2=2, atan2=2, minimum=2, maximum=2, where=3)
 _CONSTANTS = {"pi": math.pi, "e": math.e}
 _VARIABLES = ("x", "y", "z", "t")
 _BINARY = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,
@@ -28,6 +32,7 @@ _BINARY = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,
 _UNARY = {ast.UAdd: operator.pos, ast.USub: operator.neg}
 _COMPARE = {ast.Lt: operator.lt, ast.LtE: operator.le, ast.Gt: operator.gt, ast.GtE: operator.ge}
 _MAX_LENGTH = 2000
+_MAX_DEPTH = 100          # nesting of operators and calls (Python's parser and evaluator recurse)
 
 
 class Expression:
@@ -42,20 +47,26 @@ class Expression:
         if len(text) > _MAX_LENGTH:
             raise ExpressionError("expression too long", key=key, source=source)
         self.text = text
+        self._shown = repr(text) if len(text) <= 60 else repr(text[:57]) + "..."
         self.constants = dict(_CONSTANTS, **(constants or {}))
+        self._key, self._source = key, source
         try:
             tree = ast.parse(text.strip(), mode="eval")
         except SyntaxError as exc:
-            raise ExpressionError(f"cannot parse expression {text!r}: {exc.msg}", key=key, source=source) from None
+            raise ExpressionError(f"cannot parse expression {self._shown}: {exc.msg}", key=key, source=source) from None
+        except (RecursionError, MemoryError):
+            self._fail(f"nested more than {_MAX_DEPTH} levels deep")
         self._tree = tree.body
-        self._key, self._source = key, source
         self._check(self._tree)
 
     def _fail(self, what):
-        raise ExpressionError(f"unsafe or unsupported expression {self.text!r}: {what}",
+        raise ExpressionError(f"unsafe or unsupported expression {self._shown}: {what}",
                               key=self._key, source=self._source)
 
-    def _check(self, node):
+    def _check(self, node, depth=0):
+        if depth > _MAX_DEPTH:
+            self._fail(f"nested more than {_MAX_DEPTH} levels deep")
+        depth += 1
         if isinstance(node, ast.Constant):
             if isinstance(node.value, bool) or not isinstance(node.value, (int, float)):
                 self._fail(f"literal {node.value!r} is not a number")
@@ -65,51 +76,55 @@ class Expression:
         elif isinstance(node, ast.BinOp):
             if type(node.op) not in _BINARY:
                 self._fail(f"operator {type(node.op).__name__} not allowed")
-            self._check(node.left)
-            self._check(node.right)
+            self._check(node.left, depth)
+            self._check(node.right, depth)
         elif isinstance(node, ast.UnaryOp):
             if type(node.op) not in _UNARY:
                 self._fail(f"operator {type(node.op).__name__} not allowed")
-            self._check(node.operand)
+            self._check(node.operand, depth)
         elif isinstance(node, ast.Compare):
             if len(node.ops) != 1 or type(node.ops[0]) not in _COMPARE:
                 self._fail("only single <, <=, >, >= comparisons are allowed")
-            self._check(node.left)
-            self._check(node.comparators[0])
+            self._check(node.left, depth)
+            self._check(node.comparators[0], depth)
         elif isinstance(node, ast.Call):
             if not isinstance(node.func, ast.Name) or node.func.id not in _FUNCTIONS:
                 self._fail("only calls of the math functions " + ", ".join(sorted(_FUNCTIONS)) + " are allowed")
             if node.keywords:
                 self._fail("keyword arguments are not allowed")
+            if len(node.args) != _ARITY[node.func.id] or any(isinstance(a, ast.Starred) for a in node.args):
+                self._fail(f"{node.func.id}() takes {_ARITY[node.func.id]} argument(s), got {len(node.args)}")
             for arg in node.args:
-                self._check(arg)
+                self._check(arg, depth)
         else:
             self._fail(f"{type(node).__name__} is not allowed")
 
     def _eval(self, node, env):
+        # every value is a NumPy float64 (array or scalar), so overflow, division by zero and complex powers
+        # give inf / nan (caught by the finiteness check of __call__) instead of Python exceptions
         if isinstance(node, ast.Constant):
-            return float(node.value)
+            return np.float64(node.value)
         if isinstance(node, ast.Name):
-            return env[node.id] if node.id in env else self.constants[node.id]
+            return env[node.id] if node.id in env else np.float64(self.constants[node.id])
         if isinstance(node, ast.BinOp):
             return _BINARY[type(node.op)](self._eval(node.left, env), self._eval(node.right, env))
         if isinstance(node, ast.UnaryOp):
             return _UNARY[type(node.op)](self._eval(node.operand, env))
         if isinstance(node, ast.Compare):
-            return _COMPARE[type(node.ops[0])](self._eval(node.left, env),
-                                               self._eval(node.comparators[0], env)).astype(float)
+            return np.asarray(_COMPARE[type(node.ops[0])](self._eval(node.left, env),
+                                                          self._eval(node.comparators[0], env)), dtype=float)
         return _FUNCTIONS[node.func.id](*[self._eval(a, env) for a in node.args])
 
     def __call__(self, points, t=0.0):
         points = np.asarray(points, dtype=float)
         n = points.shape[0]
-        env = {"t": float(t)}
-        for k, name in enumerate("xyz"):
-            env[name] = points[:, k] if k < points.shape[1] else np.zeros(n)
+        env = {"t": np.float64(t)}
+        for k, name in enumerate("xyz"):       # copies: no evaluation can write into the caller's points
+            env[name] = points[:, k].copy() if k < points.shape[1] else np.zeros(n)
         with np.errstate(all="ignore"):
             out = np.broadcast_to(np.asarray(self._eval(self._tree, env), dtype=float), (n,)).copy()
         if not np.all(np.isfinite(out)):
-            raise ExpressionError(f"expression {self.text!r} is not finite at some points",
+            raise ExpressionError(f"expression {self._shown} is not finite at some points",
                                   key=self._key, source=self._source)
         return out
 
