@@ -49,6 +49,18 @@ OVERRIDE_SHORTCUTS = {
 # system the studies use, and far enough below the float limit (1.8e308) that stiffness and penalty
 # products stay finite (E = 1e308 overflowed K to inf and broke the FEM form compilation).
 MAX_MODULUS = 1e100
+# Smallest: the mirror image of MAX_MODULUS. E = 1e-300 gave displacements of inf (exit 0), and a modulus
+# as small as 5e-324 is a subnormal whose stiffness matrix is numerically zero.
+MIN_MODULUS = 1e-100
+# Lengths (sizes, radii, spacing) lie in [MIN_LENGTH, MAX_LENGTH]: squared and cubed lengths (areas, volumes,
+# moment matrices) stay normal floats. A rectangle of size 1e-300 crashed the node grid.
+MIN_LENGTH, MAX_LENGTH = 1e-50, 1e50
+# A node grid finer than this many nodes (extent / spacing per direction) is refused before it is built:
+# 1e7 nodes is ten times the largest 2D benchmark and needs ~50 GB at the default dilation.
+MAX_GRID_NODES = 10_000_000
+# The support radius search grows the radius by growth_factor at most this many times (it used to accept
+# 1e9 steps, which with growth_factor 1 + 1e-10 never ended).
+MAX_GROWTH_STEPS = 100
 
 
 def _is_number(v):
@@ -114,17 +126,26 @@ class _Reader:
 
 def apply_overrides(raw, overrides, source=None):
     """A copy of the scene tables ``raw`` with ``overrides`` ({dotted path, '__' path or shortcut: value})
-    set; SceneError when a path crosses a value that is not a table."""
+    set; a whole-number part indexes an array of tables (``materials.0.nu``). SceneError when a path
+    crosses a value that is not a table or an index that is not in the array."""
     raw = copy.deepcopy(raw)
     for key, value in overrides.items():
         path = OVERRIDE_SHORTCUTS.get(key, key.replace("__", "."))
         table = raw
         parts = path.split(".")
-        for p in parts[:-1]:
-            table = table.setdefault(p, {})
-            if not isinstance(table, dict):
-                raise SceneError("override path crosses a non-table", key=path, source=source)
-        table[parts[-1]] = value
+        for depth, p in enumerate(parts):
+            last = depth == len(parts) - 1
+            if isinstance(table, list):             # materials.0.nu: an item of an array of tables
+                if not p.isdigit() or int(p) >= len(table):
+                    raise SceneError(f"override path: {p!r} is not an index of this array (0..{len(table) - 1})",
+                                     key=path, source=source)
+                p = int(p)
+            elif not isinstance(table, dict):
+                raise SceneError("override path crosses a value that is not a table", key=path, source=source)
+            if last:
+                table[p] = value
+            else:
+                table = table.setdefault(p, {}) if isinstance(table, dict) else table[p]
     return raw
 
 
@@ -164,6 +185,8 @@ class Scene:
             return tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
             raise SceneError(f"invalid TOML: {exc}", source=str(path)) from None
+        except RecursionError:            # tomllib recurses once per nested array or inline table
+            raise SceneError("invalid TOML: arrays or tables nested too deeply", source=str(path)) from None
 
     @classmethod
     def from_dict(cls, d, source=None):
@@ -234,6 +257,12 @@ class Scene:
                 rd.fail(f"geometry.{key}", f"must have {self.dim} components")
         if "size" in geo and min(geo["size"]) <= 0:
             rd.fail("geometry.size", "all sizes must be positive")
+        for key in ("size", "inner_radius", "outer_radius"):
+            for v in np.atleast_1d(geo.get(key, [])):
+                self._check_length(rd, f"geometry.{key}", float(v))
+        for key in ("origin", "center"):
+            if key in geo and max(abs(float(v)) for v in geo[key]) > MAX_LENGTH:
+                rd.fail(f"geometry.{key}", f"coordinates must be at most {MAX_LENGTH:g} in magnitude")
         if "inner_radius" in geo and geo["inner_radius"] >= geo["outer_radius"]:
             rd.fail("geometry.inner_radius", "must be smaller than outer_radius")
         if kind == "gmsh":
@@ -320,18 +349,17 @@ class Scene:
             if model == "isotropic":
                 rd.no_unknown(m, {"region", "model", "E", "nu", "density"}, path)
                 spec["E"] = rd.get(m, "E", path, "number", required=True)
-                if not 0 < spec["E"] <= MAX_MODULUS:
-                    rd.fail(f"{path}.E", f"must be > 0 and <= {MAX_MODULUS:g}, got {spec['E']}")
+                self._check_modulus(rd, f"{path}.E", spec["E"])
             else:
                 allowed = {"region", "model", "E_fiber", "E_cross", "nu", "density", "shear_modulus"}
                 allowed |= {"fiber_angle"} if self.dim == 2 else {"fiber"}
                 rd.no_unknown(m, allowed, path)
                 for key in ("E_fiber", "E_cross"):
                     spec[key] = rd.get(m, key, path, "number", required=True)
-                    if not 0 < spec[key] <= MAX_MODULUS:
-                        rd.fail(f"{path}.{key}", f"must be > 0 and <= {MAX_MODULUS:g}, got {spec[key]}")
+                    self._check_modulus(rd, f"{path}.{key}", spec[key])
                 g = rd.get(m, "shear_modulus", path, "positive")
                 if g is not None:
+                    self._check_modulus(rd, f"{path}.shear_modulus", g)
                     spec["shear_modulus"] = g
                 key = "fiber_angle" if self.dim == 2 else "fiber"
                 if key not in m:
@@ -356,6 +384,16 @@ class Scene:
             covered = k < len(self.regions) or self._covers_all
             if covered and name not in self.materials:
                 rd.fail("materials", f"region {name!r} has no material")
+
+    @staticmethod
+    def _check_modulus(rd, key, value):
+        if not MIN_MODULUS <= value <= MAX_MODULUS:
+            rd.fail(key, f"must lie in [{MIN_MODULUS:g}, {MAX_MODULUS:g}], got {value!r}")
+
+    @staticmethod
+    def _check_length(rd, key, value, what="length"):
+        if not MIN_LENGTH <= abs(value) <= MAX_LENGTH:
+            rd.fail(key, f"{what} must lie in [{MIN_LENGTH:g}, {MAX_LENGTH:g}] in magnitude, got {value!r}")
 
     def _boundary(self, rd, table, path):
         b = rd.get(table, "boundary", path, "string", required=True)
@@ -444,6 +482,12 @@ class Scene:
         spacing = rd.get(d, "spacing", "discretization", "number", required=True)
         if spacing <= 0:
             rd.fail("discretization.spacing", f"must be > 0, got {spacing}")
+        self._check_length(rd, "discretization.spacing", spacing, "the spacing")
+        lo, hi = self.domain.bbox
+        estimate = float(np.prod(np.maximum(np.asarray(hi, float) - np.asarray(lo, float), 0.0) / spacing + 1.0))
+        if self.geometry["kind"] != "gmsh" and isinstance(d.get("nodes", "grid"), str) and estimate > MAX_GRID_NODES:
+            rd.fail("discretization.spacing", f"{spacing!r} gives about {estimate:.3g} grid nodes (more than "
+                    f"{MAX_GRID_NODES:.0e}): far more than this machine can solve; raise the spacing")
         nodes = d.get("nodes", "grid")
         if isinstance(nodes, str):
             if nodes not in ("grid", "jittered"):
@@ -485,6 +529,8 @@ class Scene:
         efgm["min_neighbours"] = rd.get(e, "min_neighbours", ep, "natural", default=0)
         efgm["condition_limit"] = rd.get(e, "condition_limit", ep, "positive", default=1e10)
         efgm["max_growth_steps"] = rd.get(e, "max_growth_steps", ep, "natural", default=12)
+        if efgm["max_growth_steps"] > MAX_GROWTH_STEPS:
+            rd.fail(f"{ep}.max_growth_steps", f"must be at most {MAX_GROWTH_STEPS}, got {efgm['max_growth_steps']}")
         efgm["growth_factor"] = rd.get(e, "growth_factor", ep, "positive", default=1.2)
         if efgm["growth_factor"] <= 1:
             rd.fail(f"{ep}.growth_factor", "must be > 1")

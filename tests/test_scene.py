@@ -211,7 +211,7 @@ def test_cli_names_a_static_scene_without_constraints_and_running_out_of_memory(
     code = ("import resource, sys; resource.setrlimit(resource.RLIMIT_AS, (1500 << 20, 1500 << 20)); "
             "from meshfree.cli import main; sys.exit(main(sys.argv[1:]))")
     p = subprocess.run([sys.executable, "-c", code, "solve", "examples/cantilever.toml", "--out", str(tmp_path / "o"),
-                        "--set", "spacing=0.001"], capture_output=True, text=True, cwd=ROOT, timeout=300)
+                        "--set", "spacing=0.02"], capture_output=True, text=True, cwd=ROOT, timeout=300)
     lines = p.stderr.strip().splitlines()
     assert p.returncode == 3 and len(lines) == 1 and lines[0].startswith("out of memory"), p.stderr
     assert sorted(x.name for x in tmp_path.iterdir()) == ["free.toml"]
