@@ -25,6 +25,10 @@ Only linear simplices (triangles in 2D, tetrahedra in 3D) are accepted. Every pr
 
 import itertools
 import math
+import os
+import re
+import resource
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -118,29 +122,150 @@ def _fail_file(path, message, source):
     raise SceneError(f"{message} ({path})", key="geometry.file", source=source)
 
 
+# A scene is data: loading one must not run anything. A .geo file is a program in gmsh's language, which can
+# reach the system and the file system; these commands are refused before gmsh sees the file (a deny list of
+# gmsh's commands and option categories that run programs, write, rename or delete files, or talk to other
+# processes; everything else in the language only builds geometry and meshes).
+GEO_FORBIDDEN = frozenset({
+    "System", "SystemCall", "NonBlockingSystemCall", "Shell", "OnelabRun", "OnelabAction",
+    "SendToServer", "CreateDir", "DeleteFile", "RenameFile", "Save", "Print", "Sleep", "SetEnv", "Plugin",
+    "Solver",
+})
+# commands that read another file: allowed only for a literal path inside the scene file's folder
+GEO_READERS = {"Include": (".geo",), "Merge": (".geo", ".msh", ".step", ".stp", ".brep", ".iges", ".igs", ".stl"),
+               "MergeWithBoundingBox": (".geo", ".msh", ".step", ".stp", ".brep", ".iges", ".igs", ".stl"),
+               "ShapeFromFile": (".step", ".stp", ".brep", ".iges", ".igs", ".stl")}
+_GEO_TOKENS = re.compile(r'(?P<comment>//[^\n]*|/\*.*?\*/)|(?P<string>"(?:\\.|[^"\\\n])*")|(?P<name>[A-Za-z_]\w*)'
+                         r'|(?P<redirect>>>?)|(?P<open>\()|(?P<close>\))|(?P<nl>\n)|(?P<other>.)', re.S)
+# the child that meshes a .geo file gets at most this much time and address space (a 'For i In {1:1e15}' loop
+# or a mesh size of 1e-5 used to hang the solve); MFBENCH_GMSH_TIMEOUT / MFBENCH_GMSH_MEMORY_MB override them
+GMSH_TIMEOUT_S = 600.0
+GMSH_MEMORY_MB = 8192
+
+
+def _geo_tokens(text):
+    """(kind, value, line) of a .geo text without comments and white space."""
+    line = 1
+    for m in _GEO_TOKENS.finditer(text):
+        kind, value = m.lastgroup, m.group()
+        if kind not in ("comment", "nl") and not (kind == "other" and value.isspace()):
+            yield kind, value, line
+        line += value.count("\n")
+
+
+def check_geo_file(path, folder=None, source=None, _seen=None):
+    """SceneError (key geometry.file, naming the file and line) if the .geo file at ``path``, or a file it
+    includes, uses a command of GEO_FORBIDDEN, writes a Printf to a file, or reads a file (Include, Merge,
+    ShapeFromFile) other than a literal path inside ``folder`` (default: the file's own folder); also if a
+    gmsh option file (``FILE.opt``, which gmsh reads with FILE) lies beside one of them."""
+    path = Path(path).resolve()
+    folder = Path(folder).resolve() if folder is not None else path.parent
+    seen = set() if _seen is None else _seen
+    if path in seen:
+        return
+    seen.add(path)
+    if Path(str(path) + ".opt").exists():
+        _fail_file(path, f"a gmsh option file {path.name}.opt lies beside it, which gmsh would run with it; "
+                   "remove it", source)
+    try:
+        text = path.read_text(encoding="utf-8", errors="replace")
+    except OSError as exc:
+        _fail_file(path, f"cannot read the file: {exc.strerror}", source)
+    tokens = list(_geo_tokens(text))
+    for i, (kind, value, line) in enumerate(tokens):
+        where = f"{path.name}, line {line}"
+        if kind != "name":
+            continue
+        if value in GEO_FORBIDDEN:
+            _fail_file(path, f"{where}: gmsh command or option '{value}' can reach the system or the file system; a "
+                       "scene file may not run commands", source)
+        if value == "Printf":                             # Printf("...", ...) > "file" writes a file
+            depth, j = 0, i + 1
+            while j < len(tokens):
+                depth += {"open": 1, "close": -1}.get(tokens[j][0], 0)
+                if depth == 0 and tokens[j][0] == "close":
+                    break
+                j += 1
+            if j + 1 < len(tokens) and tokens[j + 1][0] == "redirect":
+                _fail_file(path, f"{where}: Printf to a file; a scene file may not write files", source)
+        if value in GEO_READERS:
+            nxt = tokens[i + 1] if i + 1 < len(tokens) else None
+            after = tokens[i + 2] if i + 2 < len(tokens) else None
+            if nxt is None or nxt[0] != "string" or (after is not None and after[0] in ("name", "open")):
+                _fail_file(path, f"{where}: {value} needs a literal file name (\"file.geo\")", source)
+            target = (path.parent / nxt[1][1:-1]).resolve()
+            if folder != target.parent and folder not in target.parents:
+                _fail_file(path, f"{where}: {value} of {nxt[1]} reaches outside the scene's folder {folder}", source)
+            if target.suffix.lower() not in GEO_READERS[value]:
+                _fail_file(path, f"{where}: {value} of {nxt[1]}: only {', '.join(GEO_READERS[value])} files", source)
+            if not target.is_file():
+                _fail_file(path, f"{where}: {value} of {nxt[1]}: file not found", source)
+            if target.suffix.lower() == ".geo":
+                check_geo_file(target, folder, source, seen)
+            elif Path(str(target) + ".opt").exists():
+                _fail_file(target, f"a gmsh option file {target.name}.opt lies beside it; remove it", source)
+
+
+def _limits():
+    timeout = float(os.environ.get("MFBENCH_GMSH_TIMEOUT", GMSH_TIMEOUT_S))
+    memory = int(float(os.environ.get("MFBENCH_GMSH_MEMORY_MB", GMSH_MEMORY_MB)))
+    return timeout, memory
+
+
 def _geo_to_msh(src, dst, dim, source=None):
     src = Path(src).resolve()          # the child runs in the file's folder (its includes are relative to it)
-    proc = subprocess.run([sys.executable, "-c", _GEO_TO_MSH, str(src), str(dst), str(int(dim))],
-                          capture_output=True, text=True, cwd=str(Path(src).parent))
+    check_geo_file(src, source=source)
+    timeout, memory = _limits()
+
+    def limit_memory():                # in the child, before gmsh starts: a failed allocation ends the child
+        resource.setrlimit(resource.RLIMIT_AS, (memory << 20, memory << 20))
+
+    try:
+        proc = subprocess.run([sys.executable, "-c", _GEO_TO_MSH, str(src), str(dst), str(int(dim))],
+                              capture_output=True, text=True, cwd=str(Path(src).parent), timeout=timeout,
+                              preexec_fn=limit_memory, stdin=subprocess.DEVNULL)
+    except subprocess.TimeoutExpired:
+        _fail_file(src, f"gmsh did not finish meshing the file in {timeout:g} s (an endless loop, or a mesh size "
+                   "far too small?; MFBENCH_GMSH_TIMEOUT sets the limit)", source)
     if proc.returncode != 0 or not Path(dst).is_file():
         lines = [ln for ln in (proc.stderr or "").strip().splitlines() if ln.strip()]
-        _fail_file(src, f"gmsh cannot read or mesh the file: {lines[-1] if lines else 'unknown error'}", source)
+        last = lines[-1] if lines else "unknown error"
+        if proc.returncode < 0 or any(w in last for w in ("MemoryError", "bad_alloc", "std::bad_alloc")):
+            last = (f"the gmsh child ended ({last if lines else f'signal {-proc.returncode}'}); it may have hit its "
+                    f"{memory} MB memory limit (MFBENCH_GMSH_MEMORY_MB sets it): a mesh size far too small?")
+        _fail_file(src, f"gmsh cannot read or mesh the file: {last[:300]}", source)
+
+
+def _check_msh(path, source):
+    """SceneError unless ``path`` starts like a gmsh mesh file ($MeshFormat): gmsh would parse any other
+    text it is given, a .geo program included."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(64).lstrip()
+    except OSError as exc:
+        _fail_file(path, f"cannot read the file: {exc.strerror}", source)
+    if not head.startswith(b"$MeshFormat"):
+        _fail_file(path, "not a gmsh mesh file (it does not start with $MeshFormat)", source)
 
 
 @contextmanager
 def open_gmsh_file(path, dim, source=None):
-    """A gmsh session whose current model holds the mesh of a .geo file (meshed in a child process
-    with the sizes of the file, one thread) or of a .msh file, with its physical groups."""
+    """A gmsh session whose current model holds the mesh of a .geo file (checked by :func:`check_geo_file`,
+    then meshed in a child process with the sizes of the file, one thread, bounded in time and memory) or of
+    a .msh file (checked to be one, and read from a private copy, so that no option file beside it is read),
+    with its physical groups."""
     path = Path(path)
     if not path.is_file():
         _fail_file(path, "file not found", source)
     if path.suffix not in (".geo", ".msh"):
         _fail_file(path, "must be a .geo or .msh file", source)
     with tempfile.TemporaryDirectory(prefix="mfbench-gmsh-") as tmp:
-        msh = path
+        msh = Path(tmp) / (path.stem + ".msh")
         if path.suffix == ".geo":
-            msh = Path(tmp) / (path.stem + ".msh")
             _geo_to_msh(path, msh, dim, source)
+        else:
+            _check_msh(path, source)
+            shutil.copyfile(path, msh)
         with gmsh_session("gmsh_file") as gmsh:
             try:
                 gmsh.open(str(msh))
