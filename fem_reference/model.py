@@ -27,6 +27,8 @@ import scipy.sparse as sp
 import ufl
 
 from meshfree.efgm import solve_linear, stiffness_at
+from meshfree.rigid_body import check_rigid_body_modes
+from meshfree.trust import solve_warnings
 from meshfree.errors import SceneError
 from meshfree.materials import n_voigt
 from meshfree.results import PhaseTimer, Result, peak_rss_mb
@@ -404,6 +406,9 @@ def solve(scene, **overrides):
     model = discretize(scene)
     timer = model.timer
     with timer.phase("solve"):
+        D = model.dirichlet_dofs                     # strong Dirichlet dofs act as constraint rows
+        check_rigid_body_modes(model.K + model.Kb, model.nodes,
+                               sp.csr_matrix((np.ones(len(D)), (np.arange(len(D)), D)), shape=(len(D), model.dofs)))
         A, b = model.system()
         ran = {}
         U, _ = solve_linear(A, b, None, None, model.scene.solver["method"], model.scene.solver["tolerance"],
@@ -413,6 +418,7 @@ def solve(scene, **overrides):
         stats["solution_norm"] = float(np.linalg.norm(U))
         stats["solver"] = ran
         stats["peak_rss_mb"] = peak_rss_mb()
+        stats["warnings"] = solve_warnings(model.scene, "fem")
     return Result(model, U, stats)
 
 

@@ -19,6 +19,8 @@ from .errors import NumericalError, SceneError, SingularMomentError
 from .materials import n_voigt
 from .quadrature import background_cells, cell_gauss, grid_cells, piecewise_edges
 from .results import PhaseTimer, Result, peak_rss_mb
+from .rigid_body import check_rigid_body_modes, rigid_body_modes
+from .trust import solve_warnings
 
 
 # ----------------------------------------------------------------------------- operators
@@ -1138,25 +1140,6 @@ CG_STALL_WINDOW = 200
 CG_STALL_FACTOR = 2.0
 
 
-def rigid_body_modes(nodes):
-    """Rigid-body modes in node-major dof layout: (n_modes, n_nodes * dim), 3 in 2D, 6 in 3D.
-
-    Valid for EFGM parameters too, because the MLS shape functions reproduce linear fields exactly."""
-    nodes = np.asarray(nodes, dtype=float)
-    n, dim = nodes.shape
-    x = nodes - nodes.mean(axis=0)
-    modes = []
-    for k in range(dim):
-        m = np.zeros((n, dim))
-        m[:, k] = 1.0
-        modes.append(m)
-    for i, j in ((0, 1), (1, 2), (2, 0))[: 1 if dim == 2 else 3]:
-        m = np.zeros((n, dim))
-        m[:, i], m[:, j] = -x[:, j], x[:, i]
-        modes.append(m)
-    return np.array([m.reshape(-1) for m in modes])
-
-
 def _petsc_solve(S, rhs, configure, accept=lambda reason: reason >= 0, report=None, inspect=None):
     """Solve S x = rhs with a PETSc KSP set up by ``configure(ksp, M, PETSc)``; petsc4py is imported
     here, only when needed. Returns None when petsc4py is unavailable, PETSc fails, or ``accept`` rejects
@@ -1608,12 +1591,17 @@ def solve(scene, **overrides):
     model = discretize(scene)
     timer = model.timer
     with timer.phase("solve"), model.system_in_place() as (A, b):
+        check_rigid_body_modes(A, model.nodes, model.G)
         ran = {}
         soft = {} if model.scene.solver["zero_energy_ratio"] > 0 else None
         U, lam = solve_linear(A, b, model.G, model.g, model.scene.solver["method"], model.scene.solver["tolerance"],
                               nodes=model.nodes, info=ran, definite=True, definite_small=has_nitsche(model.scene),
                               soft_mode=soft)
     with timer.phase("solve"):                         # K is itself again
+        if soft is not None and "vector" in soft and soft["vector"] is None:
+            raise NumericalError("the zero-energy check failed: the inverse iteration for the softest mode over- "
+                                 "or underflowed (moduli and loads near the float limits?); set "
+                                 "solver.zero_energy_ratio = 0 to skip the check")
         ratio = check_zero_energy(model, None if soft is None else soft.get("vector"))
     with timer.phase("post"):
         stats = dict(model.stats)
@@ -1621,4 +1609,5 @@ def solve(scene, **overrides):
         stats["solution_norm"] = float(np.linalg.norm(U))
         stats["solver"] = ran
         stats["peak_rss_mb"] = peak_rss_mb()
+        stats["warnings"] = solve_warnings(model.scene, "efgm")
     return Result(model, U, stats, multipliers=lam)
