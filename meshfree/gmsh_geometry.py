@@ -130,6 +130,9 @@ GEO_FORBIDDEN = frozenset({
     "System", "SystemCall", "NonBlockingSystemCall", "Shell", "OnelabRun", "OnelabAction",
     "SendToServer", "CreateDir", "DeleteFile", "RenameFile", "Save", "Print", "Sleep", "SetEnv", "Plugin",
     "Solver",
+    # options whose value is a file gmsh writes (General.SaveOptions = 1 writes the options file at exit)
+    "SaveOptions", "SaveSession", "OptionsFileName", "SessionFileName", "ErrorFileName", "LogFileName",
+    "WatchFilePattern",
 })
 # commands that read another file: allowed only for a literal path inside the scene file's folder
 GEO_READERS = {"Include": (".geo",), "Merge": (".geo", ".msh", ".step", ".stp", ".brep", ".iges", ".igs", ".stl"),

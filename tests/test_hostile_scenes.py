@@ -184,6 +184,8 @@ GEO_REFUSED = {
     "Save": (f'Save "{TOUCHED}.msh";', "'Save'"),
     "Print": (f'Print "{TOUCHED}.png";', "'Print'"),
     "OnelabRun": (f'OnelabRun("x", "touch {TOUCHED}");', "'OnelabRun'"),
+    "option that writes a file": ('General.OptionsFileName = "touched";\nGeneral.SaveOptions = 1;',
+                                  "'OptionsFileName'"),
     "Solver option": (f'Solver.Executable0 = "/bin/touch";', "'Solver'"),
     "Include outside the folder": ('Include "/etc/passwd";', "reaches outside the scene's folder"),
     "Include of a parent": ('Include "../x.geo";', "reaches outside the scene's folder"),
