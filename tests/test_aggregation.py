@@ -135,7 +135,9 @@ def test_aggregation_cg_solves_the_block_with_no_more_iterations_than_gamg(monke
         for Q in prolongators[1:]:
             P = P @ Q
         ref_c = (P.T @ A @ P).toarray()
-        got = A_c.convert("dense", PETSc.Mat()).getDenseArray()
+        # copied out of PETSc: getDenseArray of a temporary convert("dense") is a view of memory freed with it
+        indptr, indices, values = A_c.getValuesCSR()
+        got = sp.csr_matrix((values, indices, indptr), shape=A_c.getSize()).toarray()
         assert A_c.getType() == "seqaij" and np.abs(got - ref_c).max() < 1e-10 * np.abs(ref_c).max()
     finally:
         ksp.destroy()
