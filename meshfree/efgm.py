@@ -660,18 +660,29 @@ def interface_terms(scene, model, quadrature):
 
 
 def domain_quadrature(scene, nodes):
+    """Volume Gauss points and weights of a scene: the cells of a gmsh mesh, else background cells (or the
+    conforming scheme) cut at the region boxes' faces whenever :func:`cuts_at_regions`, so that every
+    region's measure is integrated exactly and no point lies on a region boundary."""
     q = scene.discretization["efgm"]["quadrature"]
     h = scene.discretization["spacing"]
     if hasattr(scene.domain, "cell_quadrature"):          # gmsh meshes integrate on their cells
         order = 3 if q["order"] == "paper" else q["order"]
         return scene.domain.cell_quadrature(order)
-    planes = region_planes(scene) if scene.discretization["efgm"]["interface"] != "none" else None
+    planes = region_planes(scene) if cuts_at_regions(scene) else None
     if q["scheme"] == "conforming":
         order = 4 if q["order"] == "paper" else q["order"]
         if planes is None:
             return scene.domain.conforming_quadrature(h, order)
         return scene.domain.conforming_quadrature(h, order, planes=planes)
     return background_cells(scene.domain, nodes, q["cells"], q["order"], planes=planes)
+
+
+def cuts_at_regions(scene):
+    """True when the volume cells must be cut at the region boxes' faces: the regions carry their own
+    materials (moduli or densities), or the interfaces are coupled. A cell straddling two materials would
+    integrate both with one rule, and Gauss points on a face would all take one side (on a plate with the
+    interface on a node column, 0.531 of the area went to the left half instead of 0.510)."""
+    return scene.discretization["efgm"]["interface"] != "none" or len(scene.materials) > 1
 
 
 def region_planes(scene):
