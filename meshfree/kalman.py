@@ -6,6 +6,17 @@ Model (frames t = 0..T-1), used with the discrete mechanics of ``meshfree.states
     x_0 ~ N(x0, P0)                       prior of the *first* frame (no prediction before it)
     x_{t+1} = A_t x_t + u_t + w_t,        w_t ~ N(0, Q_t),   t = 0..T-2
     y_t     = H_t x_t + v_t,              v_t ~ N(0, R_t),   t = 0..T-1
+    E[w_t v_t^T] = S_t (n, m), default 0  (the noise of a transition and of the frame it starts from)
+
+Correlated noise arises when measurements also drive the model (a measured boundary displacement used as
+a known input carries its measurement noise into the transition). With S, the prediction from frame t
+conditions w_t on the frame's innovation; equivalently (used here, as it keeps the smoother's form) the
+transition is rewritten with noise independent of v_t, on the components observed in the frame:
+
+    A~ = A - S R^-1 H,   u~ = u + S R^-1 y_t,   Q~ = Q - S R^-1 S^T      (R of the observed components)
+
+and the filter and smoother below run on (A~, u~, Q~). S = None or 0 gives the uncorrelated recursion
+exactly. [[Q, S], [S^T, R]] must be positive semi-definite and R positive definite where S is nonzero.
 
 Filter per frame t: update with y_t, then predict frame t+1
 
@@ -24,7 +35,7 @@ Smoother (RTS), backwards from the last filtered frame, ``G_t = P_t|t A_t^T P_{t
 Conventions
 -----------
 * Shapes: y (T, m), x0 (n,), P0 (n, n), u (T-1, n) or None.  A and Q are constant (n, n) or
-  per-transition stacks (T-1, n, n); H and R are constant (m, n), (m, m) or per-frame stacks
+  per-transition stacks (T-1, n, n), S constant (n, m) or (T-1, n, m); H and R are constant (m, n), (m, m) or per-frame stacks
   (T, m, n), (T, m, m).  Outputs are means (T, n) and covariances (T, n, n), time first.
 * Missing data: a row of y that is entirely NaN is a missing frame (no update; the posterior equals
   the prediction).  A row that is *partly* NaN updates with its observed components only, i.e.
@@ -92,7 +103,7 @@ def _check_psd(stack: np.ndarray, name: str, stacked: bool) -> None:
                               f"(min eigenvalue {ev[k][0]:.3e}, max |eigenvalue| {big:.3e})")
 
 
-def _validate(y, A, H, Q, R, x0, P0, u):
+def _validate(y, A, H, Q, R, x0, P0, u, S=None):
     y = np.asarray(y, dtype=float)
     if y.ndim != 2 or y.shape[0] < 1:
         raise KalmanError(f"y must have shape (T, m) with T >= 1, got {y.shape}")
@@ -123,7 +134,48 @@ def _validate(y, A, H, Q, R, x0, P0, u):
         if u.shape != (nT, n):
             raise KalmanError(f"u must have shape (T-1={nT}, {n}), got {u.shape}")
         _finite(u, "u", True)
-    return y, A, H, Q, R, x0, 0.5 * (P0 + P0.T), u
+    if S is not None:
+        S, s_st = _matrix(S, "S", (n, m), nT, "T-1")
+        if not np.any(S):
+            S = None
+        else:
+            _check_joint(Q, R, S, q_st or r_st or s_st)
+    return y, A, H, Q, R, x0, 0.5 * (P0 + P0.T), u, S
+
+
+def _check_joint(Q, R, S, stacked):
+    """KalmanError unless every [[Q_t, S_t], [S_t^T, R_t]] is a covariance (PSD) with R_t positive
+    definite (the decorrelation divides by R)."""
+    for t in range(Q.shape[0] if stacked else min(1, Q.shape[0])):
+        where = f" at frame {t}" if stacked else ""
+        if not np.any(S[t]):
+            continue
+        J = np.block([[Q[t], S[t]], [S[t].T, R[t]]])
+        ev = np.linalg.eigvalsh(0.5 * (J + J.T))
+        big = max(np.max(np.abs(ev)), np.finfo(float).tiny)
+        if ev[0] < -_PSD_TOL * big:
+            raise KalmanError(f"the joint noise covariance [[Q, S], [S^T, R]] is not positive semi-definite{where} "
+                              f"(min eigenvalue {ev[0]:.3e}): S is larger than Q and R allow")
+        er = np.linalg.eigvalsh(R[t])
+        if er[0] <= _PSD_TOL * max(er[-1], np.finfo(float).tiny):
+            raise KalmanError(f"R is singular{where}, where S is nonzero: correlated noise needs R positive definite")
+
+
+def _decorrelated(t, A, H, u, Q, R, S, y, obs):
+    """(A~, u~, Q~) of transition t with the noise of frame t's observed components taken out (module
+    docstring); the transition itself when S is None or nothing is observed."""
+    if S is None or not obs.any():
+        return A[t], u[t], Q[t]
+    St = S[t][:, obs]
+    Rt = R[t][np.ix_(obs, obs)]
+    try:
+        cf = sla.cho_factor(0.5 * (Rt + Rt.T), lower=True, check_finite=False)
+    except np.linalg.LinAlgError:
+        raise KalmanError(f"frame {t}: R of the observed components is not positive definite, where S is "
+                          "nonzero") from None
+    W = sla.cho_solve(cf, St.T, check_finite=False).T          # S R^-1
+    Qt = Q[t] - W @ St.T
+    return A[t] - W @ H[t][obs], u[t] + W @ y[t, obs], 0.5 * (Qt + Qt.T)
 
 
 def _check_state(t: int, x: np.ndarray, P: np.ndarray, what: str) -> None:
@@ -135,9 +187,11 @@ def _check_state(t: int, x: np.ndarray, P: np.ndarray, what: str) -> None:
                           f"(negative variance {d.min():.3e})")
 
 
-def _forward(y, A, H, Q, R, x0, P0, u):
-    """Run the filter; return filtered and predicted (prior) means/covariances and log-likelihood."""
+def _forward(y, A, H, Q, R, x0, P0, u, cross=None):
+    """Run the filter; return filtered and predicted (prior) means/covariances, the log-likelihood and
+    the transitions used (A~, Q~ per transition: A, Q themselves without S)."""
     T, n = y.shape[0], x0.shape[0]
+    At, Qt = (A, Q) if cross is None else (np.empty_like(A), np.empty_like(Q))
     mf, Pf = np.empty((T, n)), np.empty((T, n, n))
     mp, Pp = np.empty((T, n)), np.empty((T, n, n))
     I = np.eye(n)
@@ -169,15 +223,18 @@ def _forward(y, A, H, Q, R, x0, P0, u):
         _check_state(t, x, P, "filtered")
         mf[t], Pf[t] = x, P
         if t < T - 1:
+            a, ut, q = _decorrelated(t, A, H, u, Q, R, cross, y, obs)
+            if cross is not None:
+                At[t], Qt[t] = a, q
             with np.errstate(over="ignore", invalid="ignore"):  # reported by _check_state
-                x = A[t] @ x + u[t]
-                P = A[t] @ P @ A[t].T + Q[t]
+                x = a @ x + ut
+                P = a @ P @ a.T + q
                 P = 0.5 * (P + P.T)
             _check_state(t + 1, x, P, "predicted")
-    return mf, Pf, mp, Pp, loglik
+    return mf, Pf, mp, Pp, loglik, At, Qt
 
 
-def kalman_filter(y, A, H, Q, R, x0, P0, u=None, *, return_loglik: bool = False):
+def kalman_filter(y, A, H, Q, R, x0, P0, u=None, *, S=None, return_loglik: bool = False):
     """Filtered (posterior) estimates p(x_t | y_0..y_t) of the linear-Gaussian model above.
 
     y : (T, m) observations (all-NaN row = missing frame, partly-NaN = observed components only).
@@ -185,31 +242,33 @@ def kalman_filter(y, A, H, Q, R, x0, P0, u=None, *, return_loglik: bool = False)
     Q : (n, n) or (T-1, n, n) process noise.   R : (m, m) or (T, m, m) observation noise.
     x0 : (n,), P0 : (n, n) prior of frame 0 (updated by y[0]; no prediction before it).
     u : (T-1, n) known input added in the prediction x_{t+1} = A x_t + u_t, or None.
+    S : (n, m) or (T-1, n, m) cross-covariance E[w_t v_t^T] of the transition from frame t and the
+        measurement noise of frame t, or None (uncorrelated; 0 gives the same numbers).
 
     Returns (means (T, n), covariances (T, n, n)) [, log-likelihood] if ``return_loglik``.
     Raises KalmanError (see the module docstring).
     """
-    mf, Pf, _, _, loglik = _forward(*_validate(y, A, H, Q, R, x0, P0, u))
+    mf, Pf, _, _, loglik, _, _ = _forward(*_validate(y, A, H, Q, R, x0, P0, u, S))
     return (mf, Pf, loglik) if return_loglik else (mf, Pf)
 
 
-def rts_smoother(y, A, H, Q, R, x0, P0, u=None, *, return_loglik: bool = False):
+def rts_smoother(y, A, H, Q, R, x0, P0, u=None, *, S=None, return_loglik: bool = False):
     """Rauch-Tung-Striebel smoothed estimates p(x_t | y_0..y_{T-1}); arguments as ``kalman_filter``.
 
     Returns (means (T, n), covariances (T, n, n)) [, log-likelihood] if ``return_loglik``; the last
     frame equals the filtered estimate.
     """
-    _, _, ms, Ps, loglik = filter_and_smooth(y, A, H, Q, R, x0, P0, u)
+    _, _, ms, Ps, loglik = filter_and_smooth(y, A, H, Q, R, x0, P0, u, S=S)
     return (ms, Ps, loglik) if return_loglik else (ms, Ps)
 
 
-def filter_and_smooth(y, A, H, Q, R, x0, P0, u=None):
+def filter_and_smooth(y, A, H, Q, R, x0, P0, u=None, *, S=None):
     """Filtered and RTS-smoothed estimates from one forward pass (``kalman_filter`` then ``rts_smoother``
     would run the filter twice); arguments as ``kalman_filter``. Returns (filtered means (T, n),
     filtered covariances (T, n, n), smoothed means, smoothed covariances, log-likelihood), the same
     numbers as the two functions."""
-    y, A, H, Q, R, x0, P0, u = _validate(y, A, H, Q, R, x0, P0, u)
-    mf, Pf, mp, Pp, loglik = _forward(y, A, H, Q, R, x0, P0, u)
+    y, A, H, Q, R, x0, P0, u, S = _validate(y, A, H, Q, R, x0, P0, u, S)
+    mf, Pf, mp, Pp, loglik, A, Q = _forward(y, A, H, Q, R, x0, P0, u, S)   # the decorrelated transitions
     T, n = mf.shape
     ms, Ps = mf.copy(), Pf.copy()
     I = np.eye(n)
