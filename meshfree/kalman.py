@@ -191,7 +191,7 @@ def _forward(y, A, H, Q, R, x0, P0, u, cross=None):
     """Run the filter; return filtered and predicted (prior) means/covariances, the log-likelihood and
     the transitions used (A~, Q~ per transition: A, Q themselves without S)."""
     T, n = y.shape[0], x0.shape[0]
-    At, Qt = (A, Q) if cross is None else (np.empty_like(A), np.empty_like(Q))
+    At, Qt = (A, Q) if cross is None else (np.empty(A.shape), np.empty(Q.shape))   # C order (A may be a broadcast view)
     mf, Pf = np.empty((T, n)), np.empty((T, n, n))
     mp, Pp = np.empty((T, n)), np.empty((T, n, n))
     I = np.eye(n)
