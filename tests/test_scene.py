@@ -267,7 +267,7 @@ def _cantilever_raw(**discretization):
     (lambda r: r["discretization"]["efgm"].update(max_growth_steps=-3), "discretization.efgm.max_growth_steps", ">= 0"),
     (lambda r: r["discretization"]["efgm"].setdefault("quadrature", {}).update(boundary_order=-2),
      "discretization.efgm.quadrature.boundary_order", ">= 0"),
-    (lambda r: r["materials"][0].update(E=1e308), "materials[0].E", "<= 1e+100"),
+    (lambda r: r["materials"][0].update(E=1e308), "materials[0].E", "must lie in [1e-100, 1e+100]"),
 ])
 def test_scene_values_that_used_to_fail_late_are_named(edit, key, needle):
     """Second audit (2026-12-22): ragged or non-numeric node lists were a ValueError traceback, coincident
