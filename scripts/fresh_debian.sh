@@ -11,7 +11,10 @@
 #                 `make` has to apt-get everything else itself (--reuse keeps the previous run's root)
 #   out/          the logs (test.log, reproduce.log) and, with --reproduce, results/ copied out
 # The repository is cloned (git clone of this repository, then its committed HEAD or --ref checked
-# out) into root/work/mfbench, and `make test` runs there under `env -i` (PATH, HOME, CI=true only).
+# out) into root/work/mfbench, and `make test` runs there under `env -i` (PATH, HOME, CI=true only) with
+# every signal's default disposition, as from a login shell: a run started in the background by a
+# script (`cmd &` without job control) would otherwise pass on an ignored SIGINT, and the test that
+# interrupts a study would wait for a Ctrl-C its child cannot receive.
 #
 # Options (and their environment equivalents):
 #   --ref REF        commit, branch or tag of this repository to test (MFBENCH_REF; default HEAD)
@@ -26,7 +29,7 @@
 # /dev/shm are mounted in the root while it runs and unmounted on exit.
 set -euo pipefail
 
-usage() { sed -n '2,26p' "$0" | sed 's/^# \{0,1\}//'; exit "${1:-2}"; }
+usage() { sed -n '2,29p' "$0" | sed 's/^# \{0,1\}//'; exit "${1:-2}"; }
 
 repo="$(cd "$(dirname "$0")/.." && pwd)"
 ref="${MFBENCH_REF:-HEAD}"
@@ -154,7 +157,7 @@ echo "$release $sha $(date -u +%FT%TZ)" > "$out/run.txt"
 in_root() {  # in_root LOG COMMAND...: run COMMAND in the clone under env -i, output to the terminal and LOG
   local start=$SECONDS status
   set +e
-  chroot "$root" /usr/bin/env -i PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin \
+  chroot "$root" /usr/bin/env --default-signal -i PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin \
       HOME=/root CI=true /bin/sh -c 'cd /work/mfbench && exec "$@"' sh "${@:2}" 2>&1 | tee "$1"
   status=${PIPESTATUS[0]}
   set -e
