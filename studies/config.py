@@ -10,19 +10,40 @@ kind) or a table. Keys the reference does not have are not errors: some tables a
 configurations, fibre fields). Tables read here are :class:`Table` dicts, whose missing keys raise
 :class:`ConfigError` naming the file and the key, so a key the check let through as optional but the study
 then needs still fails in one line. :func:`command` turns these errors, and the scene and numerical errors of
-the library, into one line on stderr and exit status 2 (3 for numerical trouble) for a study's ``main``.
+the library, into one line on stderr and exit status 2 (3 for numerical trouble, 4 for results that cannot
+be written) for a study's ``main``.
+
+The kinds of a shipped ``config.toml`` are recorded in ``studies/config_kinds.json`` (its values replaced
+by 0, 0.0, "" and false: only the kinds count), and a configuration whose reference is a shipped file is
+checked against that record, the shipped file itself included: an edit of a study's own config.toml that
+changes a kind is named like any other. ``python -m studies.config`` rewrites the record after a
+deliberate change of the shipped files (a test checks that it is current).
 """
 
 import argparse
+import ctypes
 import fnmatch
 import functools
+import json
 import math
+import os
+import re
+import signal
 import sys
+import threading
+import time
 import tomllib
 from pathlib import Path
 
-from meshfree.cli import terminate_as_exit
+from meshfree.cli import OneLineParser, describe_os_error, escape, terminate_as_exit
 from meshfree.errors import NumericalError, SceneError
+
+REPO = Path(__file__).resolve().parent.parent
+KINDS = Path(__file__).resolve().parent / "config_kinds.json"
+MAX_DEPTH = 32                 # tables and lists nested deeper than this are refused (the studies use 4)
+MAX_SEEDS = 10000              # --seeds
+MAX_JOBS = 256                 # --jobs
+ArgumentParser = OneLineParser  # a study's command line: usage errors in one line, exit status 2
 
 
 class ConfigError(KeyError):
@@ -115,9 +136,80 @@ def _check_table(table, ref, source, path, patterns, alternatives, require=True)
             _check_value(value, ref[key], source, _join(path, key), patterns, alternatives, require)
 
 
+def kinds(value):
+    """The kinds skeleton of a configuration value (what the check reads of a reference): numbers as 0
+    (whole) or 0.0, strings as "", booleans as false, tables key by key, a list as its first item of each
+    kind (the check compares the items of a list of one kind with its first item)."""
+    if isinstance(value, dict):
+        return {k: kinds(v) for k, v in value.items()}
+    if isinstance(value, list):
+        first = {}
+        for v in value:
+            first.setdefault(_kind(v), v)
+        return [kinds(v) for v in first.values()]
+    if isinstance(value, bool):
+        return False
+    if isinstance(value, int):
+        return 0
+    if isinstance(value, float):
+        return 0.0 if math.isfinite(value) else value
+    if isinstance(value, str):
+        return ""
+    return value
+
+
+def shipped_configs():
+    """The shipped configuration files: studies/<name>/config.toml, as paths relative to the repository."""
+    return sorted(p.relative_to(REPO).as_posix() for p in (REPO / "studies").glob("*/config.toml"))
+
+
+def write_kinds():
+    """Rewrite studies/config_kinds.json from the shipped configuration files."""
+    from .output import atomic_write_text
+    table = {name: kinds(tomllib.loads((REPO / name).read_text())) for name in shipped_configs()}
+    atomic_write_text(KINDS, json.dumps(table, indent=1, sort_keys=True) + "\n")
+
+
+@functools.lru_cache(maxsize=None)
+def _recorded_kinds():
+    try:
+        return json.loads(KINDS.read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _reference_kinds(reference, path):
+    """What ``path`` is checked against: the recorded kinds of a shipped reference, else the reference
+    file's tables (None when ``path`` is that file: nothing to compare with)."""
+    reference = Path(reference).resolve()
+    try:
+        name = reference.relative_to(REPO).as_posix()
+    except ValueError:
+        name = None
+    recorded = _recorded_kinds().get(name)
+    if recorded is not None:
+        return recorded
+    if reference == path.resolve():
+        return None
+    return tomllib.loads(reference.read_text())
+
+
+def _depth_exceeds(value, limit):
+    """True when tables or lists are nested more than ``limit`` levels (checked without recursion)."""
+    stack = [(value, 0)]
+    while stack:
+        item, depth = stack.pop()
+        if isinstance(item, (dict, list)):
+            if depth >= limit:
+                return True
+            stack.extend((v, depth + 1) for v in (item.values() if isinstance(item, dict) else item))
+    return False
+
+
 def load(path, reference=None, optional=(), alternatives=None):
     """The configuration file ``path`` as a :class:`Table`, checked against ``reference`` (the study's shipped
-    config.toml; no check when ``path`` is that file). ``optional``: patterns of dotted key paths that may be
+    config.toml: against its recorded kinds in studies/config_kinds.json, so the shipped file is checked too).
+    ``optional``: patterns of dotted key paths that may be
     left out (fnmatch per segment; ``"configs.**"``: that key and every key below it, for open tables whose
     entries a user may drop or change freely); ``alternatives``: {dotted path: kinds} for keys that take
     more than one kind of value (e.g. {"filter.process_noise": ("number", "string")}). Raises
@@ -130,9 +222,14 @@ def load(path, reference=None, optional=(), alternatives=None):
         raise ConfigError(f"{source}: cannot read the configuration ({exc.strerror or exc})") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{source}: not valid TOML ({exc})") from None
-    if reference is not None and Path(reference).resolve() != path.resolve():
-        ref = tomllib.loads(Path(reference).read_text())
-        _check_table(raw, ref, source, "", tuple(optional), dict(alternatives or {}))
+    except RecursionError:
+        raise ConfigError(f"{source}: not valid TOML (arrays or tables nested too deeply)") from None
+    if _depth_exceeds(raw, MAX_DEPTH):
+        raise ConfigError(f"{source}: arrays or tables nested more than {MAX_DEPTH} levels deep")
+    if reference is not None:
+        ref = _reference_kinds(reference, path)
+        if ref is not None:
+            _check_table(raw, ref, source, "", tuple(optional), dict(alternatives or {}))
     return _wrap(raw, source, "")
 
 
@@ -207,15 +304,55 @@ def choice(table, key, choices):
     return value
 
 
-def positive_int(text):
-    """argparse type: a whole number >= 1 (``--seeds``, ``--jobs``)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {value}")
-    return value
+def count(maximum):
+    """argparse type: a whole number from 1 to ``maximum`` (ASCII digits)."""
+    def parse(text):
+        found = re.fullmatch(r"\s*\+?([0-9]+)\s*", text)
+        if found is None:
+            shown = text if len(text) <= 24 else text[:24] + "..."
+            raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {shown!r}")
+        digits = found.group(1).lstrip("0")
+        if not digits:
+            raise argparse.ArgumentTypeError("expected a whole number >= 1, got 0")
+        if len(digits) > len(str(maximum)) or int(digits) > maximum:      # int() of few digits only
+            shown = digits if len(digits) <= 24 else digits[:24] + "..."
+            raise argparse.ArgumentTypeError(f"expected a whole number <= {maximum}, got {shown}")
+        return int(digits)
+    parse.__name__ = "count"
+    return parse
+
+
+positive_int = count(MAX_SEEDS)
+seeds_count = count(MAX_SEEDS)           # --seeds: 1 to 10000
+jobs_count = count(MAX_JOBS)             # --jobs: 1 to 256
+
+
+def watch_parent(parent):
+    """Initializer of a study's worker processes: the worker exits when the process ``parent`` (the study)
+    dies, however it dies. On Linux the kernel sends SIGKILL (prctl PR_SET_PDEATHSIG); everywhere a daemon
+    thread compares os.getppid() with ``parent`` every 0.5 s. Without this, a worker of a SIGKILLed study
+    waits on its task queue forever (the other workers keep the queue's pipe open)."""
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)          # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent:                                   # died before the prctl
+        os._exit(1)
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+    threading.Thread(target=watch, name="watch-parent", daemon=True).start()
+
+
+
+def process_pool(jobs, **kwargs):
+    """A ProcessPoolExecutor of ``jobs`` workers that exit when the study process dies (:func:`watch_parent`)."""
+    from concurrent.futures import ProcessPoolExecutor
+    return ProcessPoolExecutor(max_workers=jobs, initializer=watch_parent, initargs=(os.getpid(),), **kwargs)
 
 
 def _library_errors():
@@ -239,7 +376,8 @@ def abort_study():
 def command(main):
     """Decorator for a study's ``main``: a :class:`ConfigError`, a SceneError or another error the library
     raises for bad arguments (GVF, Kalman, state space) becomes one line on stderr and exit status 2, a
-    NumericalError one line and status 3, instead of a traceback. The study's outputs are staged
+    NumericalError one line and status 3, an OSError (a full disk) one line and status 4, instead of a
+    traceback; the lines have their control characters escaped. The study's outputs are staged
     (:func:`studies.output.staged_results`): written to results/ only when ``main`` returns 0, so a run
     that fails leaves the previous results as they were."""
     from .output import staged_results
@@ -256,12 +394,20 @@ def command(main):
             return 130
         except (ConfigError, SceneError) + _library_errors() as exc:
             kind = "" if isinstance(exc, (ConfigError, SceneError)) else f"{type(exc).__name__}: "
-            print(f"error: {kind}{exc}", file=sys.stderr)
+            print(f"error: {escape(kind)}{escape(exc)}", file=sys.stderr)
             return 2
         except NumericalError as exc:
-            print(f"numerical error: {exc}", file=sys.stderr)
+            print(f"numerical error: {escape(exc)}", file=sys.stderr)
             return 3
+        except OSError as exc:                   # a full disk while writing the results, an unreadable input
+            print(f"error: {escape(describe_os_error(exc))}; no results written", file=sys.stderr)
+            return 4
         except MemoryError:
             print("out of memory: a case is too large for this machine", file=sys.stderr)
             return 3
     return guarded
+
+
+if __name__ == "__main__":
+    write_kinds()
+    print(f"wrote {KINDS.relative_to(REPO)}")

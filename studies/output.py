@@ -3,16 +3,21 @@
 Every file is written to a temporary name in the same folder and moved into place with os.replace, so
 an interrupted run never leaves a half-written table; a study run (its ``main`` under
 :func:`studies.config.command`) writes into a staging copy of its results folder, published only when it
-succeeds (:func:`staged_results`). Tables hold no timings or timestamps (those go
-to ``timings.json``), so the same seeds give byte-identical CSVs.
+succeeds (:func:`staged_results`): the staging folder replaces the results folder as a whole
+(:func:`meshfree.cli.replace_folder`: swapped in one step on Linux, else the old folder renamed aside
+first), so a crash while publishing leaves the old results or the new ones, never a mix. A write that
+fails (a full disk) raises OSError naming the published path. JSON files are strict JSON (non-finite
+numbers as null). Tables hold no timings or timestamps (those go to ``timings.json``), so the same seeds
+give byte-identical CSVs.
 """
 
 import contextlib
-import json
 import os
 import shutil
 import tempfile
 from pathlib import Path
+
+from meshfree.cli import replace_folder, strict_json
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -26,23 +31,45 @@ class _Stage:
 
     def folder(self, final):
         if final not in self.folders:
-            final.parent.mkdir(parents=True, exist_ok=True)
-            staging = Path(tempfile.mkdtemp(prefix=f".{final.name}.staging.", dir=final.parent))
-            staging.chmod(0o777 & ~_umask())
-            if final.is_dir():                        # the study may read (and keep) its earlier outputs
-                shutil.copytree(final, staging, dirs_exist_ok=True)
+            try:
+                final.parent.mkdir(parents=True, exist_ok=True)
+                staging = Path(tempfile.mkdtemp(prefix=f".{final.name}.staging.", dir=final.parent))
+            except OSError as exc:                    # one OSError naming the results folder
+                raise OSError(exc.errno, f"cannot make a staging folder beside it: {exc.strerror or exc}",
+                              str(final)) from None
+            try:
+                staging.chmod(0o777 & ~_umask())
+                if final.is_dir():                    # the study may read (and keep) its earlier outputs
+                    shutil.copytree(final, staging, dirs_exist_ok=True, copy_function=_copy)
+            except (OSError, _CopyFailed) as exc:     # a full disk: one OSError naming the results folder
+                shutil.rmtree(staging, ignore_errors=True)
+                cause = exc.args[0] if isinstance(exc, _CopyFailed) else exc
+                raise OSError(getattr(cause, "errno", None),
+                              f"cannot make a staging copy of it: {getattr(cause, 'strerror', None) or cause}",
+                              str(final)) from None
             self.folders[final] = staging
         return self.folders[final]
 
     def finish(self):
-        for final, staging in self.folders.items():
-            if self.publish:
-                for path in sorted(staging.rglob("*")):
-                    if path.is_file():
-                        target = final / path.relative_to(staging)
-                        target.parent.mkdir(parents=True, exist_ok=True)
-                        os.replace(path, target)
-            shutil.rmtree(staging, ignore_errors=True)
+        try:
+            for final, staging in self.folders.items():
+                if self.publish:
+                    replace_folder(staging, final)
+        finally:
+            for staging in self.folders.values():
+                shutil.rmtree(staging, ignore_errors=True)
+
+
+class _CopyFailed(Exception):
+    """A file of the staging copy could not be copied (not an OSError, so that copytree stops at once
+    instead of collecting every failure into one shutil.Error)."""
+
+
+def _copy(src, dst):
+    try:
+        return shutil.copy2(src, dst)
+    except OSError as exc:
+        raise _CopyFailed(exc) from None
 
 
 _STAGE = None
@@ -108,17 +135,26 @@ def results_dir(name, quick):
     return path
 
 
+def _named(exc, path):
+    """``exc`` (an OSError of a write, which often carries no file name) as an OSError naming where
+    ``path`` is published."""
+    return OSError(exc.errno, f"cannot write: {exc.strerror or exc}", str(published(path)))
+
+
 def atomic_write_text(path, text):
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    tmp = None
     try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
         with os.fdopen(fd, "w") as fh:
             fh.write(text)
         os.chmod(tmp, _umask_mode())                  # mkstemp makes 0600
         os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
+    except BaseException as exc:
+        if tmp is not None and os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(exc, OSError):
+            raise _named(exc, path) from None
         raise
 
 
@@ -127,22 +163,28 @@ def write_csv(df, path, float_format="%.6g"):
 
 
 def write_json(obj, path):
-    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n")
+    """Strict JSON (NaN and infinities as null, numpy values as numbers, other objects as their str)."""
+    atomic_write_text(path, strict_json(obj, indent=2, sort_keys=True) + "\n")
 
 
 def save_figure(fig, path_stem):
     """Save PNG and PDF atomically (metadata without dates so files are stable)."""
     import matplotlib.pyplot as plt
     stem = Path(path_stem)
-    for ext, meta in (("png", {"Software": None}), ("pdf", {"CreationDate": None, "Producer": None})):
-        fd, tmp = tempfile.mkstemp(prefix=f".{stem.name}.", suffix=f".{ext}", dir=stem.parent)
-        os.close(fd)
-        try:
-            fig.savefig(tmp, dpi=150, bbox_inches="tight", metadata=meta)
-            os.chmod(tmp, _umask_mode())
-            os.replace(tmp, stem.with_suffix(f".{ext}"))
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
-    plt.close(fig)
+    try:
+        for ext, meta in (("png", {"Software": None}), ("pdf", {"CreationDate": None, "Producer": None})):
+            tmp = None
+            try:
+                fd, tmp = tempfile.mkstemp(prefix=f".{stem.name}.", suffix=f".{ext}", dir=stem.parent)
+                os.close(fd)
+                fig.savefig(tmp, dpi=150, bbox_inches="tight", metadata=meta)
+                os.chmod(tmp, _umask_mode())
+                os.replace(tmp, stem.with_suffix(f".{ext}"))
+            except BaseException as exc:
+                if tmp is not None and os.path.exists(tmp):
+                    os.unlink(tmp)
+                if isinstance(exc, OSError):
+                    raise _named(exc, stem.with_suffix(f".{ext}")) from None
+                raise
+    finally:
+        plt.close(fig)

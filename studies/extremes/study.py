@@ -28,14 +28,13 @@ Independent cases run in a process pool (``--jobs``, default 2; spawned workers 
 each and a fixed PYTHONHASHSEED, so that the tables do not depend on the number of jobs or the run).
 """
 
-import argparse
 import contextlib
 import multiprocessing
 import os
 import re
 import time
 import tomllib
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from pathlib import Path
 
 import numpy as np
@@ -1198,9 +1197,10 @@ def kalman_truth():
 
 @configuration.command
 def main(argv=None):
-    parser = argparse.ArgumentParser(prog="python -m studies.extremes")
+    parser = configuration.ArgumentParser(prog="python -m studies.extremes")
     parser.add_argument("--quick", action="store_true", help="small sweeps, written to results/_quick/extremes")
-    parser.add_argument("--jobs", type=configuration.positive_int, default=2, help="worker processes (default 2)")
+    parser.add_argument("--jobs", type=configuration.jobs_count, default=2,
+                        help=f"worker processes (1 to {configuration.MAX_JOBS}, default 2)")
     parser.add_argument("--config", default=str(HERE / "config.toml"))
     args = parser.parse_args(argv)
     raw_cfg, cfg = load_config(args.config, args.quick)
@@ -1211,8 +1211,8 @@ def main(argv=None):
     weight = {"kalman": 0, "snake_tau": 1}
     order = sorted(cases, key=lambda c: (weight.get(c["sweep"], 2), c["index"]))
     results, timings = {}, {}
-    with worker_environment(), ProcessPoolExecutor(max_workers=args.jobs,
-                                                     mp_context=multiprocessing.get_context("spawn")) as pool:
+    with worker_environment(), configuration.process_pool(args.jobs,
+                                                          mp_context=multiprocessing.get_context("spawn")) as pool:
         futures = [pool.submit(run_case, cfg, c) for c in order]
         for fut in tqdm(as_completed(futures), total=len(futures), desc="extremes", disable=None):
             index, sweep, rows, seconds = fut.result()

@@ -6,7 +6,6 @@ the backend, the same call the solvers use) and the axial angular error to the t
 the whole plate and within a band around the interface.
 """
 
-import argparse
 import sys
 import time
 from pathlib import Path
@@ -244,7 +243,7 @@ def write_readme(df, out, quick):
 
 @configuration.command
 def main(argv=None):
-    parser = argparse.ArgumentParser(prog="python -m studies.fiber_fitting")
+    parser = configuration.ArgumentParser(prog="python -m studies.fiber_fitting")
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--config", default=str(HERE / "config.toml"))
     args = parser.parse_args(argv)

@@ -6,6 +6,8 @@ R^b and ``interpolation(points)``, for EFGM and FEM alike.
 
 import hashlib
 import json
+import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -175,13 +177,15 @@ def newmark(M, C, K, f_of_t, times, substeps, beta=0.25, gamma=0.5):
 
 def ground_truth(cfg, cache_dir, dense_points):
     """Truth displacements at the 66 nodes (frames, 66, 2) and at dense points (frames, m, 2), cached
-    on disk keyed by every input that determines them."""
+    on disk keyed by every input that determines them. A cache entry that cannot be read (truncated,
+    garbage, wrong shapes, non-finite) is computed again and replaced; entries are written to a unique
+    temporary file in the cache folder and moved into place, so concurrent runs never see a partial one."""
     key = _key({k: cfg[k] for k in ("plate", "material", "loading", "dynamics", "truth")} |
                {"dense": np.asarray(dense_points).round(12).tolist(), "version": 1})
     path = Path(cache_dir) / f"kalman_truth_{key}.npz"
-    if path.exists():
-        data = np.load(path)
-        return data["nodes"], data["dense"], json.loads(str(data["stats"]))
+    cached = _read_truth(path, (len(frame_times(cfg)), len(plate_nodes(cfg)), len(dense_points)))
+    if cached is not None:
+        return cached
     fem = backend("fem")
     model = fem.discretize(truth_scene(cfg))
     times = frame_times(cfg)
@@ -194,11 +198,44 @@ def ground_truth(cfg, cache_dir, dense_points):
     at_dense = np.stack([Pd @ u.reshape(-1, 2) for u in U])
     stats = {"dofs": int(model.dofs) if hasattr(model, "dofs") else int(model.K.shape[0]),
              "n_nodes": int(len(model.nodes))}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, nodes=at_nodes, dense=at_dense, stats=json.dumps(stats))
-    tmp.replace(path)
+    _write_truth(path, at_nodes, at_dense, stats)
     return at_nodes, at_dense, stats
+
+
+def _read_truth(path, shape):
+    """The cached (nodes, dense, stats) at ``path``, or None when it is absent or unusable; ``shape``:
+    (frames, nodes, dense points) expected."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            nodes, dense, stats = data["nodes"], data["dense"], json.loads(str(data["stats"]))
+    except Exception:                         # absent, truncated, not a zip, a missing array, bad JSON
+        return None
+    frames, n_nodes, n_dense = shape
+    good = (nodes.dtype.kind == "f" and dense.dtype.kind == "f"          # not text, objects or complex
+            and nodes.shape == (frames, n_nodes, 2) and dense.shape == (frames, n_dense, 2)
+            and bool(np.all(np.isfinite(nodes))) and bool(np.all(np.isfinite(dense))) and isinstance(stats, dict))
+    return (nodes, dense, stats) if good else None
+
+
+def _write_truth(path, at_nodes, at_dense, stats):
+    """Write a cache entry atomically: a unique temporary file beside ``path``, then os.replace."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".npz", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, nodes=at_nodes, dense=at_dense, stats=json.dumps(stats))
+        os.chmod(tmp, 0o666 & ~_umask())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _umask():
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 class FilterModel:

@@ -3,7 +3,6 @@
 ``python -m studies.kalman [--quick] [--seeds N] [--backend efgm fem]``
 """
 
-import argparse
 import sys
 import time
 from pathlib import Path
@@ -259,9 +258,10 @@ def write_readme(out, tables, mc, cfg, n_seeds, quick, truth_stats, q_used, sens
 
 @configuration.command
 def main(argv=None):
-    parser = argparse.ArgumentParser(prog="python -m studies.kalman")
+    parser = configuration.ArgumentParser(prog="python -m studies.kalman")
     parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--seeds", type=configuration.positive_int, default=None)
+    parser.add_argument("--seeds", type=configuration.seeds_count, default=None,
+                        help=f"Monte Carlo seeds (1 to {configuration.MAX_SEEDS}; default: config.toml)")
     parser.add_argument("--backend", nargs="+", default=["efgm", "fem"], choices=["efgm", "fem"])
     parser.add_argument("--config", default=str(HERE / "config.toml"))
     args = parser.parse_args(argv)

@@ -7,7 +7,6 @@ Timings are medians over repeats in one process after a warm-up run; ratios comp
 measured in the same run (the machine is shared and noisy).
 """
 
-import argparse
 import json
 import os
 import subprocess
@@ -1307,7 +1306,7 @@ def check_values(cfg):
 
 @configuration.command
 def main(argv=None):
-    parser = argparse.ArgumentParser(prog="python -m studies.performance")
+    parser = configuration.ArgumentParser(prog="python -m studies.performance")
     parser.add_argument("--quick", action="store_true", help="small sizes, written to results/_quick/performance")
     parser.add_argument("--config", default=str(HERE / "config.toml"))
     parser.add_argument("--report", action="store_true",

@@ -5,7 +5,6 @@ radii (r_in - d, r_out + d) around the initial centre; it must shrink its thickn
 non-circular targets, bend or move to reach the true ring.
 """
 
-import argparse
 import sys
 import time
 from pathlib import Path
@@ -292,7 +291,7 @@ RULES = {"targets.names": TARGETS, "image.blur_sigma": "nonnegative", "gvf.mu": 
 
 @configuration.command
 def main(argv=None):
-    parser = argparse.ArgumentParser(prog="python -m studies.snake")
+    parser = configuration.ArgumentParser(prog="python -m studies.snake")
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--config", default=str(HERE / "config.toml"))
     args = parser.parse_args(argv)

@@ -6,11 +6,9 @@ independent quadrature. Tables without timings (runs.csv) are byte-reproducible;
 memory go to timings.csv.
 """
 
-import argparse
 import sys
 import time
 import traceback
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -298,9 +296,10 @@ def check_values(cfg):
 
 @configuration.command
 def main(argv=None):
-    parser = argparse.ArgumentParser(prog="python -m studies.tradeoff")
+    parser = configuration.ArgumentParser(prog="python -m studies.tradeoff")
     parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--jobs", type=configuration.positive_int, default=2)
+    parser.add_argument("--jobs", type=configuration.jobs_count, default=2,
+                        help=f"worker processes (1 to {configuration.MAX_JOBS}, default 2)")
     parser.add_argument("--config", default=str(HERE / "config.toml"))
     args = parser.parse_args(argv)
     cfg = configuration.load(args.config, HERE / "config.toml",
@@ -315,7 +314,7 @@ def main(argv=None):
             for level, h in enumerate(list(spacings) + list(extra)):
                 tasks.append((cfg, prob, config, level, h))
     rows, timing_rows = [], []
-    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+    with configuration.process_pool(args.jobs) as pool:
         for row, timing in tqdm(pool.map(run_case, tasks), total=len(tasks), desc="tradeoff", disable=None):
             rows.append(row)
             timing_rows.append(timing)
