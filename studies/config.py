@@ -21,6 +21,7 @@ deliberate change of the shipped files (a test checks that it is current).
 """
 
 import argparse
+import contextlib
 import ctypes
 import fnmatch
 import functools
@@ -347,6 +348,25 @@ def watch_parent(parent):
         os._exit(1)
     threading.Thread(target=watch, name="watch-parent", daemon=True).start()
 
+
+# the environment of a study's spawned workers: one BLAS thread each (the jobs share the cores), and a fixed
+# hash seed, so that tables do not depend on the number of jobs
+WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONHASHSEED": "0"}
+
+
+@contextlib.contextmanager
+def worker_environment():
+    """Spawned workers inherit WORKER_ENV (set before they start, the caller's environment restored after)."""
+    saved = {k: os.environ.get(k) for k in WORKER_ENV}
+    os.environ.update(WORKER_ENV)
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def process_pool(jobs, **kwargs):

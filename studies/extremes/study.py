@@ -28,7 +28,6 @@ Independent cases run in a process pool (``--jobs``, default 2; spawned workers 
 each and a fixed PYTHONHASHSEED, so that the tables do not depend on the number of jobs or the run).
 """
 
-import contextlib
 import multiprocessing
 import os
 import re
@@ -60,10 +59,9 @@ SWEEPS = ("penalty", "poisson", "cg", "dilation", "min_neighbours", "quadrature"
           "snake_tau", "kalman")
 # failures a run may legitimately end with; anything else (TypeError, IndexError...) is a bug and propagates
 FAILURES = (SceneError, NumericalError, np.linalg.LinAlgError, ValueError, RuntimeError, ArithmeticError)
-# Worker environment: one BLAS thread (results independent of --jobs) and a fixed string-hash seed:
-# meshfree.efgm.discretize orders its boundary sample points by iterating a set of boundary names, so
-# the point a SingularMomentError names would otherwise change from process to process.
-WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONHASHSEED": "0"}
+# Workers run in studies.config.worker_environment(): one BLAS thread (results independent of --jobs) and a
+# fixed string-hash seed: meshfree.efgm.discretize orders its boundary sample points by iterating a set of
+# boundary names, so the point a SingularMomentError names would otherwise change from process to process.
 
 COMMON = ["method", "backend", "failed", "stage", "failure_kind", "reason", "energy_error", "l2_error", "bc_error",
           "system_cond", "moment_cond_max", "n_nodes", "dofs", "mean_neighbours"]
@@ -548,8 +546,8 @@ def run_snake_tau(cfg, case):
 def run_kalman(cfg, case):
     """One method: model, q_ref calibrated by likelihood at the paper's SNR (seed - 1, as studies/kalman),
     then every SNR x q-factor with the same noise draws (seeds kalman.seed + k) at every SNR."""
+    from studies.kalman import grid as kg
     from studies.kalman import model as km
-    from studies.kalman import study as ks
     kc = cfg["kalman"]
     kcfg = tomllib.loads(KALMAN_CONFIG.read_text())
     truth = case["truth"]
@@ -558,22 +556,21 @@ def run_kalman(cfg, case):
     z = truth[:, edge, :]
     fm = km.FilterModel(kcfg, case["method"], True)
     paper = kcfg["measurement"]["snr_db"]
-    s2_paper = ks.noise_variance(z, paper)
-    q_ref, _ = fm.calibrate(ks.measurements(truth, edge, s2_paper, np.random.default_rng(kcfg["seed"] - 1)),
-                            kcfg, s2_paper)
-    zero = float(ks.nodal_errors(np.zeros_like(truth), truth).mean())
+    s2_paper = kg.noise_variance(z, paper)
+    q_ref, _ = fm.calibrate(kg.measurements(truth, edge, s2_paper, kcfg["seed"] - 1), kcfg, s2_paper)
+    zero = float(kg.nodal_errors(np.zeros_like(truth), truth).mean())
     rows = []
     for snr in kc["snr_db"]:
-        s2 = ks.noise_variance(z, snr)
-        ys = [ks.measurements(truth, edge, s2, np.random.default_rng(kcfg["seed"] + k)) for k in range(kc["seeds"])]
+        s2 = kg.noise_variance(z, snr)
+        ys = [kg.measurements(truth, edge, s2, kcfg["seed"] + k) for k in range(kc["seeds"])]
         for fac in kc["q_factors"]:
             row = blank_row()
             row.update(method=case["method"], snr_db=snr, q_factor=fac, q_ref=q_ref, q=q_ref * fac, seeds=kc["seeds"],
                        filtered_error=NA, filtered_error_sd=NA, smoothed_error=NA, zero_motion_error=zero)
             try:
                 filt, smooth = zip(*(fm.run(y, kcfg, s2, q_ref * fac) for y in ys))
-                ef = [float(ks.nodal_errors(x, truth).mean()) for x in filt]
-                es = [float(ks.nodal_errors(x, truth).mean()) for x in smooth]
+                ef = [float(kg.nodal_errors(x, truth).mean()) for x in filt]
+                es = [float(kg.nodal_errors(x, truth).mean()) for x in smooth]
                 if not np.all(np.isfinite(ef + es)):
                     raise NumericalError("non-finite state estimate")
                 row.update(filtered_error=float(np.mean(ef)), filtered_error_sd=float(np.std(ef)),
@@ -1171,21 +1168,6 @@ def write_readme(out, tables, ranges, cfg, quick):
 
 
 # ============================================================================ main
-@contextlib.contextmanager
-def worker_environment():
-    """Spawned workers inherit WORKER_ENV (set before they start, the caller's environment restored after)."""
-    saved = {k: os.environ.get(k) for k in WORKER_ENV}
-    os.environ.update(WORKER_ENV)
-    try:
-        yield
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-
-
 def kalman_truth():
     from studies.kalman import model as km
     kcfg = tomllib.loads(KALMAN_CONFIG.read_text())
@@ -1211,7 +1193,7 @@ def main(argv=None):
     weight = {"kalman": 0, "snake_tau": 1}
     order = sorted(cases, key=lambda c: (weight.get(c["sweep"], 2), c["index"]))
     results, timings = {}, {}
-    with worker_environment(), configuration.process_pool(args.jobs,
+    with configuration.worker_environment(), configuration.process_pool(args.jobs,
                                                           mp_context=multiprocessing.get_context("spawn")) as pool:
         futures = [pool.submit(run_case, cfg, c) for c in order]
         for fut in tqdm(as_completed(futures), total=len(futures), desc="extremes", disable=None):

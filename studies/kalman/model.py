@@ -62,12 +62,29 @@ def materials(cfg, anisotropic):
             dict(common, fiber_angle=m["right_fiber_angle"])]
 
 
-def base_scene(cfg, anisotropic, name):
+# A set-up of the compared models: EFGM support dilation, interface treatment ("none": shape functions
+# shared across the interface; "nitsche": visibility + Nitsche coupling) and interface position ("column":
+# on the middle node column, the paper's; "between": half a spacing to the right, between two columns).
+# FEM reads only the position. PAPER is the paper's set-up.
+PAPER = {"dilation": 2.0, "interface": "none", "position": "column"}
+POSITIONS = ("column", "between")
+FORMULATIONS = ("paper", "consistent")
+
+
+def interface_x(cfg, position="column"):
+    """The x of the material interface: the middle node column, or half a spacing to its right."""
+    Lx, _ = plate_size(cfg)
+    if position not in POSITIONS:
+        raise ValueError(f"interface position must be one of {', '.join(POSITIONS)}, got {position!r}")
+    return Lx / 2 + (0.5 * cfg["plate"]["spacing"] if position == "between" else 0.0)
+
+
+def base_scene(cfg, anisotropic, name, position="column"):
     Lx, Ly = plate_size(cfg)
     return {
         "name": name, "dim": 2, "plane": cfg["material"]["plane"],
         "geometry": {"kind": "rectangle", "origin": [0.0, 0.0], "size": [Lx, Ly]},
-        "regions": [{"name": "left", "box": [[0.0, Lx / 2], [0.0, Ly]]}],
+        "regions": [{"name": "left", "box": [[0.0, interface_x(cfg, position)], [0.0, Ly]]}],
         "materials": materials(cfg, anisotropic),
         "dynamics": {"rayleigh": list(cfg["dynamics"]["rayleigh"])},
         "discretization": {"spacing": cfg["plate"]["spacing"]},
@@ -110,22 +127,26 @@ def hat(ys, j):
     return f
 
 
-def model_scene(cfg, anisotropic, values=None):
+def model_scene(cfg, anisotropic, values=None, variant=None):
     """The compared model on the 66 nodes: penalty alpha on the measured (left, right) edges.
 
     values: {edge: [fx, fy]} prescribed displacement fields (default zero) - only R^b depends on them.
+    variant: the set-up (:data:`PAPER` by default; keys dilation, interface, position).
     """
-    raw = base_scene(cfg, anisotropic, "kalman_model")
+    v = dict(PAPER, **(variant or {}))
+    raw = base_scene(cfg, anisotropic, "kalman_model", v["position"])
     raw["discretization"]["nodes"] = plate_nodes(cfg).tolist()
     raw["discretization"]["fem"] = {"mesh": "nodes", "degree": 1}
+    raw["discretization"]["efgm"] = {"dilation": float(v["dilation"]), "visibility": v["interface"] != "none",
+                                     "interface": v["interface"]}
     raw["constraints"] = [{"boundary": e, "method": "penalty", "alpha": cfg["filter"]["alpha"],
                            "value": (values or {}).get(e, 0.0)} for e in EDGES]
     return config_scene(cfg, raw)
 
 
-def truth_scene(cfg):
+def truth_scene(cfg, position="column"):
     """Fine P2 anisotropic model with unit outward tractions on the left and right edges (free body)."""
-    raw = base_scene(cfg, True, "kalman_truth")
+    raw = base_scene(cfg, True, "kalman_truth", position)
     raw["discretization"] = {"spacing": cfg["plate"]["spacing"] / cfg["truth"]["refinement"],
                              "fem": {"degree": cfg["truth"]["degree"], "mesh": "gmsh"}}
     raw["loads"] = [{"kind": "traction", "boundary": "left", "value": [-1.0, 0.0]},
@@ -175,19 +196,20 @@ def newmark(M, C, K, f_of_t, times, substeps, beta=0.25, gamma=0.5):
     return U
 
 
-def ground_truth(cfg, cache_dir, dense_points):
+def ground_truth(cfg, cache_dir, dense_points, position="column"):
     """Truth displacements at the 66 nodes (frames, 66, 2) and at dense points (frames, m, 2), cached
     on disk keyed by every input that determines them. A cache entry that cannot be read (truncated,
     garbage, wrong shapes, non-finite) is computed again and replaced; entries are written to a unique
     temporary file in the cache folder and moved into place, so concurrent runs never see a partial one."""
     key = _key({k: cfg[k] for k in ("plate", "material", "loading", "dynamics", "truth")} |
-               {"dense": np.asarray(dense_points).round(12).tolist(), "version": 1})
+               {"dense": np.asarray(dense_points).round(12).tolist(), "version": 1}
+               | ({} if position == "column" else {"position": position}))
     path = Path(cache_dir) / f"kalman_truth_{key}.npz"
     cached = _read_truth(path, (len(frame_times(cfg)), len(plate_nodes(cfg)), len(dense_points)))
     if cached is not None:
         return cached
     fem = backend("fem")
-    model = fem.discretize(truth_scene(cfg))
+    model = fem.discretize(truth_scene(cfg, position))
     times = frame_times(cfg)
     f_unit = model.f
     U = newmark(model.M, model.C, model.K, lambda t: load_profile(cfg, t) * f_unit, times, cfg["truth"]["substeps"])
@@ -246,9 +268,10 @@ class FilterModel:
     (66, n_nodes) giving the displacement at the 66 nodes (EFGM unknowns are not nodal values).
     """
 
-    def __init__(self, cfg, method, anisotropic, rb_operator=None):
+    def __init__(self, cfg, method, anisotropic, rb_operator=None, variant=None):
         be = backend(method)
-        model = be.discretize(model_scene(cfg, anisotropic))
+        self.variant = dict(PAPER, **(variant or {}))
+        model = be.discretize(model_scene(cfg, anisotropic, variant=self.variant))
         nodes = plate_nodes(cfg)
         edge = edge_node_index(cfg, nodes)
         self.dim = 2
@@ -261,11 +284,13 @@ class FilterModel:
         Hu = sp.kron(Phi_e, sp.identity(2)).toarray()
         self.H = np.hstack([Hu, np.zeros_like(Hu)])
         self.Phi_nodes = model.interpolation(nodes)
-        self.L = rb_operator if rb_operator is not None else self.rb_operator(cfg, method, anisotropic, n)
+        self.L = (rb_operator if rb_operator is not None
+                  else self.rb_operator(cfg, method, anisotropic, n, self.variant))
+        self.G = self.system.B @ self.L              # measured edge values -> state, over one frame
         self.n = n
 
     @staticmethod
-    def rb_operator(cfg, method, anisotropic, n):
+    def rb_operator(cfg, method, anisotropic, n, variant=None):
         """Columns: R^b for a unit hat-shaped prescribed displacement at each measured edge node and
         component (the penalty right-hand side is linear in the prescribed field)."""
         be = backend(method)
@@ -278,42 +303,73 @@ class FilterModel:
             for j in range(per_edge):
                 for c in range(2):
                     value = [hat(ys, j), 0.0] if c == 0 else [0.0, hat(ys, j)]
-                    cols.append(be.discretize(model_scene(cfg, anisotropic, {e: value})).Rb)
+                    cols.append(be.discretize(model_scene(cfg, anisotropic, {e: value}, variant)).Rb)
         return np.column_stack(cols)
 
-    def _args(self, y, cfg, sigma2, q):
+    def _args(self, y, cfg, sigma2, q, formulation="paper"):
+        """(y, A, H, Q, R, x0, P0, u) and the keyword arguments of the filter for ``formulation``:
+
+        * "paper": the noisy edge values y_t drive the model as a known input u_t = G y_t (G = B L: R^b of
+          the values, held over the frame) and are also the measurements; the process noise is q Q_1 only.
+        * "consistent": the same model with the noise model that the data have. The input should be G z_t,
+          z_t the true edge values; it is G y_t = G z_t + G v_t, so the transition carries -G v_t besides
+          the model's own noise: Q = q Q_1 + G R G^T, and that noise is correlated with the measurement
+          noise of the same frame, S = E[w_t v_t^T] = -G R (kalman_filter's S)."""
         A, B, Q1 = self.system
         u = None
         if cfg["filter"]["input"] == "measurements":
-            u = (B @ (self.L @ y[:-1].T)).T
+            u = (self.G @ y[:-1].T).T
         R = sigma2 * np.eye(y.shape[1])
         x0 = np.zeros(2 * self.n)
         P0 = cfg["filter"]["initial_variance"] * np.eye(2 * self.n)
-        return (y, A, self.H, q * Q1, R, x0, P0, u)
+        Q, extra = q * Q1, {}
+        if formulation == "consistent" and u is not None:
+            GR = self.G @ R
+            Q = Q + GR @ self.G.T
+            extra = {"S": -GR}
+        elif formulation not in FORMULATIONS:
+            raise ValueError(f"formulation must be one of {', '.join(FORMULATIONS)}, got {formulation!r}")
+        return (y, A, self.H, 0.5 * (Q + Q.T), R, x0, P0, u), extra
 
-    def log_likelihood(self, y, cfg, sigma2, q):
+    def log_likelihood(self, y, cfg, sigma2, q, formulation="paper"):
         """Innovation log-likelihood of measurements y under process-noise level q."""
         from meshfree.kalman import kalman_filter
-        return kalman_filter(*self._args(y, cfg, sigma2, q), return_loglik=True)[2]
+        args, extra = self._args(y, cfg, sigma2, q, formulation)
+        return kalman_filter(*args, **extra, return_loglik=True)[2]
 
-    def calibrate(self, y, cfg, sigma2):
-        """Process-noise level q maximising the likelihood of a calibration sequence over cfg's grid."""
-        grid = cfg["filter"]["calibration_grid"]
-        ll = [self.log_likelihood(y, cfg, sigma2, q) for q in grid]
+    def calibrate(self, y, cfg, sigma2, formulation="paper", grid=None):
+        """Process-noise level q maximising the likelihood of calibration sequences over cfg's grid:
+        ``y`` one sequence (frames, m) or several (k, frames, m), whose log-likelihoods are summed."""
+        grid = cfg["filter"]["calibration_grid"] if grid is None else grid
+        ys = [y] if np.ndim(y) == 2 else list(y)
+        ll = [sum(self.log_likelihood(yk, cfg, sigma2, q, formulation) for yk in ys) for q in grid]
         return float(grid[int(np.argmax(ll))]), ll
+
+    def noise_free(self, z):
+        """The model driven by the exact edge values z (frames, m) with no filter: displacements at the
+        66 nodes (frames, 66, 2), the error of the representation itself."""
+        A = self.system.A
+        x = np.zeros(2 * self.n)
+        states = [x]
+        for t in range(len(z) - 1):
+            x = A @ x + self.G @ z[t]
+            states.append(x)
+        return self._to_nodes(np.array(states))
 
     def _to_nodes(self, X):
         """States (frames, 2 n) -> displacements at the 66 nodes (frames, 66, 2)."""
         return np.stack([self.Phi_nodes @ x[:self.n].reshape(-1, 2) for x in X])
 
-    def filter(self, y, cfg, sigma2, q):
+    def filter(self, y, cfg, sigma2, q, formulation="paper"):
         """Filtered nodal displacements (frames, 66, 2) for measurements y (frames, 24): one filter pass."""
         from meshfree.kalman import kalman_filter
-        return self._to_nodes(kalman_filter(*self._args(y, cfg, sigma2, q))[0])
+        args, extra = self._args(y, cfg, sigma2, q, formulation)
+        return self._to_nodes(kalman_filter(*args, **extra)[0])
 
-    def run(self, y, cfg, sigma2, q):
+    def run(self, y, cfg, sigma2, q, formulation="paper"):
         """Filtered and RTS-smoothed nodal displacements (frames, 66, 2) for measurements y (frames, 24),
         from one forward pass."""
         from meshfree.kalman import filter_and_smooth
-        xf, _, xs, _, _ = filter_and_smooth(*self._args(y, cfg, sigma2, q))
+        args, extra = self._args(y, cfg, sigma2, q, formulation)
+        xf, _, xs, _, _ = filter_and_smooth(*args, **extra)
         return self._to_nodes(xf), self._to_nodes(xs)

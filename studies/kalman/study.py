@@ -15,26 +15,12 @@ from meshfree.provenance import provenance
 from studies import config as configuration
 from studies.output import REPO, atomic_write_text, results_dir, save_figure, write_csv, write_json
 
+from . import grid as kg
 from . import model as km
+from .grid import ci95, nodal_errors
 
 HERE = Path(__file__).resolve().parent
 TABLES = {1: False, 2: True}          # table number -> anisotropic model constraint
-
-
-def noise_variance(z, snr_db):
-    """sigma^2 = mean(z^2) / 10^(SNR/10)."""
-    return float(np.mean(z ** 2) / 10 ** (snr_db / 10))
-
-
-def measurements(truth_nodes, edge, sigma2, rng):
-    """Noisy edge-node displacements (frames, 2 * n_edge), ordered node-major (x, y per node)."""
-    z = truth_nodes[:, edge, :].reshape(len(truth_nodes), -1)
-    return z + rng.normal(0.0, np.sqrt(sigma2), z.shape)
-
-
-def nodal_errors(estimate, truth):
-    """Position difference |estimate - truth| per frame and node (frames, n_nodes)."""
-    return np.linalg.norm(estimate - truth, axis=2)
 
 
 def frame_table(errors, published, table):
@@ -55,12 +41,6 @@ def frame_table(errors, published, table):
             row[f"ratio_{method}_mean"] = row[f"{method}_mean"] / pm if len(p) else np.nan
         rows.append(row)
     return pd.DataFrame(rows)
-
-
-def ci95(values):
-    v = np.asarray(values, dtype=float)
-    half = 1.96 * np.std(v, ddof=1) / np.sqrt(len(v)) if len(v) > 1 else np.nan
-    return float(np.mean(v)), float(half)
 
 
 def figure_errors(tables, published, out):
@@ -132,128 +112,355 @@ def figure_fig7(cfg, truth_nodes, y_noisy, edge, out):
 
 
 def figure_sensitivity(sens, q_used, out):
+    """Total mean error per process-noise level q (oracle seeds), both formulations, and the EFGM/FEM ratio."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-    for table in sorted(sens.table.unique()):
-        d = sens[sens.table == table]
-        label = f"Table {table} ({'anisotropic' if TABLES[table] else 'isotropic'})"
+    for (table, formulation), d in sens.groupby(["table", "formulation"], sort=True):
+        label = f"Table {table}, {formulation}"
         curves = {m: d[d.method == m].set_index("q").total_mean for m in ("efgm", "fem") if (d.method == m).any()}
         for m, style in (("efgm", "o-"), ("fem", "s--")):
             if m in curves:                              # a run of one backend (--backend) has one
-                axes[0].loglog(curves[m].index, curves[m], style, label=f"{m.upper()}, {label}")
-                axes[0].axvline(q_used[(table, m)], color="0.8", lw=0.8)
+                axes[0].loglog(curves[m].index, curves[m], style, label=f"{m.upper()}, {label}", ms=3)
+                q = q_used.get((table, m, formulation))
+                if q is not None:
+                    axes[0].axvline(q, color="0.85", lw=0.8)
         if len(curves) == 2:
-            axes[1].semilogx(curves["efgm"].index, curves["efgm"] / curves["fem"], "o-", label=label)
+            axes[1].semilogx(curves["efgm"].index, curves["efgm"] / curves["fem"], "o-", label=label, ms=3)
     axes[1].axhline(1.0, color="k", lw=0.8)
-    axes[1].axhline(0.66, color="0.55", ls=":", label="paper, anisotropic")
-    axes[0].set_xlabel("process-noise level q")
-    axes[1].set_xlabel("process-noise level q")
-    axes[0].set_ylabel("total mean error")
+    axes[1].axhline(0.66, color="0.55", ls=":", label="paper, Table 2")
+    for ax in axes:
+        ax.set_xlabel("process-noise level q")
+    axes[0].set_ylabel("total mean error (oracle seeds)")
     axes[1].set_ylabel("EFGM / FEM")
-    axes[0].legend(fontsize=6)
-    axes[1].legend(fontsize=7)
+    axes[0].legend(fontsize=5)
+    axes[1].legend(fontsize=6)
     save_figure(fig, out)
 
 
-def write_readme(out, tables, mc, cfg, n_seeds, quick, truth_stats, q_used, sens):
-    def total(t, m):
-        d = tables[t]
-        return float(d[d.frame == "total"][f"{m}_mean"].iloc[0])
-    r2 = total(2, "efgm") / total(2, "fem")
-    r1 = total(1, "efgm") / total(1, "fem")
+def grid_table(cells, per_seed, zero):
+    """One row per EFGM cell of Table 2 (filtered): both filters' errors, their paired ratio and the
+    baselines beside it; ``zero`` maps an interface position to the zero-motion error."""
+    efgm = cells[(cells.table == 2) & (cells.method == "efgm") & (cells.estimate == "filtered")]
+    fem = cells[(cells.table == 2) & (cells.method == "fem") & (cells.estimate == "filtered")]
+    ps = per_seed[(per_seed.table == 2) & (per_seed.estimate == "filtered")]
+    rows = []
+    for _, e in efgm.iterrows():
+        f = fem[(fem.formulation == e.formulation) & np.isclose(fem.snr_db, e.snr_db) & (fem.position == e.position)]
+        if f.empty:
+            continue
+        f = f.iloc[0]
+        key = (ps.formulation == e.formulation) & np.isclose(ps.snr_db, e.snr_db) & (ps.position == e.position)
+        pe = ps[key & (ps.method == "efgm") & np.isclose(ps.dilation, e.dilation) & (ps.interface == e.interface)]
+        pf = ps[key & (ps.method == "fem")]
+        paired = pe.set_index("seed").total_mean.to_frame("e").join(pf.set_index("seed").total_mean.to_frame("f"),
+                                                                      how="inner")
+        ratio, half = ci95((paired.e / paired.f).to_numpy())
+        z = zero[e.position]
+        beats_e = e.mean_error + e.ci95 < z
+        beats_f = f.mean_error + f.ci95 < z
+        rows.append({"formulation": e.formulation, "snr_db": e.snr_db, "dilation": e.dilation,
+                     "interface": e.interface, "position": e.position, "seeds": len(paired),
+                     "efgm_error": e.mean_error, "efgm_ci95": e.ci95, "fem_error": f.mean_error, "fem_ci95": f.ci95,
+                     "ratio": ratio, "ratio_ci95": half, "zero_motion": z,
+                     "efgm_noise_free": e.noise_free, "fem_noise_free": f.noise_free,
+                     "efgm_beats_zero_motion": bool(beats_e), "fem_beats_zero_motion": bool(beats_f),
+                     "defensible": bool(e.formulation == "consistent" and beats_e and beats_f),
+                     "q_efgm": e.q, "q_fem": f.q, "q_oracle_efgm": e.q_oracle, "q_oracle_fem": f.q_oracle,
+                     "efgm_better": _side(ratio, half)})
+    return pd.DataFrame(rows)
 
-    def mcrow(t, m, kind):
-        d = mc[(mc.table == t) & (mc.method == m) & (mc.estimate == kind)]
-        return float(d["mean"].iloc[0]), float(d["ci95"].iloc[0])
 
-    def ratio_row(t, kind):
-        d = mc[(mc.table == t) & (mc.method == "efgm/fem") & (mc.estimate == kind)]
-        return float(d["mean"].iloc[0]), float(d["ci95"].iloc[0])
+def _side(ratio, half):
+    """'yes' when the ratio's 95 % CI lies below 1, 'no' above 1, 'unresolved' when it contains 1."""
+    return "yes" if ratio + half < 1 else "no" if ratio - half > 1 else "unresolved"
 
-    rr2, rc2 = ratio_row(2, "filtered")
-    rr1, rc1 = ratio_row(1, "filtered")
 
-    def verdict(ratio, ci, claim):
-        lo, hi = ratio - ci, ratio + ci
-        if claim == "better":
-            return ("holds" if hi < 1 else "does not hold" if lo >= 1 else "is not resolved by the noise")
-        return ("holds" if lo <= 1 <= hi or abs(ratio - 1) < 0.05 else "does not hold")
+def cell_name(row):
+    return (f"{row.snr_db:g} dB, dilation {row.dilation:g}, interface {row.interface}, {row.position}")
 
+
+def verdict_table2(grid):
+    """The rule written before the numbers (README): the claim holds where the ratio's CI lies below 1 in
+    every defensible cell (consistent formulation, both filters beating zero motion by their CI), does
+    not hold where it lies above 1 in every one, and otherwise depends on the set-up (cells named)."""
+    d = grid[grid.defensible]
+    if d.empty:
+        return "cannot be judged: in no cell of the consistent formulation do both filters beat zero motion", d
+    sides = set(d.efgm_better)
+    if sides == {"yes"}:
+        return "holds", d
+    if sides == {"no"}:
+        return "does not hold", d
+    better = "; ".join(cell_name(r) for r in d[d.efgm_better == "yes"].itertuples()) or "none"
+    worse = "; ".join(cell_name(r) for r in d[d.efgm_better == "no"].itertuples()) or "none"
+    n = int((d.efgm_better == "unresolved").sum())
+    return (f"depends on the set-up: EFGM better in {better}; FEM better in {worse}; "
+            f"{n} cell{'' if n == 1 else 's'} unresolved"), d
+
+
+def figure_grid(grid, out):
+    """Heat map of the EFGM/FEM ratio (filtered) per cell, with its 95 % half-width; one panel per
+    formulation; cells that are not defensible (a filter not beating zero motion) are hatched."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import TwoSlopeNorm
+    forms = [f for f in ("paper", "consistent") if (grid.formulation == f).any()]
+    rows = sorted({(r.interface, r.position) for r in grid.itertuples()})
+    cols = sorted({(r.snr_db, r.dilation) for r in grid.itertuples()})
+    lo, hi = min(grid.ratio.min(), 0.9), max(grid.ratio.max(), 1.1)
+    fig, axes = plt.subplots(1, len(forms), figsize=(max(7.0, 0.85 * len(cols) * len(forms) + 3), 0.6 * len(rows) + 2),
+                             squeeze=False, sharey=True, constrained_layout=True)
+    norm = TwoSlopeNorm(1.0, lo, hi)
+    for n_ax, (ax, form) in enumerate(zip(axes[0], forms)):
+        d = grid[grid.formulation == form]
+        M = np.full((len(rows), len(cols)), np.nan)
+        for r in d.itertuples():
+            i, j = rows.index((r.interface, r.position)), cols.index((r.snr_db, r.dilation))
+            M[i, j] = r.ratio
+            txt = f"{r.ratio:.2f}\n±{r.ratio_ci95:.2f}"
+            dark = abs(norm(r.ratio) - 0.5) > 0.3
+            ax.text(j, i, txt, ha="center", va="center", fontsize=6, color="w" if dark else "k")
+            if form == "consistent" and not r.defensible:
+                ax.add_patch(plt.Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, hatch="///", color="0.5", lw=0))
+        im = ax.imshow(M, cmap="RdBu_r", norm=norm, aspect="auto")
+        ax.set_xticks(range(len(cols)), [f"{s:g} dB\nd={dl:g}" for s, dl in cols], fontsize=6)
+        if n_ax == 0:
+            ax.set_yticks(range(len(rows)), [f"{i},\n{p}" for i, p in rows], fontsize=7)
+        ax.set_title(f"{form} formulation" + (" (hatched: a filter does not beat zero motion)"
+                                              if form == "consistent" else ""), fontsize=8)
+    fig.suptitle("EFGM / FEM mean error, Table 2 (anisotropic), filtered; interface treatment, position by "
+                 "SNR and EFGM dilation d", fontsize=8)
+    fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8, label="EFGM / FEM (blue: EFGM better)")
+    save_figure(fig, out)
+
+
+def baselines_table(cells, truths, edge, grid, n_paper, cfg):
+    """The estimates beside every ratio at the paper's set-up, per table and SNR: zero motion, the raw
+    measurements (at the edge nodes they cover), each model driven by the exact boundary data, and the
+    filters and smoothers of both formulations."""
+    truth = truths["column"]
+    z = kg.zero_motion_error(truth)
+    zedge = truth[:, edge, :].reshape(len(truth), -1)
+    rows = []
+    paper = cells[(cells.position == "column") & (cells.interface == "none")
+                  & ((cells.method == "fem") | np.isclose(cells.dilation, km.PAPER["dilation"]))]
+    for table in sorted(paper.table.unique()):
+        for snr in grid["snr_db"]:
+            sigma2 = kg.noise_variance(zedge, snr)
+            n = n_paper if np.isclose(snr, grid["paper_snr_db"]) else min(grid["seeds"], n_paper)
+            meas = kg.measurement_errors(truth, edge, sigma2, [cfg["seed"] + k for k in range(n)])
+            common = {"table": int(table), "snr_db": float(snr)}
+            rows.append(dict(common, method="none", formulation="none", estimate="zero_motion", mean_error=z,
+                             ci95=0.0, seeds=0, nodes="all"))
+            m, h = ci95(meas)
+            rows.append(dict(common, method="none", formulation="none", estimate="measurement", mean_error=m,
+                             ci95=h, seeds=n, nodes="edge"))
+            at = paper[(paper.table == table) & np.isclose(paper.snr_db, snr)]
+            for method in sorted(at.method.unique()):
+                a = at[at.method == method]
+                rows.append(dict(common, method=method, formulation="none", estimate="model_noise_free",
+                                 mean_error=float(a.noise_free.iloc[0]), ci95=0.0, seeds=0, nodes="all"))
+                for r in a.sort_values(["formulation", "estimate"]).itertuples():
+                    rows.append(dict(common, method=method, formulation=r.formulation, estimate=r.estimate,
+                                     mean_error=r.mean_error, ci95=r.ci95, seeds=r.seeds, nodes="all"))
+    df = pd.DataFrame(rows)
+    df["beats_zero_motion"] = df.mean_error + df.ci95 < z
+    return df
+
+
+def montecarlo_table(per_seed, backends):
+    """Paper point (the paper's SNR and set-up): mean and 95 % half-width over seeds per table, method,
+    formulation and estimate, and the per-seed EFGM/FEM ratio."""
+    rows = []
+    for (table, form, method, kind), d in per_seed.groupby(["table", "formulation", "method", "estimate"], sort=True):
+        m, h = ci95(d.total_mean)
+        rows.append({"table": table, "formulation": form, "method": method, "estimate": kind, "mean": m, "ci95": h,
+                     "seeds": len(d)})
+    if set(backends) == {"efgm", "fem"}:
+        for (table, form, kind), d in per_seed.groupby(["table", "formulation", "estimate"], sort=True):
+            e = d[d.method == "efgm"].set_index("seed").total_mean
+            f = d[d.method == "fem"].set_index("seed").total_mean
+            m, h = ci95((e / f).dropna().to_numpy())
+            rows.append({"table": table, "formulation": form, "method": "efgm/fem", "estimate": kind, "mean": m,
+                         "ci95": h, "seeds": len(e)})
+    return pd.DataFrame(rows)
+
+
+def _mc(mc, table, form, method, kind="filtered"):
+    d = mc[(mc.table == table) & (mc.formulation == form) & (mc.method == method) & (mc.estimate == kind)]
+    return (float(d["mean"].iloc[0]), float(d["ci95"].iloc[0])) if len(d) else (np.nan, np.nan)
+
+
+def write_readme(out, tables, mc, base, grid, verdict, cfg, n_seeds, quick, truth_stats, q_used):
+    r2, c2 = _mc(mc, 2, "consistent", "efgm/fem")
+    r1, c1 = _mc(mc, 1, "consistent", "efgm/fem")
+    p2, pc2 = _mc(mc, 2, "paper", "efgm/fem")
+    p1, pc1 = _mc(mc, 1, "paper", "efgm/fem")
+    snr0 = cfg["measurement"]["snr_db"]
+    b = base[np.isclose(base.snr_db, snr0)]
+
+    def bval(table, method, form, kind):
+        d = b[(b.table == table) & (b.method == method) & (b.formulation == form) & (b.estimate == kind)]
+        return (float(d.mean_error.iloc[0]), float(d.ci95.iloc[0]), bool(d.beats_zero_motion.iloc[0])) \
+            if len(d) else (np.nan, np.nan, False)
+    zero = bval(2, "none", "none", "zero_motion")[0]
+    t1_verdict = "holds" if r1 - c1 <= 1 <= r1 + c1 else "does not hold"
     lines = [
         "# Kalman motion recovery (paper Tables 1 and 2) — generated by `python -m studies.kalman`"
         + (" --quick" if quick else ""),
         "",
-        f"**EFGM/FEM ratio of total mean errors, seed {cfg['seed']}: anisotropic (Table 2) {r2:.2f} "
-        f"(paper 0.66), isotropic (Table 1) {r1:.2f} (paper 1.01).**",
-        f"Over {n_seeds} noise seeds: anisotropic {rr2:.3f} ± {rc2:.3f}, isotropic {rr1:.3f} ± {rc1:.3f} "
-        "(mean ± 95 % half-width of the per-seed ratio).",
+        f"**Table 2 claim (EFGM recovers the motion better than linear FEM under anisotropy): {verdict[0]}.** "
+        f"At the paper's point, consistent formulation, {n_seeds} seeds: EFGM/FEM ratio of mean errors {r2:.3f} ± {c2:.3f} "
+        f"(paper 0.66). **Table 1 claim (equal under isotropy): {t1_verdict}** ({r1:.3f} ± {c1:.3f}; paper 1.01).",
         "",
-        f"- Claim 'EFGM is better under anisotropy': {verdict(rr2, rc2, 'better')} here "
-        f"(ratio {rr2:.3f} ± {rc2:.3f}; paper 0.66).",
-        f"- Claim 'equal under isotropy': {verdict(rr1, rc1, 'equal')} here (ratio {rr1:.3f} ± {rc1:.3f}; paper 1.01).",
+        "The verdict rule, fixed before the numbers: the Table 2 claim holds only where the ratio's 95 % CI lies "
+        "below 1 in every defensible cell of the consistent formulation, does not hold where it lies above 1 in "
+        "every one, and otherwise depends on the set-up. A cell is defensible when both filters beat the estimate "
+        "\"the plate does not move\" by their CI. The Table 1 claim holds when the CI at the paper's point "
+        "contains 1. The paper's formulation is reported beside it but not judged: its noise model is wrong "
+        "for its data (below).",
         "",
-        "Errors are nodal position differences to the ground truth in the plate's length unit (node spacing "
-        "h = 1/7); the paper does not state its unit, so absolute values are not comparable, ratios are.",
+        f"## Baselines at the paper's point (SNR {snr0:g} dB, Table 2, mean nodal error, plate length unit)",
         "",
-        "The ranking depends on the process-noise level q more than on anything else (`sensitivity_q.png`): "
-        "EFGM/FEM ratio of total mean errors (filtered, first seeds) per q:",
-        "",
-        "| q | " + " | ".join(f"Table {t}" for t in sorted(TABLES)) + " |",
-        "|---|" + "---|" * len(TABLES),
+        "| estimate | EFGM | FEM |",
+        "|---|---|---|",
+        f"| zero motion | {zero:.4g} | {zero:.4g} |",
+        f"| raw measurements (edge nodes only) | {bval(2, 'none', 'none', 'measurement')[0]:.4g} | "
+        f"{bval(2, 'none', 'none', 'measurement')[0]:.4g} |",
+        f"| model driven by the exact boundary data | {bval(2, 'efgm', 'none', 'model_noise_free')[0]:.4g} | "
+        f"{bval(2, 'fem', 'none', 'model_noise_free')[0]:.4g} |",
     ]
-    for q, d in sens.groupby("q"):
-        cells = []
-        for t in sorted(TABLES):
-            dt = d[d.table == t].set_index("method").total_mean
-            cells.append(f"{dt['efgm'] / dt['fem']:.3f}")
-        lines.append(f"| {q:g} | " + " | ".join(cells) + " |")
+    for form in ("paper", "consistent"):
+        for kind in ("filtered", "smoothed"):
+            e, f = bval(2, "efgm", form, kind), bval(2, "fem", form, kind)
+            flag = lambda v: "" if v[2] else " (not better than zero motion)"
+            lines.append(f"| {kind}, {form} formulation | {e[0]:.4g} ± {e[1]:.2g}{flag(e)} | "
+                         f"{f[0]:.4g} ± {f[1]:.2g}{flag(f)} |")
     lines += [
         "",
-        "Process-noise levels used (likelihood-calibrated on seed "
-        f"{cfg['seed'] - 1} unless fixed in config.toml): "
-        + ", ".join(f"Table {t} {m.upper()} q = {q:g}" for (t, m), q in sorted(q_used.items())) + ".",
+        f"Paper formulation at the paper's point: EFGM/FEM {p2:.3f} ± {pc2:.3f} (Table 2), {p1:.3f} ± {pc1:.3f} "
+        "(Table 1). `baselines.csv` has every SNR and Table 1.",
         "",
-        "| table | method | estimate | mean total error over seeds | 95 % half-width |",
-        "|---|---|---|---|---|",
+        "## Two formulations",
+        "",
+        "Both feed the noisy edge displacements y_t into the model as a known input, u_t = G y_t (G = B L: the "
+        "penalty right-hand side R^b of the measured values, held over the frame, Eq. 25), and use them as the "
+        "measurements, y_t = H x_t + v_t, v_t ~ N(0, R).",
+        "- *paper*: process noise W = q I only, as the paper reads. The measurement noise then drives the state "
+        "(through G v_t) without being in Q, and it is correlated with the measurement of the same frame.",
+        "- *consistent*: the input should be G z_t with z_t the true edge values; it is G y_t = G z_t + G v_t. "
+        "So the transition carries -G v_t besides the model's own noise: Q = q Q_1 + G R G^T, and that noise is "
+        "correlated with v_t, S = E[w_t v_t^T] = -G R, which `meshfree.kalman` takes (the filter and smoother "
+        "condition on it exactly; tested against joint-Gaussian conditioning and a NEES test).",
+        "",
+        "q per model, formulation and SNR maximises the innovation likelihood summed over "
+        f"{cfg['grid']['calibration_seeds']} calibration seeds (seed - 1, - 2); the oracle q (lowest true error on "
+        f"{cfg['grid']['oracle_seeds']} other seeds) is in `grid.csv` as a reference only. "
+        "Process-noise levels at the paper's point: "
+        + ", ".join(f"Table {t} {m.upper()} {f} q = {q:g}" for (t, m, f), q in sorted(q_used.items())) + ".",
+        "",
+        "## The condition grid (`grid.csv`, `grid.png`)",
+        "",
+        f"SNR {', '.join(f'{s:g}' for s in sorted(grid.snr_db.unique()))} dB x EFGM dilation "
+        f"{', '.join(f'{s:g}' for s in sorted(grid.dilation.unique()))} x interface treatment "
+        f"({', '.join(sorted(grid.interface.unique()))}) x interface position ({', '.join(sorted(grid.position.unique()))})"
+        f" x formulation; FEM reads the SNR, the position and the formulation. {n_seeds} seeds at the paper's point, "
+        f"{cfg['grid']['quick_seeds' if quick else 'seeds']} elsewhere (paired with the same seeds of FEM).",
+        "",
+        f"Consistent formulation: {int(grid[grid.formulation == 'consistent'].defensible.sum())} of "
+        f"{int((grid.formulation == 'consistent').sum())} cells defensible; among them EFGM is better (CI below 1) in "
+        f"{int((verdict[1].efgm_better == 'yes').sum())}, worse (CI above 1) in {int((verdict[1].efgm_better == 'no').sum())}, "
+        f"unresolved in {int((verdict[1].efgm_better == 'unresolved').sum())}.",
+        "",
+        "| SNR dB | dilation | interface | position | EFGM/FEM (consistent) | EFGM/FEM (paper) | both beat zero motion |",
+        "|---|---|---|---|---|---|---|",
     ]
-    for _, row in mc.iterrows():
-        lines.append(f"| {row.table} | {row.method} | {row.estimate} | {row['mean']:.4g} | {row['ci95']:.2g} |")
+    g = grid.set_index(["formulation", "snr_db", "dilation", "interface", "position"])
+    for r in grid[grid.formulation == "consistent"].itertuples():
+        key = ("paper", r.snr_db, r.dilation, r.interface, r.position)
+        pr = g.loc[key] if key in g.index else None
+        ptxt = f"{pr.ratio:.3f} ± {pr.ratio_ci95:.3f}" if pr is not None else "-"
+        lines.append(f"| {r.snr_db:g} | {r.dilation:g} | {r.interface} | {r.position} | {r.ratio:.3f} ± "
+                     f"{r.ratio_ci95:.3f} | {ptxt} | {'yes' if r.defensible else 'no'} |")
     lines += [
         "",
         "## Set-up and choices (see `config.toml`; the paper is silent on all of these)",
-        f"- Plate {km.plate_size(cfg)[0]:.4g} x {km.plate_size(cfg)[1]:.4g}, 11 x 6 = 66 nodes, h = 1/7; left half "
-        "fibres -45 deg, right half +45 deg; E_f = 75 kPa, E_cf = 25 kPa, nu = 0.47 (paper); plane "
+        f"- Plate {km.plate_size(cfg)[0]:.4g} x {km.plate_size(cfg)[1]:.4g}, 11 x 6 = 66 nodes, h = 1/7; left part "
+        "fibres -45 deg, right part +45 deg; E_f = 75 kPa, E_cf = 25 kPa, nu = 0.47 (paper); plane "
         f"{cfg['material']['plane']}; Table 1's isotropic model uses E = {cfg['material']['isotropic_E']} kPa.",
         f"- Loading: outward uniform tractions on the left and right edges, p(t) = {cfg['loading']['traction']} "
         "(1 - cos 2 pi t / T) / 2, one cycle = 16 frames, starting at rest; Rayleigh damping "
         f"{cfg['dynamics']['rayleigh']}; density {cfg['material']['density']}.",
         f"- Ground truth: dolfinx P{cfg['truth']['degree']} on a conforming gmsh mesh of size h/"
         f"{cfg['truth']['refinement']} ({truth_stats.get('dofs')} dofs), anisotropic, Newmark average acceleration "
-        f"with {cfg['truth']['substeps']} steps per frame — neither compared model.",
+        f"with {cfg['truth']['substeps']} steps per frame — neither compared model; one per interface position.",
         "- Measurements: both displacement components of the 12 edge nodes plus Gaussian noise, sigma^2 = "
-        "mean(z^2) / 10^(SNR/10) over all frames, SNR = 2.912 dB, seeded.",
-        f"- Models: EFGM (linear basis, cubic spline, circular supports) and P1 triangles on the same 66 nodes; "
-        f"penalty alpha = {cfg['filter']['alpha']:g} on the measured edges; the noisy edge displacements enter as "
-        "R^b = alpha int Phi^T ubar (ubar piecewise linear between edge nodes) held over each frame interval, and "
-        "are also the filter's measurements (D = edge-node rows of the interpolation matrix).",
+        "mean(z^2) / 10^(SNR/10) over all frames; the same standard normal draws for every SNR and model.",
+        f"- Models: EFGM (linear basis, cubic spline, circular supports; volume cells cut at the interface) and P1 "
+        f"triangles on the same 66 nodes; penalty alpha = {cfg['filter']['alpha']:g} on the measured edges.",
         f"- State space: exact zero-order-hold discretisation (meshfree.statespace) of M, C, K + K^b; white force "
-        f"noise W = q I (q above); prior x0 = 0, P0 = {cfg['filter']['initial_variance']:g} I.",
+        f"noise W = q I; prior x0 = 0, P0 = {cfg['filter']['initial_variance']:g} I.",
+        "- Errors are nodal position differences to the ground truth in the plate's length unit; the paper does "
+        "not state its unit, so absolute values are not comparable with its tables, ratios are.",
         "",
-        "Files: `table1.csv`, `table2.csv` (paper layout with published values and ratios), `montecarlo.csv`, "
+        "Files: `table1.csv`, `table2.csv` (paper layout, paper formulation, first seed, with published values), "
+        "`montecarlo.csv`, `per_seed.csv`, `baselines.csv`, `grid.csv`, `grid.png`, `sensitivity_q.csv`, "
         "`errors_per_frame.png`, `fig7a.png`, `fig7b.png`, `provenance.json`; timings in `timings.json`.",
     ]
     atomic_write_text(out / "README.md", "\n".join(lines) + "\n")
     write_json([
         {"study": "kalman", "claim": "Under anisotropy EFGM recovers the motion better than linear FEM (Table 2)",
          "paper": "EFGM/FEM total mean 0.1189/0.1793 = 0.66",
-         "ours": f"seed {cfg['seed']}: {r2:.2f}; {n_seeds} seeds: {rr2:.3f} +/- {rc2:.3f}",
-         "verdict": verdict(rr2, rc2, "better")},
+         "ours": f"consistent formulation, paper's point, {n_seeds} seeds: {r2:.3f} +/- {c2:.3f}; paper formulation "
+                 f"{p2:.3f} +/- {pc2:.3f}", "verdict": verdict[0]},
         {"study": "kalman", "claim": "Under isotropy EFGM and FEM are equal (Table 1)",
          "paper": "EFGM/FEM total mean 0.2298/0.2279 = 1.01",
-         "ours": f"seed {cfg['seed']}: {r1:.2f}; {n_seeds} seeds: {rr1:.3f} +/- {rc1:.3f}",
-         "verdict": verdict(rr1, rc1, "equal")}], out / "claims.json")
+         "ours": f"consistent formulation, paper's point, {n_seeds} seeds: {r1:.3f} +/- {c1:.3f}",
+         "verdict": t1_verdict}], out / "claims.json")
+
+
+def grid_settings(cfg, quick, backends):
+    g = cfg["grid"]
+    pick = lambda k: g[f"quick_{k}"] if quick else g[k]
+    return {"snr_db": [float(s) for s in pick("snr_db")], "dilation": [float(d) for d in pick("dilation")],
+            "interface": list(pick("interface")), "position": list(pick("position")),
+            "formulations": list(g["formulations"]), "seeds": int(pick("seeds")),
+            "calibration_seeds": 1 if quick else int(g["calibration_seeds"]),
+            "oracle_seeds": 1 if quick else int(g["oracle_seeds"]),
+            "q_grid": [float(q) for q in (g["quick_calibration_grid"] if quick else cfg["filter"]["calibration_grid"])],
+            "paper_snr_db": float(cfg["measurement"]["snr_db"]), "backends": list(backends)}
+
+
+def check_values(cfg):
+    g = cfg["grid"]
+    src = getattr(cfg, "source", "configuration")
+    for key in ("interface", "quick_interface"):
+        for v in g[key]:
+            if v not in ("none", "nitsche"):
+                raise configuration.ConfigError(f"{src}: key grid.{key} items must be \"none\" or \"nitsche\", got {v!r}")
+    for key in ("position", "quick_position"):
+        for v in g[key]:
+            if v not in km.POSITIONS:
+                raise configuration.ConfigError(f"{src}: key grid.{key} items must be one of "
+                                                f"{', '.join(km.POSITIONS)}, got {v!r}")
+    for v in g["formulations"]:
+        if v not in km.FORMULATIONS:
+            raise configuration.ConfigError(f"{src}: key grid.formulations items must be one of "
+                                            f"{', '.join(km.FORMULATIONS)}, got {v!r}")
+    for key in ("dilation", "quick_dilation", "snr_db", "quick_snr_db", "quick_calibration_grid"):
+        if not g[key] or not all(np.isfinite(v) and (v > 0 or key.endswith("snr_db")) for v in g[key]):
+            raise configuration.ConfigError(f"{src}: key grid.{key} must be a non-empty list of finite numbers"
+                                            + ("" if key.endswith("snr_db") else " > 0"))
+    for key in ("seeds", "quick_seeds", "calibration_seeds", "oracle_seeds"):
+        if not (isinstance(g[key], int) and 1 <= g[key] <= configuration.MAX_SEEDS):
+            raise configuration.ConfigError(f"{src}: key grid.{key} must be a whole number from 1 to "
+                                            f"{configuration.MAX_SEEDS}, got {g[key]!r}")
+    if float(cfg["measurement"]["snr_db"]) not in [float(s) for s in g["snr_db"]]:
+        raise configuration.ConfigError(f"{src}: key grid.snr_db must include measurement.snr_db "
+                                        f"({cfg['measurement']['snr_db']}), the paper's point")
 
 
 @configuration.command
@@ -261,8 +468,11 @@ def main(argv=None):
     parser = configuration.ArgumentParser(prog="python -m studies.kalman")
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--seeds", type=configuration.seeds_count, default=None,
-                        help=f"Monte Carlo seeds (1 to {configuration.MAX_SEEDS}; default: config.toml)")
+                        help=f"Monte Carlo seeds at the paper's point (1 to {configuration.MAX_SEEDS}; "
+                             "default: config.toml)")
     parser.add_argument("--backend", nargs="+", default=["efgm", "fem"], choices=["efgm", "fem"])
+    parser.add_argument("--jobs", type=configuration.jobs_count, default=2,
+                        help=f"worker processes (1 to {configuration.MAX_JOBS}, default 2)")
     parser.add_argument("--config", default=str(HERE / "config.toml"))
     args = parser.parse_args(argv)
     cfg = configuration.load(args.config, HERE / "config.toml",
@@ -273,7 +483,12 @@ def main(argv=None):
     elif not qn >= 0:
         raise configuration.ConfigError(f"{cfg.source}: key filter.process_noise must be >= 0 or \"calibrate\", "
                                         f"got {qn!r}")
+    check_values(cfg)
+    backends = sorted(set(args.backend))
     n_seeds = args.seeds or cfg["montecarlo"]["quick_seeds" if args.quick else "seeds"]
+    grid = grid_settings(cfg, args.quick, backends)
+    if not isinstance(qn, str):
+        grid["q_grid"] = [float(qn)]                 # a fixed q: no calibration
     out = results_dir("kalman", args.quick)
     timings = {}
     t0 = time.perf_counter()
@@ -281,88 +496,75 @@ def main(argv=None):
     Lx, Ly = km.plate_size(cfg)
     gx, gy = np.meshgrid(np.linspace(0, Lx, 41), np.linspace(0, Ly, 21))
     dense = np.column_stack([gx.ravel(), gy.ravel()])
-    truth, truth_dense, truth_stats = km.ground_truth(cfg, REPO / "results" / "_cache", dense)
+    truths, truth_stats = {}, {}
+    for position in grid["position"]:
+        truths[position], _, truth_stats = km.ground_truth(cfg, REPO / "results" / "_cache", dense, position)
+    if "column" not in truths:
+        truths["column"], _, truth_stats = km.ground_truth(cfg, REPO / "results" / "_cache", dense, "column")
     timings["ground_truth"] = time.perf_counter() - t0
     nodes = km.plate_nodes(cfg)
     edge = km.edge_node_index(cfg, nodes)
-    sigma2 = noise_variance(truth[:, edge, :], cfg["measurement"]["snr_db"])
-    filters = {}
+    todo = [t for t in kg.tasks(cfg, grid) if t["method"] in backends]
     t1 = time.perf_counter()
-    for method in args.backend:
-        L = None
-        for table, aniso in TABLES.items():
-            fm = km.FilterModel(cfg, method, aniso, rb_operator=L)
-            L = fm.L                                  # R^b does not depend on the material
-            filters[(table, method)] = fm
-    timings["models"] = time.perf_counter() - t1
-    # process-noise level per model: calibrated by likelihood on a separate noise realisation, or fixed
-    y_cal = measurements(truth, edge, sigma2, np.random.default_rng(cfg["seed"] - 1))
-    q_used = {}
-    for key, fm in filters.items():
-        qn = cfg["filter"]["process_noise"]
-        q_used[key] = fm.calibrate(y_cal, cfg, sigma2)[0] if qn == "calibrate" else float(qn)
-    t2 = time.perf_counter()
-    per_seed = []
-    tables = {}
-    first = {}
-    for k in tqdm(range(n_seeds), desc="kalman seeds", disable=None):
-        rng = np.random.default_rng(cfg["seed"] + k)
-        y = measurements(truth, edge, sigma2, rng)
-        if k == 0:
-            first["y"] = y
-        for (table, method), fm in filters.items():
-            filt, smooth = fm.run(y, cfg, sigma2, q_used[(table, method)])
-            for kind, est in (("filtered", filt), ("smoothed", smooth)):
-                err = nodal_errors(est, truth)
-                per_seed.append({"seed": cfg["seed"] + k, "table": table, "method": method, "estimate": kind,
-                                 "total_mean": float(err.mean()), "total_sd": float(err.std())})
-                if k == 0 and kind == "filtered":
-                    first[(table, method)] = err
-    timings["filters"] = time.perf_counter() - t2
-    t3 = time.perf_counter()
-    sens = []
-    n_sens = min(n_seeds, cfg["montecarlo"]["quick_sensitivity_seeds" if args.quick else "sensitivity_seeds"])
-    for q in cfg["filter"]["calibration_grid"]:
-        for k in range(n_sens):
-            y = measurements(truth, edge, sigma2, np.random.default_rng(cfg["seed"] + k))
-            for (table, method), fm in filters.items():
-                filt, _ = fm.run(y, cfg, sigma2, q)
-                sens.append({"q": q, "seed": cfg["seed"] + k, "table": table, "method": method,
-                             "total_mean": float(nodal_errors(filt, truth).mean())})
-    sens = pd.DataFrame(sens).groupby(["q", "table", "method"], as_index=False).total_mean.mean()
-    write_csv(sens, out / "sensitivity_q.csv")
-    timings["sensitivity"] = time.perf_counter() - t3
-    for table in TABLES:
-        errs = {m: first[(table, m)] for m in args.backend if (table, m) in first}
-        tables[table] = frame_table(errs, published, table)
-        write_csv(tables[table], out / f"table{table}.csv")
-    ps = pd.DataFrame(per_seed)
-    rows = []
-    for (table, method, kind), d in ps.groupby(["table", "method", "estimate"], sort=True):
-        m, h = ci95(d.total_mean)
-        rows.append({"table": table, "method": method, "estimate": kind, "mean": m, "ci95": h, "seeds": len(d)})
-    if set(args.backend) == {"efgm", "fem"}:
-        for (table, kind), d in ps.groupby(["table", "estimate"], sort=True):
-            e = d[d.method == "efgm"].set_index("seed").total_mean
-            f = d[d.method == "fem"].set_index("seed").total_mean
-            m, h = ci95((e / f).to_numpy())
-            rows.append({"table": table, "method": "efgm/fem", "estimate": kind, "mean": m, "ci95": h, "seeds": len(e)})
-    mc = pd.DataFrame(rows)
-    write_csv(mc, out / "montecarlo.csv")
-    write_csv(ps, out / "per_seed.csv")
-    finite = np.all(np.isfinite(ps[["total_mean", "total_sd"]].to_numpy()))
-    if not finite:
+    results = [None] * len(todo)
+    import multiprocessing
+    from concurrent.futures import as_completed
+    with configuration.worker_environment(), \
+            configuration.process_pool(args.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {pool.submit(kg.run_task, dict(cfg), grid, t, truths, n_seeds): i for i, t in enumerate(todo)}
+        for fut in tqdm(as_completed(futures), total=len(futures), desc="kalman models", disable=None):
+            results[futures[fut]] = fut.result()
+    timings["filters"] = time.perf_counter() - t1
+    label = ["table", "method", "dilation", "interface", "position", "formulation", "snr_db"]
+    per_seed = pd.DataFrame([r for res in results for r in res[0]])
+    cells = pd.DataFrame([r for res in results for r in res[1]])
+    sens = pd.DataFrame([r for res in results for r in res[3]])
+    if not np.all(np.isfinite(per_seed[["total_mean", "total_sd"]].to_numpy())):
         print("error: non-finite errors in the Kalman study", file=sys.stderr)
         return 1
+    paper_point = (per_seed.position == "column") & (per_seed.interface == "none") & \
+        np.isclose(per_seed.snr_db, grid["paper_snr_db"]) & \
+        ((per_seed.method == "fem") | np.isclose(per_seed.dilation, km.PAPER["dilation"]))
+    at_paper = per_seed[paper_point].sort_values(label + ["seed", "estimate"])
+    mc = montecarlo_table(at_paper, backends)
+    write_csv(mc, out / "montecarlo.csv")
+    write_csv(at_paper.drop(columns=["dilation", "interface", "position"]), out / "per_seed.csv")
+    write_csv(cells.sort_values(label + ["estimate"]), out / "cells.csv")
+    q_used = {}
+    firsts = {}
+    for task, res in zip(todo, results):
+        if kg.is_paper_variant(task["variant"]):
+            firsts[(task["table"], task["method"])] = res[2]
+    for r in cells[(cells.position == "column") & (cells.interface == "none") & (cells.estimate == "filtered")
+                   & np.isclose(cells.snr_db, grid["paper_snr_db"])
+                   & ((cells.method == "fem") | np.isclose(cells.dilation, km.PAPER["dilation"]))].itertuples():
+        q_used[(int(r.table), r.method, r.formulation)] = float(r.q)
+    write_csv(pd.DataFrame([{"table": t, "method": m, "formulation": f, "q": q}
+                            for (t, m, f), q in sorted(q_used.items())]), out / "process_noise.csv")
+    if len(sens):
+        sens = sens.sort_values(["table", "method", "formulation", "q"])
+        write_csv(sens[["table", "method", "formulation", "q", "total_mean"]], out / "sensitivity_q.csv")
+        figure_sensitivity(sens, q_used, out / "sensitivity_q")
+    tables = {}
+    for table in TABLES:
+        errs = {m: firsts[(table, m)]["paper"] for m in backends if (table, m) in firsts and "paper" in firsts[(table, m)]}
+        tables[table] = frame_table(errs, published, table)
+        write_csv(tables[table], out / f"table{table}.csv")
     figure_errors(tables, published, out / "errors_per_frame")
-    figure_sensitivity(sens, q_used, out / "sensitivity_q")
-    write_csv(pd.DataFrame([{"table": t, "method": m, "q": q} for (t, m), q in sorted(q_used.items())]),
-              out / "process_noise.csv")
-    figure_fig7(cfg, truth, first["y"], edge, out)
-    if set(args.backend) == {"efgm", "fem"}:
-        write_readme(out, tables, mc, cfg, n_seeds, args.quick, truth_stats, q_used, sens)
-    write_json(provenance(seed=cfg["seed"], parameters=cfg | {"seeds": n_seeds, "backends": args.backend},
-                          timestamp=False), out / "provenance.json")
+    y0 = kg.measurements(truths["column"], edge, kg.noise_variance(truths["column"][:, edge, :], grid["paper_snr_db"]),
+                         cfg["seed"])
+    figure_fig7(cfg, truths["column"], y0, edge, out)
+    base = baselines_table(cells, truths, edge, grid, n_seeds, cfg)
+    write_csv(base, out / "baselines.csv")
+    if backends == ["efgm", "fem"]:
+        zero = {p: kg.zero_motion_error(t) for p, t in truths.items()}
+        gt = grid_table(cells, per_seed, zero)
+        write_csv(gt, out / "grid.csv")
+        figure_grid(gt, out / "grid")
+        verdict = verdict_table2(gt)
+        write_readme(out, tables, mc, base, gt, verdict, cfg, n_seeds, args.quick, truth_stats, q_used)
+    write_json(provenance(seed=cfg["seed"], parameters=cfg | {"seeds": n_seeds, "backends": backends,
+                                                              "grid": grid}, timestamp=False), out / "provenance.json")
     timings["total"] = time.perf_counter() - t0
     write_json({"seconds": timings}, out / "timings.json")
     return 0

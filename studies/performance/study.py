@@ -658,14 +658,14 @@ def bench_kalman(bench):
     run: one forward pass for both) of the 66-node Kalman scene, per backend."""
     import tomllib as _toml
     from meshfree import statespace
+    from studies.kalman import grid as kg
     from studies.kalman import model as km
-    from studies.kalman import study as ks
     kcfg = _toml.loads((REPO / "studies" / "kalman" / "config.toml").read_text())
     truth, _, _ = km.ground_truth(kcfg, REPO / "results" / "_cache", np.zeros((1, 2)))
     nodes = km.plate_nodes(kcfg)
     edge = km.edge_node_index(kcfg, nodes)
-    sigma2 = ks.noise_variance(truth[:, edge, :], kcfg["measurement"]["snr_db"])
-    y = ks.measurements(truth, edge, sigma2, np.random.default_rng(kcfg["seed"]))
+    sigma2 = kg.noise_variance(truth[:, edge, :], kcfg["measurement"]["snr_db"])
+    y = kg.measurements(truth, edge, sigma2, kcfg["seed"])
     dt = float(km.frame_times(kcfg)[1])
     out = {}
     for method in ("efgm", "fem"):
