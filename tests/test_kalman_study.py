@@ -75,9 +75,12 @@ def _grid(sides, defensible=True):
 @pytest.mark.parametrize("sides,expected", [
     (("yes", "yes", "yes"), "holds"),
     (("no", "no", "no"), "does not hold"),
-    (("yes", "no", "unresolved"), "depends on the set-up: EFGM better in 2.912 dB, dilation 1.25, interface none, "
-                                  "column; FEM better in 2.912 dB, dilation 1.5, interface none, column; 1 cell "
-                                  "unresolved"),
+    (("yes", "no", "unresolved"), "depends on the set-up: EFGM better (CI below 1) in 1 of 3 cells: 2.912 dB, "
+                                  "dilation 1.25, interface none, column, FEM better (CI above 1) in 1 of 3 cells: "
+                                  "2.912 dB, dilation 1.5, interface none, column, unresolved (CI contains 1) in 1 of "
+                                  "3 cells: 2.912 dB, dilation 2, interface none, column"),
+    (("yes", "yes", "unresolved"), "depends on the set-up: EFGM better (CI below 1) in 2 of 3 cells, unresolved "
+                                   "(CI contains 1) in 1 of 3 cells: 2.912 dB, dilation 2, interface none, column"),
     (("yes", "unresolved", "yes"), "depends on the set-up"),
 ])
 def test_the_verdict_rule(sides, expected):

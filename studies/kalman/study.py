@@ -193,11 +193,15 @@ def verdict_table2(grid):
         return "holds", d
     if sides == {"no"}:
         return "does not hold", d
-    better = "; ".join(cell_name(r) for r in d[d.efgm_better == "yes"].itertuples()) or "none"
-    worse = "; ".join(cell_name(r) for r in d[d.efgm_better == "no"].itertuples()) or "none"
-    n = int((d.efgm_better == "unresolved").sum())
-    return (f"depends on the set-up: EFGM better in {better}; FEM better in {worse}; "
-            f"{n} cell{'' if n == 1 else 's'} unresolved"), d
+    parts = []
+    for side, words in (("yes", "EFGM better (CI below 1)"), ("no", "FEM better (CI above 1)"),
+                        ("unresolved", "unresolved (CI contains 1)")):
+        these = d[d.efgm_better == side]
+        if these.empty:
+            continue
+        named = "" if len(these) > len(d) / 2 else ": " + "; ".join(cell_name(r) for r in these.itertuples())
+        parts.append(f"{words} in {len(these)} of {len(d)} cells{named}")
+    return "depends on the set-up: " + ", ".join(parts), d
 
 
 def figure_grid(grid, out):
@@ -339,6 +343,14 @@ def write_readme(out, tables, mc, base, grid, verdict, cfg, n_seeds, quick, trut
             flag = lambda v: "" if v[2] else " (not better than zero motion)"
             lines.append(f"| {kind}, {form} formulation | {e[0]:.4g} ± {e[1]:.2g}{flag(e)} | "
                          f"{f[0]:.4g} ± {f[1]:.2g}{flag(f)} |")
+    worse = [(m, f) for m in ("efgm", "fem") for f in ("paper", "consistent")
+             if bval(2, m, f, "smoothed")[0] > bval(2, m, f, "filtered")[0]]
+    if worse:
+        lines += ["", "The RTS smoother is worse than the filter in " + ", ".join(f"{m.upper()} {f}" for m, f in worse)
+                  + ": the models carry errors their noise model does not describe (driven by the exact edge values "
+                  f"they are still {bval(2, 'efgm', 'none', 'model_noise_free')[0]:.3g} (EFGM) and "
+                  f"{bval(2, 'fem', 'none', 'model_noise_free')[0]:.3g} (FEM) from the truth), and the backward pass, "
+                  "which trusts the model, spreads them over the frames."]
     lines += [
         "",
         f"Paper formulation at the paper's point: EFGM/FEM {p2:.3f} ± {pc2:.3f} (Table 2), {p1:.3f} ± {pc1:.3f} "
@@ -357,8 +369,9 @@ def write_readme(out, tables, mc, base, grid, verdict, cfg, n_seeds, quick, trut
         "condition on it exactly; tested against joint-Gaussian conditioning and a NEES test).",
         "",
         "q per model, formulation and SNR maximises the innovation likelihood summed over "
-        f"{cfg['grid']['calibration_seeds']} calibration seeds (seed - 1, - 2); the oracle q (lowest true error on "
-        f"{cfg['grid']['oracle_seeds']} other seeds) is in `grid.csv` as a reference only. "
+        f"{1 if quick else cfg['grid']['calibration_seeds']} calibration seeds (seed - 1, - 2, ...); the oracle q "
+        f"(lowest true error on {1 if quick else cfg['grid']['oracle_seeds']} other seeds) is in `grid.csv` as a "
+        "reference only. "
         "Process-noise levels at the paper's point: "
         + ", ".join(f"Table {t} {m.upper()} {f} q = {q:g}" for (t, m, f), q in sorted(q_used.items())) + ".",
         "",
