@@ -1,4 +1,4 @@
-"""Performance benchmark (issue 4): ``python -m studies.performance [--quick]`` or ``make bench``.
+"""Performance benchmark: ``python -m studies.performance [--quick]`` or ``make bench``.
 
 Shape functions per point (vectorised vs a per-point loop), stiffness assembly vs dolfinx P1 at equal
 DOFs, linear solvers, time to accuracy on the Timoshenko cantilever, and cost per DOF with peak memory.

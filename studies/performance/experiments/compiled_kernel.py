@@ -1,5 +1,5 @@
 """Experiment, not part of the library or of ``make bench``: a compiled per-point MLS kernel (numba), to
-measure whether the loop-ratio target of issue 4 (>= 40x over the per-point loop) is a limit of NumPy or of
+measure whether the former loop-ratio target (>= 40x over the per-point loop) is a limit of NumPy or of
 the problem. Linear basis, cubic weight, circular supports of one radius, one thread - the bench's shape
 cases. The kernel finds each point's neighbours on the same cell grid as meshfree.mls (cell = radius / 3,
 runs along the last axis cut to the ball's chord), sorts them by node (insertion sort of the short row),
