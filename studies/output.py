@@ -22,6 +22,21 @@ from meshfree.cli import replace_folder, strict_json
 REPO = Path(__file__).resolve().parent.parent
 
 
+def _remove_stale_staging(final):
+    """Delete the staging folders beside ``final`` left by runs that were killed (``.NAME.staging.PID.*``
+    whose process no longer exists); those of live runs stay."""
+    for path in final.parent.glob(f".{final.name}.staging.*"):
+        parts = path.name[len(final.name) + len(".staging.") + 1:].split(".", 1)
+        if not parts[0].isdigit() or len(parts) != 2:
+            continue
+        try:
+            os.kill(int(parts[0]), 0)
+        except ProcessLookupError:
+            shutil.rmtree(path, ignore_errors=True)
+        except (PermissionError, OverflowError):
+            pass
+
+
 class _Stage:
     """The staging folders of one study run: {final folder: staging folder}; ``publish`` set by the caller."""
 
@@ -33,7 +48,8 @@ class _Stage:
         if final not in self.folders:
             try:
                 final.parent.mkdir(parents=True, exist_ok=True)
-                staging = Path(tempfile.mkdtemp(prefix=f".{final.name}.staging.", dir=final.parent))
+                _remove_stale_staging(final)
+                staging = Path(tempfile.mkdtemp(prefix=f".{final.name}.staging.{os.getpid()}.", dir=final.parent))
             except OSError as exc:                    # one OSError naming the results folder
                 raise OSError(exc.errno, f"cannot make a staging folder beside it: {exc.strerror or exc}",
                               str(final)) from None

@@ -549,3 +549,25 @@ def test_watch_parent_exits_a_worker_whose_parent_is_already_gone():
             "print('not reached')")
     p = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert p.returncode == 1 and p.stdout == ""
+
+
+def test_staging_folders_of_killed_runs_are_removed_by_the_next_run(tmp_path, monkeypatch):
+    """A SIGKILLed study leaves its staging folder (it cannot clean up); the next run of the same study
+    removes the folders whose process is gone and keeps those of live runs."""
+    monkeypatch.setattr(output, "REPO", tmp_path)
+    final = tmp_path / "results" / "demo"
+    final.mkdir(parents=True)
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    stale = final.parent / f".demo.staging.{int(dead.stdout)}.abc123"
+    live = final.parent / f".demo.staging.{os.getpid()}.def456"
+    other = final.parent / ".other.staging.1.x"
+    for p in (stale, live, other):
+        p.mkdir()
+
+    @configuration.command
+    def main():
+        output.atomic_write_text(output.results_dir("demo", False) / "a.txt", "x\n")
+        return 0
+    assert main() == 0
+    assert not stale.exists() and live.is_dir() and other.is_dir()
+    assert (final / "a.txt").read_text() == "x\n"
