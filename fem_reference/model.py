@@ -353,6 +353,12 @@ class FEMModel:
             cells[miss] = closest
         return cells
 
+    def display_mesh(self):
+        """(points, cells) shown in ParaView: the mesh's vertices and its linear cells (for P2 the vertex
+        mesh; the fields are evaluated at its vertices)."""
+        x = np.asarray(self.mesh.geometry.x)[:, :self.dim]
+        return x, compat.geometry_dofmap(self.mesh)
+
     def _reference(self, points):
         points = np.atleast_2d(np.asarray(points, dtype=float))
         cells = self.locate(points)

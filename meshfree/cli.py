@@ -31,6 +31,7 @@ import signal
 import sys
 import tempfile
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -239,18 +240,23 @@ def _backend(name):
 
 
 def _write_vtu(result, path):
+    """The solution on its display mesh (triangles / tetrahedra) with displacement, strain, stress, von Mises,
+    region and fibre direction at the vertices (:meth:`meshfree.results.Result.to_meshio`)."""
     import meshio
-    model = result.model
-    nodes = np.asarray(model.nodes)
-    disp = result.displacement(nodes)
-    cells = getattr(model, "vtk_cells", None)
-    if cells is None and getattr(model, "degree", None) == 1 and hasattr(model, "cell_dofs"):
-        cells = [("triangle" if nodes.shape[1] == 2 else "tetra", np.asarray(model.cell_dofs))]
-    if cells is None:
-        cells = [("vertex", np.arange(len(nodes))[:, None])]
-    pts = nodes if nodes.shape[1] == 3 else np.column_stack([nodes, np.zeros(len(nodes))])
-    d3 = disp if disp.shape[1] == 3 else np.column_stack([disp, np.zeros(len(disp))])
-    meshio.write(str(path), meshio.Mesh(pts, cells, point_data={"displacement": d3}))
+    meshio.write(str(path), result.to_meshio(), file_format="vtu")
+
+
+def summary_line(scene, backend, result, out, seconds):
+    """What a solve did, in one line: sizes, the largest nodal displacement, the solver, time per phase."""
+    s = result.stats
+    nodes = np.asarray(result.model.nodes)
+    umax = float(np.max(np.linalg.norm(result.displacement(nodes), axis=1))) if len(nodes) else 0.0
+    solver = s.get("solver") or {}
+    how = solver.get("solver", "?") + (f" ({solver['iterations']} iterations)" if solver.get("iterations") else "")
+    phases = ", ".join(f"{k} {v:.2f}" for k, v in (s.get("timings") or {}).items() if v > 0)
+    return (f"{scene.name}: {backend}, {s.get('n_nodes')} nodes, {s.get('dofs')} dofs, "
+            f"{s.get('n_quadrature', '?')} quadrature points; max |u| at the nodes {umax:.4g}; solver {how}; "
+            f"{seconds:.2f} s ({phases} s) -> {out}")
 
 
 # the files cmd_solve writes: an existing --out folder holding anything else is not replaced
@@ -362,8 +368,10 @@ def cmd_solve(args):
     out = _output_folder(args.out)
     backend = _backend(args.backend)
     tmp = _staging_folder(out)
+    start = time.perf_counter()
     try:
         result = backend.solve(scene)
+        seconds = time.perf_counter() - start
         _write_outputs(args, scene, result, backend, tmp, out)
         try:                                    # still only this command's files when replaced
             replace_folder(tmp, out, check=lambda: _output_folder(str(out)))
@@ -375,8 +383,7 @@ def cmd_solve(args):
         raise
     for warning in _warnings(result.stats):
         print(f"warning: {escape(warning)}", file=sys.stderr)
-    norm = result.stats.get("solution_norm", float("nan"))
-    print(escape(f"{scene.name}: {args.backend} dofs={result.stats['dofs']} |U|={norm:.6e} -> {out}"))
+    print(escape(summary_line(scene, args.backend, result, out, seconds)))
     return 0
 
 

@@ -525,8 +525,24 @@ class EFGMModel:
         """(Phi, grads) at points; see :func:`meshfree.mls.shape_functions`. With visibility, each point
         sees the nodes of its region (``labels``, default :meth:`Scene.region_index`: a side at interfaces)."""
         points = np.asarray(points, dtype=float)
-        return mls.shape_functions(self.nodes, points, self.radius, derivatives=derivatives, values=values,
-                                   **self._sf, **self._labels(points, labels))
+        try:
+            return mls.shape_functions(self.nodes, points, self.radius, derivatives=derivatives, values=values,
+                                       **self._sf, **self._labels(points, labels))
+        except SingularMomentError:
+            outside = np.nonzero(~self.scene.domain.contains(points))[0] if points.ndim == 2 else []
+            if len(outside):                 # the cause, rather than the support it leads to
+                raise ValueError(f"point {points[outside[0]]} lies outside the domain ({len(outside)} of "
+                                 f"{len(points)} points)") from None
+            raise
+
+    def display_mesh(self):
+        """(points, cells) shown in ParaView: the gmsh mesh of a gmsh scene, else a Delaunay triangulation
+        (tetrahedralisation) of the nodes, simplices outside the domain dropped (display only)."""
+        from .fields import delaunay_display_cells
+        dom = self.scene.domain
+        if hasattr(dom, "vertices") and hasattr(dom, "cells"):
+            return np.asarray(dom.vertices), np.asarray(dom.cells)
+        return self.nodes, delaunay_display_cells(dom, self.nodes)
 
     def interpolation(self, points):
         """CSR (m, n_nodes): displacement at points = Phi @ U.reshape(n_nodes, dim)."""

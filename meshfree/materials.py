@@ -173,6 +173,21 @@ class Material:
             return self._const
         return self._rotated(np.asarray(points, dtype=float))
 
+    def stiffness_3d(self, points):
+        """The 3D stiffness (6, 6), or (n_points, 6, 6) for varying fibres, whose reduction is
+        :meth:`stiffness` (for plane strain, the out-of-plane stress sigma_zz = c[2] . eps)."""
+        if not self.is_anisotropic:
+            return isotropic_3d(self.E, self.nu)
+        ang = np.deg2rad(self._angles(np.asarray(points, dtype=float)))
+        return rotate_stiffness(self._c0, ang[:, 0], ang[:, 1] if ang.shape[1] > 1 else 0.0)
+
+    def fiber_directions(self, points):
+        """Unit fibre directions (n_points, 3), or None if isotropic."""
+        if not self.is_anisotropic:
+            return None
+        ang = np.deg2rad(self._angles(np.asarray(points, dtype=float)))
+        return fiber_rotation(ang[:, 0], ang[:, 1] if ang.shape[1] > 1 else 0.0)[:, :, 0]
+
     def fiber_angles(self, points):
         """Fibre angles in degrees at points, (n_points, 1) in 2D or (n_points, 2) in 3D; None if isotropic."""
         if not self.is_anisotropic:

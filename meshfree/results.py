@@ -63,17 +63,43 @@ class Result:
     def dim(self):
         return self.model.dim
 
+    def __repr__(self):
+        s = self.stats
+        return (f"<Result {s.get('backend', '?')}: {s.get('n_nodes', '?')} nodes, {s.get('dofs', '?')} dofs, "
+                f"scene {getattr(self.model.scene, 'name', '?')!r}>")
+
     def displacement(self, points):
-        points = np.asarray(points, dtype=float)
+        """Displacement (m, dim) at points: one point (dim,) or many (m, dim)."""
+        from .fields import as_points
+        points = as_points(points, self.dim)
         return self.model.interpolation(points) @ self.U.reshape(-1, self.dim)
 
     def displacement_gradient(self, points):
-        points = np.asarray(points, dtype=float)
+        """Displacement gradients (m, dim, dim), [i, j] = du_i / dx_j, at one point or many."""
+        from .fields import as_points
+        points = as_points(points, self.dim)
         u = self.U.reshape(-1, self.dim)
         return np.stack([g @ u for g in self.model.gradient(points)], axis=2)
 
     def strain(self, points):
+        """Small-strain tensors (m, dim, dim) at one point or many."""
         return strain_tensor(self.displacement_gradient(points))
+
+    def stress(self, points):
+        """Cauchy stress tensors (m, dim, dim) at one point or many (the material of each point's region)."""
+        from .fields import stress
+        return stress(self, points)
+
+    def von_mises(self, points):
+        """Von Mises stress (m,) at one point or many (2D: with the out-of-plane stress of plane strain)."""
+        from .fields import von_mises
+        return von_mises(self, points)
+
+    def to_meshio(self):
+        """A meshio.Mesh for ParaView: triangles or tetrahedra with displacement, strain, stress, von Mises,
+        region and fibre direction at the vertices (:func:`meshfree.fields.to_meshio`)."""
+        from .fields import to_meshio
+        return to_meshio(self)
 
     def strain_energy(self):
         """U^T K U / 2 with the bulk stiffness only (no boundary-condition terms)."""

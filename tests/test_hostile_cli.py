@@ -169,7 +169,7 @@ def test_a_scene_name_with_control_characters_is_escaped_on_stdout_and_kept_in_s
     p = run_cli("solve", scene, "--out", tmp_path / "out", *SMALL)
     assert p.returncode == 0 and p.stderr == "", p.stderr
     lines = p.stdout.splitlines()
-    assert len(lines) == 1 and lines[0].startswith("evil\\x1b[2J\\nerror: fake\\u202e: efgm dofs=42 "), lines
+    assert len(lines) == 1 and lines[0].startswith("evil\\x1b[2J\\nerror: fake\\u202e: efgm, 21 nodes, 42 dofs, "), lines
     assert "\x1b" not in p.stdout and "\u202e" not in p.stdout
     assert json.loads((tmp_path / "out" / "summary.json").read_text())["scene"] == name
 
@@ -197,7 +197,7 @@ def _solve_in_process(monkeypatch, capsys, out, extra_stats, backend="efgm"):
 def test_warnings_are_escaped_warning_lines_on_stderr_exit_0(tmp_path, monkeypatch, capsys, warnings, lines):
     code, captured = _solve_in_process(monkeypatch, capsys, tmp_path / "out", {"warnings": warnings})
     assert code == 0 and captured.err.splitlines() == lines, captured.err
-    assert captured.out.startswith("timoshenko_cantilever: efgm dofs=42 ")
+    assert captured.out.startswith("timoshenko_cantilever: efgm, 21 nodes, 42 dofs, ")
 
 
 def test_summary_json_is_strict_with_non_finite_stats_as_null(tmp_path, monkeypatch, capsys):
@@ -220,7 +220,7 @@ def test_summary_json_is_strict_with_non_finite_stats_as_null(tmp_path, monkeypa
 
 @pytest.mark.parametrize("backend,free,failed", [
     ("efgm", 0, "displacement.vtu"),
-    ("efgm", 1, "summary.json"),                  # the VTU takes the last page
+    ("efgm", 2, "summary.json"),                  # the VTU (4.2 kB with its fields) takes the last two pages
     ("fem", 0, "displacement.vtu"),
     ("fem", 1, "displacement.h5"),                # HDF5's error stack on fd 2 is captured, its reason kept
     ("efgm", None, ""),                           # no inode left: the staging folder cannot be made
@@ -275,7 +275,7 @@ def test_four_concurrent_runs_to_the_same_out_all_succeed_with_one_complete_outp
                              stderr=subprocess.PIPE, text=True) for k in range(4)]
     results = [(r.wait(timeout=120), *r.communicate()) for r in runs]
     for code, stdout, stderr in results:
-        assert code == 0 and stderr == "" and stdout.startswith("timoshenko_cantilever: efgm dofs=42 "), stderr
+        assert code == 0 and stderr == "" and stdout.startswith("timoshenko_cantilever: efgm, 21 nodes, 42 dofs, "), stderr
     assert sorted(os.listdir(out)) == ["displacement.vtu", "summary.json"]
     assert os.listdir(tmp_path) == ["same"]                       # no staging or set-aside folder left
     import meshio
