@@ -260,7 +260,8 @@ def summary_line(scene, backend, result, out, seconds):
 
 
 # the files cmd_solve writes: an existing --out folder holding anything else is not replaced
-OUTPUT_FILES = frozenset({"displacement.vtu", "summary.json", "displacement.xdmf", "displacement.h5"})
+OUTPUT_FILES = frozenset({"displacement.vtu", "summary.json", "displacement.xdmf", "displacement.h5",
+                          "compare.csv", "compare.png", "compare.json"})
 
 
 def _output_folder(text):
@@ -387,8 +388,61 @@ def cmd_solve(args):
     return 0
 
 
+COMPARE_COLUMNS = ("backend", "level", "spacing", "n_nodes", "dofs", "nnz", "seconds", "peak_mb",
+                   "displacement_error", "strain_error", "reference")
+
+
+def _compare_csv(rows):
+    def cell(v):
+        return f"{v:.6g}" if isinstance(v, float) else str(v)
+    lines = [",".join(COMPARE_COLUMNS)] + [",".join(cell(r[c]) for c in COMPARE_COLUMNS) for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def cmd_compare(args):
+    """mfbench compare: every backend on ``--levels`` halvings of the scene's spacing; compare.csv,
+    compare.png and compare.json (provenance) in --out, written like solve's output."""
+    from .compare import compare, figure
+    scene = _scene(args)
+    out = _output_folder(args.out)
+    tmp = _staging_folder(out)
+    show = sys.stderr.isatty()
+    try:
+        rows = compare(scene, args.backends, args.levels,
+                       progress=(lambda text: print(f"compare: {escape(text)}", file=sys.stderr)) if show else None)
+        name = "compare.csv"
+        try:
+            (tmp / name).write_text(_compare_csv(rows))
+            name = "compare.png"
+            figure(rows, tmp / "compare", f"{scene.name}: error against cost, relative RMS at "
+                   f"{len(scene.domain.sample_points(2000))} points")
+            name = "compare.json"
+            (tmp / name).write_text(strict_json({"scene": scene.name, "backends": list(args.backends),
+                                                 "levels": args.levels, "rows": rows,
+                                                 "provenance": provenance(scene=scene.summary())}, indent=2) + "\n")
+        except OSError as exc:
+            raise OutputError(f"cannot write {escape(out / name)}: {escape(exc.strerror or exc)}") from None
+        try:
+            replace_folder(tmp, out, check=lambda: _output_folder(str(out)))
+        except OSError as exc:
+            raise OutputError(f"cannot move the output into {escape(out)}: {escape(describe_os_error(exc))}") \
+                from None
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    width = max(len(r["backend"]) for r in rows)
+    print(escape(f"{scene.name}: error against {rows[0]['reference']} at the same points for every backend"))
+    for r in rows:
+        print(escape(f"  {r['backend']:<{width}}  h={r['spacing']:<8.4g} dofs={r['dofs']:<8d} {r['seconds']:8.3f} s "
+                     f"{r['peak_mb']:8.0f} MB  displacement {r['displacement_error']:.3e}  strain "
+                     f"{r['strain_error']:.3e}"))
+    print(escape(f"-> {out}"))
+    return 0
+
+
 def main(argv=None):
-    parser = OneLineParser(prog="mfbench", description="Solve a scene with the EFGM or FEM backend.")
+    parser = OneLineParser(prog="mfbench", description="Solve a scene with the EFGM or FEM backend, or compare "
+                           "the backends' error against cost on it.")
     sub = parser.add_subparsers(dest="command", required=True)
     s = sub.add_parser("solve", help="static solve of a scene file")
     s.add_argument("scene", help="scene TOML file")
@@ -396,10 +450,17 @@ def main(argv=None):
     s.add_argument("--out", required=True, help="output folder (replaced atomically)")
     s.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a scene key, e.g. --set spacing=1.0 --set discretization.efgm.dilation=2.5")
+    c = sub.add_parser("compare", help="error against DOFs and wall time of each backend on refinements of a scene")
+    c.add_argument("scene", help="scene TOML file (an analytic geometry; [exact] displacement optional)")
+    c.add_argument("--out", required=True, help="output folder for compare.csv, compare.png, compare.json")
+    c.add_argument("--backends", nargs="+", default=["efgm", "fem:1"], metavar="BACKEND",
+                   help="efgm, fem:1, fem:2 (default: efgm fem:1)")
+    c.add_argument("--levels", type=int, default=3, help="spacings h, h/2, ... (1 to 8, default 3)")
+    c.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a scene key, as for solve")
     args = parser.parse_args(argv)
     try:
         with terminate_as_exit():
-            return cmd_solve(args)
+            return cmd_compare(args) if args.command == "compare" else cmd_solve(args)
     except KeyboardInterrupt:
         print("interrupted: nothing written", file=sys.stderr)
         return 130

@@ -212,7 +212,7 @@ class Scene:
     def _parse(self, raw):
         rd = _Reader(self.source)
         top_keys = {"name", "description", "dim", "plane", "constants", "geometry", "regions", "materials",
-                    "loads", "constraints", "dynamics", "discretization", "solver"}
+                    "loads", "constraints", "dynamics", "discretization", "solver", "exact"}
         rd.no_unknown(raw, top_keys, "")
         self.name = rd.get(raw, "name", "", "string", required=True)
         self.description = rd.get(raw, "description", "", "string", default="")
@@ -232,6 +232,12 @@ class Scene:
         self._parse_constraints(rd, raw)
         self._parse_dynamics(rd, raw)
         self._parse_discretization(rd, raw)
+        exact = rd.table(raw, "exact", "exact")
+        rd.no_unknown(exact, {"displacement"}, "exact")
+        self.exact = None                   # the exact displacement, when the scene knows it (mfbench compare)
+        if "displacement" in exact:
+            self.exact = VectorField(exact["displacement"], self.dim, self.constants, key="exact.displacement",
+                                     source=self.source)
         solver = rd.table(raw, "solver", "solver")
         rd.no_unknown(solver, {"method", "tolerance", "zero_energy_ratio"}, "solver")
         self.solver = {"method": rd.get(solver, "method", "solver", "string", default="auto",
@@ -603,6 +609,11 @@ class Scene:
                 m = self.materials[name]
                 rho[mask] = m.density if m.density is not None else self.dynamics["density"]
         return rho
+
+    def __repr__(self):
+        return (f"<Scene {self.name!r}: {self.dim}D {self.geometry['kind']}, {len(self.materials)} material(s), "
+                f"{len(self.loads)} load(s), {len(self.constraints)} constraint(s), spacing "
+                f"{self.discretization['spacing']:g}>")
 
     def summary(self):
         """JSON-friendly description of the scene parameters (for provenance)."""
