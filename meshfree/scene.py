@@ -391,6 +391,27 @@ class Scene:
             if covered and name not in self.materials:
                 rd.fail("materials", f"region {name!r} has no material")
 
+    # A gmsh file sets its own mesh size; the scene's spacing only scales the EFGM supports and the penalty and
+    # Nitsche parameters (alpha, beta ~ E / h), so it must describe that mesh: within this factor of the
+    # median edge length of its cells (default: the median itself).
+    GMSH_SPACING_FACTOR = 2.0
+
+    def _gmsh_spacing(self, rd, spacing):
+        dom = self.domain
+        x = np.asarray(dom.vertices)[np.asarray(dom.cells)]
+        k = x.shape[1]
+        edges = [np.linalg.norm(x[:, i] - x[:, j], axis=1) for i in range(k) for j in range(i + 1, k)]
+        median = float(np.median(np.concatenate(edges)))
+        if spacing is None:
+            return median
+        f = self.GMSH_SPACING_FACTOR
+        if not median / f <= spacing <= median * f:
+            rd.fail("discretization.spacing", f"{spacing:g} does not describe the mesh of {self.geometry['file']}, whose "
+                    f"median edge length is {median:.4g}: a gmsh file sets its own mesh size (refine it there), and "
+                    f"spacing only scales the EFGM supports and the penalty / Nitsche parameters; give a value within "
+                    f"a factor {f:g} of {median:.4g}, or leave spacing out")
+        return spacing
+
     @staticmethod
     def _check_modulus(rd, key, value):
         if not MIN_MODULUS <= value <= MAX_MODULUS:
@@ -485,7 +506,10 @@ class Scene:
     def _parse_discretization(self, rd, raw):
         d = rd.table(raw, "discretization", "discretization", required=True)
         rd.no_unknown(d, {"spacing", "nodes", "jitter", "seed", "efgm", "fem"}, "discretization")
-        spacing = rd.get(d, "spacing", "discretization", "number", required=True)
+        gmsh_file = self.geometry["kind"] == "gmsh"
+        spacing = rd.get(d, "spacing", "discretization", "number", required=not gmsh_file)
+        if gmsh_file:
+            spacing = self._gmsh_spacing(rd, spacing)
         if spacing <= 0:
             rd.fail("discretization.spacing", f"must be > 0, got {spacing}")
         self._check_length(rd, "discretization.spacing", spacing, "the spacing")

@@ -300,3 +300,19 @@ def test_override_of_an_array_item():
     from meshfree.scene import apply_overrides
     raw = apply_overrides(meshfree.Scene.read_toml(CANTILEVER), {"materials.0.nu": 0.25})
     assert meshfree.Scene.from_dict(raw).materials["all"].nu == 0.25
+
+
+@needs_gmsh
+def test_a_gmsh_scene_spacing_must_describe_its_mesh():
+    """A gmsh file sets its own mesh size: spacing (which scales the supports and penalties) defaults to the
+    mesh's median edge length (0.194 for two_layers.geo, h = 0.2) and is refused beyond a factor 2 of it."""
+    raw = meshfree.Scene.read_toml(ROOT / "examples" / "two_layers.toml")
+    source = str(ROOT / "examples" / "two_layers.toml")
+    raw["discretization"].pop("spacing")
+    assert meshfree.Scene.from_dict(raw, source=source).discretization["spacing"] == pytest.approx(0.1937, abs=1e-3)
+    for bad in (50.0, 0.05):
+        raw["discretization"]["spacing"] = bad
+        with pytest.raises(SceneError, match=r"\[discretization.spacing\] .* median edge length is 0.1937"):
+            meshfree.Scene.from_dict(raw, source=source)
+    raw["discretization"]["spacing"] = 0.3
+    assert meshfree.Scene.from_dict(raw, source=source).discretization["spacing"] == 0.3
