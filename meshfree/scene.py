@@ -8,6 +8,7 @@ naming the key (dotted path) and the file. See README.md for the full key refere
 
 import copy
 import math
+import re
 import tomllib
 from pathlib import Path
 
@@ -126,11 +127,11 @@ class _Reader:
 
 def apply_overrides(raw, overrides, source=None):
     """A copy of the scene tables ``raw`` with ``overrides`` ({dotted path, '__' path or shortcut: value})
-    set; a whole-number part indexes an array of tables (``materials.0.nu``). SceneError when a path
+    set; a whole-number part indexes an array of tables (``materials.0.nu`` or ``materials[0].nu``). SceneError when a path
     crosses a value that is not a table or an index that is not in the array."""
     raw = copy.deepcopy(raw)
     for key, value in overrides.items():
-        path = OVERRIDE_SHORTCUTS.get(key, key.replace("__", "."))
+        path = OVERRIDE_SHORTCUTS.get(key, re.sub(r"\[(\d+)\]", r".\1", key.replace("__", ".")))
         table = raw
         parts = path.split(".")
         for depth, p in enumerate(parts):

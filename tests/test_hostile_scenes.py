@@ -297,6 +297,7 @@ def test_override_path_refused(override, fragment):
 
 
 def test_override_of_an_array_item():
+    """Both spellings index an array of tables: materials.0.nu and materials[0].nu."""
     from meshfree.scene import apply_overrides
     raw = apply_overrides(meshfree.Scene.read_toml(CANTILEVER), {"materials.0.nu": 0.25})
     assert meshfree.Scene.from_dict(raw).materials["all"].nu == 0.25
@@ -316,3 +317,9 @@ def test_a_gmsh_scene_spacing_must_describe_its_mesh():
             meshfree.Scene.from_dict(raw, source=source)
     raw["discretization"]["spacing"] = 0.3
     assert meshfree.Scene.from_dict(raw, source=source).discretization["spacing"] == 0.3
+
+
+def test_override_of_an_array_item_with_brackets():
+    from meshfree.scene import apply_overrides
+    raw = apply_overrides(meshfree.Scene.read_toml(CANTILEVER), {"materials[0].E": 1e9})
+    assert meshfree.Scene.from_dict(raw).materials["all"].E == 1e9
