@@ -1612,7 +1612,14 @@ def check_zero_energy(model, v):
 
 
 def solve(scene, **overrides):
-    """Static EFGM solve of ``scene``: returns :class:`meshfree.results.Result`."""
+    """Static EFGM solve of ``scene``: returns :class:`meshfree.results.Result`.
+
+    ``overrides`` change scene keys for this solve: a dotted path with ``__`` for ``.``
+    (``discretization__efgm__dilation=2.5``) or a shortcut: spacing, nodes, jitter, seed, degree (FEM), the
+    keys of discretization.efgm (basis, weight, support, dilation, adaptive, min_neighbours, visibility,
+    interface, interface_beta, condition_limit, growth_factor, max_growth_steps) and
+    quadrature_cells, quadrature_order, quadrature_scheme, quadrature_boundary_order.
+    ``meshfree.scene.OVERRIDE_SHORTCUTS`` has the full list."""
     scene = scene.with_overrides(**overrides)
     scene.check_static()
     model = discretize(scene)

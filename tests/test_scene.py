@@ -289,3 +289,11 @@ def test_too_many_neighbours_and_an_overflowing_penalty_are_named():
     import fem_reference
     with pytest.raises(meshfree.NumericalError, match="overflows|non-finite"):          # FEM: no round-off check
         fem_reference.solve(meshfree.Scene.from_dict(raw))
+
+
+def test_help_of_solve_lists_every_override_shortcut():
+    from meshfree.scene import OVERRIDE_SHORTCUTS
+    import re
+    words = set(re.findall(r"[a-z_]+", meshfree.solve.__doc__))
+    missing = [k for k in OVERRIDE_SHORTCUTS if k not in words]
+    assert missing == []
