@@ -9,6 +9,6 @@ See :mod:`fem_reference.model` (model, DOF layout, constraints), :mod:`fem_refer
 node-set meshes) and :mod:`fem_reference.compat` (the only place that knows dolfinx versions).
 """
 
-from .model import FEMModel, discretize, solve, write_xdmf
+from .model import FEMModel, discretize, estimate, solve, write_xdmf
 
-__all__ = ["FEMModel", "discretize", "solve", "write_xdmf"]
+__all__ = ["FEMModel", "discretize", "estimate", "solve", "write_xdmf"]

@@ -385,6 +385,29 @@ class FEMModel:
         return sp.csr_matrix((values.ravel(), (rows, cols)), shape=(m, self.n_nodes))
 
 
+def estimate(scene):
+    """Sizes and memory (MB) of the FEM discretisation of ``scene`` before it is assembled (``mfbench
+    check``): the mesh is built; dofs from its vertices (and edges for P2); nonzeros: the node pairs that
+    share a cell; memory counts K three times (K, K + K^b and the solver's copy), not the direct solve's
+    fill."""
+    mesh = build_mesh(scene).mesh
+    dim, degree = scene.dim, scene.discretization["fem"]["degree"]
+    cells = compat.geometry_dofmap(mesh)
+    n_nodes = int(len(mesh.geometry.x))
+    nodes_of_cell = cells
+    if degree == 2:                            # the edge midpoints are nodes too
+        pairs = [(i, j) for i in range(dim + 1) for j in range(i + 1, dim + 1)]
+        edges = np.sort(cells[:, pairs].reshape(-1, 2), axis=1)
+        _, edge_id = np.unique(edges, axis=0, return_inverse=True)
+        nodes_of_cell = np.hstack([cells, n_nodes + np.reshape(edge_id, (len(cells), len(pairs)))])
+        n_nodes += int(edge_id.max()) + 1
+    incidence = sp.csr_matrix((np.ones(nodes_of_cell.size), (np.repeat(np.arange(len(cells)), nodes_of_cell.shape[1]),
+                                                             nodes_of_cell.ravel())), shape=(len(cells), n_nodes))
+    nnz = int((incidence.T @ incidence).nnz) * dim * dim      # nodes sharing a cell, times the dim x dim blocks
+    return {"backend": "fem", "n_nodes": n_nodes, "dofs": n_nodes * dim, "n_cells": int(len(cells)),
+            "nnz": nnz, "memory_mb": 3 * nnz * 12 / 2 ** 20, "degree": degree}
+
+
 def discretize(scene, **overrides):
     """Build the FEM model of ``scene`` (see the module docstring). Returns :class:`FEMModel`."""
     scene = scene.with_overrides(**overrides)

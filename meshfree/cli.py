@@ -440,6 +440,24 @@ def cmd_compare(args):
     return 0
 
 
+def cmd_check(args):
+    """mfbench check: the sizes and memory of a solve, before it runs; warnings where the cost is avoidable."""
+    from .dryrun import efgm_estimate, warnings
+    scene = _scene(args)
+    est = efgm_estimate(scene) if args.backend == "efgm" else _backend("fem").estimate(scene)
+    parts = [f"{est['n_nodes']} nodes", f"{est['dofs']} dofs"]
+    if "n_quadrature" in est:
+        parts += [f"{est['n_quadrature']} quadrature points ({est['points_per_node']:.1f} per node, "
+                  f"{est['scheme']})", f"about {est['neighbours_per_point']:.0f} neighbours per point"]
+    if "n_cells" in est:
+        parts.append(f"{est['n_cells']} cells (P{est['degree']})")
+    parts += [f"about {est['nnz']:.3g} nonzeros", f"about {est['memory_mb']:.0f} MB before the solver's fill"]
+    print(escape(f"{scene.name}: {args.backend}: " + ", ".join(parts)))
+    for warning in warnings(est):
+        print(f"warning: {escape(warning)}", file=sys.stderr)
+    return 0
+
+
 def main(argv=None):
     parser = OneLineParser(prog="mfbench", description="Solve a scene with the EFGM or FEM backend, or compare "
                            "the backends' error against cost on it.")
@@ -450,6 +468,10 @@ def main(argv=None):
     s.add_argument("--out", required=True, help="output folder (replaced atomically)")
     s.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a scene key, e.g. --set spacing=1.0 --set discretization.efgm.dilation=2.5")
+    k = sub.add_parser("check", help="sizes and memory of a solve, before it runs (nothing is solved or written)")
+    k.add_argument("scene", help="scene TOML file")
+    k.add_argument("--backend", choices=("efgm", "fem"), default="efgm")
+    k.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a scene key, as for solve")
     c = sub.add_parser("compare", help="error against DOFs and wall time of each backend on refinements of a scene")
     c.add_argument("scene", help="scene TOML file (an analytic geometry; [exact] displacement optional)")
     c.add_argument("--out", required=True, help="output folder for compare.csv, compare.png, compare.json")
@@ -460,7 +482,7 @@ def main(argv=None):
     args = parser.parse_args(argv)
     try:
         with terminate_as_exit():
-            return cmd_compare(args) if args.command == "compare" else cmd_solve(args)
+            return {"compare": cmd_compare, "check": cmd_check}.get(args.command, cmd_solve)(args)
     except KeyboardInterrupt:
         print("interrupted: nothing written", file=sys.stderr)
         return 130
