@@ -1,9 +1,10 @@
 """``make reproduce``: run every study, then write ``results/REPORT.md`` and ``results/REPORT.html``.
 
 Quick mode (``make reproduce QUICK=1``) runs every study at small sizes and writes under
-``results/_quick/`` (not committed). The report has a claim-by-claim summary (each study writes
-``claims.json``), one section per study (its generated README and figures), the modelling choices,
-and provenance with the run time of each study.
+``results/_quick/`` (not committed). The report is short enough to read in ten minutes: the claim-by-claim
+summary first (each study writes ``claims.json``), then per study its main message (the first paragraph
+and first table of its generated README), its key figure, links to its full tables and figures, the
+commit its results were made at (noting when the code has changed since), and provenance.
 """
 
 import argparse
@@ -25,15 +26,43 @@ TITLES = {"kalman": "Two-material Kalman motion recovery (Tables 1-2, Fig. 7)",
           "performance": "Performance benchmark (make bench; its last run)"}
 
 
-def modelling_choices():
-    """The 'Modelling choices' section of the repository README (single source)."""
-    text = (REPO / "README.md").read_text()
-    start = text.find("## Modelling choices")
-    if start < 0:
-        return ""
-    end = text.find("\n## ", start + 5)
-    body = text[start:end if end > 0 else None].split("\n", 1)[1]
-    return body.strip()
+# the figure each study shows in the report (the rest are linked); a missing file is skipped
+KEY_FIGURES = {"kalman": "grid.png", "fiber_fitting": "fig2.png", "snake": "fig3.png", "tradeoff": "pareto.png",
+               "extremes": "poisson.png", "performance": None}
+MAX_TABLE_ROWS = 15
+# the code each study's results depend on: the library, both backends, the shared study modules, its own folder
+SHARED_CODE = ["meshfree", "fem_reference", "studies/config.py", "studies/output.py", "studies/verdicts.py"]
+
+
+def lead(readme):
+    """The first paragraph after a README's title (its main message) and its first table, cut to
+    MAX_TABLE_ROWS rows."""
+    blocks = [b.strip() for b in readme.split("\n\n") if b.strip()]
+    blocks = [b for b in blocks if not b.startswith("# ")]
+    text = [blocks[0]] if blocks else []
+    table = next((b for b in blocks[1:] if b.startswith("|") and b.count("\n") >= 2), None)
+    if table is not None:
+        rows = table.split("\n")
+        if len(rows) > MAX_TABLE_ROWS + 2:
+            rows = rows[:MAX_TABLE_ROWS + 2] + [f"| ... {len(rows) - 2 - MAX_TABLE_ROWS} more rows in the study's README |"]
+        text.append("\n".join(rows))
+    return "\n\n".join(text)
+
+
+def code_changed_since(commit, name):
+    """True when the library or the study's code differs between ``commit`` (a results' provenance) and
+    the working tree; None when git cannot tell."""
+    import subprocess
+    if not commit or commit == "unknown":
+        return None
+    base = commit.split("+")[0]
+    paths = SHARED_CODE + [f"studies/{name}"]
+    try:
+        p = subprocess.run(["git", "-C", str(REPO), "diff", "--quiet", base, "--", *paths], capture_output=True,
+                           timeout=30)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return {0: False, 1: True}.get(p.returncode) if not commit.endswith("+dirty") else True
 
 
 def study_section(name, folder, seconds):
@@ -41,12 +70,24 @@ def study_section(name, folder, seconds):
     readme = folder / "README.md"
     if not readme.exists():
         return lines + ["(no output: the study did not run)", ""]
-    body = readme.read_text().split("\n", 1)[1].strip()     # drop the study's own title line
-    lines += [body.replace("\n# ", "\n### ").replace("\n## ", "\n### "), ""]
-    for png in sorted(folder.glob("*.png")):
-        lines += [f"![{name}: {png.stem}]({name}/{png.name})", ""]
-    lines += [f"Run time: {seconds:.1f} s." if seconds is not None else "", ""]
-    return lines
+    lines += [lead(readme.read_text()), ""]
+    figure = KEY_FIGURES.get(name)
+    if figure and (folder / figure).exists():
+        lines += [f"![{name}: {figure[:-4]}]({name}/{figure})", ""]
+    tables = sorted(p.name for p in folder.glob("*.csv"))
+    figures = sorted(p.name for p in folder.glob("*.png") if p.name != figure)
+    lines += [f"Full report: [{name}/README.md]({name}/README.md). Tables: "
+              + ", ".join(f"[{t}]({name}/{t})" for t in tables) + "."
+              + (" Figures: " + ", ".join(f"[{f}]({name}/{f})" for f in figures) + "." if figures else "")]
+    prov = folder / "provenance.json"
+    if prov.exists():
+        commit = json.loads(prov.read_text()).get("commit", "unknown")
+        changed = code_changed_since(commit, name)
+        note = {True: " **The library or this study's code has changed since: rerun it to update.**",
+                False: "", None: ""}[changed]
+        lines += ["", f"Made at commit `{commit[:12]}`" + (f", in {seconds:.1f} s." if seconds is not None else ".")
+                  + note]
+    return lines + [""]
 
 
 def write_report(root, ran, quick):
@@ -63,13 +104,15 @@ def write_report(root, ran, quick):
     lines = ["# Reproduction report: A Meshfree Representation for Cardiac Medical Image Computing", "",
              f"Generated by `make reproduce{' QUICK=1' if quick else ''}` on {prov['utc']} at commit "
              f"`{prov['commit']}`." + (" **Quick mode: small sizes, not the committed results.**" if quick else ""), "",
+             "Each claim of the paper, what this reproduction measured, and the verdict by the rule its study "
+             "states before the numbers. One section per study follows: its main message, its key figure, and "
+             "links to the full tables.", "",
              "## Where the paper's claims hold", "",
              "| study | claim | paper | this reproduction | verdict |", "|---|---|---|---|---|"]
     for c in claims:
         lines.append(f"| {c['study']} | {c['claim']} | {c['paper']} | {c['ours']} | **{c['verdict']}** |")
-    lines += ["", "## Modelling choices where the paper is silent or garbled", "",
-              "Shared by all studies (repository README):", "", modelling_choices(), "",
-              "Each study's own choices are listed in its section below and in its `config.toml`.", ""]
+    lines += ["", "Modelling choices where the paper is silent or garbled: the repository README "
+              "(\"Modelling choices\"), and each study's `config.toml` and README.", ""]
     for name in STUDIES:
         lines += study_section(name, root / name, ran.get(name))
     if (root / "performance" / "README.md").exists():        # written by make bench, not by make reproduce
@@ -80,6 +123,7 @@ def write_report(root, ran, quick):
               f"- numpy {v.get('numpy')}, scipy {v.get('scipy')}, dolfinx {v.get('dolfinx')}, gmsh {v.get('gmsh')}, "
               f"petsc4py {v.get('petsc4py')}, python {v.get('python')}",
               f"- machine: {prov['machine']['platform']}, {prov['machine']['cpus']} CPUs"
+              + (f", {prov['machine']['os'].get('pretty_name')}" if prov["machine"].get("os") else "")
               + (f" ({cpu['model']}; {', '.join(cpu['simd']) or 'no FMA/AVX2'}: tables are byte-identical for the "
                  f"same seeds on one CPU, and may differ in the last digits on another)"
                  if (cpu := prov["machine"].get("cpu")) else ""),

@@ -1,0 +1,36 @@
+"""results/REPORT.md reads in ten minutes: claims first, a short section per study, links that resolve."""
+
+import re
+import shutil
+from pathlib import Path
+
+from studies import reproduce
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_the_report_of_the_committed_results_is_short_and_its_links_resolve(tmp_path):
+    shutil.copytree(ROOT / "results", tmp_path / "results", ignore=shutil.ignore_patterns("_quick", "_cache", ".*"))
+    root = tmp_path / "results"
+    reproduce.write_report(root, {}, False)
+    text = (root / "REPORT.md").read_text()
+    assert len(text.encode()) <= 40_000
+    head = text.splitlines()[:40]
+    assert "## Where the paper's claims hold" in head and any(line.startswith("| kalman |") for line in head)
+    for target in re.findall(r"\]\(([^)]+)\)", text):
+        assert (root / target).exists(), target
+    for name in reproduce.STUDIES:
+        if (root / name / "README.md").exists():
+            assert f"({name}/README.md)" in text
+    # no study table longer than the cut
+    for block in text.split("\n\n"):
+        if block.startswith("|"):
+            assert block.count("\n") <= reproduce.MAX_TABLE_ROWS + 30   # the claims table has one row per claim
+
+
+def test_lead_takes_the_first_paragraph_and_cuts_the_first_table():
+    rows = "\n".join(f"| {k} | x |" for k in range(40))
+    readme = f"# Title\n\nThe main message.\n\nMore prose.\n\n| a | b |\n|---|---|\n{rows}\n\nLater.\n"
+    lead = reproduce.lead(readme)
+    assert lead.startswith("The main message.") and "More prose" not in lead and "Later" not in lead
+    assert lead.count("\n| ") == reproduce.MAX_TABLE_ROWS + 2 and "25 more rows" in lead
