@@ -42,6 +42,14 @@ sys.exit(study.main(sys.argv[3:]))
 TINY_TRADEOFF = """
 epsilons = [1.0e-2]
 timing_repeats = 1
+tie_margin = 0.1
+memory_floor_mb = 10.0
+[refinement]
+dofs_factor = 2.0
+budget_dofs_2d = 1.0e5
+budget_dofs_3d = 1.0e4
+stall_reduction = 0.9
+max_levels = 4
 [problems.cantilever]
 spacings = [4.0]
 quick_spacings = LEVELS
@@ -49,10 +57,11 @@ quick_spacings = LEVELS
 efgm = {}
 fem_p1 = {degree = 1}
 [problem_configs]
+[roles]
+default = {paper = "efgm", linear = "efgm", quadratic = "efgm"}
 [quick]
 configs = ["efgm", "fem_p1"]
-[sphere]
-configs = ["efgm", "fem_p1"]
+timing_repeats = 1
 """
 
 
@@ -269,7 +278,7 @@ def fake_repo(tmp_path, monkeypatch):
     ("epsilons = [1.0e-2, 5.0e-3, 1.0e-3]", "epsilons = 0.01", "key epsilons must be a list, got number 0.01"),
     ("epsilons = [1.0e-2, 5.0e-3, 1.0e-3]", 'epsilons = [1.0e-2, "x"]',
      "key epsilons[1] must be a number, got string 'x'"),
-    ("[sphere]", "[spheres]", "missing key sphere"),
+    ("[refinement]", "[refinements]", "missing key refinement"),
 ], ids=["number-to-string", "whole-to-fraction", "list-to-number", "list-item-kind", "table-renamed"])
 def test_an_edited_shipped_config_is_checked_against_the_record(fake_repo, capsys, old, new, message):
     shipped, study = fake_repo
@@ -507,16 +516,16 @@ def _gone_within(pids, seconds):
 
 
 def test_a_killed_study_leaves_no_worker_processes(tmp_path):
-    """SIGKILL of ``python -m studies.tradeoff --jobs 2`` (fork workers) mid-run: the workers exit
+    """SIGKILL of ``python -m studies.tradeoff --jobs 2`` (spawned workers) mid-run: the workers exit
     (PR_SET_PDEATHSIG, else their parent watcher) instead of waiting on the task queue forever."""
     config = tiny_tradeoff(tmp_path, levels=[1.0] * 8)
     proc = subprocess.Popen([sys.executable, "-c", WITH_RESULTS_IN, str(tmp_path), "tradeoff", "--quick", "--jobs",
                              "2", "--config", str(config)], cwd=REPO, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     try:
-        workers = _kill_when_workers_run(proc, 2)
-        assert len(workers) == 2
-        assert _gone_within(workers, 5) == []
+        children = _kill_when_workers_run(proc, 2, is_worker=lambda cmdline: "spawn_main" in cmdline)
+        assert len(children) >= 2                    # the two workers (and the resource tracker)
+        assert _gone_within(children, 5) == []
     finally:
         if proc.poll() is None:
             proc.kill()

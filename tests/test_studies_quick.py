@@ -94,9 +94,20 @@ def test_kalman_quick(reproduced):
 
 
 def test_tradeoff_quick(reproduced):
-    runs = pd.read_csv(reproduced / "tradeoff" / "runs.csv")
+    import json
+    from studies.verdicts import GRADES
+    out = reproduced / "tradeoff"
+    runs = pd.read_csv(out / "runs.csv")
     assert set(runs.problem) == {"cantilever", "kirsch", "annulus", "sphere"}
     assert not runs.failed.any()
     assert finite(runs, ["l2", "energy", "dofs"])
     # coarse levels, still well inside 100 %: every run is a real solution
     assert runs.energy.max() < 1.0 and runs.l2.max() < 0.5
+    comp = pd.read_csv(out / "comparisons.csv")
+    assert set(comp.comparison) == {"paper_vs_p1", "paper_vs_p2", "best_of_two"}
+    assert set(comp.outcome) <= {"win", "loss", "tie", "neither"} and (comp.margin >= 0.1).all()
+    claims = json.loads((out / "claims.json").read_text())
+    assert len(claims) == 5 and {c["verdict"] for c in claims} <= set(GRADES)
+    text = (out / "README.md").read_text()
+    assert text.index("Verdict rule") < text.index("## The paper's EFGM defaults against P1")
+    assert "## The paper's EFGM defaults against P2" in text and "What each timing includes" in text

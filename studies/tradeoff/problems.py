@@ -1,9 +1,11 @@
 """Verification problems with exact solutions, as scenes for both backends.
 
-Each problem builder returns a :class:`Problem`: ``scene(h)`` for a target spacing, the exact
-displacement ``u(points)`` and Voigt strain ``strain(points)``, the material matrix ``c`` (one
-matrix, or a callable ``c(points)`` for piecewise materials) and an error quadrature
-``quadrature(scene)`` -> (points, weights) independent of the discretisation.
+Each problem builder returns a :class:`Problem`: ``raw(h)``, the scene's tables for a target spacing
+(a dict for :meth:`meshfree.Scene.from_dict`, so that a study applies its overrides before the one
+scene construction it times), ``scene(h, **overrides)`` built from them, the exact displacement
+``u(points)`` and Voigt strain ``strain(points)``, the material matrix ``c`` (one matrix, or a callable
+``c(points)`` for piecewise materials) and an error quadrature ``quadrature(scene)`` -> (points,
+weights) independent of the discretisation.
 """
 
 from dataclasses import dataclass
@@ -16,6 +18,7 @@ import meshfree
 from meshfree import exact
 from meshfree.geometry import Annulus, Box, SphericalShell, _divisions
 from meshfree.quadrature import tensor_rule
+from meshfree.scene import apply_overrides
 from studies.output import REPO, atomic_write_text
 
 
@@ -23,11 +26,18 @@ from studies.output import REPO, atomic_write_text
 class Problem:
     name: str
     dim: int
-    scene: Callable
+    raw: Callable
     u: Callable
     strain: Callable
     c: np.ndarray | Callable
     quadrature: Callable
+    source: str | None = None
+
+    def scene(self, h, **overrides):
+        """The scene at spacing ``h`` with ``overrides`` (shortcuts or dotted paths), constructed once:
+        for a gmsh file that construction is the meshing."""
+        raw = apply_overrides(self.raw(h), overrides, self.source) if overrides else self.raw(h)
+        return meshfree.Scene.from_dict(raw, source=self.source)
 
 
 def _component(f, k):
@@ -40,8 +50,8 @@ def cantilever(cfg):
     S = np.linalg.inv(c)
     u, stress = exact.timoshenko_cantilever()
     pts, w = Box([0.0, -6.0], [48.0, 12.0]).conforming_quadrature(0.5, 5)
-    return Problem("cantilever", 2, lambda h: base.with_overrides(spacing=h), u,
-                   lambda p: stress(p) @ S.T, c, lambda scene: (pts, w))
+    return Problem("cantilever", 2, lambda h: apply_overrides(base.raw, {"spacing": h}, base.source), u,
+                   lambda p: stress(p) @ S.T, c, lambda scene: (pts, w), base.source)
 
 
 def kirsch_geo(h, a, L, cache):
@@ -89,20 +99,20 @@ def kirsch(cfg, cache):
             return sx * normal[0] + sy * normal[1]
         return [lambda q, time=0.0, k=k: t(q)[:, k] for k in range(2)]
 
-    def scene(h):
-        return meshfree.Scene.from_dict({
+    def raw(h):
+        return {
             "name": "kirsch", "dim": 2, "plane": "strain",
             "geometry": {"kind": "gmsh", "file": str(kirsch_geo(h, p["a"], p["L"], cache))},
             "materials": [{"model": "isotropic", "E": p["E"], "nu": p["nu"]}],
             "loads": [{"kind": "traction", "boundary": "right", "value": traction((1.0, 0.0))},
                       {"kind": "traction", "boundary": "top", "value": traction((0.0, 1.0))}],
             "constraints": [{"boundary": "left", "components": [0]}, {"boundary": "bottom", "components": [1]}],
-            "discretization": {"spacing": h}})
+            "discretization": {"spacing": h}}
 
     def quadrature(sc):
         return sc.domain.cell_quadrature(5)
 
-    return Problem("kirsch", 2, scene, u, lambda q: stress(q) @ S.T, c, quadrature)
+    return Problem("kirsch", 2, raw, u, lambda q: stress(q) @ S.T, c, quadrature)
 
 
 def annulus(cfg):
@@ -111,16 +121,16 @@ def annulus(cfg):
     c = meshfree.materials.reduce_2d(meshfree.materials.isotropic_3d(p["E"], p["nu"]), "strain")
     pts, w = Annulus([0.0, 0.0], p["ri"], p["ro"]).conforming_quadrature(0.05, 5)
 
-    def scene(h):
-        return meshfree.Scene.from_dict({
+    def raw(h):
+        return {
             "name": "annulus", "dim": 2, "plane": "strain",
             "geometry": {"kind": "annulus", "center": [0.0, 0.0], "inner_radius": p["ri"], "outer_radius": p["ro"]},
             "materials": [{"model": "isotropic", "E": p["E"], "nu": p["nu"]}],
             "loads": [{"kind": "pressure", "boundary": "inner", "value": p["p"]}],
             "constraints": [{"boundary": "outer", "value": [_component(u, 0), _component(u, 1)]}],
-            "discretization": {"spacing": h, "efgm": {"quadrature": {"scheme": "conforming"}}}})
+            "discretization": {"spacing": h, "efgm": {"quadrature": {"scheme": "conforming"}}}}
 
-    return Problem("annulus", 2, scene, u, strain, c, lambda sc: (pts, w))
+    return Problem("annulus", 2, raw, u, strain, c, lambda sc: (pts, w))
 
 
 def bimaterial_geo(h, a, b, cache):
@@ -174,7 +184,7 @@ def quarter_disc_quadrature(a, b, h, order):
     return np.concatenate(pts), np.concatenate(wts)
 
 
-def bimaterial(cfg, cache):
+def bimaterial(cfg, cache, p=None, name="bimaterial"):
     """Plane-strain bimaterial disc (weak discontinuity at r = a), quarter with symmetry conditions:
     u_y = 0 on y = 0, u_x = 0 on x = 0, the exact u on r = b. Materials by gmsh region; both backends
     run on the same conforming gmsh mesh (EFGM: its vertices as nodes, its cells for quadrature,
@@ -189,8 +199,11 @@ def bimaterial(cfg, cache):
     jumps by only O(h^2) across the chords. Off the stored quadrature points, e.g.
     ``u(points)`` elsewhere, the formula is chosen by radius. Measured at h = 0.2, 0.1, 0.05 (relative
     energy error, by mesh region / by radius with an order-12 rule on the cells): FEM P1 0.041 / 0.146,
-    0.020 / 0.075, 0.010 / 0.041; EFGM 0.178 / 0.180, 0.128 / 0.129, 0.091 / 0.091."""
-    p = cfg["problems"]["bimaterial"]
+    0.020 / 0.075, 0.010 / 0.041; EFGM 0.178 / 0.180, 0.128 / 0.129, 0.091 / 0.091.
+
+    ``p``: the disc's parameters (a, b, E1, nu1, E2, nu2, delta), default ``cfg["problems"]["bimaterial"]``;
+    the trade-off study calibrates the interface stabilisation on another disc (``[calibration]``)."""
+    p = cfg["problems"]["bimaterial"] if p is None else p
     a, b = p["a"], p["b"]
     u, strain, stiffness = exact.bimaterial_disc(a, b, p["E1"], p["nu1"], p["E2"], p["nu2"], p["delta"])
     last = {}
@@ -204,18 +217,18 @@ def bimaterial(cfg, cache):
     def phase(q):
         return last["phase"] if q is last.get("points") else None
 
-    def scene(h):
-        return meshfree.Scene.from_dict({
-            "name": "bimaterial", "dim": 2, "plane": "strain",
+    def raw(h):
+        return {
+            "name": name, "dim": 2, "plane": "strain",
             "geometry": {"kind": "gmsh", "file": str(bimaterial_geo(h, a, b, cache))},
             "regions": [{"name": "inclusion"}, {"name": "matrix"}],
             "materials": [{"region": "inclusion", "model": "isotropic", "E": p["E1"], "nu": p["nu1"]},
                           {"region": "matrix", "model": "isotropic", "E": p["E2"], "nu": p["nu2"]}],
             "constraints": [{"boundary": "bottom", "components": [1]}, {"boundary": "left", "components": [0]},
                             {"boundary": "outer", "value": [_component(u, 0), _component(u, 1)]}],
-            "discretization": {"spacing": h}})
+            "discretization": {"spacing": h}}
 
-    return Problem("bimaterial", 2, scene, lambda q: u(q, phase(q)), lambda q: strain(q, phase(q)),
+    return Problem(name, 2, raw, lambda q: u(q, phase(q)), lambda q: strain(q, phase(q)),
                    lambda q: stiffness(q, phase(q)), quadrature)
 
 
@@ -225,17 +238,17 @@ def sphere(cfg):
     c = meshfree.materials.isotropic_3d(p["E"], p["nu"])
     pts, w = SphericalShell([0.0, 0.0, 0.0], p["ri"], p["ro"]).conforming_quadrature(0.2, 3)
 
-    def scene(h):
-        return meshfree.Scene.from_dict({
+    def raw(h):
+        return {
             "name": "sphere", "dim": 3,
             "geometry": {"kind": "spherical_shell", "center": [0.0, 0.0, 0.0], "inner_radius": p["ri"],
                          "outer_radius": p["ro"]},
             "materials": [{"model": "isotropic", "E": p["E"], "nu": p["nu"]}],
             "loads": [{"kind": "pressure", "boundary": "inner", "value": p["p"]}],
             "constraints": [{"boundary": "outer", "value": [_component(u, k) for k in range(3)]}],
-            "discretization": {"spacing": h, "efgm": {"quadrature": {"scheme": "conforming", "order": 3}}}})
+            "discretization": {"spacing": h, "efgm": {"quadrature": {"scheme": "conforming", "order": 3}}}}
 
-    return Problem("sphere", 3, scene, u, strain, c, lambda sc: (pts, w))
+    return Problem("sphere", 3, raw, u, strain, c, lambda sc: (pts, w))
 
 
 def build(name, cfg, cache):
