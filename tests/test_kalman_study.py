@@ -105,3 +105,35 @@ def test_noise_draws_are_shared_by_every_snr(setting):
     a = (kg.measurements(truth, edge, 1e-6, 7) - z) / 1e-3
     b = (kg.measurements(truth, edge, 4e-6, 7) - z) / 2e-3
     np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    from studies import output
+    root = tmp_path_factory.mktemp("repo")
+    saved = output.REPO
+    output.REPO = root
+    try:
+        assert ks.main(["--quick"]) == 0
+    finally:
+        output.REPO = saved
+    return root / "results" / "_quick" / "kalman"
+
+
+def test_the_quick_study_writes_baselines_grid_and_time_series(quick_run):
+    base = pd.read_csv(quick_run / "baselines.csv")
+    assert {"table", "method", "formulation", "snr_db", "estimate", "mean_error", "ci95"} <= set(base.columns)
+    assert set(base.estimate) == {"zero_motion", "measurement", "model_noise_free", "filtered", "smoothed"}
+    at = base[(base.table == 2) & (base.estimate == "filtered") & (base.formulation == "consistent")]
+    zero = float(base[(base.table == 2) & (base.estimate == "zero_motion")].mean_error.iloc[0])
+    assert len(at) == 2 and (at.mean_error < 0.8 * zero).all() and at.beats_zero_motion.all()
+    grid = pd.read_csv(quick_run / "grid.csv")
+    assert set(grid.formulation) == {"paper", "consistent"} and set(grid.interface) == {"none", "nitsche"}
+    assert np.isfinite(grid[["ratio", "ratio_ci95", "efgm_error", "fem_error"]].to_numpy()).all()
+    pvd = (quick_run / "fields" / "kalman.pvd").read_text()
+    assert pvd.count("<DataSet ") == 16 and (quick_run / "fields" / "frame_16.vtu").is_file()
+    readme = (quick_run / "README.md").read_text()
+    assert "The verdict rule, fixed before the numbers" in readme and "Table 2 claim" in readme.splitlines()[2]
+    claims = __import__("json").loads((quick_run / "claims.json").read_text())
+    verdict, _ = ks.verdict_table2(grid)
+    assert claims[0]["verdict"] == verdict

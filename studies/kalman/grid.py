@@ -68,8 +68,9 @@ def seeds_for(task, snr_db, grid, n_paper):
 
 
 def run_task(cfg, grid, task, truths, n_paper):
-    """All cells of one compared model; returns (per-seed rows, cell rows, per-frame errors of the first
-    seed at the paper point, sensitivity rows)."""
+    """All cells of one compared model; returns (per-seed rows, cell rows, the first seed's per-frame
+    errors (key: formulation) and filtered displacements (key: formulation + "_estimate") at the paper's
+    SNR, sensitivity rows)."""
     v = task["variant"]
     truth = truths[v["position"]]
     nodes = km.plate_nodes(cfg)
@@ -112,6 +113,7 @@ def run_task(cfg, grid, task, truths, n_paper):
                                          estimate=kind, total_mean=float(e.mean()), total_sd=float(e.std())))
                     if k == 0 and kind == "filtered" and np.isclose(snr, grid["paper_snr_db"]):
                         first[formulation] = e
+                        first[f"{formulation}_estimate"] = est
             for kind, values in errs.items():
                 if values:
                     cells.append(dict(label, formulation=formulation, snr_db=float(snr), estimate=kind,

@@ -44,71 +44,118 @@ def frame_table(errors, published, table):
 
 
 def figure_errors(tables, published, out):
-    """Per-frame errors: ours (colour, right axis) and the paper's (grey, left axis). The paper's length
-    unit is unknown, so each set has its own axis; the shapes and the EFGM/FEM ordering are comparable."""
+    """Per-frame mean errors, ours and the paper's, each divided by its own total mean (the paper's length
+    unit is unknown): the shapes over the frames and the EFGM/FEM ordering are comparable on one axis."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, 2, figsize=(12, 3.9))
+    fig, axes = plt.subplots(1, 2, figsize=(12, 3.9), sharey=True)
     for ax, (table, df) in zip(axes, sorted(tables.items())):
         d = df[df.frame != "total"]
         fr = d.frame.astype(int)
-        ours = ax.twinx()
+        ref_ours = next((float(df[df.frame == "total"][f"{m}_mean"].iloc[0]) for m in ("fem", "efgm")
+                         if f"{m}_mean" in df), 1.0)
+        p_all = published[(published.table == table)]
+        p_tot = p_all[(p_all.method == "fem") & (p_all.frame == "total")]
+        ref_paper = float(p_tot["mean"].iloc[0]) if len(p_tot) else 1.0
         for method, color in (("efgm", "tab:blue"), ("fem", "tab:red")):
             if f"{method}_mean" not in d:                # a run of one backend (--backend)
                 continue
-            ours.errorbar(fr, d[f"{method}_mean"], yerr=d[f"{method}_sd"], color=color, marker="o", ms=4,
-                          capsize=2, label=f"{method.upper()} (ours, right axis)")
-            p = published[(published.table == table) & (published.method == method) & (published.frame != "total")]
-            ax.plot(p.frame.astype(int), p["mean"], color="0.55", ls="--" if method == "fem" else ":",
-                    marker="s" if method == "fem" else "o", mfc="none", label=f"{method.upper()} (published)")
-        ax.set_title(f"Table {table}: {'anisotropic' if TABLES[table] else 'isotropic'} model constraint")
+            ax.errorbar(fr, d[f"{method}_mean"] / ref_ours, yerr=d[f"{method}_sd"] / ref_ours, color=color,
+                        marker="o", ms=4, capsize=2, label=f"{method.upper()}, ours (first seed)")
+            p = p_all[(p_all.method == method) & (p_all.frame != "total")]
+            ax.plot(p.frame.astype(int), p["mean"] / ref_paper, color=color, alpha=0.5, ls="--",
+                    marker="s", mfc="none", label=f"{method.upper()}, published")
+        ax.set_title(f"Table {table}: {'anisotropic' if TABLES[table] else 'isotropic'} model constraint", fontsize=9)
         ax.set_xlabel("frame")
-        ax.set_ylabel("published error (paper's unit)", color="0.4")
-        ours.set_ylabel("our error (plate length unit)")
         ax.set_ylim(bottom=0)
-        ours.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
+    axes[0].set_ylabel("mean nodal error / FEM's total mean error")
     axes[0].legend(fontsize=7, loc="upper left")
-    ours.legend(fontsize=7, loc="upper right")
+    fig.suptitle("Per-frame error, ours and the paper's, each relative to its own FEM total (paper formulation)",
+                 fontsize=9)
     fig.tight_layout()
     save_figure(fig, out)
 
 
 def figure_fig7(cfg, truth_nodes, y_noisy, edge, out):
+    """Fig. 7 analogue: the truth and the noisy edge observations over the 16 frames, displacements
+    magnified so that the motion shows (the factor is in the title), the plate at rest in grey."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     nodes = km.plate_nodes(cfg)
     Lx, Ly = km.plate_size(cfg)
     frames = len(truth_nodes)
-    for tag, title in (("a", "ground truth"), ("b", "noisy observations")):
-        fig, axes = plt.subplots(4, 4, figsize=(11, 6.5))
+    peak = float(np.max(np.abs(truth_nodes))) or 1.0
+    scale = float(max(1, round(0.12 * Lx / peak)))          # the largest motion drawn as 12 % of the length
+    outline = np.array([[0, 0], [Lx, 0], [Lx, Ly], [0, Ly], [0, 0]])
+    for tag, title in (("a", "ground truth"), ("b", "noisy observations of the edge nodes")):
+        fig, axes = plt.subplots(4, 4, figsize=(11, 6.8), sharex=True, sharey=True)
         for k, ax in enumerate(axes.ravel()[:frames]):
-            pos = nodes + truth_nodes[k]
+            pos = nodes + scale * truth_nodes[k]
             ax.set_aspect("equal")
-            ax.set_xlim(-0.25 * Lx, 1.25 * Lx)
-            ax.set_ylim(-0.2 * Ly, 1.2 * Ly)
-            ax.set_xticks([])
-            ax.set_yticks([])
+            ax.plot(outline[:, 0], outline[:, 1], color="0.8", lw=0.8, label="plate at rest")
             ax.set_title(f"frame {k + 1}", fontsize=8)
+            ax.tick_params(labelsize=6)
             if tag == "a":
-                ax.plot(pos[:, 0], pos[:, 1], ".", color="k", ms=3)
-                ax.plot(pos[edge, 0], pos[edge, 1], "-", color="gold", lw=0)
-                for e0, e1 in ((0, len(edge) // 2), (len(edge) // 2, len(edge))):
-                    ax.plot(pos[edge[e0:e1], 0], pos[edge[e0:e1], 1], color="gold", lw=2)
+                ax.plot(pos[:, 0], pos[:, 1], ".", color="k", ms=3, label="nodes (truth)")
+                half = len(edge) // 2
+                for e0, e1 in ((0, half), (half, len(edge))):
+                    ax.plot(pos[edge[e0:e1], 0], pos[edge[e0:e1], 1], color="goldenrod", lw=2,
+                            label="measured edges" if e0 == 0 else None)
                 for x0, ang in ((0.25 * Lx, cfg["material"]["left_fiber_angle"]),
                                 (0.75 * Lx, cfg["material"]["right_fiber_angle"])):
                     a = np.deg2rad(ang)
-                    for yy in np.linspace(0.2, 0.8, 3) * Ly:
+                    for j, yy in enumerate(np.linspace(0.2, 0.8, 3) * Ly):
                         ax.plot([x0 - 0.08 * np.cos(a), x0 + 0.08 * np.cos(a)],
-                                [yy - 0.08 * np.sin(a), yy + 0.08 * np.sin(a)], color="c", lw=1)
+                                [yy - 0.08 * np.sin(a), yy + 0.08 * np.sin(a)], color="c", lw=1,
+                                label="fibre direction" if (j == 0 and x0 < Lx / 2) else None)
             else:
-                obs = nodes[edge] + y_noisy[k].reshape(-1, 2)
-                ax.plot(pos[:, 0], pos[:, 1], ".", color="0.8", ms=2)
-                ax.plot(obs[:, 0], obs[:, 1], "x", color="tab:red", ms=3)
-        fig.suptitle(f"Fig. 7({tag}) analogue: {title} (SNR = {cfg['measurement']['snr_db']} dB)")
+                obs = nodes[edge] + scale * y_noisy[k].reshape(-1, 2)
+                ax.plot(pos[:, 0], pos[:, 1], ".", color="0.6", ms=2, label="nodes (truth)")
+                ax.plot(obs[:, 0], obs[:, 1], "x", color="tab:red", ms=3, label="observations")
+        for ax in axes[-1]:
+            ax.set_xlabel("x", fontsize=7)
+        for ax in axes[:, 0]:
+            ax.set_ylabel("y", fontsize=7)
+        handles, labels = axes[0, 0].get_legend_handles_labels()
+        fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=7, frameon=False)
+        fig.suptitle(f"Fig. 7({tag}) analogue: {title} (SNR = {cfg['measurement']['snr_db']} dB); displacements "
+                     f"drawn {scale:g} times their size", fontsize=9)
+        fig.tight_layout(rect=(0, 0.04, 1, 1))
         save_figure(fig, out / f"fig7{tag}")
+
+
+def write_time_series(cfg, truth, firsts, out):
+    """The first seed's motion at the paper's point as a time series ParaView opens in one go
+    (``fields/kalman.pvd`` + one .vtu per frame) on a triangulation of the 66 nodes: the truth, each model's
+    filtered estimate (both formulations) and its error, Table 2's model constraint."""
+    import meshio
+    from scipy.spatial import Delaunay
+    nodes = km.plate_nodes(cfg)
+    cells = Delaunay(nodes).simplices
+    folder = out / "fields"
+    folder.mkdir(exist_ok=True)
+    times = km.frame_times(cfg)
+    pad = lambda u: np.column_stack([u, np.zeros(len(u))])
+    entries = []
+    for k, t in enumerate(times):
+        data = {"truth": pad(truth[k])}
+        for (table, method), first in sorted(firsts.items()):
+            if table != 2:
+                continue
+            for form in ("paper", "consistent"):
+                est = first.get(f"{form}_estimate")
+                if est is not None:
+                    data[f"{method}_{form}"] = pad(est[k])
+                    data[f"{method}_{form}_error"] = np.linalg.norm(est[k] - truth[k], axis=1)
+        name = f"frame_{k + 1:02d}.vtu"
+        meshio.write(str(folder / name), meshio.Mesh(pad(nodes), [("triangle", cells)], point_data=data),
+                     file_format="vtu")
+        entries.append(f'    <DataSet timestep="{t:.6g}" part="0" file="{name}"/>')
+    atomic_write_text(folder / "kalman.pvd", '<?xml version="1.0"?>\n<VTKFile type="Collection" version="0.1">\n'
+                      "  <Collection>\n" + "\n".join(entries) + "\n  </Collection>\n</VTKFile>\n")
 
 
 def figure_sensitivity(sens, q_used, out):
@@ -421,7 +468,8 @@ def write_readme(out, tables, mc, base, grid, verdict, cfg, n_seeds, quick, trut
         "",
         "Files: `table1.csv`, `table2.csv` (paper layout, paper formulation, first seed, with published values), "
         "`montecarlo.csv`, `per_seed.csv`, `baselines.csv`, `grid.csv`, `grid.png`, `sensitivity_q.csv`, "
-        "`errors_per_frame.png`, `fig7a.png`, `fig7b.png`, `provenance.json`; timings in `timings.json`.",
+        "`errors_per_frame.png`, `fig7a.png`, `fig7b.png`, `fields/kalman.pvd` (the first seed's truth, estimates and "
+        "errors per frame: open it in ParaView), `provenance.json`; timings in `timings.json`.",
     ]
     atomic_write_text(out / "README.md", "\n".join(lines) + "\n")
     write_json([
@@ -567,6 +615,7 @@ def main(argv=None):
     y0 = kg.measurements(truths["column"], edge, kg.noise_variance(truths["column"][:, edge, :], grid["paper_snr_db"]),
                          cfg["seed"])
     figure_fig7(cfg, truths["column"], y0, edge, out)
+    write_time_series(cfg, truths["column"], firsts, out)
     base = baselines_table(cells, truths, edge, grid, n_seeds, cfg)
     write_csv(base, out / "baselines.csv")
     if backends == ["efgm", "fem"]:
