@@ -111,8 +111,8 @@ def write_report(root, ran, quick):
              "| study | claim | paper | this reproduction | verdict |", "|---|---|---|---|---|"]
     for c in claims:
         lines.append(f"| {c['study']} | {c['claim']} | {c['paper']} | {c['ours']} | **{c['verdict']}** |")
-    lines += ["", "Modelling choices where the paper is silent or garbled: the repository README "
-              "(\"Modelling choices\"), and each study's `config.toml` and README.", ""]
+    lines += ["", "Modelling choices where the paper is silent or garbled: `docs/modelling.md` in the repository, "
+              "and each study's `config.toml` and README.", ""]
     for name in STUDIES:
         lines += study_section(name, root / name, ran.get(name))
     if (root / "performance" / "README.md").exists():        # written by make bench, not by make reproduce
