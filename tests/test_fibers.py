@@ -41,3 +41,22 @@ def test_linear_basis_reproduces_linear_doubled_angle_components():
     v_nodes = np.column_stack([0.3 + 0.1 * nodes[:, 0], 0.2 - 0.1 * nodes[:, 1]])
     v_pts = np.column_stack([0.3 + 0.1 * pts[:, 0], 0.2 - 0.1 * pts[:, 1]])
     assert np.abs(Phi @ v_nodes - v_pts).max() < 1e-10
+
+
+def test_p1_per_material_is_exact_for_fields_linear_on_each_side_and_extrapolates_outside_its_mesh():
+    """The fibre study's FEM baseline with the material information of visibility: one P1 mesh per material.
+    The paper's 8 nodes leave the strip between x = 2/3 and the interface x = 1 outside the left mesh, where
+    the point is extrapolated linearly from the nearest triangle."""
+    from studies.fiber_fitting.study import per_material_p1
+    nodes = grid(4, 2)
+    labels = (nodes[:, 0] > 1.0).astype(int)
+    pts = np.random.default_rng(2).random((400, 2)) * [2, 1]
+    plab = (pts[:, 0] > 1.0).astype(int)
+    Phi = per_material_p1(nodes, labels, pts, plab)
+    assert Phi.shape == (400, 8) and np.allclose(Phi.sum(1), 1.0)
+    assert np.all(Phi[plab == 0][:, labels == 1].toarray() == 0)           # a point uses its own material only
+    f = [lambda p: 0.3 + 0.1 * p[:, 0] - 0.2 * p[:, 1], lambda p: -1.0 + 0.5 * p[:, 1] + 0.2 * p[:, 0]]
+    nodal = np.where(labels == 0, f[0](nodes), f[1](nodes))
+    exact = np.where(plab == 0, f[0](pts), f[1](pts))
+    assert np.abs(Phi @ nodal - exact).max() < 1e-12
+    assert ((pts[:, 0] > 2 / 3) & (plab == 0)).any()                      # extrapolated points were tested

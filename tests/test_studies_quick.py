@@ -44,7 +44,7 @@ def test_report_is_complete(reproduced):
 
 def test_fiber_fitting_quick(reproduced):
     fiber = pd.read_csv(reproduced / "fiber_fitting" / "errors.csv")
-    assert set(fiber.method) == {"efgm", "efgm_no_visibility", "fem_p1"}
+    assert set(fiber.method) == {"efgm", "efgm_no_visibility", "fem_p1", "fem_p1_per_material"}
     assert set(fiber.interface) == {"straight", "curved"}
     assert finite(fiber, ["mean_deg", "sd_deg", "max_deg"]) and fiber.max_deg.max() <= 90.0
     d = fiber[(fiber.zone == "all") & (fiber.representation == "doubled")]
@@ -54,7 +54,17 @@ def test_fiber_fitting_quick(reproduced):
     assert efgm.loc[("straight", "constant")].max() < 1e-6
     assert efgm.max() < 1.0
     assert (efgm.loc["curved"] < fem.loc["curved"]).all()
-    for name in ("README.md", "fig2.png", "fig2.pdf", "fig2_curved.png", "error_vs_nodes.png", "provenance.json"):
+    # P1 given the same material information is exact on the piecewise-constant field too
+    same_info = d[d.method == "fem_p1_per_material"].set_index(["interface", "field", "n_nodes"]).sort_index().mean_deg
+    assert same_info.xs("constant", level="field").max() < 1e-6
+    import json
+    from studies.verdicts import GRADES
+    claims = json.loads((reproduced / "fiber_fitting" / "claims.json").read_text())
+    assert len(claims) == 2 and {c["verdict"] for c in claims} <= set(GRADES)
+    cases = pd.read_csv(reproduced / "fiber_fitting" / "claim_cases.csv")
+    assert set(cases.field) == {"smooth"} and set(cases.baseline) == {"fem_p1", "fem_p1_per_material"}
+    for name in ("README.md", "fig2.png", "fig2.pdf", "fig2_curved.png", "error_vs_nodes.png", "provenance.json",
+                 "claim_cases.csv"):
         assert (reproduced / "fiber_fitting" / name).exists()
 
 
