@@ -136,3 +136,52 @@ def test_ranges_table(tables):
     assert pen.range_hi < 1e12 and pen.hi_limited_by == "tolerance"
     snake = r[r.sweep == "snake_tau"]
     assert (snake.range_hi < 1000).all()                               # tau = 1000 diverges
+
+
+def test_penalty_is_judged_by_the_distance_from_the_exact_constraint_solution(tables):
+    """Every penalty run carries its distance from the same discretisation's exact-constraint solution (EFGM
+    Lagrange, FEM strong Dirichlet, h = 2); those references are at distance 0 from themselves. A weak EFGM
+    penalty (alpha_factor 1) lets the clamp move: far from the Lagrange solution (measured L2 0.14)."""
+    df = tables["penalty"]
+    pen = df[df.constraint == "penalty"]
+    assert (pen.deviation >= 0).all() and np.allclose(pen.deviation, np.maximum(pen.deviation_l2, pen.deviation_energy))
+    refs = df[df.method.isin(["efgm_lagrange", "fem_p1_dirichlet"])]
+    assert (refs.deviation.abs() < 1e-10).all(), refs.deviation
+    e = pen[pen.method == "efgm_penalty"].set_index("alpha_factor")
+    assert e.loc[1e0, "deviation_l2"] > 0.05 and e.loc[1e3, "deviation"] < 0.01
+
+
+def test_saddle_point_condition_is_scaled(tables):
+    """The Lagrange saddle-point matrix with G scaled by ||K|| / ||G||: no longer the 1e15-1e21 of mixed units
+    (measured 1.6e6 on the cantilever at h = 2), of the order of the penalty systems' (1e7 at the default)."""
+    lag = tables["penalty"].set_index("method").loc["efgm_lagrange"]
+    assert 1e3 < lag.system_cond < 1e9, lag.system_cond
+    poisson = tables["poisson"]
+    efgm = poisson[poisson.method.str.startswith("efgm")]
+    assert (efgm.system_cond < 1e13).all(), efgm.system_cond
+
+
+def test_range_rules_on_constructed_tables():
+    """kind 'absolute' (a distance from the reference solution, the same tolerance for every method) and
+    kind 'deviation' (two-sided: an error that drops by more than the tolerance also ends the range)."""
+    from studies.extremes import study
+    base = {"failed": False, "failure_kind": ""}
+    df = pd.DataFrame([dict(base, method="a", knob=k, deviation=d) for k, d in
+                       ((1, 0.5), (10, 0.009), (100, 0.0), (1000, 0.004), (1e4, 0.02))]
+                      + [dict(base, method="b", knob=k, deviation=d) for k, d in
+                         ((1, 0.001), (10, 0.0), (100, 0.0), (1000, 0.0), (1e4, -1.0))])
+    rows = {r["method"]: r for r in study.range_rows(df, "knob", ["deviation"], lambda k: 100, 0.01, "absolute")}
+    assert (rows["a"]["range_lo"], rows["a"]["range_hi"]) == (10, 1000)
+    assert (rows["b"]["range_lo"], rows["b"]["range_hi"]) == (1, 1000)        # -1 (not measured) is not within
+    assert rows["a"]["tolerance"] == "deviation <= 0.01"
+    df = pd.DataFrame([dict(base, method="p1", knob=nu, energy_error=e) for nu, e in
+                       ((0.3, 0.30), (0.4, 0.351), (0.45, 0.44))]
+                      + [dict(base, method="efgm", knob=nu, energy_error=e) for nu, e in
+                         ((0.3, 0.025), (0.4, 0.0366), (0.45, 0.054))]
+                      + [dict(base, method="down", knob=nu, energy_error=e) for nu, e in
+                         ((0.3, 0.10), (0.4, 0.07), (0.45, 0.06))])
+    rows = {r["method"]: r for r in study.range_rows(df, "knob", ["energy_error"], lambda k: 0.3, 0.0, "deviation",
+                                                      absolute=0.02)}
+    assert rows["p1"]["range_hi"] == 0.3 and rows["efgm"]["range_hi"] == 0.4        # +0.051 vs +0.0116
+    assert rows["down"]["range_hi"] == 0.3 and rows["down"]["hi_limited_by"] == "tolerance"   # -0.03: two-sided
+    assert rows["p1"]["tolerance"] == "|energy_error - reference| <= 0.02"

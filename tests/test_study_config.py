@@ -141,7 +141,7 @@ def _run_study(study, *args):
     ("tradeoff", 'configs = ["efgm", "efgm_quadratic", "fem_p1", "fem_p2"]', 'configs = ["efgm", "efgm_typo"]',
      "key quick.configs[1]: 'efgm_typo' is not a configuration"),
     ("tradeoff", "timing_repeats = 3", "timing_repeats = 0", "key timing_repeats must be a whole number >= 1"),
-    ("extremes", 'metric = "l2_error"', 'metric = "l3_error"', "key penalty.metric must be one of 'l2_error'"),
+    ("extremes", 'metric = "deviation"', 'metric = "deviation_l3"', "key penalty.metric must be one of 'deviation'"),
     ("extremes", "aspect = 4", "aspect = 0", "key quadrature.aspect must be > 0, got 0"),
     ("extremes", 'target = "circle"', 'target = "squircle"', "key snake_tau.target must be one of"),
     ("fiber_fitting", "band = 0.1", "band = -0.1", "key evaluation.band must be > 0, got -0.1"),

@@ -18,11 +18,18 @@ Sweeps (one CSV and one figure each, in ``results/extremes/``; ``results/_quick/
 * ``kalman``         measurement SNR 20 .. -5 dB and process-noise mismatch (studies/kalman).
 
 ``ranges.csv`` (and the generated README.md) names, per method, the range of each knob over which the
-method stays within the tolerance stated in config.toml. Conventions (also in the README): failed runs
+method stays within the tolerance stated in config.toml. A method is judged against the same discretisation
+at the same spacing, not against its own error: for the penalty, the dilation, the neighbour count, the
+quadrature and the node irregularity, by the distance of its solution from the reference solution (the exact
+constraint, the comfortable setting, the regular nodes) relative to the exact solution's norms, with one
+stated absolute tolerance for every method (``kind = "absolute"``); for Poisson's ratio by the two-sided change
+of its energy error from nu = 0.3, again an absolute tolerance (``kind = "deviation"``). Conventions (also in
+the README): failed runs
 are rows with ``failed = True``, ``stage``, ``failure_kind`` (exception class or "divergence") and
 ``reason``; every numeric column is finite, -1 marks "not applicable / not available" (never a measured
 value: every such column is >= 0 when measured); condition numbers are np.linalg.cond of the dense
-matrix actually solved, capped at 1e300 when singular to working precision.
+matrix actually solved (saddle-point systems with the constraint block scaled to the stiffness block),
+capped at 1e300 when singular to working precision.
 
 Independent cases run in a process pool (``--jobs``, default 2; spawned workers with one BLAS thread
 each and a fixed PYTHONHASHSEED, so that the tables do not depend on the number of jobs or the run).
@@ -39,11 +46,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import scipy.sparse as sp
+import scipy.sparse.linalg  # noqa: F401  (sp.linalg.norm)
 from tqdm import tqdm
 
 import meshfree
 from meshfree.errors import NumericalError, SceneError
-from meshfree.exact import error_norms, timoshenko_cantilever
+from meshfree.exact import error_norms, timoshenko_cantilever, voigt_strain
 from meshfree.provenance import provenance
 from studies import config as configuration
 from studies.output import REPO, atomic_write_text, results_dir, save_figure, write_csv, write_json
@@ -64,7 +72,7 @@ FAILURES = (SceneError, NumericalError, np.linalg.LinAlgError, ValueError, Runti
 # boundary names, so the point a SingularMomentError names would otherwise change from process to process.
 
 COMMON = ["method", "backend", "failed", "stage", "failure_kind", "reason", "energy_error", "l2_error", "bc_error",
-          "system_cond", "moment_cond_max", "n_nodes", "dofs", "mean_neighbours"]
+          "deviation_l2", "deviation_energy", "deviation", "system_cond", "moment_cond_max", "n_nodes", "dofs", "mean_neighbours"]
 COLUMNS = {
     "penalty": ["alpha_factor", "constraint", "degree"] + COMMON,
     "poisson": ["nu", "degree"] + COMMON,
@@ -96,7 +104,7 @@ def resolve(table, quick):
 
 
 RULES = {"cantilever.spacing": "positive", "cantilever.error_cell": "positive", "cantilever.error_order": "count",
-         "cantilever.cond_max_dofs": "count", "*.kind": ("ratio", "deviation"), "*.tolerance": "positive",
+         "cantilever.cond_max_dofs": "count", "*.kind": ("ratio", "deviation", "absolute"), "*.tolerance": "nonnegative",
          "*.snr_tolerance": "positive", "*.q_tolerance": "positive", "*.absolute": "nonnegative",
          "penalty.alpha_factors": ["nonempty", "positive"], "penalty.fem_degrees": (1, 2),
          "penalty.comfortable": "positive", "poisson.nu": ["nonempty", "poisson"], "poisson.comfortable": "poisson",
@@ -252,11 +260,16 @@ def failure(row, stage, exc):
 
 def system_condition(model, max_dofs):
     """np.linalg.cond (2-norm: ratio of extreme singular values, dense SVD) of the matrix solved:
-    K + K^b (penalty, Nitsche), the saddle-point matrix [[K, G^T], [G, 0]] (Lagrange), the free-free block
-    of K + K^b (strong Dirichlet: the identity rows of the eliminated dofs are left out)."""
+    K + K^b (penalty, Nitsche), the saddle-point matrix [[K, s G^T], [s G, 0]] (Lagrange) with the constraint
+    block scaled by s = ||K||_F / ||G||_F, the free-free block of K + K^b (strong Dirichlet: the identity rows
+    of the eliminated dofs are left out). K ~ E and G ~ 1 have different units: unscaled, the saddle-point
+    condition (5e15-1e21 on the plane-strain cantilever) measures the units, not the problem; the scaling
+    changes only the multipliers (by 1 / s), not the displacements."""
     A, _ = model.system()
     G = getattr(model, "G", None)
     if G is not None:
+        norm_g = sp.linalg.norm(G)
+        G = G * (sp.linalg.norm(A) / norm_g) if norm_g > 0 else G
         A = sp.bmat([[A, G.T], [G, None]], format="csr")
     D = getattr(model, "dirichlet_dofs", None)
     if D is not None and len(D):
@@ -278,12 +291,43 @@ def moment_condition_max(model):
     return c if np.isfinite(c) and c < COND_CAP else COND_CAP
 
 
-def measure(scene, backend_name, exact, error_quadrature, bc_quadrature, max_dofs, keep=False):
+_REFERENCES = {}          # reference fields at the error quadrature, per worker process: {key: (u, strain) or None}
+
+
+def reference_fields(key, scene, backend_name, points):
+    """(u (q, dim), Voigt strain (q, nv)) of the reference solution ``scene`` on ``backend_name`` at the
+    error quadrature ``points``, solved once per worker process and ``key``; None if it fails."""
+    if key not in _REFERENCES:
+        try:
+            result = backend(backend_name).solve(scene)
+            _REFERENCES[key] = (result.displacement(points), voigt_strain(result.strain(points)))
+        except FAILURES:
+            _REFERENCES[key] = None
+    return _REFERENCES[key]
+
+
+def deviations(result, ref, exact, c, points, weights):
+    """(L2, energy) norms of the difference between ``result`` and the reference fields ``ref`` (u, strain)
+    on the quadrature, each relative to the same norm of the exact solution ``exact`` (u, strain)."""
+    u_ref, eps_ref = ref
+    du = result.displacement(points) - u_ref
+    de = voigt_strain(result.strain(points)) - eps_ref
+    u_e, eps_e = exact[0](points), exact[1](points)
+    l2 = np.sqrt(np.sum(weights * np.sum(du ** 2, 1)) / np.sum(weights * np.sum(u_e ** 2, 1)))
+    energy = np.sqrt(np.sum(weights * np.einsum("qa,ab,qb->q", de, c, de))
+                     / np.sum(weights * np.einsum("qa,ab,qb->q", eps_e, c, eps_e)))
+    return float(l2), float(energy)
+
+
+def measure(scene, backend_name, exact, error_quadrature, bc_quadrature, max_dofs, keep=False, reference=None):
     """Solve a scene with one backend and measure it. Returns the COMMON metric columns (and with ``keep``
-    the solved Result as "result", for the caller to pop)."""
+    the solved Result as "result", for the caller to pop). ``reference``: (key, scene) of the reference
+    solution (same backend) whose distance from this one gives the deviation columns (-1 without one, or
+    when the reference fails)."""
     row = blank_row()
-    row.update(backend=backend_name, energy_error=NA, l2_error=NA, bc_error=NA, system_cond=NA,
-               moment_cond_max=NA, n_nodes=NA, dofs=NA, mean_neighbours=NA)
+    row.update(backend=backend_name, energy_error=NA, l2_error=NA, bc_error=NA, deviation_l2=NA,
+               deviation_energy=NA, deviation=NA, system_cond=NA, moment_cond_max=NA, n_nodes=NA, dofs=NA,
+               mean_neighbours=NA)
     try:
         result = backend(backend_name).solve(scene)
     except FAILURES as exc:
@@ -307,22 +351,28 @@ def measure(scene, backend_name, exact, error_quadrature, bc_quadrature, max_dof
         du = result.displacement(bpts) - u_exact(bpts)
         ref = np.sqrt(np.sum(bw * np.sum(u_exact(bpts) ** 2, 1)))
         bc = float(np.sqrt(np.sum(bw * np.sum(du ** 2, 1))) / ref)
+        dev = None
+        if reference is not None:
+            fields = reference_fields(reference[0], reference[1], backend_name, pts)
+            dev = deviations(result, fields, exact, c, pts, w) if fields is not None else None
     except FAILURES as exc:
         return failure(row, "evaluate", exc)
-    values = [float(e["energy"]), float(e["l2"]), bc]
+    values = [float(e["energy"]), float(e["l2"]), bc] + (list(dev) if dev is not None else [])
     if not all(np.isfinite(values)):
         return failure(row, "evaluate", NumericalError("non-finite error norm (NaN/inf in the solution field)"))
     row.update(energy_error=values[0], l2_error=values[1], bc_error=values[2])
+    if dev is not None:
+        row.update(deviation_l2=dev[0], deviation_energy=dev[1], deviation=max(dev))
     return row
 
 
-def measure_cantilever(cfg, scene, backend_name, scale=1.0, offset=0.0, keep=False):
+def measure_cantilever(cfg, scene, backend_name, scale=1.0, offset=0.0, keep=False, reference=None):
     c = cfg["cantilever"]
     dom = scene.domain
     quad = dom.conforming_quadrature(c["error_cell"] * scale, c["error_order"])
     bpts, bw, _, _ = dom.boundary_quadrature("left", c["error_cell"] * scale, c["error_order"])
     return measure(scene, backend_name, cantilever_exact(scene, scale, offset), quad, (bpts, bw), c["cond_max_dofs"],
-                   keep=keep)
+                   keep=keep, reference=reference)
 
 
 # ============================================================================ cases
@@ -368,7 +418,7 @@ def build_cases(cfg, truth=None):
     for order in qd["orders"]:
         for cx in qd["cells_x"]:
             cases.append({"sweep": "quadrature", "backend": "efgm", "order": order, "cells_x": cx,
-                          "cells_y": max(1, cx // qd["aspect"])})
+                          "cells_y": quadrature_cells(cfg, cx)[1]})
     ir = cfg["irregularity"]
     variants = (("efgm", True), ("efgm", False), ("fem", None))
     for j in ir["jitter"]:
@@ -407,10 +457,13 @@ def run_penalty(cfg, case):
     be, con, af = case["backend"], case["constraint"], case["alpha_factor"]
     extra = {"alpha_factor": af} if con == "penalty" else {}
     fem = {"degree": case["degree"]} if be == "fem" else None
-    scene = cantilever_scene(cfg["cantilever"]["spacing"], method=con, constraint=extra, fem=fem)
+    h = cfg["cantilever"]["spacing"]
+    scene = cantilever_scene(h, method=con, constraint=extra, fem=fem)
+    exact = "lagrange" if be == "efgm" else "dirichlet"           # the same discretisation, exact constraint
+    reference = (f"penalty/{be}/{case.get('degree', NA)}", cantilever_scene(h, method=exact, fem=fem))
     row = {"alpha_factor": af, "constraint": con, "degree": case.get("degree", NA),
            "method": method_name(be, case.get("degree"), constraint=con)}
-    return [dict(row, **measure_cantilever(cfg, scene, be))]
+    return [dict(row, **measure_cantilever(cfg, scene, be, reference=reference))]
 
 
 def run_poisson(cfg, case):
@@ -451,28 +504,42 @@ def run_cg(cfg, case):
 
 
 def run_dilation(cfg, case):
+    h = cfg["cantilever"]["spacing"]
     efgm = {"basis": case["basis"], "adaptive": case["adaptive"], "dilation": case["dilation"]}
-    scene = cantilever_scene(cfg["cantilever"]["spacing"], efgm=efgm)
+    scene = cantilever_scene(h, efgm=efgm)
+    comfortable = cfg["dilation"]["comfortable"][case["basis"]]
+    reference = (f"dilation/{case['basis']}/{case['adaptive']}", cantilever_scene(h, efgm=dict(efgm, dilation=comfortable)))
     row = {"dilation": case["dilation"], "basis": case["basis"], "adaptive": case["adaptive"],
            "method": f"efgm_{case['basis']}_{'adaptive' if case['adaptive'] else 'fixed'}"}
-    return [dict(row, **measure_cantilever(cfg, scene, "efgm"))]
+    return [dict(row, **measure_cantilever(cfg, scene, "efgm", reference=reference))]
 
 
 def run_min_neighbours(cfg, case):
+    h = cfg["cantilever"]["spacing"]
     efgm = {"dilation": case["dilation"], "min_neighbours": case["min_neighbours"], "adaptive": True}
-    scene = cantilever_scene(cfg["cantilever"]["spacing"], efgm=efgm)
+    scene = cantilever_scene(h, efgm=efgm)
+    comfortable = int(cfg["min_neighbours"]["comfortable"])
+    reference = (f"min_neighbours/{case['dilation']:g}", cantilever_scene(h, efgm=dict(efgm, min_neighbours=comfortable)))
     row = {"min_neighbours": case["min_neighbours"], "dilation": case["dilation"],
            "method": f"efgm_dilation_{case['dilation']:g}"}
-    return [dict(row, **measure_cantilever(cfg, scene, "efgm"))]
+    return [dict(row, **measure_cantilever(cfg, scene, "efgm", reference=reference))]
+
+
+def quadrature_cells(cfg, cells_x):
+    return [cells_x, max(1, cells_x // cfg["quadrature"]["aspect"])]
 
 
 def run_quadrature(cfg, case):
+    h = cfg["cantilever"]["spacing"]
     cells = [case["cells_x"], case["cells_y"]]
-    scene = cantilever_scene(cfg["cantilever"]["spacing"], efgm={"quadrature": {"cells": cells, "order": case["order"]}})
+    scene = cantilever_scene(h, efgm={"quadrature": {"cells": cells, "order": case["order"]}})
+    ref_cells = quadrature_cells(cfg, int(cfg["quadrature"]["comfortable"]))
+    reference = (f"quadrature/{case['order']}",
+                 cantilever_scene(h, efgm={"quadrature": {"cells": ref_cells, "order": case["order"]}}))
     n_q = int(np.prod(cells)) * case["order"] ** 2                 # every cell lies inside the rectangle
     row = {"cells_x": case["cells_x"], "cells_y": case["cells_y"], "order": case["order"], "n_quadrature": n_q,
            "points_per_node": n_q / len(scene.node_positions()), "method": f"efgm_order_{case['order']}"}
-    return [dict(row, **measure_cantilever(cfg, scene, "efgm"))]
+    return [dict(row, **measure_cantilever(cfg, scene, "efgm", reference=reference))]
 
 
 def run_irregularity(cfg, case):
@@ -481,24 +548,27 @@ def run_irregularity(cfg, case):
     kind, be = case["kind"], case["backend"]
     row = {"kind": kind, "jitter": case.get("jitter", 0.0), "seed": case.get("seed", NA) if kind == "jitter" else NA,
            "grading": case.get("grading", 1.0), "hole_radius": case.get("hole_radius", 0.0)}
-    kw = {}
-    if kind == "jitter":
-        kw = {"jitter": case["jitter"], "seed": case["seed"]}
-    elif kind == "graded":
-        kw = {"nodes": graded_nodes(case["grading"]).tolist()}
-    else:
-        kw = {"nodes": holed_nodes(h, ir["hole_center"], case["hole_radius"]).tolist()}
-    if be == "efgm":
-        scene = cantilever_scene(h, efgm={"adaptive": case["adaptive"]}, **kw)
-        row["method"] = "efgm_adaptive" if case["adaptive"] else "efgm_fixed"
-    else:
-        scene = cantilever_scene(h, method="dirichlet", fem={"degree": 1, "mesh": "nodes"}, **kw)
-        row["method"] = "fem_p1_delaunay"
+
+    def nodes_of(jitter=0.0, grading=1.0, hole_radius=0.0):
+        if kind == "jitter":
+            return {"jitter": jitter, "seed": case["seed"]} if jitter else {}
+        if kind == "graded":
+            return {"nodes": graded_nodes(grading).tolist()}
+        return {"nodes": holed_nodes(h, ir["hole_center"], hole_radius).tolist()}
+
+    def scene_with(kw):
+        if be == "efgm":
+            return cantilever_scene(h, efgm={"adaptive": case["adaptive"]}, **kw)
+        return cantilever_scene(h, method="dirichlet", fem={"degree": 1, "mesh": "nodes"}, **kw)
+    kw = nodes_of(case.get("jitter", 0.0), case.get("grading", 1.0), case.get("hole_radius", 0.0))
+    scene = scene_with(kw)
+    row["method"] = ("efgm_adaptive" if case["adaptive"] else "efgm_fixed") if be == "efgm" else "fem_p1_delaunay"
+    reference = (f"irregularity/{kind}/{row['method']}", scene_with(nodes_of()))        # the regular nodes
     nodes = scene.node_positions()
     from scipy.spatial import cKDTree
     dist, _ = cKDTree(nodes).query(nodes, k=2)
     row["min_node_distance"] = float(dist[:, 1].min())
-    return [dict(row, **measure_cantilever(cfg, scene, be))]
+    return [dict(row, **measure_cantilever(cfg, scene, be, reference=reference))]
 
 
 def run_scale_offset(cfg, case):
@@ -642,8 +712,11 @@ def range_rows(df, knob, metrics, comfortable, tol, kind, absolute=0.0, group=No
     """ranges.csv rows for each method (and ``group`` value) of a sweep table.
 
     Rows of one knob value are reduced with ``reducer`` (several seeds); a value is within tolerance when no
-    run failed, ``extra_ok`` holds and every metric meets the tolerance relative to the reference: the
-    values at the comfortable setting, or ``reference(key)`` (dict metric -> value, None if it failed)."""
+    run failed, ``extra_ok`` holds and every metric meets the tolerance: ``kind`` "ratio": metric <= tol x
+    reference; "deviation": |metric - reference| <= tol x reference + absolute (two-sided); "absolute":
+    0 <= metric <= tol (the metric is itself a distance from a reference solution; -1, not measured, fails).
+    The reference is the value at the comfortable setting, or ``reference(key)`` (dict metric -> value, None
+    if it failed)."""
     out = []
     for key, d in df.groupby(["method", group] if group else "method", sort=True):
         key = key if isinstance(key, tuple) else (key,)
@@ -663,13 +736,18 @@ def range_rows(df, knob, metrics, comfortable, tol, kind, absolute=0.0, group=No
                 ok.append(False)
             elif kind == "ratio":
                 ok.append(all(vals[m] <= tol * ref[m] for m in metrics))
+            elif kind == "absolute":
+                ok.append(all(0 <= vals[m] <= tol for m in metrics))
             else:
                 ok.append(all(abs(vals[m] - ref[m]) <= tol * ref[m] + absolute for m in metrics))
         lo, hi, lo_by, hi_by, _ = knob_range(values, ok, [a[1] for a in agg], [a[2] for a in agg], comfortable(key))
         if kind == "ratio":
             tol_text = f"{' & '.join(metrics)} <= {tol:g} x reference"
+        elif kind == "absolute":
+            tol_text = f"{' & '.join(metrics)} <= {tol:g}"
         else:
-            tol_text = f"|{' & '.join(metrics)} - reference| <= {tol:g} x reference + {absolute:g}"
+            rel = f"{tol:g} x reference + " if tol else ""
+            tol_text = f"|{' & '.join(metrics)} - reference| <= {rel}{absolute:g}"
         cond = condition
         if group:
             cond = (condition + ", " if condition else "") + f"{group}={key[1]:g}"
@@ -683,31 +761,32 @@ def range_rows(df, knob, metrics, comfortable, tol, kind, absolute=0.0, group=No
 
 def ranges_table(tables, cfg):
     rows = []
+
+    def judged(table, knob, sweep, comfortable, **kw):
+        c = cfg[sweep]
+        return range_rows(table, knob, [c["metric"]], comfortable, c["tolerance"], c["kind"],
+                          absolute=c.get("absolute", 0.0), sweep=sweep, **kw)
     p = cfg["penalty"]
     pen = tables["penalty"][tables["penalty"].constraint == "penalty"]
-    rows += range_rows(pen, "alpha_factor", [p["metric"]], lambda k: p["comfortable"], p["tolerance"], p["kind"],
-                       sweep="penalty", condition="cantilever h=2")
-    q = cfg["poisson"]
-    rows += range_rows(tables["poisson"], "nu", [q["metric"]], lambda k: q["comfortable"], q["tolerance"], q["kind"],
-                       sweep="poisson", condition="plane strain")
+    rows += judged(pen, "alpha_factor", "penalty", lambda k: p["comfortable"],
+                   condition="cantilever h=2, reference: the exact constraint (EFGM Lagrange, FEM Dirichlet)")
+    rows += judged(tables["poisson"], "nu", "poisson", lambda k: cfg["poisson"]["comfortable"], condition="plane strain")
     g = cfg["cg"]
-    rows += range_rows(tables["cg"], "nu", [g["metric"]], lambda k: g["comfortable"], g["tolerance"], g["kind"],
-                       sweep="cg", condition=f"plane strain, penalty, h={g['spacing']:g}, solver.method = cg")
+    rows += judged(tables["cg"], "nu", "cg", lambda k: g["comfortable"],
+                   condition=f"plane strain, penalty, h={g['spacing']:g}, solver.method = cg")
     d = cfg["dilation"]
     comf = {f"efgm_{b}_{a}": d["comfortable"][b] for b in d["comfortable"] for a in ("adaptive", "fixed")}
-    rows += range_rows(tables["dilation"], "dilation", [d["metric"]], lambda k: comf[k[0]], d["tolerance"], d["kind"],
-                       sweep="dilation")
-    m = cfg["min_neighbours"]
-    rows += range_rows(tables["min_neighbours"], "min_neighbours", [m["metric"]], lambda k: m["comfortable"],
-                       m["tolerance"], m["kind"], sweep="min_neighbours", condition="adaptive")
+    rows += judged(tables["dilation"], "dilation", "dilation", lambda k: comf[k[0]],
+                   condition="reference: the comfortable dilation")
+    rows += judged(tables["min_neighbours"], "min_neighbours", "min_neighbours",
+                   lambda k: cfg["min_neighbours"]["comfortable"], condition="adaptive, reference: no minimum")
     qd = cfg["quadrature"]
-    rows += range_rows(tables["quadrature"], "cells_x", [qd["metric"]], lambda k: qd["comfortable"], qd["tolerance"],
-                       qd["kind"], sweep="quadrature", condition=f"cells_y = cells_x / {qd['aspect']}")
-    ir = cfg["irregularity"]
+    rows += judged(tables["quadrature"], "cells_x", "quadrature", lambda k: qd["comfortable"],
+                   condition=f"cells_y = cells_x / {qd['aspect']}, reference: cells_x = {qd['comfortable']:g}")
     t = tables["irregularity"]
     for kind, knob, comfortable in (("jitter", "jitter", 0.0), ("graded", "grading", 1.0), ("hole", "hole_radius", 0.0)):
-        rows += range_rows(t[t.kind == kind], knob, [ir["metric"]], lambda k, c=comfortable: c, ir["tolerance"],
-                           ir["kind"], sweep="irregularity", condition=kind + (" (worst seed)" if kind == "jitter" else ""))
+        rows += judged(t[t.kind == kind], knob, "irregularity", lambda k, c=comfortable: c,
+                       condition=kind + (" (worst seed)" if kind == "jitter" else "") + ", reference: regular nodes")
     so = cfg["scale_offset"]
     t = tables["scale_offset"]
     metrics = ["energy_error", "l2_error"]
@@ -727,9 +806,9 @@ def ranges_table(tables, cfg):
                            absolute=so["absolute"], sweep="scale_offset", condition=f"{problem}, offset=0",
                            reference=reference)
     st = cfg["snake_tau"]
-    rows += range_rows(tables["snake_tau"], "tau", [st["metric"]], lambda k: st["comfortable"], st["tolerance"],
-                       st["kind"], sweep="snake_tau", condition=f"{st['target']}, d={st['deformation']:g} px, converged",
-                       extra_ok=lambda dv: bool(dv.converged.all()))
+    rows += judged(tables["snake_tau"], "tau", "snake_tau", lambda k: st["comfortable"],
+                   condition=f"{st['target']}, d={st['deformation']:g} px, converged",
+                   extra_ok=lambda dv: bool(dv.converged.all()))
     kc = cfg["kalman"]
     t = tables["kalman"]
     rows += range_rows(t[t.q_factor == 1.0], "snr_db", [kc["metric"]], lambda k: kc["comfortable_snr"],
@@ -941,6 +1020,27 @@ FIGURES = {"penalty": figure_penalty, "poisson": figure_poisson, "cg": figure_cg
 
 
 # ============================================================================ README
+def rule_text(sweep, c):
+    """One sentence: the tolerance rule of a sweep's table ``c[sweep]``."""
+    t = c[sweep]
+    reference = {"penalty": "the exact-constraint solution (EFGM Lagrange, FEM strong Dirichlet)",
+                 "dilation": "the solution at the comfortable dilation (" + ", ".join(
+                     f"{v:g} {b}" for b, v in c["dilation"]["comfortable"].items()) + ")",
+                 "min_neighbours": f"the solution with min_neighbours = {c['min_neighbours']['comfortable']}",
+                 "quadrature": f"the solution on cells_x = {c['quadrature']['comfortable']:g} with the same order",
+                 "irregularity": "the same method's solution on the regular nodes (worst seed for the jitter)"}
+    knob = {"poisson": "nu", "cg": "nu", "snake_tau": "tau"}.get(sweep, "")
+    comfortable = t.get("comfortable", "")
+    if t["kind"] == "absolute":
+        return (f"distance from {reference.get(sweep, 'the reference solution')} at the same spacing, relative to the "
+                f"exact solution (larger of L2 and energy), <= {t['tolerance']:g}")
+    if t["kind"] == "deviation":
+        rel = f"{t['tolerance']:g} x that value + " if t["tolerance"] else ""
+        extra = "; the evolution converged" if sweep == "snake_tau" else ""
+        return f"{t['metric']} within +-({rel}{t.get('absolute', 0.0):g}) of its value at {knob} = {comfortable:g}{extra}"
+    return f"{t['metric']} <= {t['tolerance']:g} x its value at {knob} = {comfortable:g} (solver effort, not accuracy)"
+
+
 def _g(x):
     return "n/a" if x == NA else f"{x:.3g}"
 
@@ -1089,13 +1189,19 @@ def write_readme(out, tables, ranges, cfg, quick):
         "run, `alpha_factor` of a non-penalty method, the moment-matrix condition of FEM); every such column is >= 0 "
         "when measured. Text columns are empty when not applicable.",
         "- Condition numbers: `np.linalg.cond` (2-norm, ratio of the extreme singular values of a dense SVD) of the "
-        "matrix actually solved — K + K^b (penalty, Nitsche), the saddle-point matrix [[K, G^T], [G, 0]] (Lagrange), "
-        "the free-free block of K (strong Dirichlet, leaving out the unit rows of eliminated dofs); capped at 1e300 "
+        "matrix actually solved — K + K^b (penalty, Nitsche), the saddle-point matrix [[K, s G^T], [s G, 0]] "
+        "(Lagrange) with its constraint block scaled by s = ||K||_F / ||G||_F (K ~ E and G ~ 1 have different "
+        "units; unscaled, the condition measures the units; the scaling changes only the multipliers), the "
+        "free-free block of K (strong Dirichlet, leaving out the unit rows of eliminated dofs); capped at 1e300 "
         f"when singular to working precision; -1 above {cfg['cantilever']['cond_max_dofs']} unknowns. "
         "`moment_cond_max` is the largest condition number of the scaled MLS moment matrix over the EFGM domain "
-        "quadrature points (`meshfree.mls.moment_condition`). The saddle-point condition of the Lagrange systems is "
-        "large mostly because K (~E) and G (~length) have different units; LU with pivoting solves them accurately, "
-        "so it is not an accuracy indicator there.",
+        "quadrature points (`meshfree.mls.moment_condition`).",
+        "- `deviation_l2`, `deviation_energy`: the L2 and energy norms of the difference between the run's solution "
+        "and its sweep's reference solution — the same discretisation at the same spacing, at the reference setting "
+        "(penalty: the exact constraint, EFGM Lagrange and FEM strong Dirichlet; dilation, neighbour minimum, "
+        "quadrature: the comfortable setting; irregularity: the regular nodes) — each relative to the exact "
+        "solution's norm on the error quadrature; `deviation` is the larger of the two; -1 where a sweep has no "
+        "reference solution.",
         "- Failures are recorded for SceneError (incl. SingularMomentError), NumericalError, LinAlgError, ValueError "
         "(incl. KalmanError), RuntimeError and ArithmeticError; any other exception is a bug and stops the study.",
         "- Tables hold no timings (`timings.json` does) and are byte-identical across runs with the same seeds.",
@@ -1104,23 +1210,21 @@ def write_readme(out, tables, ranges, cfg, quick):
         "",
         "`range_lo .. range_hi` is the contiguous range of the knob around the comfortable setting (`comfortable`, "
         "whose metric is `reference_value`) where the run did not fail and the metric met the tolerance; "
-        "`*_limited_by` says what ended it (the end of the sweep, the tolerance, or a failure). Tolerances per sweep "
-        f"(config.toml): penalty: L2 error <= {c['penalty']['tolerance']:g} x its value at alpha_factor = "
-        f"{c['penalty']['comfortable']:g}; poisson: energy error <= {c['poisson']['tolerance']:g} x its value at nu = "
-        f"{c['poisson']['comfortable']:g}; dilation: energy error <= {c['dilation']['tolerance']:g} x its value at "
-        + ", ".join(f"dilation {v:g} ({b})" for b, v in c["dilation"]["comfortable"].items())
-        + f"; min_neighbours: energy error <= {c['min_neighbours']['tolerance']:g} x its value at "
-        f"{c['min_neighbours']['comfortable']}; quadrature: energy error <= {c['quadrature']['tolerance']:g} x its "
-        f"value at cells_x = {c['quadrature']['comfortable']:g}; irregularity: energy error (worst seed) <= "
-        f"{c['irregularity']['tolerance']:g} x its value on the regular grid; scale/offset: energy and L2 errors "
-        f"within {100 * c['scale_offset']['tolerance']:g} % (+{c['scale_offset']['absolute']:g}) of the same method's "
-        "values at scale 1, offset 0 (the problem is invariant, any change is an artefact); snake: converged and "
-        f"mean contour distance <= {c['snake_tau']['tolerance']:g} x its value at tau = {c['snake_tau']['comfortable']:g}; "
-        f"Kalman: filtered error <= {c['kalman']['snr_tolerance']:g} x its value at {c['kalman']['comfortable_snr']:g} dB "
-        f"(SNR sweep, q = q_ref), <= {c['kalman']['q_tolerance']:g} x its value at q = q_ref (process-noise sweep, "
-        "per SNR).",
+        "`*_limited_by` says what ended it (the end of the sweep, the tolerance, or a failure). Accuracy is judged "
+        "against the same discretisation at the same spacing, with the same absolute tolerance for every method, "
+        "not against a multiple of the method's own error (only the CG effort and the Kalman noise sweeps are "
+        "ratios). Rules per sweep (config.toml; fixed before the numbers):",
         "",
     ]
+    lines += [f"- {sweep}: {rule_text(sweep, c)}" for sweep in ("penalty", "poisson", "cg", "dilation", "min_neighbours",
+                                                                  "quadrature", "irregularity", "snake_tau")]
+    lines += [f"- scale_offset: energy and L2 errors within {100 * c['scale_offset']['tolerance']:g} % "
+              f"(+{c['scale_offset']['absolute']:g}) of the same method's values at scale 1, offset 0 (the problem is "
+              "invariant, any change is an artefact).",
+              f"- kalman: filtered error <= {c['kalman']['snr_tolerance']:g} x its value at "
+              f"{c['kalman']['comfortable_snr']:g} dB (SNR sweep, q = q_ref) and <= {c['kalman']['q_tolerance']:g} x its "
+              "value at q = q_ref (process-noise sweep, per SNR): one-sided, since a lower error at a higher SNR is not "
+              "a failure.", ""]
     lines += _md_table(ranges, ["sweep", "method", "condition", "knob", "comfortable", "reference_value", "range_lo",
                                 "range_hi", "lo_limited_by", "hi_limited_by", "n_within", "n_values", "n_failed"])
     lines += ["", "## Findings (from the tables)", ""] + findings(tables, cfg)
