@@ -9,6 +9,14 @@ positions of the boundary quadrature points and mapped to the unknowns, F = int_
 
 stopped when the largest boundary movement of a step falls below ``tol`` pixels. Divergence (NaN, or
 a boundary leaving the image) is detected and reported, never returned as a result.
+
+Optionally a pressure p acts on part of the boundary (a balloon force, Cohen 1991): the traction on
+the current boundary is -p n da, which per reference length is -p cof(I + grad u) N dA (Nanson's
+formula, cof F = det(F) F^-T, linear in u in 2D), N the outward normal of the reference body. A positive
+pressure on the inner boundary of an annulus inflates its hole. With linear kinematics a rigid rotation
+stretches the boundary, so the follower load feeds the rotation slightly (a torque 2 pi a^2 p per unit angle
+on a hole of radius a, against no stiffness): negligible over hundreds of steps at tau ~ 0.2, visible over
+thousands of large steps.
 """
 
 from dataclasses import dataclass, field
@@ -22,7 +30,8 @@ from .gvf import sample
 
 @dataclass
 class SnakeRun:
-    """Outcome of an evolution: unknowns U (n_dofs,), iterations, converged flag, failure reason or None."""
+    """Outcome of an evolution: unknowns U (n_dofs,), iterations, converged flag, failure reason or None, and
+    history: [(iteration, U)] when ``evolve`` was asked to keep it."""
     U: np.ndarray
     iterations: int
     converged: bool
@@ -35,15 +44,24 @@ class ElasticSnake:
 
     model: a backend Model (K, interpolation(points), gradient(points), nodes);
     boundary: (points (q, 2), weights (q,)) reference boundary quadrature in pixel coordinates (x, y);
-    tau: time step; force_scale: multiplies the sampled force.
+    tau: time step; force_scale: multiplies the sampled force;
+    pressure: None, or (outward normals (q, 2) of the reference body, pressure (q,)) at the boundary
+    quadrature points, in the units of the image force (module docstring).
     """
 
-    def __init__(self, model, boundary, tau, force_scale=1.0):
+    def __init__(self, model, boundary, tau, force_scale=1.0, pressure=None):
         self.model = model
         self.points, self.weights = boundary
         self.Phi = model.interpolation(self.points)
+        self._PhiT = self.Phi.T.tocsr()
         self.tau = tau
         self.force_scale = force_scale
+        self.pressure = None
+        if pressure is not None:
+            normals, p = (np.asarray(a, dtype=float) for a in pressure)
+            on = np.flatnonzero(p != 0)                 # gradients only where a pressure acts
+            g = model.gradient(self.points[on])
+            self.pressure = (on, normals[on], p[on], g[0], g[1])
         n = model.K.shape[0]
         self._lu = spla.splu((sp.identity(n, format="csc") + tau * model.K).tocsc())
 
@@ -54,25 +72,44 @@ class ElasticSnake:
             points = self.points if points is None else points
         return points + Phi @ U.reshape(-1, 2)
 
-    def evolve(self, fx, fy, max_iterations=500, tol=0.01, U0=None):
+    def pressure_force(self, U):
+        """(q, 2) pressure traction per reference length at the boundary quadrature points, -p cof(F) N."""
+        out = np.zeros((len(self.points), 2))
+        if self.pressure is None:
+            return out
+        on, N, p, gx, gy = self.pressure
+        u = U.reshape(-1, 2)
+        dux, duy = gx @ u, gy @ u            # (m, 2): d u / dx, d u / dy
+        f11, f12, f21, f22 = 1 + dux[:, 0], duy[:, 0], dux[:, 1], 1 + duy[:, 1]
+        out[on] = -p[:, None] * np.column_stack([f22 * N[:, 0] - f21 * N[:, 1], -f12 * N[:, 0] + f11 * N[:, 1]])
+        return out
+
+    def evolve(self, fx, fy, max_iterations=500, tol=0.01, U0=None, history_every=0):
+        """Evolve from U0 (default 0) in the force field (fx, fy) (rows, cols). ``history_every = k > 0``
+        keeps (iteration, U) every k steps in ``SnakeRun.history``."""
         shape = fx.shape
         limit = 2.0 * max(shape)
         U = np.zeros(self.model.K.shape[0]) if U0 is None else U0.copy()
         x = self.positions(U)
+        history = [(0, U.copy())] if history_every else []
         for it in range(1, max_iterations + 1):
-            force = self.force_scale * sample(fx, fy, x)
-            F = (self.Phi.T @ (self.weights[:, None] * force)).reshape(-1)
+            force = self.force_scale * sample(fx, fy, x) + self.pressure_force(U)
+            F = (self._PhiT @ (self.weights[:, None] * force)).reshape(-1)
             U = self._lu.solve(U + self.tau * F)
             x_new = self.positions(U)
+            if history_every and it % history_every == 0:
+                history.append((it, U.copy()))
             if not np.all(np.isfinite(x_new)):
-                return SnakeRun(U, it, False, "diverged: NaN in the unknowns")
+                return SnakeRun(U, it, False, "diverged: NaN in the unknowns", history)
             if np.abs(x_new - self.points).max() > limit:
-                return SnakeRun(U, it, False, "diverged: boundary left the image")
+                return SnakeRun(U, it, False, "diverged: boundary left the image", history)
             step = float(np.abs(x_new - x).max())
             x = x_new
             if step < tol:
-                return SnakeRun(U, it, True)
-        return SnakeRun(U, max_iterations, False)
+                if history_every and history[-1][0] != it:
+                    history.append((it, U.copy()))
+                return SnakeRun(U, it, True, None, history)
+        return SnakeRun(U, max_iterations, False, None, history)
 
     def jacobian_determinants(self, U, points):
         """det(I + grad u) at points (m,): <= 0 means the map folds (an inverted region)."""

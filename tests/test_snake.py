@@ -1,6 +1,7 @@
 """Elastic-body snake: geometry checks, rigid-body invariance, and convergence onto a ring edge."""
 
 import numpy as np
+import pytest
 
 import meshfree
 from meshfree import gvf, images, snake
@@ -64,3 +65,71 @@ def test_divergence_is_reported():
     body = snake.ElasticSnake(model, boundary, tau=0.2, force_scale=1e4)
     run = body.evolve(np.ones((128, 128)), np.zeros((128, 128)), max_iterations=50, tol=0.0)
     assert run.failure is not None and "diverged" in run.failure
+
+
+# ----------------------------------------------------------------------------- hole pressure (balloon force)
+def pressure_body(backend, h, p):
+    scene = meshfree.Scene.from_dict({
+        "name": "snake", "dim": 2, "plane": "stress",
+        "geometry": {"kind": "annulus", "center": [64.0, 64.0], "inner_radius": 14.0, "outer_radius": 42.0},
+        "materials": [{"model": "isotropic", "E": 0.2, "nu": 0.3}],
+        "discretization": {"spacing": h, "fem": {"mesh": "nodes", "degree": 1}}})
+    model = backend.discretize(scene)
+    pts, w, normals, pressure = [], [], [], []
+    for b in ("inner", "outer"):
+        q, ww, nn, _ = scene.domain.boundary_quadrature(b, h, 2)
+        pts.append(q)
+        w.append(ww)
+        normals.append(nn)
+        pressure.append(np.full(len(q), p if b == "inner" else 0.0))
+    return model, snake.ElasticSnake(model, (np.concatenate(pts), np.concatenate(w)), 0.2,
+                                     pressure=(np.concatenate(normals), np.concatenate(pressure)))
+
+
+def test_pressure_is_a_follower_load():
+    """-p cof(I + grad u) N: -p N at rest, scaled by 1 + eps under a uniform dilation u = eps (x - c) (cof F =
+    (1 + eps) I), unchanged by a translation; zero on the outer boundary; no net force on the reference body."""
+    model, body = pressure_body(meshfree, 4.0, 0.1)
+    on, N = body.pressure[0], body.pressure[1]
+    t0 = body.pressure_force(np.zeros(model.K.shape[0]))
+    assert np.allclose(t0[on], -0.1 * N, atol=1e-15) and np.abs(np.delete(t0, on, axis=0)).max() == 0
+    eps = 0.3
+    dilation = (eps * (model.nodes - 64.0)).reshape(-1)       # linear: EFGM nodal parameters reproduce it
+    assert np.allclose(body.pressure_force(dilation), (1 + eps) * t0, atol=1e-12)
+    assert np.allclose(body.pressure_force(np.tile([2.0, -1.0], len(model.nodes))), t0, atol=1e-12)
+    assert np.abs((body.weights[:, None] * t0).sum(axis=0)).max() < 1e-12
+
+
+@pytest.mark.parametrize("backend_name", ["efgm", "fem"])
+def test_hole_pressure_inflates_the_thick_cylinder_as_lame_says(backend_name):
+    """Static response to a small hole pressure p (plane stress, a = 14, b = 42, E = 0.2, nu = 0.3). Lame: a dead
+    pressure moves the hole by u_a = p a C / E, C = (b^2 + a^2) / (b^2 - a^2) + nu; the follower load adds
+    p u_a / a per reference length, so u_a = p a C / (E - p C) (unbounded at p = E / C, 0.129 here), and the
+    outer boundary moves by 2 p (1 + u_a / a) a^2 b / (E (b^2 - a^2)). Solved with the rigid motions removed."""
+    import scipy.sparse as sps
+    import scipy.sparse.linalg as spl
+    backend = meshfree if backend_name == "efgm" else pytest.importorskip("fem_reference")
+    a, b, E, nu, p = 14.0, 42.0, 0.2, 0.3, 0.02
+    model, body = pressure_body(backend, 2.0, p)
+    x = model.nodes - 64.0
+    rigid = np.column_stack([np.tile([1.0, 0.0], len(x)), np.tile([0.0, 1.0], len(x)),
+                             np.column_stack([-x[:, 1], x[:, 0]]).ravel()])
+    lu = spl.splu(sps.bmat([[model.K, sps.csr_matrix(rigid)], [sps.csr_matrix(rigid.T), None]]).tocsc())
+    th = np.linspace(0, 2 * np.pi, 90, endpoint=False)
+    e = np.column_stack([np.cos(th), np.sin(th)])
+    radial = lambda U, r: np.linalg.norm(body.positions(U, 64.0 + r * e) - 64.0, axis=1) - r
+    U = np.zeros(model.K.shape[0])
+    for it in range(40):                                      # fixed point: contraction p C / E = 0.155
+        F = (body.Phi.T @ (body.weights[:, None] * body.pressure_force(U))).reshape(-1)
+        U = lu.solve(np.concatenate([F, np.zeros(3)]))[:len(F)]
+        if it == 0:
+            dead = radial(U, a).mean()
+    C = (b * b + a * a) / (b * b - a * a) + nu
+    u_a = p * a * C / (E - p * C)
+    u_b = 2 * p * (1 + u_a / a) * a * a * b / (E * (b * b - a * a))
+    # measured at h = 2: EFGM within 0.4 %, P1 within 1.7 % (both converge with h)
+    assert dead == pytest.approx(p * a * C / E, rel=0.025)
+    assert radial(U, a).mean() == pytest.approx(u_a, rel=0.025)
+    assert radial(U, b).mean() == pytest.approx(u_b, rel=0.025)
+    assert radial(U, a).mean() / dead == pytest.approx(E / (E - p * C), rel=0.005)
+    assert radial(U, a).std() < 0.01 * u_a                    # axisymmetric
