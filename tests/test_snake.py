@@ -133,3 +133,82 @@ def test_hole_pressure_inflates_the_thick_cylinder_as_lame_says(backend_name):
     assert radial(U, b).mean() == pytest.approx(u_b, rel=0.025)
     assert radial(U, a).mean() / dead == pytest.approx(E / (E - p * C), rel=0.005)
     assert radial(U, a).std() < 0.01 * u_a                    # axisymmetric
+
+
+# ----------------------------------------------------------------------------- the study's scores, failures, verdict
+@pytest.fixture(scope="module")
+def study_cfg():
+    import tomllib
+    from studies.output import REPO
+    return tomllib.loads((REPO / "studies" / "snake" / "config.toml").read_text())
+
+
+def test_a_ring_whose_hole_collapsed_is_a_failure_and_scores_badly(study_cfg):
+    """The true circle ring (20, 36 px): scored against itself it is perfect; with its inner contour shrunk to a
+    stub on the true inner edge it keeps a perfect one-directional score but fails the area, perimeter and hole
+    checks, and Dice is that of the filled disc, 2 |ring| / (|ring| + |disc|) = 2 (36^2 - 20^2) / (2 36^2 - 20^2)."""
+    from studies.snake import study
+    clean, tin, tout = study.target_geometry(study_cfg, "circle")
+    mask = study.ring_mask(clean.shape, tin, tout)
+    scores, rows, reasons = study.score_ring(study_cfg, tin, tout, tin, tout, mask)
+    assert scores["mean_dist"] < 1e-9 and scores["hausdorff"] < 1e-9 and scores["dice"] == 1.0 and not reasons
+    arc = tin[:41]                            # 10 degrees of the true inner contour, back 0.01 px closer to the centre
+    back = 64.0 + (arc[-2:0:-1] - 64.0) * (1 - 0.01 / 20)
+    stub = np.vstack([arc, back])
+    scores, rows, reasons = study.score_ring(study_cfg, stub, tout, tin, tout, mask)
+    assert scores["mean_dist_to_truth"] < 1e-3                # the old score: as good as perfect
+    assert scores["mean_dist"] > 5 and scores["hausdorff"] > 35
+    assert scores["dice"] == pytest.approx(2 * (36 ** 2 - 20 ** 2) / (2 * 36 ** 2 - 20 ** 2), abs=0.01)
+    text = "; ".join(reasons)
+    assert "inner area" in text and "inner perimeter" in text and "does not enclose the hole" in text
+    assert not scores["hole_enclosed"]
+
+
+def test_no_motion_baseline_is_degenerate_only_when_far_off(study_cfg):
+    from studies.snake import study
+    rows = {r["deformation"]: r for r in study.baseline_rows(study_cfg, ["circle"], [4.0, 16.0])}
+    assert rows[4.0]["degenerate"] == "" and rows[4.0]["mean_dist"] == pytest.approx(4.0, rel=1e-3)
+    assert "inner area" in rows[16.0]["degenerate"] and rows[16.0]["mean_dist"] == pytest.approx(16.0, rel=1e-3)
+    assert rows[16.0]["inner_area_ratio"] == pytest.approx((4 / 20) ** 2, rel=1e-3)
+
+
+def test_noise_draws_and_runs_are_reproducible(study_cfg):
+    from studies.snake import study
+    a = study.noisy_image(study_cfg, "circle", 5.0, 0)[0]
+    assert np.array_equal(a, study.noisy_image(study_cfg, "circle", 5.0, 0)[0])
+    assert not np.array_equal(a, study.noisy_image(study_cfg, "circle", 5.0, 1)[0])
+    first = study.image_task(study_cfg, "circle", 5.0, 0, [4.0], ["gvf"], False)
+    second = study.image_task(study_cfg, "circle", 5.0, 0, [4.0], ["gvf"], False)
+    assert first[0] == second[0] and first[1] == second[1]
+
+
+def test_t_interval_and_mcnemar():
+    from studies.snake import cells
+    mean, half = cells.t_interval([1.0, 2.0, 3.0, 4.0, 5.0], 0.95)
+    assert mean == 3.0 and half == pytest.approx(2.7764451 * np.sqrt(2.5) / np.sqrt(5), rel=1e-6)
+    assert cells.mcnemar([False] * 8, [True] * 8) == (8, 0, pytest.approx(2 * 0.5 ** 8))
+    assert cells.mcnemar([True, False], [True, False])[2] == 1.0
+
+
+def synthetic_runs(efgm_offset):
+    """Two covered cells (5 dB, d = 8 and 16) and one not covered (d = 4), 5 draws: FEM's distance is 1 + draw / 100,
+    EFGM's that minus efgm_offset[cell]."""
+    import pandas as pd
+    rows = []
+    for d, off in zip((4.0, 8.0, 16.0), efgm_offset):
+        for k in range(5):
+            for m, v in (("efgm", 1 + k / 100 - off + 0.001 * (k % 2)), ("fem_p1", 1 + k / 100)):
+                rows.append({"variant": "gvf", "target": "circle", "noise_db": "5.0", "deformation": d, "seed": k,
+                             "method": m, "mean_dist": v, "hausdorff": 2 * v, "dice": 0.9, "failed": False,
+                             "folded": False, "degenerate": False})
+    return pd.DataFrame(rows)
+
+
+@pytest.mark.parametrize("offsets, word", [((0.0, 0.5, 0.5), "holds"), ((0.5, 0.0, 0.0), "does not hold"),
+                                            ((0.0, 0.5, 0.0), "partly holds"), ((0.0, -0.5, -0.5), "does not hold")])
+def test_verdict_rule(offsets, word):
+    from studies.snake import cells
+    runs = synthetic_runs(offsets)
+    paired = cells.paired_table(runs, 0.95)
+    got, det = cells.verdict(paired, runs, {"noise_db": 5.0, "min_deformation": 8.0, "confidence": 0.95}, "gvf")
+    assert got == word and det["cells"] == 2 and det["pairs"] == 10

@@ -79,13 +79,13 @@ def test_snake_quick(reproduced):
     df = pd.read_csv(reproduced / "snake" / "results.csv")
     assert set(df.method) == {"efgm", "fem_p1", "skimage_outer"}
     body = df[df.method != "skimage_outer"]
-    assert finite(body, ["mean_dist", "sd_dist", "max_dist"])
-    # both elastic snakes reach the ring: mean distance below 1.5 px in every quick case
-    assert body.mean_dist.max() < 1.5
-    assert (body.dice.dropna() > 0.9).all()
+    assert finite(body, ["mean_dist", "hausdorff", "dice"])
+    # no collapsed contour counts as a success: every run that passes the checks reached the ring
+    ok = body[~body.failed]
+    assert len(ok) and ok.mean_dist.max() < 1.5 and (ok.dice > 0.9).all() and ok.hole_enclosed.astype(bool).all()
     fem = df[df.method == "fem_p1"]
     assert np.all(np.isfinite(fem.worst_element_quality)) and (fem.inverted_elements >= 0).all()
-    for name in ("README.md", "fig3.png", "error_vs_deformation.png", "timings.csv", "provenance.json"):
+    for name in ("README.md", "fig3.png", "error_vs_deformation.png", "collapse.png", "timings.csv", "provenance.json"):
         assert (reproduced / "snake" / name).exists()
 
 

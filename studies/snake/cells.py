@@ -1,0 +1,113 @@
+"""Per-cell statistics of the snake study and the verdict rule of the Fig. 3 claim.
+
+A cell is (variant, target, noise level, deformation); its runs are the noise draws (seeds). Only noisy
+cells have several draws: clean images are deterministic, their single runs are in results.csv. Intervals
+are Student-t intervals of the mean over the draws (n - 1 degrees of freedom: with 5 draws the normal 1.96
+would be 30 % too narrow). EFGM and FEM run on the same images, so their difference is taken draw by draw.
+"""
+
+import numpy as np
+import pandas as pd
+from scipy import stats
+
+CELL = ["variant", "target", "noise_db", "deformation"]
+SCORES = ["mean_dist", "hausdorff", "dice"]
+BODIES = ["efgm", "fem_p1"]
+
+
+def t_interval(values, confidence):
+    """(mean, half-width) of the Student-t interval of the mean of at least 2 values."""
+    v = np.asarray(values, dtype=float)
+    if len(v) < 2:
+        raise ValueError("an interval needs at least 2 values")
+    return float(np.mean(v)), float(stats.t.ppf(0.5 + confidence / 2, len(v) - 1) * np.std(v, ddof=1) / np.sqrt(len(v)))
+
+
+def noisy(runs):
+    return runs[runs.noise_db.astype(str) != "clean"]
+
+
+def cell_table(runs, confidence):
+    """One row per noisy cell and elastic body: runs, failed (any reason), folded and degenerate runs, and the
+    mean and half-width of each score."""
+    rows = []
+    body = noisy(runs[runs.method.isin(BODIES)])
+    for key, g in body.groupby(CELL + ["method"], sort=False):
+        row = dict(zip(CELL + ["method"], key), runs=len(g), failed=int(g.failed.sum()), folded=int(g.folded.sum()),
+                   degenerate=int(g.degenerate.sum()))
+        for s in SCORES:
+            row[s], row[f"{s}_ci"] = t_interval(g[s], confidence)
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def side(mean, half):
+    """'EFGM better' when the interval of FEM - EFGM lies above 0, 'FEM better' below 0, else 'unresolved'."""
+    return "EFGM better" if mean - half > 0 else "FEM better" if mean + half < 0 else "unresolved"
+
+
+def paired_table(runs, confidence):
+    """One row per noisy cell: FEM - EFGM of the symmetric mean distance, draw by draw, with its interval and
+    side; the failed and degenerate runs of each method; the scikit-image baseline's score of the outer
+    boundary on the same images."""
+    sk = noisy(runs[runs.method == "skimage_outer"]).set_index(["target", "noise_db", "deformation", "seed"])
+    rows = []
+    for key, g in noisy(runs[runs.method.isin(BODIES)]).groupby(CELL, sort=False):
+        e = g[g.method == "efgm"].set_index("seed")
+        f = g[g.method == "fem_p1"].set_index("seed")
+        both = e.index.intersection(f.index)
+        mean, half = t_interval(f.loc[both, "mean_dist"] - e.loc[both, "mean_dist"], confidence)
+        row = dict(zip(CELL, key), draws=len(both), efgm_mean_dist=float(e.loc[both, "mean_dist"].mean()),
+                   fem_mean_dist=float(f.loc[both, "mean_dist"].mean()), fem_minus_efgm=mean, fem_minus_efgm_ci=half,
+                   side=side(mean, half), efgm_failed=int(e.loc[both, "failed"].sum()),
+                   fem_failed=int(f.loc[both, "failed"].sum()), efgm_degenerate=int(e.loc[both, "degenerate"].sum()),
+                   fem_degenerate=int(f.loc[both, "degenerate"].sum()))
+        idx = [(key[1], key[2], key[3], s) for s in both]
+        if all(i in sk.index for i in idx):                   # the same images whatever the variant
+            row["skimage_outer_mean_dist"], row["skimage_outer_mean_dist_ci"] = t_interval(sk.loc[idx, "mean_dist"],
+                                                                                         confidence)
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def mcnemar(efgm_failed, fem_failed):
+    """Exact McNemar test on paired failures: (b = EFGM succeeded where FEM failed, c = the reverse,
+    two-sided p of b against c under equal failure rates; 1 when no pair is discordant)."""
+    e, f = np.asarray(efgm_failed, bool), np.asarray(fem_failed, bool)
+    b, c = int(np.sum(~e & f)), int(np.sum(e & ~f))
+    return b, c, (float(stats.binomtest(b, b + c, 0.5).pvalue) if b + c else 1.0)
+
+
+def covered(table, claim):
+    """The rows of a table that the claim covers: its noise level, deformations >= its minimum."""
+    return table[(table.noise_db.astype(str) == str(claim["noise_db"]))
+                 & (table.deformation >= claim["min_deformation"])]
+
+
+def verdict(paired, runs, claim, variant):
+    """The rule (README, written before the numbers). Accuracy: in each covered cell the interval of
+    FEM - EFGM of the symmetric mean distance lies above 0 (EFGM better), below 0 (FEM better), or contains
+    it. Robustness: exact McNemar test of the paired failures over all covered runs at level 1 - confidence.
+    Holds: EFGM better in every covered cell and FEM not failing significantly less. Does not hold: EFGM
+    better in no covered cell and EFGM not failing significantly less. Otherwise partly holds.
+    Returns (verdict, details)."""
+    cells = covered(paired[paired.variant == variant], claim)
+    body = covered(runs[(runs.variant == variant) & runs.method.isin(BODIES)], claim)
+    e = body[body.method == "efgm"].set_index(["target", "deformation", "seed"]).sort_index()
+    f = body[body.method == "fem_p1"].set_index(["target", "deformation", "seed"]).sort_index()
+    both = e.index.intersection(f.index)
+    b, c, p = mcnemar(e.loc[both, "failed"], f.loc[both, "failed"])
+    alpha = 1 - claim["confidence"]
+    fails = "EFGM fails less" if p < alpha and b > c else "FEM fails less" if p < alpha and c > b else \
+        "no difference shown"
+    counts = {s: int((cells.side == s).sum()) for s in ("EFGM better", "FEM better", "unresolved")}
+    n = len(cells)
+    if n and counts["EFGM better"] == n and fails != "FEM fails less":
+        word = "holds"
+    elif counts["EFGM better"] == 0 and fails != "EFGM fails less":
+        word = "does not hold"
+    else:
+        word = "partly holds"
+    return word, {"cells": n, **counts, "pairs": len(both), "efgm_failed": int(e.loc[both, "failed"].sum()),
+                  "fem_failed": int(f.loc[both, "failed"].sum()), "efgm_only_succeeded": b, "fem_only_succeeded": c,
+                  "mcnemar_p": p, "failures": fails}
