@@ -46,8 +46,8 @@ tie_margin = 0.1
 memory_floor_mb = 10.0
 [refinement]
 dofs_factor = 2.0
-budget_dofs_2d = 1.0e5
-budget_dofs_3d = 1.0e4
+budget_nnz_2d = 4.0e6
+budget_nnz_3d = 4.0e6
 stall_reduction = 0.9
 max_levels = 4
 [problems.cantilever]

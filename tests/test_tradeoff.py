@@ -35,13 +35,21 @@ def test_level_spacings_continue_the_listed_ones_by_the_dofs_factor():
 
 
 def test_stop_rule_is_the_same_for_every_method():
-    args = dict(dim=2, finest=1e-3, budget=1e5, stall=0.9)
+    args = dict(dim=2, finest=1e-3, budget=4e6, stall=0.9)
     assert study.stop_reason([0.01, 0.0009], 500, 0.1, 0.07, **args) == "reached the finest target"
     assert study.stop_reason([0.0100, 0.0095, 0.0091], 500, 0.1, 0.07, **args) == "stalled"     # 0.0091 > 0.9 x 0.01
     assert study.stop_reason([0.0100, 0.0095, 0.0089], 500, 0.1, 0.07, **args) is None
-    assert study.stop_reason([0.02, 0.01], 60000, 0.1, 0.1 / math.sqrt(2), **args) == "DOF budget"   # 1.2e5 next
-    assert study.stop_reason([0.02, 0.01], 40000, 0.1, 0.1 / math.sqrt(2), **args) is None
-    assert study.stop_reason([0.02, 0.01], 40000, 0.1, None, **args) is None
+    assert study.stop_reason([0.02, 0.01], 2.1e6, 0.1, 0.1 / math.sqrt(2), **args) == "budget"   # 4.2e6 next
+    assert study.stop_reason([0.02, 0.01], 1.9e6, 0.1, 0.1 / math.sqrt(2), **args) is None
+    assert study.stop_reason([0.02, 0.01], 1.9e6, 0.1, None, **args) is None
+    assert study.stop_reason([0.2, 0.1], 1.9e6, 0.2, 0.2 / 2 ** (1 / 3), **dict(args, dim=3)) is None
+
+
+def test_timing_spread_leaves_out_the_slowest_of_three_or_more_repeats():
+    assert study.timing_spread([1.0, 1.1, 15.0]) == pytest.approx(0.1 / 1.1)        # one repeat slowed by another job
+    assert study.timing_spread([1.0, 1.2]) == pytest.approx(0.2 / 1.1)
+    assert study.timing_spread([2.0]) == 0.0
+    assert study.timing_spread([1.0, 1.0, 1.0, 1.3, 9.0]) == pytest.approx(0.3)
 
 
 def test_pipeline_overrides():
@@ -115,7 +123,7 @@ def test_neither_reached_is_not_a_case_and_claims_are_graded():
     assert set(comp.outcome) == {"neither"} and (comp.ratio == -1).all()
     rows = study.claims(comp)
     assert {c["verdict"] for c in rows} == {"undecided"}
-    assert "1 reached by neither" in rows[0]["ours"]
+    assert rows[0]["ours"].endswith("1 reached by neither")
     # nine EFGM wins and one loss in DOFs: 'holds'; one win and nine losses: 'does not hold'
     wins = pd.concat([comp.assign(outcome="win", epsilon=k) for k in range(9)] + [comp.assign(outcome="loss", epsilon=9)])
     assert study.tally_of(wins, "paper_vs_p1", "dofs")[0] == "holds"

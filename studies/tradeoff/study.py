@@ -3,10 +3,12 @@ with exact solutions.
 
 Every compared configuration runs as a *chain*: the problem's listed spacings, then finer levels (the DOFs
 times ``refinement.dofs_factor`` per level), until the level reaches the finest target error, the next
-level's predicted DOFs exceed the common budget, or the error stalls (above ``stall_reduction`` times its
-value two levels before) - the same rule for every method. Each level is timed on the same pipeline for
-every method (:data:`PIPELINE`), ``timing_repeats`` times, in a worker process of its own (spawned, one
-BLAS thread); the median is the time and (max - min) / median the spread.
+level's predicted matrix nonzeros exceed the common budget, or the error stalls (above ``stall_reduction``
+times its value two levels before) - the same rule for every method. The budget is in nonzeros, the
+measure of a level's cost that does not depend on the machine's load (so that the levels run, and the
+tables, are reproducible): a DOF budget would stop P1, whose DOFs are cheap, long before EFGM. Each level
+is timed on the same pipeline for every method (:data:`PIPELINE`), ``timing_repeats`` times, in a worker
+process of its own (spawned, one BLAS thread); the median is the time and :func:`timing_spread` the noise.
 
 The claims compare the paper's EFGM defaults (``[roles]`` paper) with P1, and separately with P2, and the
 better of EFGM's two configurations (``[roles]`` linear, quadratic) with the better of FEM's two (P1, P2):
@@ -120,8 +122,8 @@ def level_spacings(cfg, problem, dim, quick, continued):
     return hs
 
 
-def budget_dofs(cfg, dim):
-    return float(cfg["refinement"]["budget_dofs_3d" if dim == 3 else "budget_dofs_2d"])
+def budget_nnz(cfg, dim):
+    return float(cfg["refinement"]["budget_nnz_3d" if dim == 3 else "budget_nnz_2d"])
 
 
 # ============================================================================ one level, one chain
@@ -143,6 +145,19 @@ def backend_solve(backend):
         return fem_reference.solve
     import meshfree
     return meshfree.solve
+
+
+def timing_spread(walls):
+    """The noise of a median of repeated wall times: (max - min) / median, without the slowest repeat when
+    there are three or more (on a shared machine another job only ever slows a run down, and one slow
+    repeat does not move the median)."""
+    w = np.sort(np.asarray(walls, dtype=float))
+    median = float(np.median(w))
+    if median <= 0:
+        return 0.0
+    if len(w) >= 3:
+        w = w[:-1]
+    return float((w[-1] - w[0]) / median)
 
 
 def run_level(prob, overrides, backend, h, repeats, baseline=0.0):
@@ -173,24 +188,24 @@ def run_level(prob, overrides, backend, h, repeats, baseline=0.0):
     row = {"n_nodes": int(st["n_nodes"]), "dofs": int(st["dofs"]), "nnz": int(st["nnz"]),
            "n_quadrature": int(st["n_quadrature"]), "l2": float(e["l2"]), "energy": float(e["energy"])}
     median = float(np.median(walls))
-    timing = {"seconds": median, "spread": float((max(walls) - min(walls)) / median) if median > 0 else 0.0,
+    timing = {"seconds": median, "spread": timing_spread(walls),
               "repeats": len(walls), "t_scene": float(np.median(scenes)),
               **{f"t_{k}": float(np.median([p[k] for p in phases])) for k in phases[0]},
               "peak_mb": float(max(peaks))}
     return row, timing
 
 
-def stop_reason(errors, dofs, h, h_next, dim, finest, budget, stall):
-    """Why a chain stops after a level with energy errors ``errors`` so far (this level last) and ``dofs``
-    at spacing ``h`` (None: go on): it reached ``finest``; its error stalled (above ``stall`` times the
-    error two levels before); or the next level (spacing ``h_next``) would have more than ``budget`` DOFs,
-    predicted as dofs (h / h_next)^dim."""
+def stop_reason(errors, nnz, h, h_next, dim, finest, budget, stall):
+    """Why a chain stops after a level with energy errors ``errors`` so far (this level last) and ``nnz``
+    matrix nonzeros at spacing ``h`` (None: go on): it reached ``finest``; its error stalled (above
+    ``stall`` times the error two levels before); or the next level (spacing ``h_next``) would have more
+    than ``budget`` nonzeros, predicted as nnz (h / h_next)^dim."""
     if errors[-1] <= finest:
         return "reached the finest target"
     if len(errors) >= 3 and errors[-1] > stall * errors[-3]:
         return "stalled"
-    if h_next is not None and dofs * (h / h_next) ** dim > budget:
-        return "DOF budget"
+    if h_next is not None and nnz * (h / h_next) ** dim > budget:
+        return "budget"
     return None
 
 
@@ -202,7 +217,7 @@ def run_chain(task):
     compared = kind == "compared"
     hs = level_spacings(cfg, problem, prob.dim, quick, compared and not quick)
     finest = min(epsilons_of(cfg, problem))
-    budget = budget_dofs(cfg, prob.dim)
+    budget = budget_nnz(cfg, prob.dim)
     stall = float(cfg["refinement"]["stall_reduction"])
     rows, timings, stop = [], [], None
     backend_solve(backend_of(config))
@@ -230,7 +245,7 @@ def run_chain(task):
         timings.append(dict(key, **timing))
         if not compared:
             continue
-        stop = stop_reason([r["energy"] for r in rows], row["dofs"], h, hs[level + 1] if level + 1 < len(hs) else None,
+        stop = stop_reason([r["energy"] for r in rows], row["nnz"], h, hs[level + 1] if level + 1 < len(hs) else None,
                            prob.dim, finest, budget, stall)
         if stop:
             break
@@ -378,12 +393,18 @@ def comparison_table(det, tim, cfg):
 
 
 def tally_of(comp, comparison, measure):
+    """(verdict, text) of one comparison and measure over its (problem, epsilon) cases."""
     d = comp[(comp.comparison == comparison) & (comp.measure == measure)]
     outcomes = [o for o in d.outcome if o != "neither"]
     grade, text = verdicts.summary(outcomes)
+    only = [f"{int((d.reached == side).sum())} {who}" for side, who in (("efgm only", "won because only EFGM"),
+                                                                       ("fem only", "lost because only FEM"))
+            if (d.reached == side).any()]
+    if only:
+        text += f" ({' and '.join(only)} reached the error within the budget)"
     neither = int((d.outcome == "neither").sum())
     if neither:
-        text += f"; {neither} reached by neither within the budget"
+        text += f"; {neither} reached by neither"
     return grade, text
 
 
@@ -482,7 +503,8 @@ def write_readme(out, cfg, runs, chains, rates, det, tim, comp, calibration, bet
              "## Rules (fixed before the numbers)", "",
              f"- **What each timing includes**: {PIPELINE}. Every level runs {cfg['timing_repeats']} times in a worker "
              "process of its own (spawned, one BLAS thread; two workers share the machine's cores); the time is the "
-             "median and the noise is the spread (max - min) / median, shown as ± half of it.",
+             "median and the noise is the spread (max - min) / median without the slowest repeat (another job on the "
+             "machine only slows a run down), shown as ± half of it.",
              f"- **Ties**: a cost ratio EFGM / FEM within a factor 1 + margin either way is a tie, margin = "
              f"{100 * cfg['tie_margin']:g} % for DOFs, nonzeros and peak memory, and for wall time the larger of "
              f"{100 * cfg['tie_margin']:g} % and the sum of the two spreads. Peak memory is the largest rise of the "
@@ -491,9 +513,11 @@ def write_readme(out, cfg, runs, chains, rates, det, tim, comp, calibration, bet
              "other does not wins the case.",
              f"- **Refinement**: every compared configuration runs the problem's listed spacings, then finer levels "
              f"with {r['dofs_factor']:g} x the DOFs each, until a level reaches the finest target error, or the next "
-             f"level's predicted DOFs exceed the common budget ({r['budget_dofs_2d']:g} in 2D, {r['budget_dofs_3d']:g} "
-             f"in 3D), or the error stalls (above {r['stall_reduction']:g} x its value two levels before); "
-             "`chains.csv` says which.",
+             f"level's predicted matrix nonzeros exceed the common budget ({r['budget_nnz_2d']:g} in 2D, "
+             f"{r['budget_nnz_3d']:g} in 3D: the cost measure that does not depend on the machine's load; a DOF "
+             "budget would stop P1, whose DOFs are cheap, long before EFGM), or the error stalls (above "
+             f"{r['stall_reduction']:g} x its value two levels before); `chains.csv` says which. Targets no method "
+             "reaches within the budget are no case.",
              "- **Equal effort**: the headline compares the paper's EFGM defaults (`[roles]` paper: linear basis, "
              "cubic spline, circular supports, dilation 2, the paper's quadrature, penalty 1e3 E/h; on the material "
              "interface the paper's visibility rule) with P1 (the paper's comparison) and, separately, with P2. The "
@@ -565,8 +589,8 @@ def write_readme(out, cfg, runs, chains, rates, det, tim, comp, calibration, bet
 PROBLEMS = ("cantilever", "kirsch", "annulus", "bimaterial", "sphere")      # problems.build
 RULES = {"epsilons": ["nonempty", "fraction"], "timing_repeats": "count", "tie_margin": "nonnegative",
          "memory_floor_mb": "nonnegative", "quick.timing_repeats": "count",
-         "refinement.dofs_factor": "positive", "refinement.budget_dofs_2d": "positive",
-         "refinement.budget_dofs_3d": "positive", "refinement.stall_reduction": "positive",
+         "refinement.dofs_factor": "positive", "refinement.budget_nnz_2d": "positive",
+         "refinement.budget_nnz_3d": "positive", "refinement.stall_reduction": "positive",
          "refinement.max_levels": "count",
          "problems.*.spacings": ["nonempty", "positive"], "problems.*.p1_extra_spacings": "positive",
          "problems.*.epsilons": ["nonempty", "fraction"],
