@@ -111,6 +111,9 @@ try:
     gmsh.option.setNumber("Mesh.Binary", 1)
     gmsh.option.setNumber("Mesh.MshFileVersion", 4.1)
     gmsh.write(dst)
+except MemoryError:
+    sys.stderr.write("MemoryError")
+    sys.exit(2)
 except Exception as exc:
     sys.stderr.write(str(exc).strip() or "gmsh error")
     sys.exit(2)
@@ -233,7 +236,10 @@ def _geo_to_msh(src, dst, dim, source=None):
     if proc.returncode != 0 or not Path(dst).is_file():
         lines = [ln for ln in (proc.stderr or "").strip().splitlines() if ln.strip()]
         last = lines[-1] if lines else "unknown error"
-        if proc.returncode < 0 or any(w in last for w in ("MemoryError", "bad_alloc", "std::bad_alloc")):
+        # gmsh reports an allocation its address-space limit refused as bad_alloc, MemoryError, a signal,
+        # or (gmsh 4.13) an exception without a message
+        if proc.returncode < 0 or last in ("gmsh error", "unknown error") or \
+                any(w in last for w in ("MemoryError", "bad_alloc", "std::bad_alloc")):
             last = (f"the gmsh child ended ({last if lines else f'signal {-proc.returncode}'}); it may have hit its "
                     f"{memory} MB memory limit (MFBENCH_GMSH_MEMORY_MB sets it): a mesh size far too small?")
         _fail_file(src, f"gmsh cannot read or mesh the file: {last[:300]}", source)

@@ -9,6 +9,7 @@ one are skipped where mount is not allowed).
 import errno
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -115,9 +116,17 @@ def disk(tmp_path):
 
 # ----------------------------------------------------------------------------- usage errors
 
+def same_usage(line, expected):
+    """Usage lines compared with the choice lists unquoted: Python 3.11's argparse quotes them ('efgm',
+    'fem'), 3.13's does not (efgm, fem)."""
+    unquote = lambda t: re.sub(r"\(choose from ([^)]*)\)", lambda m: "(choose from " + m.group(1).replace("'", "") + ")", t)
+    return unquote(line) == unquote(expected)
+
+
 @pytest.mark.parametrize("args,line", [
     ([], "mfbench: error: the following arguments are required: command"),
-    (["frobnicate"], "mfbench: error: argument command: invalid choice: 'frobnicate' (choose from 'solve')"),
+    (["frobnicate"], "mfbench: error: argument command: invalid choice: 'frobnicate' (choose from 'solve', 'check', "
+                    "'compare')"),
     (["solve", CANTILEVER], "mfbench solve: error: the following arguments are required: --out"),
     (["solve", CANTILEVER, "--out", "OUT", "--backend", "bogus"],
      "mfbench solve: error: argument --backend: invalid choice: 'bogus' (choose from 'efgm', 'fem')"),
@@ -129,7 +138,7 @@ def disk(tmp_path):
         "out-without-value"])
 def test_usage_errors_are_one_line_exit_2(tmp_path, args, line):
     p = run_cli(*[tmp_path / "out" if a == "OUT" else a for a in args])
-    assert one_line(p, 2) == line
+    assert same_usage(one_line(p, 2), line)
     assert p.stdout == "" and list(tmp_path.iterdir()) == []
 
 
@@ -261,7 +270,8 @@ def test_after_a_full_disk_the_next_run_replaces_the_output(disk):
     disk.filler.unlink()
     p = run_cli("solve", CANTILEVER, "--out", out, "--backend", "fem", *SMALL)
     assert p.returncode == 0 and p.stderr == "", p.stderr
-    assert sorted(os.listdir(out)) == sorted(cli.OUTPUT_FILES) and os.listdir(out.parent) == ["out"]
+    assert sorted(os.listdir(out)) == ["displacement.h5", "displacement.vtu", "displacement.xdmf", "summary.json"]
+    assert os.listdir(out.parent) == ["out"]
     assert json.loads((out / "summary.json").read_text())["backend"] == "fem"
 
 

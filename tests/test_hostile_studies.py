@@ -11,6 +11,7 @@ tmp_path (skipped where mount is not allowed).
 import errno
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -146,6 +147,13 @@ def disk(tmp_path):
 
 # ----------------------------------------------------------------------------- usage errors
 
+def same_usage(line, expected):
+    """Usage lines compared with the choice lists unquoted: Python 3.11's argparse quotes them ('efgm',
+    'fem'), 3.13's does not (efgm, fem)."""
+    unquote = lambda t: re.sub(r"\(choose from ([^)]*)\)", lambda m: "(choose from " + m.group(1).replace("'", "") + ")", t)
+    return unquote(line) == unquote(expected)
+
+
 @pytest.mark.parametrize("study,args,line", [
     ("kalman", ["--seeds", "99999999999999999999"], "argument --seeds: expected a whole number <= 10000, got "
                                                     "99999999999999999999"),
@@ -168,7 +176,7 @@ def disk(tmp_path):
         "backend-control-chars"])
 def test_usage_errors_are_one_line_exit_2(study, args, line):
     p = run_study(study, *args)
-    assert one_line(p, 2) == f"python -m studies.{study}: error: {line}"
+    assert same_usage(one_line(p, 2), f"python -m studies.{study}: error: {line}")
     assert p.stdout == ""
 
 

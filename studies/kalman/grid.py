@@ -12,6 +12,7 @@ import numpy as np
 
 from . import model as km
 
+NOT_APPLICABLE = -1.0        # the dilation of a FEM row (tables hold numbers only)
 ORACLE_OFFSET = 1000          # oracle seeds: seed + 1000 + k (disjoint from evaluation and calibration seeds)
 
 
@@ -79,7 +80,7 @@ def run_task(cfg, grid, task, truths, n_paper):
     z = truth[:, edge, :].reshape(len(truth), -1)
     noise_free = float(nodal_errors(fm.noise_free(z), truth).mean())
     label = {"table": task["table"], "method": task["method"], "dilation": v["dilation"] if task["method"] == "efgm"
-             else np.nan, "interface": v["interface"] if task["method"] == "efgm" else "none",
+             else NOT_APPLICABLE, "interface": v["interface"] if task["method"] == "efgm" else "none",
              "position": v["position"]}
     paper = is_paper_variant(v)
     base = cfg["seed"]
