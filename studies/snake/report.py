@@ -95,7 +95,8 @@ def write(out, cfg, quick, runs, cells, paired, baselines, diagnosis, traces, fi
     if adv is not None:
         head += f" (by at most {adv[0]:.2g} px, {100 * adv[0] / adv[1]:.2g} % of its distance)"
     head += (f", FEM in {det['FEM better']}, {det['unresolved']} are unresolved; EFGM fails in {det['efgm_failed']} and "
-             f"FEM in {det['fem_failed']} of {det['pairs']} runs ({fold_only(runs, claim)} of them only by folding).")
+             f"FEM in {det['fem_failed']} of {det['pairs']} runs, {fold_only(runs, claim)} of these "
+             f"{det['efgm_failed'] + det['fem_failed']} failures by a fold alone.")
     if "pressure" in verdicts:
         pw, pdet = verdicts["pressure"]
         head += (f" With a hole pressure added to both (a variant) the claim {pw}: EFGM better in {pdet['EFGM better']} "
@@ -256,7 +257,7 @@ def collapse_section(cfg, diagnosis, traces, field, image_rows, E, nu, var):
         "diffusion do not change the outcome (a small tau only stops earlier: the stopping test is per step); the "
         "GVF reaches the middle of the hole at any mu, it is its weakness there and its turn that matter. A larger "
         "initial hole needs less stretch and opens; a softer body or a unit-length GVF (more force where the GVF is "
-        "weak) help in some draws; a pressure in the hole supplies the missing force.",
+        "weak) help in some draws; a pressure in the hole supplies the missing force." + method_differences(diagnosis),
         "", "## The pressure variant (balloon force)", "",
         f"Cohen's balloon force, as a pressure p in the hole: the traction -p n on the current inner boundary (a "
         f"follower load, -p cof(I + grad u) N per reference length), the same for both methods, added to the GVF. "
@@ -274,6 +275,19 @@ def collapse_section(cfg, diagnosis, traces, field, image_rows, E, nu, var):
         "initial hole (`fig3.png`, bottom row): without remeshing P1 stretches those edges with the hole, while "
         "EFGM's contour stays smooth; the distances include this.", ""]
     return lines
+
+
+def method_differences(diagnosis):
+    """' The methods differ clearly only with ...' naming the configurations whose collapsed draws differ by more
+    than half the draws between EFGM and FEM ('' when none do)."""
+    out = []
+    for config, g in diagnosis.groupby("configuration", sort=False):
+        e, f = (outcome_counts(g[g.method == m])["collapsed"] for m in ("efgm", "fem_p1"))
+        n = len(g) // 2
+        if abs(e - f) > n / 2:
+            out.append(f"{config} (collapsed: EFGM {e}, FEM {f} of {n})")
+    return (" The methods differ clearly only with " + "; ".join(out) + ".") if out else \
+        " In no configuration do the two methods differ by more than half the draws."
 
 
 def trace_peak(traces):
