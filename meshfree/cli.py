@@ -364,6 +364,15 @@ def _scene(args):
         raise SceneError(exc.message, key=exc.key, source=f"{exc.source} with --set {' '.join(args.set)}") from None
 
 
+def _publish(tmp, out):
+    """Move the complete staging folder ``tmp`` to ``out`` (replacing it only while it still holds nothing
+    but this command's files); OutputError when the move fails."""
+    try:
+        replace_folder(tmp, out, check=lambda: _output_folder(str(out)))
+    except OSError as exc:
+        raise OutputError(f"cannot move the output into {escape(out)}: {escape(describe_os_error(exc))}") from None
+
+
 def cmd_solve(args):
     scene = _scene(args)
     out = _output_folder(args.out)
@@ -374,11 +383,7 @@ def cmd_solve(args):
         result = backend.solve(scene)
         seconds = time.perf_counter() - start
         _write_outputs(args, scene, result, backend, tmp, out)
-        try:                                    # still only this command's files when replaced
-            replace_folder(tmp, out, check=lambda: _output_folder(str(out)))
-        except OSError as exc:
-            raise OutputError(f"cannot move the output into {escape(out)}: {escape(describe_os_error(exc))}") \
-                from None
+        _publish(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -422,11 +427,7 @@ def cmd_compare(args):
                                                  "provenance": provenance(scene=scene.summary())}, indent=2) + "\n")
         except OSError as exc:
             raise OutputError(f"cannot write {escape(out / name)}: {escape(exc.strerror or exc)}") from None
-        try:
-            replace_folder(tmp, out, check=lambda: _output_folder(str(out)))
-        except OSError as exc:
-            raise OutputError(f"cannot move the output into {escape(out)}: {escape(describe_os_error(exc))}") \
-                from None
+        _publish(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

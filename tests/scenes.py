@@ -1,5 +1,7 @@
 """Small scene builders shared by the tests (importable module, not a test file)."""
 
+import os
+
 from pathlib import Path
 
 import numpy as np
@@ -48,3 +50,14 @@ def with_constraint_method(scene, method, **extra):
     raw["constraints"] = [dict({k: v for k, v in c.items() if k not in ("alpha", "alpha_factor", "beta")},
                                method=method, **extra) for c in scene.raw["constraints"]]
     return meshfree.Scene.from_dict(raw, source=scene.source)
+
+
+def optional_fem():
+    """The fem_reference package, or None when dolfinx is missing (in CI, CI=true, it must be installed)."""
+    try:
+        import fem_reference
+    except ImportError:
+        if os.environ.get("CI") == "true":
+            raise
+        return None
+    return fem_reference

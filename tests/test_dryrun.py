@@ -1,22 +1,18 @@
 """mfbench check: the sizes of a solve before it runs, against what the discretisation then builds."""
 
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
+from scenes import optional_fem
+
 import meshfree
 from meshfree.dryrun import POINTS_PER_NODE_WARNING, efgm_estimate, warnings
 
 ROOT = Path(__file__).resolve().parent.parent
-try:
-    import fem_reference
-except ImportError:                                      # pragma: no cover - dolfinx missing
-    if os.environ.get("CI") == "true":
-        raise
-    fem_reference = None
+fem_reference = optional_fem()
 
 SCENES = [("cantilever.toml", {}), ("cantilever_3d.toml", {}), ("two_layers.toml", {}),
           ("cantilever.toml", {"degree": 2}), ("cantilever_3d.toml", {"degree": 2})]

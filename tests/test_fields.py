@@ -5,7 +5,6 @@ strain, exact on both backends) in plane strain, plane stress and 3D, and the Ti
 bending stress. The VTU holds triangles or tetrahedra with the fields at their vertices.
 """
 
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -13,17 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from scenes import cantilever, patch_scene, with_constraint_method
+from scenes import cantilever, patch_scene, with_constraint_method, optional_fem
 
 import meshfree
 
 ROOT = Path(__file__).resolve().parent.parent
-try:
-    import fem_reference
-except ImportError:                                      # pragma: no cover - dolfinx missing
-    if os.environ.get("CI") == "true":
-        raise
-    fem_reference = None
+fem_reference = optional_fem()
 needs_fem = pytest.mark.skipif(fem_reference is None, reason="dolfinx is not installed")
 BACKENDS = [pytest.param("efgm", id="efgm"), pytest.param("fem", id="fem", marks=needs_fem)]
 

@@ -9,7 +9,6 @@ one are skipped where mount is not allowed).
 import errno
 import json
 import os
-import re
 import shutil
 import subprocess
 import sys
@@ -17,33 +16,18 @@ from pathlib import Path
 
 import pytest
 
+from hostile import PAGE, mount_disk, one_line, same_usage, snapshot, unmount
+
 from meshfree import cli
 
 ROOT = Path(__file__).resolve().parent.parent
 CANTILEVER = ROOT / "examples" / "cantilever.toml"
 SMALL = ["--set", "spacing=8.0"]                  # 42 dofs: a solve takes well under a second
-PAGE = 4096
 
 
 def run_cli(*args, cwd=ROOT):
     return subprocess.run([sys.executable, "-m", "meshfree.cli", *map(str, args)], capture_output=True,
                           text=True, cwd=cwd, timeout=120)
-
-
-def one_line(p, code):
-    """The one stderr line of a finished run with exit status ``code``."""
-    lines = p.stderr.strip().splitlines()
-    assert p.returncode == code and len(lines) == 1 and "Traceback" not in p.stderr, (p.returncode, p.stderr)
-    assert "\x1b" not in p.stderr and "\r" not in p.stderr
-    return lines[0]
-
-
-def snapshot(folder):
-    """{relative path: bytes} of every file below ``folder`` (an absent folder: None)."""
-    folder = Path(folder)
-    if not folder.exists():
-        return None
-    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
 def previous_output(out, backend="efgm"):
@@ -63,65 +47,16 @@ def scene_file(tmp_path, text, name="scene.toml"):
 
 # ----------------------------------------------------------------------------- a small real disk
 
-class Disk:
-    """A tmpfs mounted at ``root``; :meth:`fill` leaves exactly ``free`` pages."""
-
-    def __init__(self, root):
-        self.root = root
-        self.filler = root / "filler"
-
-    def free_pages(self):
-        return os.statvfs(self.root).f_bavail
-
-    def fill(self, free=0):
-        fd = os.open(self.filler, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600)
-        try:
-            for chunk in (64 * PAGE, PAGE):
-                with pytest.raises(OSError) as err:
-                    while True:
-                        os.write(fd, b"\0" * chunk)
-                assert err.value.errno == errno.ENOSPC
-            size = os.fstat(fd).st_size
-            os.ftruncate(fd, size - free * PAGE)
-        finally:
-            os.close(fd)
-        assert self.free_pages() == free
-
-    def fill_inodes(self):
-        """Use up every inode (empty files), the pages left free."""
-        folder = self.root / "inodes"
-        folder.mkdir()
-        with pytest.raises(OSError) as err:
-            for k in range(100000):
-                (folder / str(k)).touch()
-        assert err.value.errno == errno.ENOSPC and os.statvfs(self.root).f_favail == 0
-
-
 @pytest.fixture
 def disk(tmp_path):
-    root = tmp_path / "disk"
-    root.mkdir()
+    d = mount_disk(tmp_path / "disk", "1m")
     try:
-        mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m,nr_inodes=400", "tmpfs", str(root)],
-                                 capture_output=True, text=True, timeout=30)
-    except (OSError, subprocess.TimeoutExpired) as exc:
-        pytest.skip(f"cannot mount a tmpfs: {exc}")
-    if mounted.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs: {mounted.stderr.strip()}")
-    try:
-        yield Disk(root)
+        yield d
     finally:
-        subprocess.run(["umount", "-l", str(root)], capture_output=True, timeout=30)
+        unmount(d)
 
 
 # ----------------------------------------------------------------------------- usage errors
-
-def same_usage(line, expected):
-    """Usage lines compared with the choice lists unquoted: Python 3.11's argparse quotes them ('efgm',
-    'fem'), 3.13's does not (efgm, fem)."""
-    unquote = lambda t: re.sub(r"\(choose from ([^)]*)\)", lambda m: "(choose from " + m.group(1).replace("'", "") + ")", t)
-    return unquote(line) == unquote(expected)
-
 
 @pytest.mark.parametrize("args,line", [
     ([], "mfbench: error: the following arguments are required: command"),

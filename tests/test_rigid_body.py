@@ -6,23 +6,17 @@ mode's ratio is 5e-4 to 4e-2 (it scales with the constrained boundary's share of
 0 to 1e-16. The tests below assert both ranges with a margin on each side of the threshold (1e-8).
 """
 
-import os
 
 import numpy as np
 import pytest
 
-from scenes import cantilever
+from scenes import cantilever, optional_fem
 
 import meshfree
 from meshfree.errors import NumericalError
 from meshfree.rigid_body import FREE_MODE_RATIO, describe_mode, free_rigid_modes, rigid_body_modes
 
-try:
-    import fem_reference
-except ImportError:                                      # pragma: no cover - dolfinx missing
-    if os.environ.get("CI") == "true":
-        raise
-    fem_reference = None
+fem_reference = optional_fem()
 
 needs_fem = pytest.mark.skipif(fem_reference is None, reason="dolfinx is not installed")
 BACKENDS = [pytest.param("efgm", id="efgm"), pytest.param("fem", id="fem", marks=needs_fem)]

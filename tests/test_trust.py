@@ -1,7 +1,6 @@
 """Solves outside the range the extremes study measured trustworthy carry a warning (not an error)."""
 
 import csv
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -9,19 +8,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from scenes import cantilever
+from scenes import cantilever, optional_fem
 
 import meshfree
 from meshfree.trust import LOCKING_NU, locking_warnings
 
 ROOT = Path(__file__).resolve().parent.parent
 
-try:
-    import fem_reference
-except ImportError:                                      # pragma: no cover - dolfinx missing
-    if os.environ.get("CI") == "true":
-        raise
-    fem_reference = None
+fem_reference = optional_fem()
 
 
 def test_locking_limits_are_the_ranges_the_extremes_study_measured():
@@ -29,6 +23,8 @@ def test_locking_limits_are_the_ranges_the_extremes_study_measured():
         rows = [r for r in csv.DictReader(fh) if r["sweep"] == "poisson"]
     measured = {r["method"]: float(r["range_hi"]) for r in rows}
     assert measured == LOCKING_NU
+    from meshfree.trust import LOCKING_TOLERANCE
+    assert all(r["tolerance"] == f"|energy_error - reference| <= {LOCKING_TOLERANCE:g}" for r in rows)
     assert all(r["condition"] == "plane strain" and r["knob"] == "nu" for r in rows)
 
 
@@ -42,7 +38,7 @@ def _scene(nu, plane="strain", **overrides):
 @pytest.mark.parametrize("nu,plane,basis,expected", [
     (0.3, "strain", "linear", 0), (0.4, "strain", "linear", 0), (0.45, "strain", "linear", 1),
     (0.49999999, "strain", "linear", 1), (0.49999999, "stress", "linear", 0),
-    (0.49, "strain", "quadratic", 0), (0.4999, "strain", "quadratic", 1)])
+    (0.49, "strain", "quadratic", 0), (0.4999, "strain", "quadratic", 0), (0.49999, "strain", "quadratic", 1)])
 def test_efgm_warns_above_its_locking_limit(nu, plane, basis, expected):
     scene = _scene(nu, plane, basis=basis, dilation=3.0)
     warnings = locking_warnings(scene, "efgm")
@@ -59,7 +55,7 @@ def test_the_warning_reaches_the_result_and_the_answer_is_still_returned():
 
 
 @pytest.mark.skipif(fem_reference is None, reason="dolfinx is not installed")
-@pytest.mark.parametrize("degree,nu,expected", [(1, 0.47, 0), (1, 0.49, 1), (2, 0.49, 1), (2, 0.3, 0)])
+@pytest.mark.parametrize("degree,nu,expected", [(1, 0.3, 0), (1, 0.35, 1), (2, 0.499, 0), (2, 0.4999, 1)])
 def test_fem_warns_above_its_locking_limit(degree, nu, expected):
     result = fem_reference.solve(_scene(nu, degree=degree))
     assert len(result.stats["warnings"]) == expected
