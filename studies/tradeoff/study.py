@@ -409,7 +409,7 @@ def tally_of(comp, comparison, measure):
 
 
 # ============================================================================ figure
-def figure_pareto(runs, timings, out):
+def figure_pareto(runs, timings, out, cfg):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -419,11 +419,14 @@ def figure_pareto(runs, timings, out):
     fig, axes = plt.subplots(2, len(probs), figsize=(4.2 * len(probs), 7), squeeze=False)
     for j, prob in enumerate(probs):
         d = m[m.problem == prob]
+        roles = roles_of(cfg, prob)
+        color = {"fem_p1": "C2", "fem_p2": "C3", roles["quadratic"]: "C1", roles["linear"]: "C4", roles["paper"]: "C0"}
         for config, dd in d.groupby("config", sort=True):
             dd = dd.sort_values("level")
             style = "s-" if config.startswith("fem") else "o-"
-            axes[0, j].loglog(dd.seconds, dd.energy, style, ms=3, label=config)
-            axes[1, j].loglog(dd.dofs, dd.energy, style, ms=3, label=config)
+            label = config + (" (paper)" if config == roles["paper"] else "")
+            axes[0, j].loglog(dd.seconds, dd.energy, style, ms=3, color=color.get(config), label=label)
+            axes[1, j].loglog(dd.dofs, dd.energy, style, ms=3, color=color.get(config), label=label)
         axes[0, j].set_title(prob)
         axes[0, j].set_xlabel("wall time of the pipeline, median (s)")
         axes[1, j].set_xlabel("degrees of freedom")
@@ -722,7 +725,7 @@ def main(argv=None):
     write_csv(comp, out / "comparisons.csv")
     if calibration is not None:
         write_csv(calibration, out / "calibration.csv")
-    figure_pareto(runs, timings, out / "pareto")
+    figure_pareto(runs, timings, out / "pareto", cfg)
     write_readme(out, cfg, runs, chains, rates, det, tim, comp, calibration, beta, args.quick)
     write_json(claims(comp), out / "claims.json")
     write_json(provenance(parameters=dict(cfg, calibrated_interface_beta=beta), timestamp=False),
