@@ -5,12 +5,14 @@ put the warnings in ``Result.stats["warnings"]`` (a list of one-line strings, em
 ``mfbench solve`` prints each as a ``warning: ...`` line on stderr.
 """
 
-# Volumetric locking. The largest Poisson's ratio at which the energy error of the method stays within twice
-# its value at nu = 0.3 (plane strain cantilever, h = 2, exact constraints): the ``poisson`` rows of
-# results/extremes/ranges.csv, which tests/test_trust.py compares with this table. Plane stress does not
-# lock (its in-plane stiffness stays bounded as nu -> 0.5); 3D is held to the plane strain limits, the same
-# incompressibility constraint.
-LOCKING_NU = {"efgm_linear": 0.4, "efgm_quadratic": 0.499, "fem_p1": 0.47, "fem_p2": 0.47}
+# Volumetric locking. The largest Poisson's ratio up to which the relative energy error of the method stays
+# within 0.02 (an absolute tolerance, the same for every method: 2 % of the exact solution's energy norm),
+# either way, of its value at nu = 0.3 (plane strain cantilever, h = 2, exact constraints): the ``poisson``
+# rows of results/extremes/ranges.csv, which tests/test_trust.py compares with this table. Plane stress does
+# not lock (its in-plane stiffness stays bounded as nu -> 0.5); 3D is held to the plane strain limits, the
+# same incompressibility constraint.
+LOCKING_NU = {"efgm_linear": 0.4, "efgm_quadratic": 0.4999, "fem_p1": 0.3, "fem_p2": 0.499}
+LOCKING_TOLERANCE = 0.02
 
 
 def method_name(scene, backend):
@@ -34,8 +36,8 @@ def locking_warnings(scene, backend):
         if nu is not None and nu > limit:
             where = "" if region in (None, "all") else f" (region {region})"
             found.append(f"nu = {nu:.10g}{where} lies above {limit:g}, the largest Poisson's ratio at which the "
-                         f"extremes study measured {method} free of volumetric locking (energy error within 2x "
-                         "its value at nu = 0.3): expect too stiff an answer")
+                         f"extremes study measured {method} free of volumetric locking (energy error within "
+                         f"{LOCKING_TOLERANCE:g} of its value at nu = 0.3): expect too stiff an answer")
     return found
 
 

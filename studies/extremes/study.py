@@ -306,6 +306,24 @@ def reference_fields(key, scene, backend_name, points):
     return _REFERENCES[key]
 
 
+class _Evaluated:
+    """A solution's displacement and tensor strain at one point set, evaluated once (the error norms and the
+    deviation from the reference read the same values)."""
+
+    def __init__(self, result, points):
+        self.points = points
+        self.u = result.displacement(points)
+        self.eps = result.strain(points)
+
+    def displacement(self, points):
+        assert points is self.points
+        return self.u
+
+    def strain(self, points):
+        assert points is self.points
+        return self.eps
+
+
 def deviations(result, ref, exact, c, points, weights):
     """(L2, energy) norms of the difference between ``result`` and the reference fields ``ref`` (u, strain)
     on the quadrature, each relative to the same norm of the exact solution ``exact`` (u, strain)."""
@@ -346,7 +364,8 @@ def measure(scene, backend_name, exact, error_quadrature, bc_quadrature, max_dof
     try:
         pts, w = error_quadrature
         c = scene.materials["all"].stiffness(None)
-        e = error_norms(result, u_exact, strain_exact, c, pts, w)
+        at = _Evaluated(result, pts)
+        e = error_norms(at, u_exact, strain_exact, c, pts, w)
         bpts, bw = bc_quadrature
         du = result.displacement(bpts) - u_exact(bpts)
         ref = np.sqrt(np.sum(bw * np.sum(u_exact(bpts) ** 2, 1)))
@@ -354,7 +373,7 @@ def measure(scene, backend_name, exact, error_quadrature, bc_quadrature, max_dof
         dev = None
         if reference is not None:
             fields = reference_fields(reference[0], reference[1], backend_name, pts)
-            dev = deviations(result, fields, exact, c, pts, w) if fields is not None else None
+            dev = deviations(at, fields, exact, c, pts, w) if fields is not None else None
     except FAILURES as exc:
         return failure(row, "evaluate", exc)
     values = [float(e["energy"]), float(e["l2"]), bc] + (list(dev) if dev is not None else [])
@@ -606,8 +625,8 @@ def run_snake_tau(cfg, case):
     if run.failure is not None:
         row.update(failed=True, stage="evolve", failure_kind="divergence", reason=f"SnakeRun.failure: {run.failure}")
         return [row]
-    score, _, _ = snake_study.score_contours(scfg, {"inner": cin, "outer": cout}, {"inner": tin, "outer": tout})
-    row.update(mean_dist=score["mean_dist"], max_dist=score["hausdorff"], inverted_fraction=float(np.mean(jac <= 0)),
+    dist = np.concatenate([snake_study.contour_distances(cin, tin), snake_study.contour_distances(cout, tout)])
+    row.update(mean_dist=float(dist.mean()), max_dist=float(dist.max()), inverted_fraction=float(np.mean(jac <= 0)),
                self_intersecting=bool(snake.polygon_self_intersects(cin) or snake.polygon_self_intersects(cout)
                                       or snake.polygons_cross(cin, cout)))
     return [row]
@@ -1035,14 +1054,15 @@ def rule_text(sweep, c):
         return (f"distance from {reference.get(sweep, 'the reference solution')} at the same spacing, relative to the "
                 f"exact solution (larger of L2 and energy), <= {t['tolerance']:g}")
     if t["kind"] == "deviation":
-        rel = f"{t['tolerance']:g} x that value + " if t["tolerance"] else ""
+        band = (f"({t['tolerance']:g} x that value + {t.get('absolute', 0.0):g})" if t["tolerance"]
+                else f"{t.get('absolute', 0.0):g}")
         extra = "; the evolution converged" if sweep == "snake_tau" else ""
-        return f"{t['metric']} within +-({rel}{t.get('absolute', 0.0):g}) of its value at {knob} = {comfortable:g}{extra}"
+        return f"{t['metric']} within +-{band} of its value at {knob} = {comfortable:g}{extra}"
     return f"{t['metric']} <= {t['tolerance']:g} x its value at {knob} = {comfortable:g} (solver effort, not accuracy)"
 
 
 def _g(x):
-    return "n/a" if x == NA else f"{x:.3g}"
+    return "n/a" if x == NA else f"{x:.4g}"
 
 
 def _md_table(df, cols):
