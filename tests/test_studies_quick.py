@@ -119,5 +119,8 @@ def test_tradeoff_quick(reproduced):
     claims = json.loads((out / "claims.json").read_text())
     assert len(claims) == 5 and {c["verdict"] for c in claims} <= set(GRADES)
     text = (out / "README.md").read_text()
-    assert text.index("Verdict rule") < text.index("## The paper's EFGM defaults against P1")
+    assert text.index("Rules, fixed before the numbers") < text.index("| problem | epsilon |")
     assert "## The paper's EFGM defaults against P2" in text and "What each timing includes" in text
+    from studies.tradeoff import study             # the report from the tables is the run's report, byte for byte
+    assert study.main(["--quick", "--report"]) == 0
+    assert (out / "README.md").read_text() == text and json.loads((out / "claims.json").read_text()) == claims

@@ -1194,7 +1194,12 @@ def write_readme(out, tables, ranges, cfg, quick):
         "Timoshenko cantilever (`examples/cantilever.toml`, h = 2, exact solution `meshfree.exact.timoshenko_cantilever`, "
         "error quadrature of 0.5-cells with 5 x 5 Gauss points as in `tests/test_cantilever.py`): relative energy-norm "
         "error `energy_error`, relative L2 displacement error `l2_error`, relative L2 error of the displacement on the "
-        "clamped edge `bc_error` (boundary-condition error).",
+        "clamped edge `bc_error` (boundary-condition error). Rules, fixed before the numbers: each method's range "
+        "is judged against the same discretisation at the same spacing with one absolute tolerance for every method "
+        f"(the distance from the exact-constraint, comfortable-setting or regular-node solution, <= "
+        f"{c['penalty']['tolerance']:g} for the penalty and {c['dilation']['tolerance']:g} for the discretisation knobs; "
+        f"the energy error within +-{c['poisson']['absolute']:g} of its value at nu = 0.3 for Poisson's ratio), never "
+        "against a multiple of its own error; the table's rules per sweep are listed below it.",
         "",
         "## Conventions",
         "- A failed run is a row with `failed = True`, the `stage` where it failed (discretize, solve, evaluate — the "
