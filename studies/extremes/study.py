@@ -625,8 +625,8 @@ def run_snake_tau(cfg, case):
     if run.failure is not None:
         row.update(failed=True, stage="evolve", failure_kind="divergence", reason=f"SnakeRun.failure: {run.failure}")
         return [row]
-    dist = np.concatenate([snake_study.contour_distances(cin, tin), snake_study.contour_distances(cout, tout)])
-    row.update(mean_dist=float(dist.mean()), max_dist=float(dist.max()), inverted_fraction=float(np.mean(jac <= 0)),
+    score, _, _ = snake_study.score_contours(scfg, {"inner": cin, "outer": cout}, {"inner": tin, "outer": tout})
+    row.update(mean_dist=score["mean_dist"], max_dist=score["hausdorff"], inverted_fraction=float(np.mean(jac <= 0)),
                self_intersecting=bool(snake.polygon_self_intersects(cin) or snake.polygon_self_intersects(cout)
                                       or snake.polygons_cross(cin, cout)))
     return [row]
