@@ -27,8 +27,8 @@ import numpy as np
 from scipy.spatial import Delaunay
 
 from meshfree.errors import NumericalError, SceneError
-from meshfree.geometry import _divisions
-from meshfree.gmsh_geometry import gmsh_session, open_gmsh_file
+from meshfree.scene.domain import divisions
+from meshfree.scene.gmsh_files import gmsh_session, open_gmsh_file
 
 from . import compat
 
@@ -101,7 +101,7 @@ def _transfinite(gmsh, dim, h):
     for _, tag in gmsh.model.getEntities(1):
         xmin, ymin, zmin, xmax, ymax, zmax = gmsh.model.getBoundingBox(1, tag)
         length = max(xmax - xmin, ymax - ymin, zmax - zmin)
-        gmsh.model.mesh.setTransfiniteCurve(tag, _divisions(length, h) + 1)
+        gmsh.model.mesh.setTransfiniteCurve(tag, divisions(length, h) + 1)
     for _, tag in gmsh.model.getEntities(2):
         gmsh.model.mesh.setTransfiniteSurface(tag)
     if dim == 3:

@@ -2,11 +2,11 @@
 
 ``discretize(scene)`` meshes the scene (:mod:`fem_reference.meshing`), builds the vector Lagrange space
 of degree ``discretization.fem.degree`` (P1 default, P2 allowed), the material matrix of the shared law
-(:meth:`meshfree.materials.Material.stiffness` via :func:`meshfree.efgm.stiffness_at`) at the cell
+(:meth:`meshfree.scene.materials.Material.stiffness` via :func:`meshfree.scene.materials.stiffness_at`) at the cell
 midpoints as a DG0 tensor coefficient, and assembles (as scipy CSR, through petsc4py)
 
 * ``K`` = int eps_v(v) . C eps_v(u) dx in Voigt notation (engineering shear, the order of
-  :mod:`meshfree.materials`), quadrature degree 2(p-1) (exact: C is constant per cell);
+  :mod:`meshfree.scene.materials`), quadrature degree 2(p-1) (exact: C is constant per cell);
 * ``f``: tractions, pressures (t = -p n) and body forces; expression values are interpolated into a
   Lagrange space of degree p+1 (exact for the cantilever's parabolic shear);
 * constraints: ``method`` None or "dirichlet" -> strong Dirichlet (``dirichlet_dofs``,
@@ -26,11 +26,10 @@ import numpy as np
 import scipy.sparse as sp
 import ufl
 
-from meshfree.efgm import solve_linear, stiffness_at
-from meshfree.rigid_body import check_rigid_body_modes
+from meshfree.scene.materials import n_voigt, stiffness_at
+from meshfree.solvers import check_rigid_body_modes, solve_linear
 from meshfree.trust import solve_warnings
 from meshfree.errors import SceneError
-from meshfree.materials import n_voigt
 from meshfree.results import PhaseTimer, Result, peak_rss_mb
 
 from . import compat
@@ -60,7 +59,7 @@ def symmetrised(K):
 
 # ----------------------------------------------------------------------------- Voigt helpers
 def eps_voigt(u, dim):
-    """Engineering strain in the Voigt order of meshfree.materials."""
+    """Engineering strain in the Voigt order of meshfree.scene.materials."""
     if dim == 2:
         return ufl.as_vector([u[0].dx(0), u[1].dx(1), u[0].dx(1) + u[1].dx(0)])
     return ufl.as_vector([u[0].dx(0), u[1].dx(1), u[2].dx(2),

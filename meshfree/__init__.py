@@ -1,5 +1,5 @@
-"""meshfree: the scene contract, the element-free Galerkin (EFGM) backend and backend-agnostic
-algorithms for meshfree cardiac image computing (state space + Kalman, GVF snakes, fibre fitting).
+"""meshfree: the scene contract, the element-free Galerkin (EFGM) backend, the linear solvers both
+backends share, and backend-agnostic algorithms for meshfree cardiac image computing.
 
 Quick start::
 
@@ -7,13 +7,36 @@ Quick start::
     scene = meshfree.Scene.from_toml("examples/cantilever.toml")
     result = meshfree.solve(scene)
     result.displacement([[48.0, 0.0]])
+
+Public API (this module): :class:`Scene`, :func:`solve`, :func:`discretize`, :func:`shape_functions`,
+:class:`Result`, ``PHASES`` (the timing phases both backends report) and the errors :class:`SceneError`,
+:class:`ExpressionError`, :class:`SingularMomentError`, :class:`NumericalError`.
+
+The packages and modules:
+
+=================  =================================================================================
+``scene``          the scene contract: TOML scenes, geometry kinds, materials, expressions, gmsh files
+``efgm``           the EFGM backend: MLS shape functions, quadrature, assembly, boundary terms
+``solvers``        sparse direct and multigrid-preconditioned CG solvers and their checks (both backends)
+``tracking``       state space and Kalman filtering / smoothing of a discretised model
+``imaging``        synthetic images, gradient vector flow, snakes, segmentation measures
+``fibers``         fibre-orientation fitting from sparse samples
+``exact``          closed-form solutions for verification
+``results``        :class:`Result` (the result schema of both backends), phase timers, memory
+``fields``         stress, strain and von Mises fields, meshio / ParaView output
+``trust``          the parameter ranges the method is verified in (warnings outside them)
+``compare``        ``mfbench compare``: the speed-accuracy trade on a user's scene
+``dryrun``         ``mfbench check``: sizes and memory before a solve
+``cli``            the ``mfbench`` command
+``provenance``     the record written beside every result
+``errors``         the exceptions
+=================  =================================================================================
 """
 
 from .errors import ExpressionError, NumericalError, SceneError, SingularMomentError
 from .scene import Scene
-from .mls import shape_functions
+from .efgm import discretize, shape_functions, solve
 from .results import PHASES, Result
-from .efgm import discretize, solve
 
 __all__ = ["Scene", "SceneError", "ExpressionError", "SingularMomentError", "NumericalError",
            "shape_functions", "discretize", "solve", "Result", "PHASES"]

@@ -26,7 +26,7 @@ def _neighbour_counts(nodes, points, radius, seed=0):
 
 def efgm_estimate(scene):
     """Sizes and memory (MB) of the EFGM discretisation of ``scene``, without assembling it."""
-    from .efgm import domain_quadrature
+    from .efgm.quadrature import domain_quadrature
     nodes = scene.node_positions()
     qpts, _ = domain_quadrature(scene, nodes)
     e = scene.discretization["efgm"]

@@ -1,7 +1,7 @@
 """Exact solutions used for verification (displacement and stress as functions of points).
 
 Each returns callables ``u(points) -> (n, dim)`` and ``stress(points) -> (n, n_voigt)`` (Voigt order
-of :mod:`meshfree.materials`).
+of :mod:`meshfree.scene.materials`).
 """
 
 import numpy as np
@@ -185,7 +185,7 @@ def bimaterial_disc(a, b, E1, nu1, E2, nu2, delta):
     * ``u(points) -> (n, 2)``;
     * ``strain(points) -> (n, 3)`` Voigt engineering strain [xx, yy, 2 xy] (as :func:`voigt_strain`);
     * ``stiffness(points) -> (n, 3, 3)`` the plane-strain material matrix of the phase at each point
-      (as ``meshfree.materials.reduce_2d(isotropic_3d(E, nu), "strain")``).
+      (as ``meshfree.scene.materials.reduce_2d(isotropic_3d(E, nu), "strain")``).
     """
     A1, A2, B2 = bimaterial_coefficients(a, b, E1, nu1, E2, nu2, delta)
     cs = []

@@ -8,7 +8,7 @@ Phi (n_points, n_nodes), and mapped back by theta = atan2(v_y, v_x) / 2. Angles 
 
 import numpy as np
 
-from . import mls
+from .efgm.mls import adaptive_radii, local_spacing, shape_functions
 
 
 def doubled_angle(theta_deg):
@@ -52,10 +52,10 @@ def efgm_fibre_interpolation(nodes, points, *, node_labels=None, point_labels=No
     if node_labels is not None:
         bits = np.left_shift(1, np.asarray(node_labels, dtype=np.int64))
         point_labels = np.asarray(point_labels, dtype=np.int64)
-    radius = mls.adaptive_radii(nodes, points, dilation * mls.local_spacing(nodes), basis, weight, "circle",
+    radius = adaptive_radii(nodes, points, dilation * local_spacing(nodes), basis, weight, "circle",
                                 condition_limit=condition_limit, growth_factor=growth_factor,
                                 max_growth_steps=max_growth_steps, point_labels=point_labels, node_bits=bits)
-    Phi, _ = mls.shape_functions(nodes, points, radius, basis, weight, "circle", derivatives=False,
+    Phi, _ = shape_functions(nodes, points, radius, basis, weight, "circle", derivatives=False,
                                  condition_limit=max(condition_limit, 1e12), point_labels=point_labels,
                                  node_bits=bits)
     return Phi

@@ -1,6 +1,6 @@
 """Fields of a static solution at points, and the mesh that shows them (ParaView), for either backend.
 
-Stress follows the material law of the region each point lies in (:func:`meshfree.efgm.stiffness_at`,
+Stress follows the material law of the region each point lies in (:func:`meshfree.scene.materials.stiffness_at`,
 the one both backends assemble with). 2D fields are padded to 3D for display: plane strain has
 sigma_zz = c[zz] . eps (eps_zz = 0), plane stress has sigma_zz = 0 (eps_zz is not shown, 0 in the
 padded strain); von Mises uses the full 3D stress.
@@ -12,7 +12,7 @@ the simplices outside the domain dropped, used only for display.
 
 import numpy as np
 
-from .materials import VOIGT_3D
+from .scene.materials import VOIGT_3D, stiffness_at
 
 PLANE = [0, 1, 3]                         # xx, yy, xy in the 3D Voigt order
 
@@ -51,7 +51,6 @@ def _per_point(c, m):
 
 def stress(result, points):
     """Cauchy stress tensors (m, dim, dim) at points."""
-    from .efgm import stiffness_at
     scene = result.model.scene
     p = as_points(points, result.dim)
     c = _per_point(stiffness_at(scene, p), len(p))

@@ -46,7 +46,7 @@ def strain_tensor(grads):
 class Result:
     """A static solution. ``displacement(points)`` -> (m, dim); ``strain(points)`` -> (m, dim, dim)
     tensor strain; ``stats`` dict with n_nodes, dofs, n_quadrature, nnz, timings, peak_rss_mb, backend and
-    solver (what solved the system: :func:`meshfree.efgm.solver_info`).
+    solver (what solved the system: :func:`meshfree.solvers.linear.solver_info`).
 
     ``model`` is the discretised model the solution belongs to, ``U`` the solution vector (dofs,)
     in node-major order (U.reshape(n_nodes, dim)); for EFGM these are nodal *parameters*, not nodal

@@ -377,9 +377,9 @@ def process_pool(jobs, **kwargs):
 
 def _library_errors():
     """The library's own errors for bad arguments (ValueError subclasses beside SceneError)."""
-    from meshfree.gvf import GVFError
-    from meshfree.kalman import KalmanError
-    from meshfree.statespace import StateSpaceError
+    from meshfree.imaging.gvf import GVFError
+    from meshfree.tracking.kalman import KalmanError
+    from meshfree.tracking.statespace import StateSpaceError
     return GVFError, KalmanError, StateSpaceError
 
 

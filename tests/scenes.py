@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 import meshfree
-from meshfree.expressions import Expression
+from meshfree.scene.expressions import Expression
 
 ROOT = Path(__file__).resolve().parent.parent
 LINEAR_2D = ["1e-3*x+2e-3*y", "-1e-3*x+5e-4*y"]

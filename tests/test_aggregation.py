@@ -1,4 +1,4 @@
-"""Geometric aggregation (meshfree.aggregation), the 3D EFGM CG preconditioner: whole cubes on grids,
+"""Geometric aggregation (meshfree.solvers.aggregation), the 3D EFGM CG preconditioner: whole cubes on grids,
 merged small bins on scattered nodes, prolongators that reproduce the rigid-body modes exactly with
 orthonormal columns, a named error for rank-deficient aggregates, and CG solves that match the direct
 solution with no more iterations than GAMG."""
@@ -7,8 +7,13 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from meshfree import aggregation, efgm
+from meshfree import efgm
+from meshfree.solvers import aggregation
 from meshfree.errors import NumericalError
+from meshfree.solvers import iterative
+from meshfree.solvers import linear
+from meshfree.solvers import petsc
+from meshfree.solvers import rigid_body
 
 
 def grid(nx, ny, nz, h=0.5):
@@ -38,7 +43,7 @@ def test_scattered_nodes_aggregate_without_small_aggregates_and_reproduce_rigid_
     h = aggregation.spacing(nodes)
     ids, n = aggregation.aggregate(nodes, 3 * h, 14)
     assert np.bincount(ids).min() >= 14 and n < len(nodes) / 14
-    B = efgm.rigid_body_modes(nodes).T.copy()
+    B = rigid_body.rigid_body_modes(nodes).T.copy()
     levels = aggregation.hierarchy(nodes, B)
     assert len(levels) >= 1 and levels[-1].shape[1] < aggregation.COARSE_DOFS
     for k, P in enumerate(levels):
@@ -54,14 +59,14 @@ def test_rank_deficient_aggregates_are_named():
     """Nodes on a line cannot carry the six rigid-body modes; one node per aggregate has 3 DOFs < 6; a
     single node does not coarsen."""
     line = np.stack([np.linspace(0, 1, 30), np.zeros(30), np.zeros(30)], 1)
-    B = efgm.rigid_body_modes(line).T
+    B = rigid_body.rigid_body_modes(line).T
     with pytest.raises(NumericalError, match="rank-deficient"):
         aggregation.tentative_prolongator(np.zeros(30, dtype=np.int64), 1, B, 3)
     with pytest.raises(NumericalError, match="fewer than the 6"):
         aggregation.tentative_prolongator(np.arange(30), 30, B, 3)
     one = np.zeros((1, 3))
     with pytest.raises(NumericalError, match="do not coarsen"):
-        aggregation.hierarchy(one, efgm.rigid_body_modes(one).T)
+        aggregation.hierarchy(one, rigid_body.rigid_body_modes(one).T)
 
 
 def test_galerkin_operators_are_the_block_products_on_every_level():
@@ -70,7 +75,7 @@ def test_galerkin_operators_are_the_block_products_on_every_level():
     product to 1e-13 with sorted rows; a prolongator whose columns are not whole 6-blocks takes the CSR
     product and gives the same."""
     nodes = grid(9, 9, 9)
-    prolongators = aggregation.hierarchy(nodes, efgm.rigid_body_modes(nodes).T.copy(), coarse_dofs=10)
+    prolongators = aggregation.hierarchy(nodes, rigid_body.rigid_body_modes(nodes).T.copy(), coarse_dofs=10)
     assert len(prolongators) == 2
     n = 3 * len(nodes)
     R = sp.random(n, n, density=0.02, random_state=5, format="csr")
@@ -79,12 +84,12 @@ def test_galerkin_operators_are_the_block_products_on_every_level():
     for P in prolongators:
         P_all = P if P_all is None else P_all @ P
         ref.append((P_all.T @ A @ P_all).toarray())
-    got = efgm.galerkin_operators(A.tobsr(blocksize=(3, 3)), prolongators, 6)
+    got = iterative.galerkin_operators(A.tobsr(blocksize=(3, 3)), prolongators, 6)
     for C, D in zip(got, ref):
         assert sp.isspmatrix_csr(C) and C.has_sorted_indices
         assert np.abs(C.toarray() - D).max() <= 1e-13 * np.abs(D).max()
     odd = [prolongators[0][:, :-1]]                          # 6 * n_agg - 1 columns: no 6-blocks
-    (C,) = efgm.galerkin_operators(A.tobsr(blocksize=(3, 3)), odd, 6)
+    (C,) = iterative.galerkin_operators(A.tobsr(blocksize=(3, 3)), odd, 6)
     D = (odd[0].T @ A @ odd[0]).toarray()
     assert np.abs(C.toarray() - D).max() <= 1e-13 * np.abs(D).max()
 
@@ -103,27 +108,27 @@ def test_aggregation_cg_solves_the_block_with_no_more_iterations_than_gamg(monke
     the BAIJ copy, the coarsest operator is P^T K P (1e-10). A rank-deficient hierarchy falls back to GAMG."""
     pytest.importorskip("petsc4py")
     nodes, A, b = _block(0.2)
-    assert efgm.wide_3d(A, 3) and efgm.AMG_PC_WIDE_3D == "aggregation"
-    ref, _ = efgm.solve_linear(A, b, method="direct")
+    assert iterative.wide_3d(A, 3) and iterative.AMG_PC_WIDE_3D == "aggregation"
+    ref, _ = linear.solve_linear(A, b, method="direct")
     its = {}
     for name in ("aggregation", "gamg", None):
         report = {}
-        x = efgm._amg_cg_solve(A, b, nodes, 1e-10, report=report, preconditioner=name)
+        x = iterative.amg_cg_solve(A, b, nodes, 1e-10, report=report, preconditioner=name)
         assert x is not None and np.linalg.norm(x - ref) < 1e-8 * np.linalg.norm(ref)
         its[name] = (report["preconditioner"], report["iterations"])
     assert its[None] == its["aggregation"] and its["aggregation"][0] == "aggregation"
     assert its["aggregation"][1] <= its["gamg"][1], its
     info = {}
-    efgm.solve_linear(A, b, method="cg", nodes=nodes, info=info)
+    linear.solve_linear(A, b, method="cg", nodes=nodes, info=info)
     assert info["solver"] == "cg_aggregation" and info["iterations"] == its["aggregation"][1]
     # operators: CG and the finest residual on SBAIJ, the finest SOR on BAIJ, coarse levels AIJ (P^T A P)
     from petsc4py import PETSc
-    M = efgm.petsc_aij(A)
+    M = petsc.petsc_aij(A)
     ksp = PETSc.KSP().create(comm=PETSc.COMM_SELF)
     try:
-        prolongators = aggregation.hierarchy(nodes, efgm.rigid_body_modes(nodes).T.copy())
-        options = {k: v for k, v in efgm.amg_options(A, 3).items() if not k.startswith("pc_gamg_")}
-        efgm.cg_configure(nodes, 1e-10, options, pc_type="aggregation", blocks=A, prefix="test_agg_",
+        prolongators = aggregation.hierarchy(nodes, rigid_body.rigid_body_modes(nodes).T.copy())
+        options = {k: v for k, v in iterative.amg_options(A, 3).items() if not k.startswith("pc_gamg_")}
+        iterative.cg_configure(nodes, 1e-10, options, pc_type="aggregation", blocks=A, prefix="test_agg_",
                           prolongators=prolongators)(ksp, M, PETSc)
         pc = ksp.getPC()
         n = pc.getMGLevels()
@@ -147,7 +152,7 @@ def test_aggregation_cg_solves_the_block_with_no_more_iterations_than_gamg(monke
         raise NumericalError("aggregation: aggregate 0 is rank-deficient")
     monkeypatch.setattr(aggregation, "hierarchy", deficient)
     report = {}
-    x = efgm._amg_cg_solve(A, b, nodes, 1e-10, report=report)
+    x = iterative.amg_cg_solve(A, b, nodes, 1e-10, report=report)
     assert report["preconditioner"] == "gamg" and report["iterations"] == its["gamg"][1]
     assert np.linalg.norm(x - ref) < 1e-8 * np.linalg.norm(ref)
 
@@ -164,14 +169,14 @@ def test_aggregation_diagnostic_compares_on_scattered_sphere_nodes():
 
 def test_aggregation_variants_diagnostic_runs_the_library_setup():
     """`python -m studies.performance.aggregation_3d --variants` on the block at h = 0.2 (2178 DOFs): its
-    default variant is the library's solve (the same iterations as _amg_cg_solve), every variant converges,
+    default variant is the library's solve (the same iterations as amg_cg_solve), every variant converges,
     the two-level variant has one coarse level, aggregates of 2 spacings make more coarse DOFs than of 3,
     and two SOR sweeps a level take fewer iterations than one."""
     pytest.importorskip("petsc4py")
     from studies.performance import aggregation_3d as diag
     nodes, A, b = _block(0.2)
     report = {}
-    efgm._amg_cg_solve(A, b, nodes, 1e-10, report=report)
+    iterative.amg_cg_solve(A, b, nodes, 1e-10, report=report)
     out = diag.variants("block", 0.2)
     v = out["variants"]
     assert set(v) == set(diag.VARIANTS) and all(r["converged"] for r in v.values()), v
@@ -180,7 +185,7 @@ def test_aggregation_variants_diagnostic_runs_the_library_setup():
     assert v["aggregates of 2 spacings"]["coarse_dofs"][0] > v["default"]["coarse_dofs"][0]
     assert v["two SOR sweeps a level"]["iterations"] < v["default"]["iterations"]
     # the smoothed prolongator keeps the rigid-body modes' coarse space: P_s has P's shape, more entries
-    P = aggregation.hierarchy(nodes, efgm.rigid_body_modes(nodes).T.copy())[0]
+    P = aggregation.hierarchy(nodes, rigid_body.rigid_body_modes(nodes).T.copy())[0]
     Ps = diag.smoothed_prolongator(P, A)
     assert Ps.shape == P.shape and Ps.nnz > 3 * P.nnz
     # (I - w D^-1 A) with w = 4 / (3 rho): its spectrum lies in [-1/3, 1), so it shrinks a random vector

@@ -3,8 +3,12 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from meshfree import efgm, mls
-from meshfree.efgm import _isotropic_lame, _sum_row_windows, material_operator, stiffness_matrix, strain_operator
+from meshfree import efgm
+from meshfree.efgm import mls
+from meshfree.efgm.assembly import _isotropic_lame, _sum_row_windows
+from meshfree.efgm import material_operator, stiffness_matrix, strain_operator
+from meshfree.efgm import assembly
+from meshfree.efgm import workers
 
 
 def gradients(dim, seed=0, n_side=7, n_points=400):
@@ -80,13 +84,13 @@ def test_piecewise_constant_lame_parameters_take_one_product_per_material(monkey
     grads, w, rng = gradients(2, seed=4)
     q = len(w)
     calls = []
-    original = efgm._material_groups
+    original = assembly._material_groups
 
     def counted(group, local):
         calls.append(np.unique(group))
         return original(group, local)
 
-    monkeypatch.setattr(efgm, "_material_groups", counted)
+    monkeypatch.setattr(assembly, "_material_groups", counted)
     materials = np.array([isotropic(2, E, nu) for E, nu in ((1.0, 0.3), (10.0, 0.25), (3.0, 0.45))])
     which = np.where(np.arange(q) < q // 2, rng.integers(0, 2, q), 2)       # material 2 only in the second half
     cc = materials[which]
@@ -95,7 +99,7 @@ def test_piecewise_constant_lame_parameters_take_one_product_per_material(monkey
     assert np.abs(K.toarray() - R).max() <= 1e-13 * np.abs(R).max()
     assert (K - K.T).nnz == 0 or np.abs((K - K.T).data).max() == 0.0
     assert len(calls) == 4 and set(np.concatenate(calls)) == {0, 1, 2}
-    many = np.array([isotropic(2, 1.0 + k, 0.3) for k in range(efgm.MAX_MATERIAL_GROUPS + 1)])
+    many = np.array([isotropic(2, 1.0 + k, 0.3) for k in range(assembly.MAX_MATERIAL_GROUPS + 1)])
     calls.clear()
     cm = many[np.arange(q) % len(many)]
     K = stiffness_matrix(grads, cm, w, block=100)
@@ -165,7 +169,7 @@ def test_stiffness_is_the_same_bit_for_bit_in_any_number_of_threads(dim):
     for cc in cases:
         out = {}
         for n in (1, 2, 3):
-            with mls.using_threads(n):
+            with workers.using_threads(n):
                 K = stiffness_matrix(grads, cc, w, block=23)
             out[n] = (K.indptr, K.indices, K.data)
         R = reference(grads, cc, w)
@@ -178,16 +182,16 @@ def test_stiffness_is_the_same_bit_for_bit_in_any_number_of_threads(dim):
 def test_default_assembly_blocks_follow_the_number_of_points_alone(monkeypatch):
     """assembly_block: q / 8 points within [MIN, MAX]; the default blocks (8 of 50 points here, the
     minimum lowered) give K equal to the reference and the same CSR arrays in 1 and 2 threads."""
-    assert efgm.assembly_block(100) == efgm.MIN_ASSEMBLY_BLOCK
-    assert efgm.assembly_block(54270) == 6784
-    assert efgm.assembly_block(10 ** 8) == efgm.MAX_ASSEMBLY_BLOCK
-    monkeypatch.setattr(efgm, "MIN_ASSEMBLY_BLOCK", 16)
+    assert assembly.assembly_block(100) == assembly.MIN_ASSEMBLY_BLOCK
+    assert assembly.assembly_block(54270) == 6784
+    assert assembly.assembly_block(10 ** 8) == assembly.MAX_ASSEMBLY_BLOCK
+    monkeypatch.setattr(assembly, "MIN_ASSEMBLY_BLOCK", 16)
     grads, w, _ = gradients(2, seed=5)
-    assert efgm.assembly_block(len(w)) == 50
+    assert assembly.assembly_block(len(w)) == 50
     c = isotropic(2)
     out = {}
     for n in (1, 2):
-        with mls.using_threads(n):
+        with workers.using_threads(n):
             out[n] = stiffness_matrix(grads, c, w)
     R = reference(grads, c, w)
     assert np.abs(out[1].toarray() - R).max() <= 1e-13 * np.abs(R).max()
@@ -202,7 +206,7 @@ def test_isotropic_combination_in_pieces_is_the_same_bit_for_bit(dim, monkeypatc
     grads, w, _ = gradients(dim, seed=5)
     c = isotropic(dim)
     whole = stiffness_matrix(grads, c, w)
-    monkeypatch.setattr(efgm, "COMBINE_BLOCKS", 7)
+    monkeypatch.setattr(assembly, "COMBINE_BLOCKS", 7)
     pieces = stiffness_matrix(grads, c, w)
     assert whole.nnz > 7 * dim * dim * 10                 # many pieces
     assert all(np.array_equal(a, b) for a, b in zip((whole.indptr, whole.indices, whole.data),

@@ -26,9 +26,9 @@ except ImportError:
     pytest.skip("gmsh is not installed", allow_module_level=True)
 
 import meshfree
-from meshfree.efgm import stiffness_at
+from meshfree.scene.materials import stiffness_at
 from meshfree.exact import bimaterial_coefficients, bimaterial_disc, error_norms
-from meshfree.materials import isotropic_3d, reduce_2d
+from meshfree.scene.materials import isotropic_3d, reduce_2d
 from studies.tradeoff import problems
 
 CONFIG = tomllib.loads((problems.REPO / "studies" / "tradeoff" / "config.toml").read_text())

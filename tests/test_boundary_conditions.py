@@ -6,6 +6,8 @@ import pytest
 from scenes import cantilever, with_constraint_method
 
 import meshfree
+from meshfree.solvers import direct
+from meshfree.solvers import linear
 
 
 @pytest.fixture(scope="module")
@@ -78,9 +80,9 @@ def test_unstable_nitsche_is_detected_below_the_mumps_size(spacing, beta, negati
     from meshfree import efgm
     scene = with_constraint_method(cantilever(spacing=spacing), "nitsche", beta=beta)
     A, _ = efgm.discretize(scene).system()
-    assert A.shape[0] < efgm.PETSC_MIN_SIZE
+    assert A.shape[0] < linear.PETSC_MIN_SIZE
     dense = int(np.count_nonzero(np.linalg.eigvalsh(A.toarray()) < 0))
-    assert efgm.superlu_inertia(A) == dense == negative
+    assert direct.superlu_inertia(A) == dense == negative
     if negative:
         with pytest.raises(meshfree.NumericalError, match="indefinite .* symmetric SuperLU"):
             meshfree.solve(scene)

@@ -13,7 +13,7 @@ from scenes import cantilever, with_constraint_method
 
 import meshfree
 from meshfree.exact import error_norms, timoshenko_cantilever
-from meshfree.geometry import Box
+from meshfree.scene.geometry import Box
 
 ENERGY_RATE = 1.45
 SPACINGS = [2.0, 1.0, 0.5]

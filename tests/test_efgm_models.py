@@ -6,6 +6,9 @@ import pytest
 
 import meshfree
 from meshfree.exact import error_norms, lame_cylinder, lame_sphere
+from meshfree.solvers import checks
+from meshfree.solvers import iterative
+from meshfree.solvers import linear
 
 
 def plate(dynamics=None, **disc):
@@ -138,7 +141,7 @@ def test_amg_cg_solver_matches_direct_and_rigid_modes_are_null():
     from pathlib import Path
     sys.path.insert(0, str(Path(__file__).parent))
     from scenes import cantilever
-    from meshfree.efgm import rigid_body_modes
+    from meshfree.solvers.rigid_body import rigid_body_modes
     direct = meshfree.solve(cantilever(spacing=1.0).with_overrides(solver__method="direct"))
     cg = meshfree.solve(cantilever(spacing=1.0).with_overrides(solver__method="cg"))
     assert np.linalg.norm(cg.U - direct.U) < 1e-8 * np.linalg.norm(direct.U)
@@ -152,7 +155,7 @@ def test_petsc_matrix_shares_sorted_arrays_and_multiplies_like_scipy():
     product equals scipy's to rounding for an unsorted input, and a change to the shared values shows."""
     pytest.importorskip("petsc4py")
     from petsc4py import PETSc
-    from meshfree.efgm import petsc_aij
+    from meshfree.solvers.petsc import petsc_aij
     rng = np.random.default_rng(2)
     import scipy.sparse as sp
     A = (sp.random(80, 80, 0.1, format="csr", random_state=3) + sp.eye(80, format="csr")).tocsr()
@@ -179,7 +182,9 @@ def test_amg_cg_path_itself_converges(dim):
     behind it: call the CG path itself (SSOR-smoothed levels, whose zero coarse diagonals need the shift)
     and compare with the direct solve."""
     pytest.importorskip("petsc4py")
-    from meshfree.efgm import _amg_cg_solve, discretize, solve_linear
+    from meshfree.solvers.iterative import amg_cg_solve
+    from meshfree.efgm import discretize
+    from meshfree.solvers.linear import solve_linear
     if dim == 2:
         import sys
         from pathlib import Path
@@ -195,7 +200,7 @@ def test_amg_cg_path_itself_converges(dim):
             "discretization": {"spacing": 0.34, "efgm": {"quadrature": {"scheme": "conforming", "order": 2}}}})
     model = discretize(scene)
     A, b = model.system()
-    x = _amg_cg_solve(A, b, model.nodes, 1e-10)
+    x = amg_cg_solve(A, b, model.nodes, 1e-10)
     assert x is not None                                  # converged, no fallback
     ref, _ = solve_linear(A, b, method="direct")
     assert np.linalg.norm(x - ref) < 1e-7 * np.linalg.norm(ref)
@@ -209,7 +214,7 @@ def test_solver_record_names_what_ran_and_the_fallback():
     from pathlib import Path
     sys.path.insert(0, str(Path(__file__).parent))
     from scenes import cantilever
-    from meshfree.efgm import solve_linear
+    from meshfree.solvers.linear import solve_linear
     cg = meshfree.solve(cantilever(spacing=1.0).with_overrides(solver__method="cg")).stats["solver"]
     assert cg["requested"] == "cg" and cg["solver"] == "cg_gamg" and not cg["fallback"]
     assert 5 <= cg["iterations"] <= 40 and cg["relative_residual"] < 1e-8
@@ -234,7 +239,8 @@ def test_system_in_place_equals_the_copy_and_restores_k_bit_for_bit():
     import scipy.sparse as sp
     sys.path.insert(0, str(Path(__file__).parent))
     from scenes import cantilever
-    from meshfree.efgm import _pattern_positions, discretize
+    from meshfree.efgm.assembly import _pattern_positions
+    from meshfree.efgm import discretize
     model = discretize(cantilever(spacing=1.0))
     ref_A, ref_b = model.system()
     K0 = model.K.copy()
@@ -293,7 +299,7 @@ def test_plain_aggregation_only_for_wide_3d_rows():
     """GAMG's 3D options (plain aggregation) apply to 3D matrices of WIDE_ROWS_3D nonzeros per row or
     more (EFGM), not to the P1 reference's narrow 3D rows nor to 2D."""
     import scipy.sparse as sp
-    from meshfree.efgm import AMG_OPTIONS_3D, WIDE_ROWS_3D, amg_options
+    from meshfree.solvers.iterative import AMG_OPTIONS_3D, WIDE_ROWS_3D, amg_options
     n = 600
     narrow = sp.random(n, n, density=60 / n, random_state=0, format="csr") + sp.identity(n)
     wide = sp.random(n, n, density=(WIDE_ROWS_3D + 20) / n, random_state=0, format="csr") + sp.identity(n)
@@ -336,11 +342,11 @@ def test_block_copies_multiply_like_the_csr_matrix():
     assert 0.1 < is_weak.mean() < 0.5
     strong.data[is_weak] = 0.0
     x = rng.standard_normal(nb * bs)
-    old = efgm.BLOCK_COPY_BLOCKS
+    old = iterative.BLOCK_COPY_BLOCKS
     try:
         for drop, pieces, baij_like in ((1e-5, 7, strong), (0.0, 1 << 16, S)):
-            efgm.BLOCK_COPY_BLOCKS = pieces
-            Mb, Ms = efgm.petsc_block_copies(S, bs, drop=drop)
+            iterative.BLOCK_COPY_BLOCKS = pieces
+            Mb, Ms = iterative.petsc_block_copies(S, bs, drop=drop)
             try:
                 assert Mb.getType() == "seqbaij" and Ms.getType() == "seqsbaij"
                 for M, ref in ((Mb, baij_like @ x), (Ms, S @ x)):
@@ -354,7 +360,7 @@ def test_block_copies_multiply_like_the_csr_matrix():
                 Mb.destroy()
                 Ms.destroy()
     finally:
-        efgm.BLOCK_COPY_BLOCKS = old
+        iterative.BLOCK_COPY_BLOCKS = old
 
 
 def test_wide_3d_cg_runs_on_block_copies_with_the_same_iterations():
@@ -364,7 +370,7 @@ def test_wide_3d_cg_runs_on_block_copies_with_the_same_iterations():
     pytest.importorskip("petsc4py")
     from pathlib import Path
     from petsc4py import PETSc
-    from meshfree.efgm import (_petsc_solve, amg_options, cg_configure, discretize, petsc_aij, solve_linear,
+    from meshfree.efgm import (petsc_solve, amg_options, cg_configure, discretize, petsc_aij, solve_linear,
                                wide_3d)
     path = Path(__file__).parents[1] / "examples" / "cantilever_3d.toml"
     model = discretize(meshfree.Scene.from_toml(path).with_overrides(spacing=0.25))
@@ -374,7 +380,7 @@ def test_wide_3d_cg_runs_on_block_copies_with_the_same_iterations():
     runs = {}
     for name, blocks in (("aij", None), ("blocks", A)):
         report = {}
-        x = _petsc_solve(A, b, cg_configure(model.nodes, 1e-10, amg_options(A, 3), blocks=blocks),
+        x = petsc_solve(A, b, cg_configure(model.nodes, 1e-10, amg_options(A, 3), blocks=blocks),
                          accept=lambda reason: reason > 0, report=report)
         assert x is not None
         runs[name] = (x, report["iterations"])
@@ -420,20 +426,20 @@ def test_3d_cg_gives_up_early_on_a_stiff_penalty_not_on_the_default(monkeypatch)
     cases = {"stiff": (stiff.nodes, A_s.tocsr(), b_s), "block": (block.nodes, A_b.tocsr(), b_b)}
     its = {}
     for name, (nodes, A, b) in cases.items():
-        for rule in (None, efgm.CG_GIVE_UP_ITERATIONS):
+        for rule in (None, iterative.CG_GIVE_UP_ITERATIONS):
             report = {}
-            x = efgm._amg_cg_solve(A, b, nodes, 1e-10, report=report, give_up=rule)
+            x = iterative.amg_cg_solve(A, b, nodes, 1e-10, report=report, give_up=rule)
             its[name, rule] = (x is not None, report["iterations"])
     full = its["stiff", None]
     assert full[0] and 100 <= full[1] <= 180, its
-    assert its["stiff", efgm.CG_GIVE_UP_ITERATIONS] == (False, its["stiff", efgm.CG_GIVE_UP_ITERATIONS][1])
-    assert efgm.CG_GIVE_UP_START <= its["stiff", efgm.CG_GIVE_UP_ITERATIONS][1] <= 30, its
-    assert its["block", None][0] and its["block", efgm.CG_GIVE_UP_ITERATIONS] == its["block", None], its
-    monkeypatch.setattr(efgm, "AMG_TRY_NNZ_3D", 0)
+    assert its["stiff", iterative.CG_GIVE_UP_ITERATIONS] == (False, its["stiff", iterative.CG_GIVE_UP_ITERATIONS][1])
+    assert iterative.CG_GIVE_UP_START <= its["stiff", iterative.CG_GIVE_UP_ITERATIONS][1] <= 30, its
+    assert its["block", None][0] and its["block", iterative.CG_GIVE_UP_ITERATIONS] == its["block", None], its
+    monkeypatch.setattr(linear, "AMG_TRY_NNZ_3D", 0)
     for name, (nodes, A, b) in cases.items():
         info = {}
-        x, _ = efgm.solve_linear(A, b, nodes=nodes, info=info)
-        ref, _ = efgm.solve_linear(A, b, method="direct")
+        x, _ = linear.solve_linear(A, b, nodes=nodes, info=info)
+        ref, _ = linear.solve_linear(A, b, method="direct")
         assert info["requested"] == "cg" and np.linalg.norm(x - ref) < 1e-7 * np.linalg.norm(ref)
         expect = ("mumps", True) if name == "stiff" else ("cg_aggregation", False)
         assert (info["solver"], info["fallback"]) == expect, (name, info)
@@ -462,15 +468,15 @@ def test_stall_rule_stops_flat_residuals_not_slow_ones():
     pytest.importorskip("petsc4py")
     from petsc4py import PETSc
     from meshfree import efgm
-    R, W = PETSc.KSP.ConvergedReason, efgm.CG_STALL_WINDOW
+    R, W = PETSc.KSP.ConvergedReason, iterative.CG_STALL_WINDOW
     k = np.arange(100 * W)
     slow_stall = 1.8 ** (-k / W)
     slow_ok = 2.5 ** (-k / W) * np.where(k % 7 == 3, 3.0, 1.0)
-    assert _stop(efgm.give_up_test(1e-10), slow_stall) == (W, R.DIVERGED_MAX_IT)
-    at, reason = _stop(efgm.give_up_test(1e-10), slow_ok)
+    assert _stop(iterative.give_up_test(1e-10), slow_stall) == (W, R.DIVERGED_MAX_IT)
+    at, reason = _stop(iterative.give_up_test(1e-10), slow_ok)
     assert reason == R.CONVERGED_RTOL and abs(at - W * 10 / np.log10(2.5)) < 2, at
-    assert _stop(efgm.give_up_test(1e-10), np.ones(3 * W)) == (W, R.DIVERGED_MAX_IT)
-    assert _stop(efgm.give_up_test(1e-10, stall_window=0), np.ones(3 * W))[0] is None
+    assert _stop(iterative.give_up_test(1e-10), np.ones(3 * W)) == (W, R.DIVERGED_MAX_IT)
+    assert _stop(iterative.give_up_test(1e-10, stall_window=0), np.ones(3 * W))[0] is None
 
 
 def test_stalled_cg_stops_early_and_the_direct_solve_names_the_quadrature():
@@ -490,8 +496,8 @@ def test_stalled_cg_stops_early_and_the_direct_solve_names_the_quadrature():
     m = efgm.discretize(base.with_overrides(quadrature_order=1))
     A, b = m.system()
     report = {}
-    assert efgm._amg_cg_solve(A.tocsr(), b, m.nodes, 1e-10, report=report) is None
-    assert efgm.CG_STALL_WINDOW < report["iterations"] <= efgm.CG_STALL_WINDOW + 50, report
+    assert iterative.amg_cg_solve(A.tocsr(), b, m.nodes, 1e-10, report=report) is None
+    assert iterative.CG_STALL_WINDOW < report["iterations"] <= iterative.CG_STALL_WINDOW + 50, report
     with pytest.raises(NumericalError, match=r"zero-energy mode .*quadrature\.order"):
         efgm.solve(base.with_overrides(quadrature_order=1, solver__method="cg"))
     unchecked = efgm.solve(base.with_overrides(quadrature_order=1, solver__method="cg", solver__zero_energy_ratio=0))
@@ -502,9 +508,9 @@ def test_stalled_cg_stops_early_and_the_direct_solve_names_the_quadrature():
     m = efgm.discretize(meshfree.Scene(raw, source=base.source))
     A, b = m.system()
     report = {}
-    x = efgm._amg_cg_solve(A.tocsr(), b, m.nodes, 1e-10, report=report)
-    assert x is not None and report["iterations"] > 3 * efgm.CG_STALL_WINDOW, report
-    ref, _ = efgm.solve_linear(A, b, method="direct")
+    x = iterative.amg_cg_solve(A.tocsr(), b, m.nodes, 1e-10, report=report)
+    assert x is not None and report["iterations"] > 3 * iterative.CG_STALL_WINDOW, report
+    ref, _ = linear.solve_linear(A, b, method="direct")
     assert np.linalg.norm(x - ref) < 1e-6 * np.linalg.norm(ref)
 
 
@@ -535,10 +541,10 @@ def test_under_integrated_stiffness_is_detected_not_solved():
         m = efgm.discretize(base.with_overrides(spacing=0.25, quadrature_order=order))
         A, b = m.system()
         soft = {}
-        efgm.solve_linear(A, b, method="direct", soft_mode=soft)
+        linear.solve_linear(A, b, method="direct", soft_mode=soft)
         v = soft["vector"]
-        ratios[order] = efgm.zero_energy_ratio(v @ (m.K @ v), m.K, v, 3)
-    assert ratios[1] < 0.2 * efgm.ZERO_ENERGY_RATIO and ratios[2] > 1e6 * efgm.ZERO_ENERGY_RATIO, ratios
+        ratios[order] = checks.zero_energy_ratio(v @ (m.K @ v), m.K, v, 3)
+    assert ratios[1] < 0.2 * checks.ZERO_ENERGY_RATIO and ratios[2] > 1e6 * checks.ZERO_ENERGY_RATIO, ratios
 
 
 def test_zero_energy_ratio_is_mesh_independent_and_small_systems_are_checked_by_superlu(monkeypatch):
@@ -559,7 +565,7 @@ def test_zero_energy_ratio_is_mesh_independent_and_small_systems_are_checked_by_
     by = {m: efgm.solve(with_constraint_method(cantilever(spacing=1.0), m)).stats["zero_energy_ratio"]
           for m in ("penalty", "lagrange", "nitsche")}
     assert max(by.values()) < 1.01 * min(by.values()), by
-    monkeypatch.setattr(efgm, "PETSC_MIN_SIZE", 10 ** 9)
+    monkeypatch.setattr(linear, "PETSC_MIN_SIZE", 10 ** 9)
     r = efgm.solve(cantilever(spacing=0.5))
     assert r.stats["solver"]["solver"] == "superlu"
     assert abs(r.stats["zero_energy_ratio"] - ratios[-1]) < 1e-6 * ratios[-1]
@@ -603,4 +609,4 @@ def test_clustered_nodes_inside_a_quadrature_cell_are_caught(grading, fails):
         with pytest.raises(NumericalError, match="zero-energy mode"):
             efgm.solve(scene)
     else:
-        assert efgm.solve(scene).stats["zero_energy_ratio"] > 1e4 * efgm.ZERO_ENERGY_RATIO
+        assert efgm.solve(scene).stats["zero_energy_ratio"] > 1e4 * checks.ZERO_ENERGY_RATIO

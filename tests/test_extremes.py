@@ -6,6 +6,7 @@ import pandas as pd
 import pytest
 
 from studies.output import REPO
+from meshfree.solvers import iterative
 
 OUT = REPO / "results" / "_quick" / "extremes"
 SWEEPS = ("penalty", "poisson", "cg", "dilation", "min_neighbours", "quadrature", "irregularity", "scale_offset", "snake_tau",
@@ -113,7 +114,7 @@ def test_cg_sweep_converges_or_falls_back_to_the_direct_solution(tables):
         assert easy.cg_difference < 1e-8
         assert hard.solver == "mumps" and hard.fallback in (True, "True") and hard.cg_difference < 1e-12
     stalled = t.loc[("efgm", 0.499999)]
-    assert efgm.CG_STALL_WINDOW < stalled.cg_iterations < 2000, stalled.cg_iterations
+    assert iterative.CG_STALL_WINDOW < stalled.cg_iterations < 2000, stalled.cg_iterations
     assert t.loc[("fem_p1", 0.499999)].cg_iterations <= 2000
 
 

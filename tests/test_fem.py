@@ -20,8 +20,8 @@ import fem_reference
 import meshfree
 from meshfree.errors import SceneError
 from meshfree.exact import error_norms, timoshenko_cantilever
-from meshfree.expressions import VectorField
-from meshfree.geometry import Annulus, Box
+from meshfree.scene.expressions import VectorField
+from meshfree.scene.geometry import Annulus, Box
 from meshfree.results import PHASES
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

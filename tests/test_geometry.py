@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
-from meshfree.geometry import Annulus, Box, SphericalShell
-from meshfree.quadrature import background_cells, simplex_rule
+from meshfree.scene.geometry import Annulus, Box, SphericalShell
+from meshfree.efgm.quadrature import background_cells
+from meshfree.scene.quadrature import simplex_rule
 
 
 @pytest.mark.parametrize("geo,boundaries", [

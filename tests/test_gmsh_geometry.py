@@ -1,4 +1,4 @@
-"""Tests of the gmsh geometry kind (meshfree.gmsh_geometry.GmshGeometry) and of EFGM on it.
+"""Tests of the gmsh geometry kind (meshfree.scene.gmsh_files.GmshGeometry) and of EFGM on it.
 
 Without the gmsh module the tests are skipped, except in CI (CI=true), where it is an error.
 """
@@ -18,8 +18,8 @@ except ImportError:
 
 import meshfree
 from meshfree.errors import SceneError
-from meshfree.expressions import VectorField
-from meshfree.gmsh_geometry import GmshGeometry, gmsh_session
+from meshfree.scene.expressions import VectorField
+from meshfree.scene.gmsh_files import GmshGeometry, gmsh_session
 
 RECT_GEO = """// 2 x 1 rectangle with named boundaries and one named surface
 h = 0.25;

@@ -1,4 +1,4 @@
-"""Tests for meshfree.gvf (gradient vector flow, snake) and meshfree.images.
+"""Tests for meshfree.imaging.gvf (gradient vector flow, snake) and meshfree.imaging.images.
 
 Conventions: images (rows, cols); points (n, 2) as (x, y) = (column, row).
 """
@@ -6,8 +6,8 @@ Conventions: images (rows, cols); points (n, 2) as (x, y) = (column, row).
 import numpy as np
 import pytest
 
-from meshfree import gvf as G
-from meshfree import images as I
+from meshfree.imaging import gvf as G
+from meshfree.imaging import images as I
 
 
 def _plain_gradient(f):

@@ -15,7 +15,7 @@ import pytest
 
 import meshfree
 from meshfree.errors import ExpressionError, SceneError
-from meshfree.expressions import Expression
+from meshfree.scene.expressions import Expression
 
 ROOT = Path(__file__).resolve().parent.parent
 CANTILEVER = ROOT / "examples" / "cantilever.toml"

@@ -1,6 +1,6 @@
 """Material interfaces in EFGM: visibility (each side sees its own nodes) plus a symmetric Nitsche
 coupling of the two sides on the mesh facets between regions (``discretization.efgm.interface =
-"nitsche"``, :func:`meshfree.efgm.interface_terms`).
+"nitsche"``, :func:`meshfree.efgm.interfaces.interface_terms`).
 
 - the interface quadrature of a gmsh mesh: its measure and normals, in 2D and 3D;
 - an interface patch test: a piecewise-linear field with a kink at a straight interface (uniaxial stress
@@ -26,10 +26,10 @@ except ImportError:
     pytest.skip("gmsh is not installed", allow_module_level=True)
 
 import meshfree
-from meshfree.efgm import interface_quadrature
+from meshfree.efgm.interfaces import interface_quadrature
 from meshfree.errors import SceneError
-from meshfree.gmsh_geometry import GmshGeometry
-from meshfree.materials import isotropic_3d
+from meshfree.scene.gmsh_files import GmshGeometry
+from meshfree.scene.materials import isotropic_3d
 
 SLABS_GEO = """SetFactory("OpenCASCADE");
 Box(1) = {0, 0, 0, 0.5, 1, 0.5};
@@ -223,10 +223,10 @@ def test_box_region_interface_patch_test(dim, h, bound):
 def test_box_region_interface_needs_the_cut_cells(monkeypatch):
     """At h = 0.25 the paper's background cells straddle x = 1: with the interface rule but uncut cells
     the patch error is 3.5e-2 (measured), against 2.6e-4 with the cells cut at the plane."""
-    from meshfree import efgm
-    from meshfree.quadrature import background_cells
+    from meshfree.efgm import backend
+    from meshfree.efgm.quadrature import background_cells
     cut = patch_error(plate_scene(2, 0.25))
-    monkeypatch.setattr(efgm, "domain_quadrature",
+    monkeypatch.setattr(backend, "domain_quadrature",
                         lambda scene, nodes: background_cells(scene.domain, nodes, "paper", "paper"))
     uncut = patch_error(plate_scene(2, 0.25))
     assert cut < 1e-3 and uncut > 30 * cut, (cut, uncut)

@@ -1,11 +1,11 @@
-"""Tests of meshfree.kalman against independent references (closed-form Riccati, a textbook
+"""Tests of meshfree.tracking.kalman against independent references (closed-form Riccati, a textbook
 plain-form filter written here, and the joint-Gaussian batch solution)."""
 
 import numpy as np
 import pytest
 from scipy.stats import multivariate_normal
 
-from meshfree.kalman import KalmanError, filter_and_smooth, kalman_filter, rts_smoother
+from meshfree.tracking.kalman import KalmanError, filter_and_smooth, kalman_filter, rts_smoother
 
 
 def random_spd(rng, n, shift=0.1):
@@ -287,9 +287,9 @@ def test_smoother_with_singular_prediction_covariance():
 
 
 def test_filter_on_stiff_discretised_mechanics():
-    """End-to-end with meshfree.statespace at alpha/E = 1e8: Q_d passes the PSD checks and the
+    """End-to-end with meshfree.tracking.statespace at alpha/E = 1e8: Q_d passes the PSD checks and the
     smoother never increases the filtered variances."""
-    from meshfree.statespace import discretize
+    from meshfree.tracking.statespace import discretize
 
     rng = np.random.default_rng(9)
     n = 5

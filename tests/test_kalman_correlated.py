@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from meshfree.kalman import KalmanError, filter_and_smooth, kalman_filter, rts_smoother
+from meshfree.tracking.kalman import KalmanError, filter_and_smooth, kalman_filter, rts_smoother
 
 
 def random_model(rng, n=3, m=2, T=5, rho=0.8):

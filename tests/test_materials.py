@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from meshfree import materials as mt
+from meshfree.scene import materials as mt
 
 
 @pytest.fixture

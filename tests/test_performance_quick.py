@@ -9,16 +9,17 @@ import numpy as np
 import pandas as pd
 
 import meshfree
+from meshfree.efgm import workers
 
 from studies.output import REPO
 
 
 def test_benchmark_quick_runs_and_fast_path_matches_loop():
     from studies import performance
-    from meshfree import mls
-    before = (mls._threads, mls.os.environ.get(mls.THREADS_ENV))
+    from meshfree.efgm import mls
+    before = (workers._threads, mls.os.environ.get(workers.THREADS_ENV))
     assert performance.main(["--quick"]) == 0
-    assert (mls._threads, mls.os.environ.get(mls.THREADS_ENV)) == before      # the one-thread run is undone
+    assert (workers._threads, mls.os.environ.get(workers.THREADS_ENV)) == before      # the one-thread run is undone
     out = REPO / "results" / "_quick" / "performance"
     summary = json.loads((out / "summary.json").read_text())
     for name, s in summary["shape"].items():

@@ -82,7 +82,7 @@ def test_one_material_keeps_the_uncut_cells():
     one["materials"] = [raw["materials"][1]]
     scene = meshfree.Scene.from_dict(one)
     q, w = domain_quadrature(scene, scene.node_positions())
-    from meshfree.quadrature import background_cells
+    from meshfree.efgm.quadrature import background_cells
     q0, w0 = background_cells(scene.domain, scene.node_positions(), "paper", "paper")
     np.testing.assert_array_equal(q, q0)
     assert w.sum() == pytest.approx(2.0, rel=1e-12)

@@ -1,6 +1,6 @@
 """Rigid-body modes left free by the constraints are detected and named, on both backends.
 
-The check (meshfree.rigid_body) compares each rigid-body mode's energy in the constrained system matrix
+The check (meshfree.solvers.rigid_body) compares each rigid-body mode's energy in the constrained system matrix
 with its diagonal energy. Measured on the cantilever (spacing 2 and 4, linear and quadratic FEM): a fixed
 mode's ratio is 5e-4 to 4e-2 (it scales with the constrained boundary's share of the dofs), a free mode's
 0 to 1e-16. The tests below assert both ranges with a margin on each side of the threshold (1e-8).
@@ -14,7 +14,7 @@ from scenes import cantilever, optional_fem
 
 import meshfree
 from meshfree.errors import NumericalError
-from meshfree.rigid_body import FREE_MODE_RATIO, describe_mode, free_rigid_modes, rigid_body_modes
+from meshfree.solvers.rigid_body import FREE_MODE_RATIO, describe_mode, free_rigid_modes, rigid_body_modes
 
 fem_reference = optional_fem()
 

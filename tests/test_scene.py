@@ -14,7 +14,7 @@ import pytest
 from scenes import ROOT
 
 import meshfree
-from meshfree.expressions import Expression
+from meshfree.scene.expressions import Expression
 
 BASE = {
     "name": "plate", "dim": 2, "plane": "strain",

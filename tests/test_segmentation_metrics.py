@@ -1,10 +1,10 @@
-"""meshfree.segmentation_metrics on analytic cases: symmetric boundary distance, Hausdorff distance and Dice
+"""meshfree.imaging.metrics on analytic cases: symmetric boundary distance, Hausdorff distance and Dice
 of 2D contours, and the same distances between 3D triangle surfaces."""
 
 import numpy as np
 import pytest
 
-from meshfree import segmentation_metrics as sm
+from meshfree.imaging import metrics as sm
 
 
 def circle(radius, n, phase=0.0, centre=(0.0, 0.0)):

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 import meshfree
-from meshfree.mls import shape_functions
+from meshfree.efgm.mls import shape_functions
+from meshfree.efgm import workers
 
 
 def scattered(dim, n, seed=0):
@@ -105,7 +106,7 @@ def test_collinear_neighbours_are_detected():
 def test_adaptive_shape_functions_equal_radii_then_evaluation(dilation):
     """The fused first check returns the same supports as adaptive_radii and, when no support had to
     grow, exactly the shape functions evaluated afterwards with them; after growth it returns none."""
-    from meshfree.mls import adaptive_radii, adaptive_shape_functions
+    from meshfree.efgm.mls import adaptive_radii, adaptive_shape_functions
     nodes, points, h = scattered(2, 400, seed=3)
     extra = np.random.default_rng(4).random((50, 2))                # sample points checked, not evaluated
     sample = np.concatenate([points, extra])
@@ -126,7 +127,7 @@ def test_blockwise_csr_equals_one_block_whatever_the_capacity_estimate(monkeypat
     row. Points sorted from the sparse corner (few neighbours) to the dense centre make that estimate
     too small, so the buffers must grow; the pattern is the same as with large blocks, bit for bit, and
     the values to rounding (other blocks pad the moment sums to other widths)."""
-    from meshfree import mls
+    from meshfree.efgm import mls
     rng = np.random.default_rng(7)
     nodes = np.concatenate([rng.random((600, 2)), 0.4 + 0.2 * rng.random((600, 2))])   # dense centre
     points = rng.random((3000, 2))
@@ -153,7 +154,7 @@ def test_blockwise_csr_equals_one_block_whatever_the_capacity_estimate(monkeypat
 def test_gradients_without_values_equal_the_full_evaluation():
     """values=False (static stiffness: only gradients) gives the same gradients bit for bit, and no
     values; the adaptive first check does the same."""
-    from meshfree.mls import adaptive_shape_functions
+    from meshfree.efgm.mls import adaptive_shape_functions
     nodes, points, h = scattered(2, 400, seed=5)
     Phi, grads = shape_functions(nodes, points, 2.0 * h)
     none, only = shape_functions(nodes, points, 2.0 * h, values=False)
@@ -172,7 +173,7 @@ def test_gradients_without_values_equal_the_full_evaluation():
 def test_neighbour_lists_equal_a_brute_force_search(dim, support):
     """find_neighbours (cell grid, ball-chord cut, one flat sort) against every node-point distance:
     same nodes per point, ascending, padding last and 0; with variable radii and visibility bits."""
-    from meshfree.mls import find_neighbours
+    from meshfree.efgm.mls import find_neighbours
     rng = np.random.default_rng(3 + dim)
     n = 1500 if dim == 2 else 3000
     nodes = rng.random((n, dim))
@@ -200,14 +201,14 @@ def test_threads_give_the_same_csr_bit_for_bit_and_the_same_failures(monkeypatch
     """The blocks' evaluation runs in worker threads (mls.threads()); the blocks are cut the same way
     for any number of threads, so every entry, the pattern and the first failing point named are the
     same as in one thread."""
-    from meshfree import mls
+    from meshfree.efgm import mls
     monkeypatch.setattr(mls, "FIRST_BLOCK", 64)
     monkeypatch.setattr(mls, "BLOCK_ENTRIES", 4000)              # later blocks of ~256 points
     nodes, points, h = scattered(2, 900, seed=11)
     points = 0.1 + 0.8 * np.random.default_rng(12).random((5000, 2))
     runs = {}
     for n in (1, 2, 3):
-        with mls.using_threads(n):
+        with workers.using_threads(n):
             assert mls.threads() == n
             runs[n] = shape_functions(nodes, points, 2.5 * h)
     for n in (2, 3):
@@ -216,7 +217,7 @@ def test_threads_give_the_same_csr_bit_for_bit_and_the_same_failures(monkeypatch
             assert np.array_equal(a.data, b.data)
     messages = {}
     for n in (1, 3):                       # too small a support: many points fail, in several blocks
-        with mls.using_threads(n), pytest.raises(meshfree.SingularMomentError) as err:
+        with workers.using_threads(n), pytest.raises(meshfree.SingularMomentError) as err:
             shape_functions(nodes, points, 0.8 * h)
         messages[n] = str(err.value)
     assert messages[1] == messages[3] and "such points" in messages[1]
@@ -224,7 +225,7 @@ def test_threads_give_the_same_csr_bit_for_bit_and_the_same_failures(monkeypatch
 
 def test_in_order_yields_in_job_order_draws_jobs_lazily_and_raises_a_jobs_error_at_its_turn():
     import time
-    from meshfree import mls
+    from meshfree.efgm import mls
     drawn = []
 
     def work(i):
@@ -249,34 +250,34 @@ def test_in_order_yields_in_job_order_draws_jobs_lazily_and_raises_a_jobs_error_
 
 
 def test_thread_setting_is_checked_and_named(monkeypatch):
-    from meshfree import mls
-    monkeypatch.setattr(mls, "_threads", None)
-    monkeypatch.setenv(mls.THREADS_ENV, "3")
+    from meshfree.efgm import mls
+    monkeypatch.setattr(workers, "_threads", None)
+    monkeypatch.setenv(workers.THREADS_ENV, "3")
     assert mls.threads() == 3
-    monkeypatch.setenv(mls.THREADS_ENV, "two")
+    monkeypatch.setenv(workers.THREADS_ENV, "two")
     with pytest.raises(meshfree.SceneError, match=r"environment: \[MESHFREE_THREADS\] .*'two'"):
         mls.threads()
-    monkeypatch.setenv(mls.THREADS_ENV, "0")
+    monkeypatch.setenv(workers.THREADS_ENV, "0")
     with pytest.raises(meshfree.SceneError, match="MESHFREE_THREADS"):
         mls.threads()
-    monkeypatch.delenv(mls.THREADS_ENV)
-    assert 1 <= mls.threads() <= mls.MAX_DEFAULT_THREADS
+    monkeypatch.delenv(workers.THREADS_ENV)
+    assert 1 <= mls.threads() <= workers.MAX_DEFAULT_THREADS
     for bad in (0, 1.5, -2):
         with pytest.raises(ValueError, match="set_threads"):
-            mls.set_threads(bad)
-    with mls.using_threads(2):
+            workers.set_threads(bad)
+    with workers.using_threads(2):
         assert mls.threads() == 2
-    assert mls._threads is None
+    assert workers._threads is None
 
 
 def test_threads_work_in_a_forked_child_of_a_process_that_used_them():
     """A forked worker (studies/tradeoff's process pool) inherits the thread pool but not its threads;
     it must make its own rather than wait forever on work queued to dead threads."""
     import multiprocessing
-    from meshfree import mls
+    from meshfree.efgm import mls
     nodes, _, h = scattered(2, 900, seed=11)
     points = 0.1 + 0.8 * np.random.default_rng(12).random((6000, 2))
-    with mls.using_threads(2):
+    with workers.using_threads(2):
         ref = shape_functions(nodes, points, 2.5 * h)[0]
         with multiprocessing.get_context("fork").Pool(1) as pool:
             result = pool.apply_async(_child_shape_sum, (nodes, points, 2.5 * h))
@@ -285,6 +286,6 @@ def test_threads_work_in_a_forked_child_of_a_process_that_used_them():
 
 
 def _child_shape_sum(nodes, points, radius):
-    from meshfree import mls
-    with mls.using_threads(2):
+    from meshfree.efgm import mls
+    with workers.using_threads(2):
         return float(shape_functions(nodes, points, radius)[0].sum())

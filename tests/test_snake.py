@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import meshfree
-from meshfree import gvf, images, snake
+from meshfree.imaging import gvf, images, snake
 
 
 def test_polygon_checks():

@@ -1,4 +1,4 @@
-"""Tests of meshfree.statespace (paper Eq. 21-25), with independent references.
+"""Tests of meshfree.tracking.statespace (paper Eq. 21-25), with independent references.
 
 References used
 ---------------
@@ -24,8 +24,8 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 from scipy.integrate import solve_ivp
 
-from meshfree import statespace
-from meshfree.statespace import DiscreteSystem, StateSpaceError, discretize, simulate
+from meshfree.tracking import statespace
+from meshfree.tracking.statespace import DiscreteSystem, StateSpaceError, discretize, simulate
 
 E_SCALE = 1.0  # stiffness scale "E" of the physical part of Kt
 DT = 0.05

@@ -283,7 +283,7 @@ def system_condition(model, max_dofs):
 
 def moment_condition_max(model):
     """Largest condition number of the scaled MLS moment matrix over the EFGM domain quadrature points."""
-    from meshfree import mls
+    from meshfree.efgm import mls
     e = model.scene.discretization["efgm"]
     cond, _ = mls.moment_condition(model.nodes, model.quadrature[0], model.radius, basis=e["basis"],
                                    weight=e["weight"], support=e["support"])
@@ -604,7 +604,7 @@ def run_scale_offset(cfg, case):
 
 
 def run_snake_tau(cfg, case):
-    from meshfree import gvf, snake
+    from meshfree.imaging import gvf, snake
     from studies.snake import study as snake_study
     scfg = tomllib.loads(SNAKE_CONFIG.read_text())
     scfg["snake"]["tau"] = case["tau"]
@@ -1206,10 +1206,10 @@ def write_readme(out, tables, ranges, cfg, quick):
         "solution could not be evaluated at the error quadrature points —, evolve, filter), `failure_kind` (the "
         "exception class, or `divergence` for a snake) and `reason` (the message). Detection: `SingularMomentError` "
         "is raised by the MLS moment-matrix check (fewer neighbours than basis functions or cond > limit); "
-        "`NumericalError` by `meshfree.efgm.solve_linear` (singular LU factor, NaN/inf, relative residual > 1e-6) and "
+        "`NumericalError` by `meshfree.solvers.linear.solve_linear` (singular LU factor, NaN/inf, relative residual > 1e-6) and "
         "by the under-integration checks of `meshfree.efgm` (fewer quadrature point-strains than DOFs; a softest mode "
         "of (near) zero strain energy, `solver.zero_energy_ratio`); "
-        "`divergence` is `meshfree.snake.SnakeRun.failure` (NaN or a boundary leaving the image).",
+        "`divergence` is `meshfree.imaging.snake.SnakeRun.failure` (NaN or a boundary leaving the image).",
         "- Numeric columns are always finite. **-1 means not applicable / not available** (e.g. the metrics of a failed "
         "run, `alpha_factor` of a non-penalty method, the moment-matrix condition of FEM); every such column is >= 0 "
         "when measured. Text columns are empty when not applicable.",
@@ -1220,7 +1220,7 @@ def write_readme(out, tables, ranges, cfg, quick):
         "free-free block of K (strong Dirichlet, leaving out the unit rows of eliminated dofs); capped at 1e300 "
         f"when singular to working precision; -1 above {cfg['cantilever']['cond_max_dofs']} unknowns. "
         "`moment_cond_max` is the largest condition number of the scaled MLS moment matrix over the EFGM domain "
-        "quadrature points (`meshfree.mls.moment_condition`).",
+        "quadrature points (`meshfree.efgm.mls.moment_condition`).",
         "- `deviation_l2`, `deviation_energy`: the L2 and energy norms of the difference between the run's solution "
         "and its sweep's reference solution — the same discretisation at the same spacing, at the reference setting "
         "(penalty: the exact constraint, EFGM Lagrange and FEM strong Dirichlet; dilation, neighbour minimum, "

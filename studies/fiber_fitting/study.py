@@ -30,7 +30,7 @@ from tqdm import tqdm
 
 import meshfree
 from meshfree import fibers
-from meshfree.expressions import Expression
+from meshfree.scene.expressions import Expression
 from meshfree.provenance import provenance
 from studies import config as configuration
 from studies import verdicts

@@ -15,7 +15,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 import meshfree
-from meshfree import statespace
+from meshfree.tracking import statespace
 
 EDGES = ("left", "right")
 
@@ -333,7 +333,7 @@ class FilterModel:
 
     def log_likelihood(self, y, cfg, sigma2, q, formulation="paper"):
         """Innovation log-likelihood of measurements y under process-noise level q."""
-        from meshfree.kalman import kalman_filter
+        from meshfree.tracking.kalman import kalman_filter
         args, extra = self._args(y, cfg, sigma2, q, formulation)
         return kalman_filter(*args, **extra, return_loglik=True)[2]
 
@@ -362,14 +362,14 @@ class FilterModel:
 
     def filter(self, y, cfg, sigma2, q, formulation="paper"):
         """Filtered nodal displacements (frames, 66, 2) for measurements y (frames, 24): one filter pass."""
-        from meshfree.kalman import kalman_filter
+        from meshfree.tracking.kalman import kalman_filter
         args, extra = self._args(y, cfg, sigma2, q, formulation)
         return self._to_nodes(kalman_filter(*args, **extra)[0])
 
     def run(self, y, cfg, sigma2, q, formulation="paper"):
         """Filtered and RTS-smoothed nodal displacements (frames, 66, 2) for measurements y (frames, 24),
         from one forward pass."""
-        from meshfree.kalman import filter_and_smooth
+        from meshfree.tracking.kalman import filter_and_smooth
         args, extra = self._args(y, cfg, sigma2, q, formulation)
         xf, _, xs, _, _ = filter_and_smooth(*args, **extra)
         return self._to_nodes(xf), self._to_nodes(xs)

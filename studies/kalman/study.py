@@ -412,7 +412,7 @@ def write_readme(out, tables, mc, base, grid, verdict, cfg, n_seeds, quick, trut
         "(through G v_t) without being in Q, and it is correlated with the measurement of the same frame.",
         "- *consistent*: the input should be G z_t with z_t the true edge values; it is G y_t = G z_t + G v_t. "
         "So the transition carries -G v_t besides the model's own noise: Q = q Q_1 + G R G^T, and that noise is "
-        "correlated with v_t, S = E[w_t v_t^T] = -G R, which `meshfree.kalman` takes (the filter and smoother "
+        "correlated with v_t, S = E[w_t v_t^T] = -G R, which `meshfree.tracking.kalman` takes (the filter and smoother "
         "condition on it exactly; tested against joint-Gaussian conditioning and a NEES test).",
         "",
         "q per model, formulation and SNR maximises the innovation likelihood summed over "
@@ -461,7 +461,7 @@ def write_readme(out, tables, mc, base, grid, verdict, cfg, n_seeds, quick, trut
         "mean(z^2) / 10^(SNR/10) over all frames; the same standard normal draws for every SNR and model.",
         f"- Models: EFGM (linear basis, cubic spline, circular supports; volume cells cut at the interface) and P1 "
         f"triangles on the same 66 nodes; penalty alpha = {cfg['filter']['alpha']:g} on the measured edges.",
-        f"- State space: exact zero-order-hold discretisation (meshfree.statespace) of M, C, K + K^b; white force "
+        f"- State space: exact zero-order-hold discretisation (meshfree.tracking.statespace) of M, C, K + K^b; white force "
         f"noise W = q I; prior x0 = 0, P0 = {cfg['filter']['initial_variance']:g} I.",
         "- Errors are nodal position differences to the ground truth in the plate's length unit; the paper does "
         "not state its unit, so absolute values are not comparable with its tables, ratios are.",

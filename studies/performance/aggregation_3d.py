@@ -3,11 +3,11 @@
     python -m studies.performance.aggregation_3d [--problem block|sphere] [--spacing 0.0625] [--repeats 3]
     python -m studies.performance.aggregation_3d --variants [--spacing 0.1 0.0625]
 
-Both run through ``meshfree.efgm._amg_cg_solve`` with the same CG (true residual 1e-10) and the same block
+Both run through ``meshfree.solvers.iterative.amg_cg_solve`` with the same CG (true residual 1e-10) and the same block
 copies of K (SBAIJ for CG's products, BAIJ on the finest level); only the hierarchy differs:
-``preconditioner="aggregation"`` (:mod:`meshfree.aggregation`: cubes of 3 node spacings, the QR of the
+``preconditioner="aggregation"`` (:mod:`meshfree.solvers.aggregation`: cubes of 3 node spacings, the QR of the
 rigid-body modes per aggregate, PCMG with Galerkin coarse operators and LU on the coarsest level) or
-``"gamg"`` (PETSc's GAMG with ``meshfree.efgm.AMG_OPTIONS_3D``). ``block`` is the clamped cantilever of
+``"gamg"`` (PETSc's GAMG with ``meshfree.solvers.iterative.AMG_OPTIONS_3D``). ``block`` is the clamped cantilever of
 ``examples/cantilever_3d.toml`` (grid nodes), ``sphere`` the thick shell of the trade-off study
 (scattered nodes of a curved domain, outer surface penalty-clamped). ``--variants`` runs the aggregation
 alone under variants of its hierarchy, smoother and cycle (:data:`VARIANTS`) to see what sets its
@@ -25,7 +25,8 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 import meshfree
-from meshfree import aggregation, efgm
+from meshfree import efgm, solvers
+from meshfree.solvers import aggregation
 
 from .study import REPO
 
@@ -56,13 +57,13 @@ def compare(problem, spacing, tol=1e-10, repeats=3):
     A, b = model.system()
     A = A.tocsr()
     out = {"dofs": A.shape[0], "nnz": A.nnz}
-    efgm._amg_cg_solve(A, b, model.nodes, tol, preconditioner="gamg")            # warm-up: PETSc initialisation
+    solvers.amg_cg_solve(A, b, model.nodes, tol, preconditioner="gamg")            # warm-up: PETSc initialisation
     seconds = {name: [] for name in METHODS}
     for _ in range(repeats):
         for name in METHODS:
             report = {}
             t = time.perf_counter()
-            x = efgm._amg_cg_solve(A, b, model.nodes, tol, report=report, preconditioner=name)
+            x = solvers.amg_cg_solve(A, b, model.nodes, tol, report=report, preconditioner=name)
             seconds[name].append(time.perf_counter() - t)
             out[name] = {"iterations": report.get("iterations"), "ran": report.get("preconditioner"), "x": x}
     for name in METHODS:
@@ -73,7 +74,7 @@ def compare(problem, spacing, tol=1e-10, repeats=3):
     return out
 
 
-# name: (keyword arguments of meshfree.aggregation.hierarchy, PETSc options over the library's, whether the
+# name: (keyword arguments of meshfree.solvers.aggregation.hierarchy, PETSc options over the library's, whether the
 # finest prolongator is smoothed: smoothed aggregation on the finest level, see smoothed_prolongator)
 VARIANTS = {
     "default": ({}, {}, False),
@@ -96,14 +97,14 @@ def smoothed_prolongator(P, A, omega=4.0 / 3.0):
 def variants(problem, spacing, tol=1e-10, alpha_factor=None):
     """Setup + solve time (once each, after one warm-up solve), iterations and coarse sizes of the
     aggregation CG under each of VARIANTS, through the library's own CG set-up
-    (:func:`meshfree.efgm.cg_configure`, block copies of K, the same true-residual test); each variant has
+    (:func:`meshfree.solvers.iterative.cg_configure`, block copies of K, the same true-residual test); each variant has
     its own options prefix, since PETSc's options outlive the solve."""
     model = efgm.discretize(problem_scene(problem, spacing, alpha_factor))
     A, b = model.system()
     A = A.tocsr()
-    efgm._amg_cg_solve(A, b, model.nodes, tol)                                   # warm-up
-    modes = efgm.rigid_body_modes(model.nodes)
-    base = {k: v for k, v in efgm.amg_options(A, model.nodes.shape[1]).items() if not k.startswith("pc_gamg_")}
+    solvers.amg_cg_solve(A, b, model.nodes, tol)                                   # warm-up
+    modes = solvers.rigid_body_modes(model.nodes)
+    base = {k: v for k, v in solvers.amg_options(A, model.nodes.shape[1]).items() if not k.startswith("pc_gamg_")}
     out = {"dofs": A.shape[0], "nnz": A.nnz, "variants": {}}
     for i, (name, (hierarchy_kw, extra, smooth)) in enumerate(VARIANTS.items()):
         report = {}
@@ -111,9 +112,9 @@ def variants(problem, spacing, tol=1e-10, alpha_factor=None):
         prolongators = aggregation.hierarchy(model.nodes, modes.T.copy(), **hierarchy_kw)
         if smooth:
             prolongators[0] = smoothed_prolongator(prolongators[0], A)
-        configure = efgm.cg_configure(model.nodes, tol, {**base, **extra}, pc_type="aggregation", blocks=A,
+        configure = solvers.cg_configure(model.nodes, tol, {**base, **extra}, pc_type="aggregation", blocks=A,
                                       prefix=f"mfbench_variant{i}_", prolongators=prolongators, modes=modes)
-        x = efgm._petsc_solve(A, b, configure, accept=lambda reason: reason > 0, report=report)
+        x = solvers.petsc_solve(A, b, configure, accept=lambda reason: reason > 0, report=report)
         out["variants"][name] = {"seconds": time.perf_counter() - t, "iterations": report.get("iterations"),
                                  "converged": x is not None, "coarse_dofs": [P.shape[1] for P in prolongators]}
     return out

@@ -21,14 +21,14 @@ import tomllib
 
 import numpy as np
 
-from meshfree import efgm
+from meshfree import efgm, solvers
 
 from studies.tradeoff import problems
 from .study import REPO
 
 CHEB_JACOBI = {"pc_gamg_threshold": 0.02, "mg_levels_ksp_type": "chebyshev", "mg_levels_pc_type": "jacobi"}
 VARIANTS = {                                   # label: (PETSc PC type, options)
-    "gamg": ("gamg", None),                    # meshfree.efgm.amg_options(A, 3): SSOR-smoothed levels, plain aggregation
+    "gamg": ("gamg", None),                    # meshfree.solvers.iterative.amg_options(A, 3): SSOR-smoothed levels, plain aggregation
     "gamg_cheb_jacobi": ("gamg", CHEB_JACOBI),
     "gamg_cheb_wide_6": ("gamg", {**CHEB_JACOBI, "mg_levels_ksp_max_it": 6,
                                   "mg_levels_ksp_chebyshev_esteig": "0,0.01,0,1.1"}),
@@ -46,14 +46,14 @@ def shell_system(h):
 
 
 def cg_run(A, b, nodes, pc_type, options, tol=1e-10, max_it=3000):
-    """CG with one preconditioner variant (meshfree.efgm.cg_configure, without the stall rule: every
+    """CG with one preconditioner variant (meshfree.solvers.iterative.cg_configure, without the stall rule: every
     variant runs to convergence or max_it): (x, seconds, iterations, reason);
     the options are removed from PETSc's database afterwards, so variants do not leak into each other."""
     from petsc4py import PETSc
     report = {}
     t = time.perf_counter()
-    configure = efgm.cg_configure(nodes, tol, options, pc_type, "solver3d_", max_it, stall_window=0)
-    x = efgm._petsc_solve(A, b, configure, accept=lambda reason: True, report=report)
+    configure = solvers.cg_configure(nodes, tol, options, pc_type, "solver3d_", max_it, stall_window=0)
+    x = solvers.petsc_solve(A, b, configure, accept=lambda reason: True, report=report)
     seconds = time.perf_counter() - t
     opts = PETSc.Options()
     for key in options:
@@ -97,11 +97,11 @@ def main(argv=None):
     model, A, b = shell_system(args.spacing)
     print(f"shell h={args.spacing}: {A.shape[0]} DOFs, {A.nnz} nonzeros ({A.nnz / A.shape[0]:.0f} per row)")
     t = time.perf_counter()
-    x_direct, _ = efgm.solve_linear(A, b, method="direct")
+    x_direct, _ = solvers.solve_linear(A, b, method="direct")
     out = {"dofs": A.shape[0], "nnz": A.nnz, "direct_seconds": time.perf_counter() - t, "cg": {}}
     print(f"  {'mumps':21s} {out['direct_seconds']:7.2f} s")
     for label, (pc_type, options) in VARIANTS.items():
-        x, seconds, its, reason = cg_run(A, b, model.nodes, pc_type, efgm.amg_options(A, 3) if options is None else options)
+        x, seconds, its, reason = cg_run(A, b, model.nodes, pc_type, solvers.amg_options(A, 3) if options is None else options)
         diff = np.linalg.norm(x - x_direct) / np.linalg.norm(x_direct) if reason > 0 else float("nan")
         out["cg"][label] = {"seconds": seconds, "iterations": its, "reason": reason, "difference": diff}
         print(f"  cg + {label:16s} {seconds:7.2f} s  {its:5d} iterations  (reason {reason}, |x - x_direct| / |x| {diff:.1e})")

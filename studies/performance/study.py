@@ -22,9 +22,11 @@ from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 import meshfree
-from meshfree import efgm, mls
+from meshfree import efgm, solvers
+from meshfree.efgm import mls, moments, workers
+from meshfree.scene import materials
 from meshfree.exact import error_norms, timoshenko_cantilever
-from meshfree.geometry import Box
+from meshfree.scene.geometry import Box
 from meshfree.provenance import provenance
 from studies import config as configuration
 from studies.output import REPO, atomic_write_text, published, results_dir, save_figure, write_csv, write_json
@@ -104,7 +106,7 @@ def unit_ball(dim):
 def loop_shape_functions(nodes, points, radius):
     """Per-point reference implementation (the baseline): for every point, find its neighbours with
     the k-d tree, build the moment matrix A and B = [w_I p(x_I)], solve, then the gradients. Linear
-    basis, cubic weight, circular supports of one radius - the same MLS formulas as meshfree.mls."""
+    basis, cubic weight, circular supports of one radius - the same MLS formulas as meshfree.efgm.mls."""
     tree = cKDTree(nodes)
     dim = nodes.shape[1]
     e0 = np.zeros(dim + 1)
@@ -116,7 +118,7 @@ def loop_shape_functions(nodes, points, radius):
         dist = np.sqrt(np.sum(d * d, axis=1))
         keep = dist < radius
         idx, d, dist = idx[keep], d[keep], dist[keep]
-        w, dw_dr = mls.weight_function(dist / radius)
+        w, dw_dr = moments.weight_function(dist / radius)
         dw = (np.where(dist > 0, dw_dr / np.where(dist > 0, dist * radius, 1.0), 0.0))[:, None] * d
         P = np.hstack([np.ones((len(idx), 1)), (nodes[idx] - x) / radius])
         B = (w[:, None] * P).T                                   # (n_basis, k)
@@ -160,7 +162,7 @@ def bench_shape(cfg, bench, n_points, n_loop, rng, threads=1):
         sub = points[:n_loop]
 
         def threaded():
-            with mls.using_threads(threads):
+            with workers.using_threads(threads):
                 return mls.shape_functions(nodes, points, radius)
 
         # the neighbour search on its own: SciPy's compiled k-d tree only counting each point's neighbours
@@ -214,7 +216,7 @@ def bench_assembly(spacings, bench, threads=1):
         scene = cantilever(h)
         m = efgm.discretize(scene)
         qpts, qw = m.quadrature
-        c = efgm.stiffness_at(scene, qpts)
+        c = materials.stiffness_at(scene, qpts)
         case = f"assembly_h{h:g}"
         dofs = m.dofs
         s_shape, r1, (Phi, grads) = bench.time(lambda: m.shape(qpts), dofs)
@@ -222,7 +224,7 @@ def bench_assembly(spacings, bench, threads=1):
         s_both, r3, _ = bench.time(lambda: efgm.stiffness_matrix(m.shape(qpts)[1], c, qw), dofs)
         s_all, r4, _ = bench.time(lambda: efgm.discretize(scene), dofs)
         if threads > 1:                      # reported: the target compares one thread with dolfinx
-            with mls.using_threads(threads):
+            with workers.using_threads(threads):
                 s_thr, r7, K_thr = bench.time(lambda: efgm.stiffness_matrix(m.shape(qpts)[1], c, qw), dofs)
             bench.add(case, f"efgm_{threads}_threads", m.n_nodes, dofs, K.nnz, "stiffness_with_shape", s_thr, r7)
         for phase, sec, rep in (("shape_functions", s_shape, r1), ("stiffness_from_gradients", s_k, r2),
@@ -249,7 +251,7 @@ def bench_assembly(spacings, bench, threads=1):
 # ----------------------------------------------------------------------------- linear solvers
 def petsc_cg_gamg(A, b, rtol=1e-10):
     """Plain CG + GAMG (PETSc defaults, no near-null space); returns x or None on failure."""
-    from meshfree.efgm import _petsc_solve
+    from meshfree.solvers.petsc import petsc_solve
 
     def configure(ksp, M, PETSc):
         ksp.setOperators(M)
@@ -257,14 +259,14 @@ def petsc_cg_gamg(A, b, rtol=1e-10):
         ksp.getPC().setType("gamg")
         ksp.setTolerances(rtol=rtol, atol=0.0, max_it=20000)
 
-    return _petsc_solve(A, b, configure, accept=lambda reason: reason > 0)
+    return petsc_solve(A, b, configure, accept=lambda reason: reason > 0)
 
 
 def solver_methods(A, b, splu_max, nodes):
     """The library's two paths (MUMPS; CG + GAMG with the rigid-body modes and SSOR-smoothed levels, as
     meshfree.efgm uses above AMG_MIN_NNZ), CG + GAMG with PETSc's defaults, and SuperLU when small."""
     import scipy.sparse.linalg as spla
-    methods = {"mumps": lambda: efgm._mumps_solve(A, b), "cg_gamg_rigid": lambda: efgm._amg_cg_solve(A, b, nodes, 1e-10),
+    methods = {"mumps": lambda: solvers.mumps_solve(A, b), "cg_gamg_rigid": lambda: solvers.amg_cg_solve(A, b, nodes, 1e-10),
                "petsc_cg_gamg": lambda: petsc_cg_gamg(A, b)}
     if A.shape[0] <= splu_max:
         methods["splu"] = lambda: spla.splu(A.tocsc()).solve(b)
@@ -340,7 +342,7 @@ def fem_amg_solve(scene):
     import fem_reference
     model = fem_reference.discretize(scene)
     A, b = model.system()
-    x = efgm._amg_cg_solve(A, b, model.nodes, 1e-10)
+    x = solvers.amg_cg_solve(A, b, model.nodes, 1e-10)
     return petsc_cg_gamg(A, b) if x is None else x
 
 
@@ -657,7 +659,7 @@ def bench_kalman(bench):
     """State-space build (Eq. 21-25), one filter pass and one filter + RTS smoother pass (the Kalman study's
     run: one forward pass for both) of the 66-node Kalman scene, per backend."""
     import tomllib as _toml
-    from meshfree import statespace
+    from meshfree.tracking import statespace
     from studies.kalman import grid as kg
     from studies.kalman import model as km
     kcfg = _toml.loads((REPO / "studies" / "kalman" / "config.toml").read_text())
@@ -700,7 +702,7 @@ def ratio_table(summary):
         lines.append(f"{name:<22}{s['us_per_point']:>10.2f}{s['loop_us_per_point']:>12.1f}"
                      f"{s['speedup_vs_loop']:>9.0f}x{s['mean_neighbours']:>7.1f}{extra}")
     if any("kdtree_count_us_per_point" in s for s in shape.values()):
-        lines.append("  (search: meshfree.mls.find_neighbours alone; kd count: scipy cKDTree build + "
+        lines.append("  (search: meshfree.efgm.mls.find_neighbours alone; kd count: scipy cKDTree build + "
                      "query_ball_point(return_length=True), counts only, one thread)")
     asm_threads = max((a.get("threads", 1) for a in summary["assembly"].values()), default=1)
     more = f"{f'K+shape, {asm_threads} thr':>17}" if asm_threads > 1 else ""
@@ -909,12 +911,12 @@ def growth_text(summary, key="scaling"):
     amg = [r for r in runs if r["solver"]["solver"].startswith("cg")]
     direct = [r for r in runs if not r["solver"]["solver"].startswith("cg")]
     if three_d:
-        rule = (f"Direct (MUMPS) below {efgm.AMG_TRY_NNZ_3D:.1e} nonzeros, CG + geometric aggregation "
-                f"(`meshfree.aggregation`, rigid-body near-null space) above; below {efgm.AMG_MIN_NNZ_3D:.1e} "
-                f"the CG gives up for MUMPS when it projects more than {efgm.CG_GIVE_UP_ITERATIONS} iterations "
-                f"(`meshfree.efgm.give_up_test`).")
+        rule = (f"Direct (MUMPS) below {solvers.AMG_TRY_NNZ_3D:.1e} nonzeros, CG + geometric aggregation "
+                f"(`meshfree.solvers.aggregation`, rigid-body near-null space) above; below {solvers.AMG_MIN_NNZ_3D:.1e} "
+                f"the CG gives up for MUMPS when it projects more than {solvers.CG_GIVE_UP_ITERATIONS} iterations "
+                f"(`meshfree.solvers.iterative.give_up_test`).")
     else:
-        rule = (f"Direct (MUMPS) below {efgm.AMG_MIN_NNZ:.1e} nonzeros, CG + GAMG (rigid-body near-null space) "
+        rule = (f"Direct (MUMPS) below {solvers.AMG_MIN_NNZ:.1e} nonzeros, CG + GAMG (rigid-body near-null space) "
                 f"above.")
     lines = [f"- **{'3D' if three_d else 'Solve'}.** {rule} In us/DOF:"]
     for label, rs in (("direct", direct), ("CG + aggregation" if three_d else "CG + GAMG", amg)):
@@ -1036,7 +1038,7 @@ Files: `benchmark.csv` (tidy: case, backend, n_nodes, dofs, nnz, phase, seconds_
 `provenance.json`.
 
 What is measured:
-- **Shape functions**: `meshfree.mls.shape_functions` (values and gradients, linear basis, cubic weight, circles)
+- **Shape functions**: `meshfree.efgm.mls.shape_functions` (values and gradients, linear basis, cubic weight, circles)
   against `loop_shape_functions` in `study.py`, a per-point Python loop with the same formulas (k-d tree query,
   moment matrix, solves); the maximum difference between the two is in `summary.json`. The loop (on
   {loop_points} points), the vectorised evaluation, the threaded one and two timings of the neighbour
@@ -1044,7 +1046,7 @@ What is measured:
   interleaved, round by round (one warm-up each, then the median of each over the rounds), so that the host's
   drift moves their ratios less. Every comparison
   (the loop, dolfinx) runs EFGM in one thread; the shape functions are also timed with the library's
-  default threads (`meshfree.mls.threads()`: `MESHFREE_THREADS`, else the cores, at most 4; here
+  default threads (`meshfree.efgm.mls.threads()`: `MESHFREE_THREADS`, else the cores, at most 4; here
   {summary.get('threads', 1)}), whose entries are the same to the last bit, and the issue's per-point targets
   (2 cores) are judged on that time. The calling thread finds each block's candidate runs (their
   count sizes the next block, as in one thread), worker threads do the rest of each job of blocks. The
@@ -1077,10 +1079,10 @@ What is measured:
   so that the targets are measured where a few more solves reach them),
   EFGM in the trade-off configuration `[problems] efgm_configs` names (default `efgm`, the paper's
   defaults). The bimaterial runs `efgm_interface`: visibility and the symmetric Nitsche coupling of the
-  two sides on the interface facets (`meshfree.efgm.interface_terms`), since shape functions shared
+  two sides on the interface facets (`meshfree.efgm.interfaces.interface_terms`), since shape functions shared
   across the interface cannot bend there (energy error ~h^0.5: 0.091 at the finest spacing, where the
   coupled method reaches ~0.002; `studies/tradeoff`, tests/test_bimaterial.py). Its two materials are
-  assembled one Gram product per material (`meshfree.efgm.MAX_MATERIAL_GROUPS`), its quadrature points'
+  assembled one Gram product per material (`meshfree.efgm.assembly.MAX_MATERIAL_GROUPS`), its quadrature points'
   regions are found once, and point location in its gmsh mesh works on flat arrays: each step made
   the EFGM solve at 3164 DOFs faster, 1.22x, 1.08-1.17x and 1.08-1.18x (2026-12-22, medians of 7, the
   old and new code alternating); the bench's ratios were 0.44 / 1.28 before them, 0.29 / 0.64 with
@@ -1112,9 +1114,9 @@ What is measured:
   `solver.method = "cg"` (the others are the same runs) to show the spread of one algorithm. It is
   reported, not judged: the target stays on what a user gets by default.
 - **Kalman**: the 66-node anisotropic scene of `studies/kalman`, EFGM and P1 (132 DOFs, 264 states, 16
-  frames): the state-space build (`meshfree.statespace.discretize`, Eq. 21-25), one filter pass
-  (`meshfree.kalman.kalman_filter`, Joseph-form covariance updates) and the study's run, the filter and
-  the RTS smoother from one forward pass (`meshfree.kalman.filter_and_smooth`; until 2026-12-21 the study
+  frames): the state-space build (`meshfree.tracking.statespace.discretize`, Eq. 21-25), one filter pass
+  (`meshfree.tracking.kalman.kalman_filter`, Joseph-form covariance updates) and the study's run, the filter and
+  the RTS smoother from one forward pass (`meshfree.tracking.kalman.filter_and_smooth`; until 2026-12-21 the study
   ran the filter twice, once for each); medians of repeats. The target (state space and one filter
   pass) is judged on the first two; the smoother's backward pass is reported beside.
 
@@ -1139,7 +1141,7 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   the size, and the repeated solves show the method's own scaling. Measured at 3e5 DOFs (2026-12-12, same process):
   `scipy`'s BSR transpose inside K's assembly runs at 4.5 ns per entry into recycled memory and 12-48 ns
   into new memory. To keep the peak low, the shape functions and K are written once, into buffers sized
-  from the rows seen so far (`meshfree.mls.Appender`), and the PETSc matrix shares K's arrays: the
+  from the rows seen so far (`meshfree.efgm.mls.Appender`), and the PETSc matrix shares K's arrays: the
   1e6-node peak fell from 10.8 to 6.7 GB. Tried without gain (same process, first solves at 3e5 and
   1.2e6 DOFs): numpy without huge pages (`NUMPY_MADVISE_HUGEPAGE=0`: new memory faster, then assembly and
   solve slower from TLB misses; -19 % at 3e5, +6 % at 1.2e6), glibc without `mmap` (`MALLOC_MMAP_MAX_=0`),
@@ -1159,7 +1161,7 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   (2026-12-22, `bench_scaling` with this config's spacings, one process per size as here) and 2.13
   (+-36 %, the bench after the worker's petsc4py import): the 3D flatness target is not met reliably.
   Without the smallest size (1225 nodes) the spread is +-12 to +-17 % in the same runs. 3D EFGM's GAMG aggregates without smoothing the prolongator and without squaring the
-  graph (`meshfree.efgm.AMG_OPTIONS_3D`, for 3D rows of 200 nonzeros or more, so not for the P1
+  graph (`meshfree.solvers.iterative.AMG_OPTIONS_3D`, for 3D rows of 200 nonzeros or more, so not for the P1
   reference): a 3D row already couples ~600 nodes, and the smoothed prolongator's
   extra product with K made the setup 35-45 % of setup + solve for no fewer iterations (2026-12-17, same
   process, setup + solve and iterations, smoothed against plain: 1.5e4 DOFs 6.6 s and 56 against 4.7 s and
@@ -1169,20 +1171,20 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   and a backward one after, instead of symmetric sweeps, takes 77 iterations against 55 on the block at
   1.5e4 DOFs and 8 % more time. The 3D EFGM CG multiplies with an SBAIJ copy of K and smooths the
   finest level on a BAIJ copy (3 x 3 blocks: one column index per block, point-block SOR;
-  `meshfree.efgm.petsc_block_copies`), while GAMG's setup keeps AIJ: at 5.6e4 DOFs a product took 35 ms
+  `meshfree.solvers.iterative.petsc_block_copies`), while GAMG's setup keeps AIJ: at 5.6e4 DOFs a product took 35 ms
   in AIJ, 33 in BAIJ and 21 in SBAIJ, a symmetric SOR sweep 79 ms in AIJ and 41-56 in BAIJ, and the CG
   after the setup fell from 13.3 s to 7.8 s for the same 61 iterations; with the copies built from scipy's
   BSR form (0.8 s; PETSc's MatConvert took 3.5 s) setup + solve fell by about a quarter (20.2-21.4 s
   against 15.3-17.1 s; 2026-12-17, same process). In 2D (~90 nonzeros per row, 3e5 DOFs) the block copies
   bought nothing (CG 3.1-3.5 s against 3.1-4.1 s). The BAIJ copy leaves out the weak blocks,
-  |K_IJ|_F < 1e-5 sqrt(|K_II|_F |K_JJ|_F) (`meshfree.efgm.SMOOTHER_DROP`, from 2026-12-18): 27 % of a 3D
+  |K_IJ|_F < 1e-5 sqrt(|K_II|_F |K_JJ|_F) (`meshfree.solvers.iterative.SMOOTHER_DROP`, from 2026-12-18): 27 % of a 3D
   row's blocks lie at 1e-8 to 1e-6 (node pairs whose supports overlap only in a thin lens near both
   edges), the rest above 1e-4. CG and the residuals keep all of K, so the solution is K's; the smoother
   sweeps 27 % fewer blocks (5.6e4 DOFs: 32.5 against 43.4 ms a sweep) for the same iterations. Same
   process, setup + solve: 6.9 against 7.8 s at 5.6e4 DOFs (56 iterations, medians of 3), 28.3 against
   31.9 s at 2e5 (58), and on the scattered nodes of the shell at 3.2e4 DOFs 20.0 against 23.0 s (333).
   The coarse operators P^T K P are scipy products in node blocks from the same BSR form
-  (`meshfree.efgm.galerkin_operators`: 3 x 6 blocks of the finest prolongator): 0.18 s against 0.76 s
+  (`meshfree.solvers.iterative.galerkin_operators`: 3 x 6 blocks of the finest prolongator): 0.18 s against 0.76 s
   for PETSc's PtAP on AIJ at 5.6e4 DOFs. And the assembly sorts each product's 3 x 3 blocks by column
   (0.49 s) where the solve sorted K's CSR rows (0.89 s). With the two, the solve phase at 5.6e4 DOFs
   fell from 7.7-8.0 to 6.5 s and the assembly rose from 3.1 to 3.2-3.4 s (fresh processes, second
@@ -1199,7 +1201,7 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   in time (2.5-3.3 s against 2.8-3.3 s): the iteration count is set by the finest level's smoothing and
   aggregation, not by the coarse solve. GAMG's setup is mostly its graph step (`-log_view`: at 3.1e5
   DOFs 12.0 s of its 17.0 s, which collapses K's 3 x 3 blocks row by row; 2.0 s of 2.9 s at 5.6e4). So
-  3D EFGM CG now takes a geometric aggregation instead (`meshfree.aggregation`, from 2026-12-17): the
+  3D EFGM CG now takes a geometric aggregation instead (`meshfree.solvers.aggregation`, from 2026-12-17): the
   nodes are binned into cubes of 3 nearest-neighbour spacings (27 grid nodes), bins with fewer than half
   a full cube's nodes join their nodes' nearest aggregates, each aggregate's tentative prolongator is the
   QR factorisation of the rigid-body modes on its DOFs (plain aggregation), and PETSc's PCMG runs the
@@ -1208,7 +1210,7 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   true residual (`python -m studies.performance.aggregation_3d`): on the block 2.1 s and 51 iterations
   against GAMG's 2.4 s and 55 at 1.5e4 DOFs, 9.0 s and 56 against 11.3 s and 61 at 5.6e4, 40.1 s and 58
   against 47.6 s and 66 at 2e5, 67.2 s and 65 against 82.0 s and 80 at 3.1e5. Forming the coarse
-  operators P^T K P in the library (`meshfree.efgm._aggregation_levels`) instead of PCMG's Galerkin step
+  operators P^T K P in the library (`meshfree.solvers.iterative.aggregation_levels`) instead of PCMG's Galerkin step
   lets the finest level's residual, not only CG's product, run on the SBAIJ copy (PCMG's Galerkin step
   needs that operator in AIJ): 9.3 s against 10.5 s for the same 56 iterations at 5.6e4 DOFs (medians of
   3); through the library then 8.65 s against GAMG's 11.2 s (medians of 3) and 65.2 s against 93.5 s at
@@ -1269,7 +1271,7 @@ Where the cost per DOF grows (the cost-per-DOF tables above, `summary.json` and 
   also grew under refinement there, 0.018 at h = 0.38 to 0.044 at h = 0.2). With cells in bands of
   equal polar angle (2026-12-21, `python -m studies.performance.solver_3d`, 1.3e4 DOFs, same process):
   MUMPS 4.9 s; CG + GAMG 23 iterations, 2.3 s; Chebyshev/Jacobi levels 46, 4.3 s; BoomerAMG 23, 2.2 s;
-  SSOR 31, 0.56 s; Jacobi 111, 0.90 s; so 3D EFGM now tries CG from 4e6 nonzeros (`meshfree.efgm.AMG_TRY_NNZ_3D`).
+  SSOR 31, 0.56 s; Jacobi 111, 0.90 s; so 3D EFGM now tries CG from 4e6 nonzeros (`meshfree.solvers.iterative.AMG_TRY_NNZ_3D`).
   Every shell or sphere measurement dated before 2026-12-21 in these notes was taken on the defective cells.
   The lowest modes of the shell's Jacobi-scaled matrix are still not smooth (the MLS field of the
   lowest eigenvectors has 0.13-0.17 times the RMS of their nodal values, a rigid translation 1.73), but
@@ -1327,16 +1329,16 @@ def main(argv=None):
     # every comparison runs EFGM in one thread, as dolfinx runs in one process; the shape functions are
     # also timed with the library's default number of threads (both cores here), reported beside
     threads = mls.threads()
-    previous_env = os.environ.get(mls.THREADS_ENV)
-    os.environ[mls.THREADS_ENV] = "1"                      # also for the scaling sizes' own processes
+    previous_env = os.environ.get(workers.THREADS_ENV)
+    os.environ[workers.THREADS_ENV] = "1"                      # also for the scaling sizes' own processes
     try:
-        with mls.using_threads(1):
+        with workers.using_threads(1):
             return _run(args, cfg, q, threads)
     finally:
         if previous_env is None:
-            os.environ.pop(mls.THREADS_ENV, None)
+            os.environ.pop(workers.THREADS_ENV, None)
         else:
-            os.environ[mls.THREADS_ENV] = previous_env
+            os.environ[workers.THREADS_ENV] = previous_env
 
 
 def _run(args, cfg, q, threads):

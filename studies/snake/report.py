@@ -144,7 +144,7 @@ def write(out, cfg, quick, runs, cells, paired, baselines, diagnosis, traces, fi
         "**Dice** of the ring (`dice`): pixel centres inside the outer and outside the inner contour against the true "
         "ring. All three are reported for every run, failed or not. `boundaries.csv` has the two contours separately; "
         "`mean_dist_to_truth` is the one-directional score used before, kept to show what it missed. The distances "
-        "come from `meshfree.segmentation_metrics`, which also scores 3D triangle surfaces the same way.",
+        "come from `meshfree.imaging.metrics`, which also scores 3D triangle surfaces the same way.",
         "- A run **fails** when it diverges; when it **folds**: det(I + grad u) <= 0 at one of the centroids of the "
         "linear triangles on the body's nodes (the same points for both methods; for P1 this is exactly an inverted "
         "element); when a contour self-intersects or the two cross; or when it is **degenerate**: the inner or the "

@@ -5,7 +5,7 @@ is an annulus with radii (r_in - d, r_out + d) around the initial centre; it mus
 and, for the non-circular targets, bend or move to reach the true ring. Both bodies use the same nodes,
 material, force and evolution (Eq. 19-20); only the shape functions differ.
 
-Every run is scored with symmetric measures (meshfree.segmentation_metrics): the mean symmetric boundary
+Every run is scored with symmetric measures (meshfree.imaging.metrics): the mean symmetric boundary
 distance and the Hausdorff distance of the inner and outer contours to the true ones, and the Dice
 overlap of the ring. A run fails when it diverges, folds (det(I + grad u) <= 0 at a sample point), when a
 contour self-intersects or the two cross, or when a contour is degenerate: its area or perimeter off the
@@ -29,8 +29,8 @@ import pandas as pd
 from tqdm import tqdm
 
 import meshfree
-from meshfree import gvf, images, snake
-from meshfree import segmentation_metrics as sm
+from meshfree.imaging import gvf, images, snake
+from meshfree.imaging import metrics as sm
 from meshfree.provenance import provenance
 from studies import config as configuration
 from studies.output import results_dir, write_csv, write_json

@@ -16,8 +16,8 @@ import numpy as np
 
 import meshfree
 from meshfree import exact
-from meshfree.geometry import Annulus, Box, SphericalShell, _divisions
-from meshfree.quadrature import tensor_rule
+from meshfree.scene.geometry import Annulus, Box, SphericalShell, divisions
+from meshfree.scene.quadrature import tensor_rule
 from meshfree.scene import apply_overrides
 from studies.output import REPO, atomic_write_text
 
@@ -88,7 +88,7 @@ Physical Surface("plate") = {{1}};
 def kirsch(cfg, cache):
     p = cfg["problems"]["kirsch"]
     u, stress = exact.kirsch_plate(p["sigma0"], p["a"], p["E"], p["nu"], "strain")
-    c = meshfree.materials.reduce_2d(meshfree.materials.isotropic_3d(p["E"], p["nu"]), "strain")
+    c = meshfree.scene.materials.reduce_2d(meshfree.scene.materials.isotropic_3d(p["E"], p["nu"]), "strain")
     S = np.linalg.inv(c)
 
     def traction(normal):
@@ -118,7 +118,7 @@ def kirsch(cfg, cache):
 def annulus(cfg):
     p = cfg["problems"]["annulus"]
     u, strain = exact.lame_cylinder(p["p"], p["ri"], p["ro"], p["E"], p["nu"])
-    c = meshfree.materials.reduce_2d(meshfree.materials.isotropic_3d(p["E"], p["nu"]), "strain")
+    c = meshfree.scene.materials.reduce_2d(meshfree.scene.materials.isotropic_3d(p["E"], p["nu"]), "strain")
     pts, w = Annulus([0.0, 0.0], p["ri"], p["ro"]).conforming_quadrature(0.05, 5)
 
     def raw(h):
@@ -173,8 +173,8 @@ def quarter_disc_quadrature(a, b, h, order):
     ref, rw = tensor_rule(order, 2)
     pts, wts = [], []
     for r0, r1 in ((0.0, a), (a, b)):
-        nr = _divisions(r1 - r0, h)
-        nt = max(4, _divisions(0.5 * np.pi * r1, h))
+        nr = divisions(r1 - r0, h)
+        nt = max(4, divisions(0.5 * np.pi * r1, h))
         ir, it = np.meshgrid(np.arange(nr), np.arange(nt), indexing="ij")
         dr, dt = (r1 - r0) / nr, 0.5 * np.pi / nt
         r = (r0 + (ir.ravel()[:, None] + ref[None, :, 0]) * dr).ravel()
@@ -235,7 +235,7 @@ def bimaterial(cfg, cache, p=None, name="bimaterial"):
 def sphere(cfg):
     p = cfg["problems"]["sphere"]
     u, strain = exact.lame_sphere(p["p"], p["ri"], p["ro"], p["E"], p["nu"])
-    c = meshfree.materials.isotropic_3d(p["E"], p["nu"])
+    c = meshfree.scene.materials.isotropic_3d(p["E"], p["nu"])
     pts, w = SphericalShell([0.0, 0.0, 0.0], p["ri"], p["ro"]).conforming_quadrature(0.2, 3)
 
     def raw(h):

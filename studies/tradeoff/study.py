@@ -615,7 +615,7 @@ def write_readme(out, cfg, runs, chains, rates, det, tim, comp, calibration, bet
                   "without visibility converges at about h^0.5 in energy; `efgm_visibility` (the paper's rule) gives "
                   "each side its own nodes but leaves the sides coupled only through the shared interface nodes, "
                   "which MLS does not interpolate; `efgm_interface*` couple the two sides by symmetric Nitsche terms "
-                  "(`meshfree.efgm.interface_terms`)."]
+                  "(`meshfree.efgm.interfaces.interface_terms`)."]
     failed = runs[runs.failed]
     lines += ["", f"Failed runs: {len(failed)}" + ("".join(f"\n- {x.problem} {x.config} h={x.spacing:g}: {x.reason}"
                                                       for _, x in failed.iterrows()) if len(failed) else ""),

@@ -1,7 +1,7 @@
 """Experiment, not part of the library or of ``make bench``: a compiled per-point MLS kernel (numba), to
 measure whether the former loop-ratio target (>= 40x over the per-point loop) is a limit of NumPy or of
 the problem. Linear basis, cubic weight, circular supports of one radius, one thread - the bench's shape
-cases. The kernel finds each point's neighbours on the same cell grid as meshfree.mls (cell = radius / 3,
+cases. The kernel finds each point's neighbours on the same cell grid as meshfree.efgm.mls (cell = radius / 3,
 runs along the last axis cut to the ball's chord), sorts them by node (insertion sort of the short row),
 accumulates the moment matrix while it evaluates the weights, factorises it (Cholesky) and solves for the
 values and gradients, writing CSR rows in one pass; fastmath, no bounds checks. Two kernels: a
@@ -20,13 +20,14 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
+import scipy.sparse as sp
 
 try:
     import numba as nb
 except ImportError:                                      # pragma: no cover - optional experiment
     sys.exit("compiled_kernel: needs numba (apt-get install python3-numba); the library does not use it")
 
-from meshfree import mls
+from meshfree.efgm import mls, neighbours, workers
 from studies.performance.study import loop_shape_functions, shape_case
 
 FM = dict(cache=True, fastmath=True, boundscheck=False, nogil=True)     # nogil: two threads run it at once
@@ -322,13 +323,13 @@ def _move_down(cols, vals, src, dst, n):
 
 
 def shape_functions_compiled(nodes, points, radius, registers=False, cap_per_point=120, threads=1):
-    """(Phi, [dPhi/dx_k]) as CSR, like meshfree.mls.shape_functions for these cases; ``registers``: the
+    """(Phi, [dPhi/dx_k]) as CSR, like meshfree.efgm.mls.shape_functions for these cases; ``registers``: the
     3D kernel with its small algebra in scalars; ``threads``: the points split into that many contiguous
     parts, each run by the kernel in its own thread (it releases the GIL) into its own region of one
     output, the regions then moved down to close the gaps (the same entries to the last bit)."""
     n, dim = nodes.shape
     m = len(points)
-    g = mls._NodeGrid(nodes, np.full(dim, radius))
+    g = neighbours.NodeGrid(nodes, np.full(dim, radius))
     kernel = _kernel_3d if registers else _kernel
     args = (np.ascontiguousarray(nodes.T), np.ascontiguousarray(nodes[g.order].T), g.order.astype(np.int64),
             g.start, g.lo, g.cell, g.shape, radius, 1024)
@@ -355,12 +356,16 @@ def shape_functions_compiled(nodes, points, radius, registers=False, cap_per_poi
         _move_down(cols, vals, src, size, ends[j] - src)
         indptr[a + 1:b + 1] -= src - size
         size += ends[j] - src
-    mats = [mls._csr(vals[j, :size], cols[:size], indptr, (m, n), True) for j in range(dim + 1)]
+    mats = []
+    for j in range(dim + 1):                                  # rows written sorted: canonical CSR
+        M = sp.csr_matrix((vals[j, :size], cols[:size], indptr), shape=(m, n))
+        M.has_sorted_indices = M.has_canonical_format = True
+        mats.append(M)
     return mats[0], mats[1:]
 
 
 def main():
-    mls.set_threads(1)
+    workers.set_threads(1)
     rng = np.random.default_rng(0)
     cases = [dict(name="2d_scattered", dim=2, nodes=10000, neighbours=20, layout="scattered"),
              dict(name="2d_grid", dim=2, nodes=10000, neighbours=20, layout="grid"),
@@ -381,7 +386,7 @@ def main():
         for k, (P1, G1) in got.items():
             err = max(abs(P0 - P1).max(), *(abs(a - b).max() * r for a, b in zip(G0, G1)))
             if not err < 1e-10:
-                sys.exit(f"compiled_kernel: {case['name']} ({k}): differs from meshfree.mls by {err:.3g}")
+                sys.exit(f"compiled_kernel: {case['name']} ({k}): differs from meshfree.efgm.mls by {err:.3g}")
         one, two = got["registers" if case["dim"] == 3 else "compiled"], got["2 threads"]
         if not all(np.array_equal(a.indptr, b.indptr) and np.array_equal(a.indices, b.indices)
                    and np.array_equal(a.data, b.data) for a, b in zip([one[0]] + one[1], [two[0]] + two[1])):

@@ -13,7 +13,8 @@ import operator
 
 import numpy as np
 
-from .errors import ExpressionError
+from ..errors import ExpressionError
+
 
 _FUNCTIONS = {
     "sin": np.sin, "cos": np.cos, "tan": np.tan, "exp": np.exp, "log": np.log, "sqrt": np.sqrt,

@@ -36,19 +36,20 @@ measures each choice):
   jobs; the stiffness assembly (:func:`meshfree.efgm.stiffness_matrix`) runs its blocks with it too.
 """
 
-import contextlib
-import os
-import threading
-from concurrent.futures import ThreadPoolExecutor
-
 import numpy as np
 import scipy.sparse as sp
-from scipy.spatial import cKDTree
 
-from .errors import SingularMomentError, SceneError
+from scipy.spatial import cKDTree
+import os
+
+
+from ..errors import SceneError, SingularMomentError
+from .moments import SAFETY, WEIGHTS, _forward, _backward, _basis_list, _cholesky, _combine, _cond_bound, _dot, _moment_matrix, _svd_condition, n_basis
+from .neighbours import Neighbours, _Support, _radius_array
+from .workers import _forget_pools, in_order, threads
+
 
 BASES = ("linear", "quadratic")
-WEIGHTS = ("cubic", "quartic")
 SUPPORTS = ("circle", "rectangle")
 
 # points x candidates handled per neighbour-search block (~1 MB temporaries)
@@ -62,525 +63,12 @@ MIN_JOBS = 8
 EVAL_ENTRIES = 1 << 15
 MIN_CHUNK = 512
 FIRST_BLOCK = 2048
-# points whose bound tr(A) tr(A^-1) exceeds SAFETY x condition_limit get the exact SVD check (the
-# bound itself carries a rounding error ~ cond x eps)
-SAFETY = 1e-2
-CELLS_PER_REACH = 3
-TINY = np.finfo(float).tiny
-
-
-# worker threads of the shape-function evaluation (see _evaluate_blocks) and of the stiffness assembly
-# (meshfree.efgm.stiffness_matrix): MESHFREE_THREADS, else the cores this process may run on, at most
-# MAX_DEFAULT_THREADS (the GIL serialises the Python between NumPy calls, so more threads gain little);
-# set_threads / using_threads override both
-THREADS_ENV = "MESHFREE_THREADS"
-MAX_DEFAULT_THREADS = 4
-_threads = None
-_pools = {}
-_pools_lock = threading.Lock()
-
-
-def threads():
-    """The number of threads the shape-function evaluation and the stiffness assembly use (see
-    :data:`THREADS_ENV`)."""
-    if _threads is not None:
-        return _threads
-    text = os.environ.get(THREADS_ENV, "").strip()
-    if text:
-        try:
-            value = int(text)
-        except ValueError:
-            value = 0
-        if value < 1:
-            raise SceneError(f"must be a whole number >= 1, got {text!r}", key=THREADS_ENV, source="environment")
-        return value
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return max(1, min(MAX_DEFAULT_THREADS, cores))
-
-
-def set_threads(n):
-    """Use ``n`` threads (an int >= 1, or None for the default of :func:`threads`); returns the previous
-    setting. Results do not depend on it."""
-    global _threads
-    if n is not None and (int(n) != n or n < 1):
-        raise ValueError(f"set_threads: need a whole number >= 1 or None, got {n!r}")
-    previous, _threads = _threads, None if n is None else int(n)
-    return previous
-
-
-@contextlib.contextmanager
-def using_threads(n):
-    """Context manager: :func:`set_threads` (n) inside, the previous setting restored after."""
-    previous = set_threads(n)
-    try:
-        yield
-    finally:
-        set_threads(previous)
-
-
-def _pool(n):
-    """A process-wide pool of ``n`` worker threads, made on first use and kept (a forked child, which
-    inherits the pools but not their threads, starts afresh: see _forget_pools)."""
-    with _pools_lock:
-        if n not in _pools:
-            _pools[n] = ThreadPoolExecutor(max_workers=n, thread_name_prefix="meshfree-mls")
-        return _pools[n]
-
-
-def _forget_pools():
-    global _pools_lock
-    _pools.clear()                  # their threads did not survive the fork: work queued there never ran
-    _pools_lock = threading.Lock()
 
 
 if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=_forget_pools)
 
 
-def in_order(jobs, n_threads):
-    """Run ``jobs``, an iterable of (tag, fn, args) that the caller may produce lazily, and yield
-    (tag, fn(*args)) in the order of the jobs. With ``n_threads`` > 1 the calls run in the shared pool
-    of that many worker threads, at most ``n_threads`` + 1 of them submitted and not yet yielded (so the
-    next job is drawn from ``jobs`` only as a result is taken); else each runs in the calling thread as
-    it comes. The results do not depend on ``n_threads`` as long as each fn is a pure function of its
-    arguments. An exception raised by a job is raised here, when its result is taken."""
-    if n_threads <= 1:
-        for tag, fn, args in jobs:
-            yield tag, fn(*args)
-        return
-    pool, pending = _pool(n_threads), []
-    for tag, fn, args in jobs:
-        pending.append((tag, pool.submit(fn, *args)))
-        if len(pending) > n_threads:
-            tag0, work = pending.pop(0)
-            yield tag0, work.result()
-    while pending:
-        tag0, work = pending.pop(0)
-        yield tag0, work.result()
-
-
-def n_basis(dim, basis):
-    return dim + 1 if basis == "linear" else (dim + 1) * (dim + 2) // 2
-
-
-def weight_function(r, kind="cubic"):
-    """Weight w(r) and dw/dr for normalised distance r >= 0 (zero for r >= 1)."""
-    r = np.asarray(r, dtype=float)
-    if kind not in WEIGHTS:
-        raise SceneError(f"unknown weight {kind!r}", key="discretization.efgm.weight")
-    w, dw = _weight(r, kind)
-    nan = np.isnan(r)
-    if np.any(nan):
-        w, dw = np.where(nan, 0.0, w), np.where(nan, 0.0, dw)
-    return w, dw
-
-
-def _weight(r, kind):
-    """Piecewise polynomials without branches: the cubic spline is 4/3 [(1-r)_+^3 - 4 (1/2-r)_+^3]
-    (= 2/3 - 4r^2 + 4r^3 for r <= 1/2), the quartic (1-r)_+^3 (1+3r)."""
-    q = np.maximum(1.0 - r, 0.0)
-    q2 = q * q
-    if kind == "cubic":
-        h = np.maximum(0.5 - r, 0.0)
-        h2 = h * h
-        dw = 4.0 * h2
-        dw -= q2
-        dw *= 4.0                                     # -4 [(1-r)_+^2 - 4 (1/2-r)_+^2]
-        h2 *= h
-        h2 *= 4.0
-        w = q2 * q
-        w -= h2
-        w *= 4.0 / 3.0
-    else:
-        rc = np.fmin(r, 1.0)
-        w = q2 * q
-        w *= 1.0 + 3.0 * rc
-        dw = q2 * rc
-        dw *= -12.0
-    return w, dw
-
-
-def _basis_values(xi, basis):
-    """Basis p(xi) for xi (..., dim) -> (..., n_basis): [1, xi_k, xi_j xi_k (j <= k)]."""
-    dim = xi.shape[-1]
-    cols = [np.ones(xi.shape[:-1])] + [xi[..., k] for k in range(dim)]
-    if basis == "quadratic":
-        cols += [xi[..., j] * xi[..., k] for j in range(dim) for k in range(j, dim)]
-    return np.stack(cols, axis=-1)
-
-
-class Neighbours:
-    """Padded neighbour lists of evaluation points.
-
-    index (n_points, n_neighbours) node indices (0 where padded), mask (n_points, n_neighbours) bool,
-    count (n_points,). Rows from :func:`find_neighbours` are sorted by node index, padding last.
-    """
-
-    def __init__(self, index, mask):
-        self.index, self.mask = index, mask
-        self.count = mask.sum(axis=1)
-
-
-# ----------------------------------------------------------------------------- neighbour search
-def _segment_ids(lengths):
-    """np.repeat(np.arange(len(lengths)), lengths) (intp) as a running sum of the steps at the segments'
-    first slots, which is ~3x faster than repeat for segments of tens of slots."""
-    ends = np.cumsum(lengths)
-    ids = np.zeros(int(ends[-1]) if len(ends) else 0, dtype=np.intp)
-    if len(ids):
-        used = np.flatnonzero(lengths)
-        ids[(ends - lengths)[used[1:]]] = np.diff(used)
-        ids[0] = used[0]
-        np.cumsum(ids, out=ids)
-    return ids
-
-
-def _clamp(x, lo, hi):
-    """min(max(x, lo), hi) in place on the float array x (np.clip with array bounds is slower)."""
-    np.maximum(x, lo, out=x)
-    np.minimum(x, hi, out=x)
-    return x
-
-
-def run_positions(first, length):
-    """The flat positions of runs of consecutive positions (first, length): run after run, each
-    increasing, none for empty runs (int64). The candidates of :meth:`_NodeGrid.runs`, and the entries
-    of CSR rows (first = indptr[row], length = row count)."""
-    # a running sum of steps: 1 within a run, and at each run's first slot the jump from the
-    # previous run's end (cheaper than repeating a per-run offset over short runs)
-    ends = np.cumsum(length)
-    used = length > 0
-    step = np.ones(int(ends[-1]) if len(ends) else 0, dtype=np.int64)
-    if not len(step):
-        return step
-    start, length, first = (ends - length)[used], length[used], first[used]
-    step[start[1:]] = first[1:] - (first[:-1] + length[:-1]) + 1
-    step[0] = first[0]
-    return np.cumsum(step, out=step)
-
-
-class _NodeGrid:
-    """Nodes binned on a uniform grid (C order, last axis fastest) for fixed-reach candidate search.
-
-    The nodes of consecutive cells along the last axis are contiguous in ``order``, so the candidates
-    of a point are prod(span of the other axes) runs of cell-sorted nodes.
-    """
-
-    def __init__(self, nodes, reach, cells_per_reach=CELLS_PER_REACH):
-        n, dim = nodes.shape
-        self.lo = nodes.min(axis=0) if n else np.zeros(dim)
-        extent = (nodes.max(axis=0) - self.lo) if n else np.zeros(dim)
-        cell = np.asarray(reach, dtype=float) / cells_per_reach
-        shape = np.floor(extent / cell).astype(np.int64) + 1
-        while np.prod(shape.astype(float)) > max(4 * n, 4096):      # sparse nodes, small supports
-            cell = cell * 2
-            shape = np.floor(extent / cell).astype(np.int64) + 1
-        self.cell, self.shape = cell, shape
-        coords = np.clip(np.floor((nodes - self.lo) / cell).astype(np.int64), 0, shape - 1)
-        cid = np.ravel_multi_index(coords.T, shape) if n else np.zeros(0, dtype=np.int64)
-        self.order = np.argsort(cid, kind="stable")
-        self.start = np.zeros(int(np.prod(shape)) + 1, dtype=np.int64)
-        np.cumsum(np.bincount(cid, minlength=int(np.prod(shape))), out=self.start[1:])
-
-    def runs(self, points, reach, ball=None):
-        """The candidates of each point, every node within ``reach`` per axis, as runs of consecutive
-        cells along the last axis, one run per cell of the leading axes: the number of candidates of
-        each point (m,), and each run's first cell-sorted node position and length (flat, row-major).
-        With ``ball`` (a radius; circle supports), runs whose cells lie farther than ``ball`` from the
-        point are emptied and each run is cut to the ball's chord."""
-        m, dim = points.shape
-        slack = reach * (1 + 1e-9)
-        lo = np.floor((points - slack - self.lo) / self.cell)
-        hi = np.floor((points + slack - self.lo) / self.cell)
-        empty = np.any((hi < 0) | (lo > self.shape - 1), axis=1)
-        top = (self.shape - 1).astype(float)
-        lo = _clamp(lo, 0.0, top).astype(np.int64)
-        hi = _clamp(hi, 0.0, top).astype(np.int64)
-        span = np.where(empty[:, None], 0, hi - lo + 1).max(axis=0) if m else np.zeros(dim, dtype=np.int64)
-        strides = np.cumprod(np.concatenate([self.shape[1:], [1]])[::-1])[::-1]
-        # per leading axis d: cell coordinates (m, span_d), broadcast over the run grid (m, span_0, ...):
-        # in range, offset into the grid, squared gap to the point
-        ok, base, g2 = ~empty.reshape((m,) + (1,) * (dim - 1)), 0, 0.0
-        r2 = None if ball is None else (ball * (1 + 1e-9)) ** 2
-        for d in range(dim - 1):
-            c = lo[:, d, None] + np.arange(span[d])
-            expand = (slice(None),) + tuple(slice(None) if e == d else None for e in range(dim - 1))
-            ok = ok & (c <= hi[:, d, None])[expand]
-            base = base + (np.minimum(c, self.shape[d] - 1) * strides[d])[expand]
-            if r2 is not None:
-                a = self.lo[d] + c * self.cell[d]
-                x = points[:, d, None]
-                gap = np.maximum(np.maximum(a - x, x - a - self.cell[d]), 0.0)
-                g2 = g2 + (gap * gap)[expand]
-        ok, base = ok.reshape(m, -1), base.reshape(m, -1)
-        if r2 is None:
-            first_cell, last_cell = lo[:, -1:], hi[:, -1:]
-        else:                                       # cut each run to the chord of the ball
-            g2 = g2.reshape(m, -1)
-            ok &= g2 < r2
-            chord = np.sqrt(np.maximum(r2 - g2, 0.0))
-            chord *= 1.0 / self.cell[-1]
-            xl = (points[:, -1:] - self.lo[-1]) / self.cell[-1]
-            first_cell = _clamp(np.floor(xl - chord), lo[:, -1:], hi[:, -1:]).astype(np.int64)
-            last_cell = _clamp(np.floor(xl + chord), lo[:, -1:], hi[:, -1:]).astype(np.int64)
-        first = self.start.take(base + first_cell)
-        length = self.start.take(base + last_cell + 1)
-        length -= first
-        np.maximum(length, 0, out=length)           # an empty cut run (first cell past the last)
-        length *= ok
-        return length.sum(axis=1), first.ravel(), length.ravel()
-
-
-class _Support:
-    """Node data for repeated neighbour searches and weight evaluations with fixed supports."""
-
-    def __init__(self, nodes, rad, support, node_bits=None):
-        self.nodes, self.rad, self.support = nodes, rad, support
-        self.n, self.dim = nodes.shape
-        self.coords = [np.ascontiguousarray(nodes[:, d]) for d in range(self.dim)]
-        self.node_bits = node_bits
-        self.reach = np.full(self.dim, rad.max()) if support == "circle" else rad.max(axis=0)
-        self.uniform = bool(rad.min() == rad.max())
-        self.node_scale = rad.max(axis=1)                           # support size used for the basis scaling
-        self.rad_axes = [np.ascontiguousarray(rad[:, d]) for d in range(rad.shape[1])]   # gather sources
-        self._grid = None
-
-    @property
-    def grid(self):
-        if self._grid is None:
-            g = _NodeGrid(self.nodes, self.reach)
-            g.sorted_index = g.order.astype(np.intp)
-            g.sorted_coords = [c[g.order] for c in self.coords]
-            g.sorted_rad = self.rad[g.order]
-            g.sorted_rad2 = g.sorted_rad[:, 0] ** 2
-            g.sorted_bits = None if self.node_bits is None else self.node_bits[g.order]
-            self._grid = g
-        return self._grid
-
-    def runs(self, points):
-        """The candidate runs of ``points`` (:meth:`_NodeGrid.runs`): (total, first, length)."""
-        return self.grid.runs(points, self.reach, self.reach[0] if self.support == "circle" else None)
-
-    def neighbours(self, points, labels=None, runs=None):
-        """index (m, width) node indices sorted per row (padding last, 0), mask, count, and the mean
-        number of candidates per point (to size the next block); ``runs`` the points' candidate runs if
-        already found (:meth:`runs`)."""
-        count, key, mean = self.flat_neighbours(points, labels, runs)
-        width = max(int(count.max()) if len(count) else 0, 1)
-        mask = np.arange(width) < count[:, None]
-        index = np.zeros((len(count), width), dtype=np.intp)      # intp: the gathers by it are the fastest
-        index[mask] = key
-        return index, mask, count, mean
-
-    def flat_neighbours(self, points, labels=None, runs=None):
-        """The neighbours without padding: count (m,), the nodes row by row, each row ascending (the CSR
-        columns), and the mean number of candidates per point (see :meth:`neighbours`)."""
-        g = self.grid
-        m = len(points)
-        total, first, length = self.runs(points) if runs is None else runs
-        pos = run_positions(first, length)
-        row = _segment_ids(total)                                     # the point of each candidate
-        if self.support == "circle":
-            d2 = 0.0
-            for d in range(self.dim):
-                diff = points[:, d].take(row)
-                diff -= g.sorted_coords[d].take(pos)
-                diff *= diff
-                d2 = d2 + diff
-            keep = d2 < (self.rad[0, 0] ** 2 if self.uniform else g.sorted_rad2.take(pos))
-        else:
-            keep = np.ones(len(pos), dtype=bool)
-            for d in range(self.dim):
-                keep &= np.abs(points[:, d].take(row) - g.sorted_coords[d].take(pos)) < g.sorted_rad[pos, d]
-        if labels is not None:
-            keep &= ((g.sorted_bits.take(pos) >> np.take(labels, row)) & 1).astype(bool)
-        kept = np.flatnonzero(keep)
-        row = row.take(kept)
-        count = np.bincount(row, minlength=m)
-        # rows are contiguous runs of the flat candidates: with the key row * n + node, one stable sort
-        # of the flat keys sorts the nodes within each row (timsort merges the cell-sorted runs), which
-        # is cheaper than sorting a padded (m, width) array row by row
-        base = row.astype(np.int64)
-        base *= self.n
-        key = g.sorted_index.take(pos.take(kept))
-        key += base
-        key.sort(kind="stable")
-        key -= base
-        return count, key, len(pos) / max(m, 1)
-
-    def weights(self, points, index, mask, weight, derivatives):
-        """Weights w (m, k), their x-derivatives [dim x (m, k)] (or None), x - x_I [dim x (m, k)]."""
-        dim = self.dim
-        diff = []
-        for d in range(dim):
-            xd = _gather(self.coords[d], index)
-            diff.append(np.subtract(points[:, d, None], xd, out=xd))
-        maskf = mask.astype(float)
-        if self.support == "circle":
-            rad = self.rad[0, 0] if self.uniform else _gather(self.rad_axes[0], index)
-            d2 = diff[0] * diff[0]
-            for d in range(1, dim):
-                d2 = d2 + diff[d] * diff[d]
-            dist = np.sqrt(d2)
-            w, dw = _weight(dist / rad, weight)
-            w *= maskf
-            if not derivatives:
-                return w, None, diff
-            # dw/dr = 0 at r = 0 (both weights), so a node at the point gets 0 / tiny = 0
-            factor = np.maximum(dist, TINY)
-            factor *= rad
-            np.divide(dw, factor, out=factor)
-            factor *= maskf
-            return w, [factor * diff[d] for d in range(dim)], diff
-        rad = [_gather(self.rad_axes[d], index) for d in range(dim)]
-        wk, dwk = zip(*(_weight(np.abs(diff[d]) / rad[d], weight) for d in range(dim)))
-        w = maskf
-        for d in range(dim):
-            w = w * wk[d]
-        if not derivatives:
-            return w, None, diff
-        dws = []
-        for d in range(dim):
-            g = dwk[d] * np.sign(diff[d]) / rad[d] * maskf
-            for e in range(dim):
-                if e != d:
-                    g = g * wk[e]
-            dws.append(g)
-        return w, dws, diff
-
-    def scale(self, index, mask, count):
-        """Local support size s (m,) scaling the basis: the largest support among the neighbours."""
-        if self.uniform:
-            return np.where(count > 0, self.node_scale[0], 1.0)
-        s = np.where(mask, _gather(self.node_scale, index), 0.0).max(axis=1)
-        return np.where(s > 0, s, 1.0)
-
-
-def _gather(values, index):
-    """values[index]; ndarray.take is the fastest gather for intp indices but casts any other index
-    type first (slower than plain indexing then)."""
-    return values.take(index) if index.dtype == np.intp else values[index]
-
-
-# ----------------------------------------------------------------------------- small dense algebra
-def _basis_list(diff, scale, basis):
-    """Shifted, scaled basis at the neighbours as a list of (m, k) arrays; None stands for the constant 1."""
-    xi = [(-d) / scale[:, None] for d in diff]                           # (x_I - x) / s
-    P = [None] + xi
-    if basis == "quadratic":
-        P += [xi[j] * xi[k] for j in range(len(xi)) for k in range(j, len(xi))]
-    return P
-
-
-def _dot(u, p):
-    """sum_k u[m, k] p[m, k] (p None: the constant 1)."""
-    return u.sum(axis=1) if p is None else np.einsum("mk,mk->m", u, p)
-
-
-def _combine(P, c):
-    """sum_a P_a c_a[:, None] (m, k) for coefficients c (list of (m,))."""
-    out = P[1] * c[1][:, None]
-    for a in range(2, len(P)):
-        out += P[a] * c[a][:, None]
-    out += c[0][:, None]
-    return out
-
-
-def _times(u, p):
-    return u if p is None else u * p
-
-
-def _moment_matrix(w, P):
-    """Entry-wise symmetric moment matrix A[a][b] (m,) = sum_k w P_a P_b."""
-    nb = len(P)
-    wP = [_times(w, p) for p in P]
-    A = [[None] * nb for _ in range(nb)]
-    for a in range(nb):
-        for b in range(a, nb):
-            A[a][b] = A[b][a] = _dot(wP[a], P[b])
-    return A
-
-
-def _cholesky(A):
-    """Unrolled Cholesky A = L L^T over the small basis axis. Returns L (lower, entry-wise), the
-    reciprocal diagonal and ok (m,) (False where a pivot is not positive; those rows use pivot 1)."""
-    nb = len(A)
-    L = [[None] * nb for _ in range(nb)]
-    inv = [None] * nb
-    ok = np.ones(A[0][0].shape, dtype=bool)
-    for j in range(nb):
-        d = A[j][j]
-        for p in range(j):
-            d = d - L[j][p] * L[j][p]
-        good = d > 0
-        ok &= good
-        L[j][j] = np.sqrt(np.where(good, d, 1.0))
-        inv[j] = 1.0 / L[j][j]
-        for i in range(j + 1, nb):
-            s = A[i][j]
-            for p in range(j):
-                s = s - L[i][p] * L[j][p]
-            L[i][j] = s * inv[j]
-    return L, inv, ok
-
-
-def _forward(L, inv, b):
-    """Solve L y = b (b a list of (m,) arrays or None for zero)."""
-    y = []
-    for i in range(len(L)):
-        s = b[i] if b[i] is not None else 0.0
-        for p in range(i):
-            s = s - L[i][p] * y[p]
-        y.append(s * inv[i])
-    return y
-
-
-def _backward(L, inv, y):
-    """Solve L^T x = y."""
-    nb = len(L)
-    x = [None] * nb
-    for i in reversed(range(nb)):
-        s = y[i]
-        for p in range(i + 1, nb):
-            s = s - L[p][i] * x[p]
-        x[i] = s * inv[i]
-    return x
-
-
-def _cond_bound(A, L, inv):
-    """Upper bound tr(A) tr(A^-1) >= cond_2(A) (tr(A^-1) = |L^-1|_F^2), at most n_basis^2 cond_2."""
-    nb = len(A)
-    trace = A[0][0]
-    for a in range(1, nb):
-        trace = trace + A[a][a]
-    frob = 0.0
-    for j in range(nb):                       # column j of L^-1: forward solve with e_j, zero above j
-        y = {j: inv[j]}
-        frob = frob + inv[j] * inv[j]
-        for i in range(j + 1, nb):
-            s = L[i][j] * y[j]
-            for p in range(j + 1, i):
-                s = s + L[i][p] * y[p]
-            y[i] = -s * inv[i]
-            frob = frob + y[i] * y[i]
-    return trace * frob
-
-
-def _stack(A, rows):
-    nb = len(A)
-    return np.stack([np.stack([A[a][b][rows] for b in range(nb)], -1) for a in range(nb)], -2)
-
-
-def _svd_condition(A, rows):
-    """Exact 2-norm condition numbers of the moment matrices at ``rows`` (inf if singular)."""
-    if not len(rows):
-        return np.zeros(0)
-    with np.errstate(all="ignore"):
-        s = np.linalg.svd(_stack(A, rows), compute_uv=False)
-        return np.where(s[:, -1] > 0, s[:, 0] / np.where(s[:, -1] > 0, s[:, -1], 1), np.inf)
-
-
-# ----------------------------------------------------------------------------- evaluation in blocks
 class _Blocks:
     """(start, stop) ranges of points; set ``width`` (mean candidates per point) to size later blocks."""
 
@@ -726,7 +214,7 @@ def _evaluate_blocks(nodes, points, rad, basis, weight, support, derivatives, co
     would). A point fails with fewer than ``need`` (default: n_basis) neighbours; with a list
     ``failures``, the failing points are appended to it as (rows, condition numbers, counts) instead.
     With more than one thread (:func:`threads`), the calling thread finds each block's candidate runs
-    (:meth:`_NodeGrid.runs`), whose mean count per point sizes the next block, and that many worker
+    (:meth:`NodeGrid.runs`), whose mean count per point sizes the next block, and that many worker
     threads do the rest of each job (the candidates' distances, the sorted neighbour lists, the shape
     functions; NumPy releases the GIL inside its array operations); the blocks and jobs (sized from the
     first block alone), and so every entry to the last bit, are the same for any number of threads."""
@@ -900,48 +388,6 @@ def _shape_csr(blocks, n_points, n_nodes, dim, derivatives, check_canonical, val
     return Phi, [_csr(d, indices, indptr, shape, canonical) for d in data[int(values):]]
 
 
-def find_neighbours(nodes, points, radius, support="circle", *, point_labels=None, node_bits=None):
-    """Nodes whose support covers each point: circle |x - x_I| < d_I or, for rectangles, every
-    |x_k - x_Ik| < d_Ik. With ``point_labels`` (n_points,) and ``node_bits`` (n_nodes,) integer bitmasks,
-    only nodes visible to the point's material are kept (node_bits >> label & 1) - the paper's visibility.
-    """
-    nodes = np.asarray(nodes, dtype=float)
-    points = np.asarray(points, dtype=float)
-    rad = _radius_array(radius, len(nodes), nodes.shape[1], support)
-    sup = _Support(nodes, rad, support, node_bits)
-    parts = []
-    blocks = _Blocks(len(points))
-    for start, stop in blocks:
-        labels = None if point_labels is None else point_labels[start:stop]
-        index, mask, _, blocks.width = sup.neighbours(points[start:stop], labels)
-        parts.append((index, mask))
-    width = max([p[0].shape[1] for p in parts], default=1)
-    index = np.zeros((len(points), width), dtype=np.int64)
-    mask = np.zeros((len(points), width), dtype=bool)
-    row = 0
-    for ix, mk in parts:
-        index[row:row + len(ix), :ix.shape[1]] = ix
-        mask[row:row + len(ix), :ix.shape[1]] = mk
-        row += len(ix)
-    return Neighbours(index, mask)
-
-
-def _radius_array(radius, n, dim, support):
-    """Support sizes as (n_nodes, 1) for circles or (n_nodes, dim) for rectangles."""
-    r = np.asarray(radius, dtype=float)
-    width = 1 if support == "circle" else dim
-    if r.ndim == 0:
-        r = np.full((n, width), float(r))
-    elif r.ndim == 1 and r.shape[0] == n:
-        r = np.repeat(r[:, None], width, axis=1)
-    elif r.shape != (n, width):
-        raise SceneError(f"radius must be a scalar, ({n},) or ({n}, {width}) for {support} supports; "
-                         f"got shape {r.shape}", key="radius")
-    if np.any(~np.isfinite(r)) or np.any(r <= 0):
-        raise SceneError("support radii must be positive and finite", key="radius")
-    return r
-
-
 def moment_condition(nodes, points, radius, basis="linear", weight="cubic", support="circle",
                      neighbours=None, **nbkw):
     """Condition number (n_points,) of the scaled moment matrix at each point (inf if singular)."""
@@ -1068,3 +514,29 @@ def adaptive_shape_functions(nodes, points, radius, n_shape, basis="linear", wei
                 grow = np.unique(near)
         radius[grow] = radius[grow] * growth_factor
     return radius
+
+
+def find_neighbours(nodes, points, radius, support="circle", *, point_labels=None, node_bits=None):
+    """Nodes whose support covers each point: circle |x - x_I| < d_I or, for rectangles, every
+    |x_k - x_Ik| < d_Ik. With ``point_labels`` (n_points,) and ``node_bits`` (n_nodes,) integer bitmasks,
+    only nodes visible to the point's material are kept (node_bits >> label & 1) - the paper's visibility.
+    """
+    nodes = np.asarray(nodes, dtype=float)
+    points = np.asarray(points, dtype=float)
+    rad = _radius_array(radius, len(nodes), nodes.shape[1], support)
+    sup = _Support(nodes, rad, support, node_bits)
+    parts = []
+    blocks = _Blocks(len(points))
+    for start, stop in blocks:
+        labels = None if point_labels is None else point_labels[start:stop]
+        index, mask, _, blocks.width = sup.neighbours(points[start:stop], labels)
+        parts.append((index, mask))
+    width = max([p[0].shape[1] for p in parts], default=1)
+    index = np.zeros((len(points), width), dtype=np.int64)
+    mask = np.zeros((len(points), width), dtype=bool)
+    row = 0
+    for ix, mk in parts:
+        index[row:row + len(ix), :ix.shape[1]] = ix
+        mask[row:row + len(ix), :ix.shape[1]] = mk
+        row += len(ix)
+    return Neighbours(index, mask)

@@ -1,6 +1,6 @@
 """Seeded synthetic test images with known ground-truth contours.
 
-Conventions (shared with :mod:`meshfree.gvf`)
+Conventions (shared with :mod:`meshfree.imaging.gvf`)
 ---------------------------------------------
 * An image is a float array of shape ``(rows, cols)``, indexed ``image[row, col]``.
 * A point is ``(x, y)`` in pixel units with ``x = column`` and ``y = row``; the

@@ -14,7 +14,8 @@ Every geometry offers, with points first in every array:
 
 import numpy as np
 
-from .errors import SceneError
+from ..errors import SceneError
+from .domain import _Geometry, divisions
 from .quadrature import cell_gauss, gauss_legendre, grid_cells, piecewise_edges, tensor_rule
 
 
@@ -27,39 +28,9 @@ def build_geometry(spec, dim, source=None):
     if kind == "spherical_shell":
         return SphericalShell(spec["center"], spec["inner_radius"], spec["outer_radius"])
     if kind == "gmsh":
-        from .gmsh_geometry import GmshGeometry
+        from .gmsh_files import GmshGeometry
         return GmshGeometry(spec["path"], dim, source=source)
     raise SceneError(f"unknown geometry kind {kind!r}", key="geometry.kind", source=source)
-
-
-def _divisions(length, h):
-    return max(1, int(round(length / h)))
-
-
-class _Geometry:
-    region_names = ()
-
-    def sample_points(self, n, seed=12345):
-        """Deterministic pseudo-random points inside the domain (about n of them)."""
-        rng = np.random.default_rng(seed)
-        lo, hi = self.bbox
-        pts = lo + rng.random((4 * n, len(lo))) * (hi - lo)
-        return pts[self.contains(pts)][:n]
-
-    def jitter_nodes(self, nodes, h, fraction, seed):
-        """Perturb interior nodes by up to ``fraction * h`` per axis (seeded); boundary nodes stay."""
-        rng = np.random.default_rng(seed)
-        on_b = np.zeros(len(nodes), bool)
-        for name in self.boundary_names:
-            on_b |= self.on_boundary(nodes, name)
-        moved = nodes + rng.uniform(-fraction * h, fraction * h, nodes.shape)
-        ok = ~on_b & self.contains(moved) & ~np.any([self.on_boundary(moved, b) for b in self.boundary_names], 0)
-        out = nodes.copy()
-        out[ok] = moved[ok]
-        return out
-
-    def in_region(self, points, name):
-        raise SceneError(f"geometry has no named region {name!r}", key="regions")
 
 
 class Box(_Geometry):
@@ -98,14 +69,14 @@ class Box(_Geometry):
         return np.abs(p[:, axis] - value) <= self._tol * 10
 
     def grid_nodes(self, h):
-        axes = [np.linspace(self.lo[k], self.hi[k], _divisions(self.size[k], h) + 1) for k in range(self.dim)]
+        axes = [np.linspace(self.lo[k], self.hi[k], divisions(self.size[k], h) + 1) for k in range(self.dim)]
         mesh = np.meshgrid(*axes, indexing="ij")
         return np.stack([m.ravel(order="F") for m in mesh], axis=1)
 
     def boundary_quadrature(self, name, h, order):
         axis, side = self._faces[name]
         others = [k for k in range(self.dim) if k != axis]
-        counts = [_divisions(self.size[k], h) for k in others]
+        counts = [divisions(self.size[k], h) for k in others]
         ref, rw = tensor_rule(order, self.dim - 1)
         cell_size = np.array([self.size[k] / c for k, c in zip(others, counts)])
         grids = np.meshgrid(*[np.arange(c) for c in counts], indexing="ij")
@@ -127,7 +98,7 @@ class Box(_Geometry):
         if planes is not None and any(len(p) for p in planes):
             return cell_gauss(*grid_cells([piecewise_edges(self.lo[k], self.hi[k], h, planes[k])
                                            for k in range(self.dim)]), order)
-        counts = np.array([_divisions(s, h) for s in self.size])
+        counts = np.array([divisions(s, h) for s in self.size])
         size = self.size / counts
         grids = np.meshgrid(*[np.arange(c) for c in counts], indexing="ij")
         corners = np.stack([g.ravel() for g in grids], 1) * size + self.lo
@@ -170,17 +141,17 @@ class Annulus(_RadialShell):
         return np.pi * (self.ro ** 2 - self.ri ** 2)
 
     def grid_nodes(self, h):
-        nr = _divisions(self.ro - self.ri, h)
+        nr = divisions(self.ro - self.ri, h)
         out = []
         for k, r in enumerate(np.linspace(self.ri, self.ro, nr + 1)):
-            nt = max(8, _divisions(2 * np.pi * r, h))
+            nt = max(8, divisions(2 * np.pi * r, h))
             t = (np.arange(nt) + 0.5 * (k % 2)) * 2 * np.pi / nt
             out.append(self.center + r * np.stack([np.cos(t), np.sin(t)], 1))
         return np.concatenate(out)
 
     def boundary_quadrature(self, name, h, order):
         r = self.ri if name == "inner" else self.ro
-        nt = max(8, _divisions(2 * np.pi * r, h))
+        nt = max(8, divisions(2 * np.pi * r, h))
         x, w = gauss_legendre(order)
         t = ((np.arange(nt)[:, None] + x[None]) * 2 * np.pi / nt).ravel()
         e_r = np.stack([np.cos(t), np.sin(t)], 1)
@@ -189,8 +160,8 @@ class Annulus(_RadialShell):
         return self.center + r * e_r, weights, normal, np.repeat(np.arange(nt), order)
 
     def conforming_quadrature(self, h, order):
-        nr = _divisions(self.ro - self.ri, h)
-        nt = max(8, _divisions(np.pi * (self.ri + self.ro), h))
+        nr = divisions(self.ro - self.ri, h)
+        nt = max(8, divisions(np.pi * (self.ri + self.ro), h))
         ref, rw = tensor_rule(order, 2)
         ir, it = np.meshgrid(np.arange(nr), np.arange(nt), indexing="ij")
         dr, dt = (self.ro - self.ri) / nr, 2 * np.pi / nt
@@ -211,7 +182,7 @@ class SphericalShell(_RadialShell):
 
     def grid_nodes(self, h):
         """Concentric layers of Fibonacci-sphere points (about h apart on each layer)."""
-        nr = _divisions(self.ro - self.ri, h)
+        nr = divisions(self.ro - self.ri, h)
         golden = np.pi * (3 - np.sqrt(5))
         out = []
         for k, r in enumerate(np.linspace(self.ri, self.ro, nr + 1)):
@@ -230,7 +201,7 @@ class SphericalShell(_RadialShell):
         Gauss points in (cos(theta), phi) so that the area is exact. Cells of equal cos(theta) would be
         ~sqrt(2 h r) long at the poles, far longer than h: under-integrated polar caps there, an error
         that grows as h shrinks. Returns unit vectors (q, 3), areas on the unit sphere (q,), cell ids."""
-        nt = max(4, _divisions(np.pi * r, h))
+        nt = max(4, divisions(np.pi * r, h))
         theta = np.linspace(0.0, np.pi, nt + 1)
         u_hi, u_lo = np.cos(theta[:-1]), np.cos(theta[1:])
         widest = np.maximum(np.sin(theta[:-1]), np.sin(theta[1:]))      # the band's longest parallel
@@ -253,7 +224,7 @@ class SphericalShell(_RadialShell):
 
     def conforming_quadrature(self, h, order):
         """Radial layers about h thick, each with the cells of :meth:`_sphere_rule` at its middle radius."""
-        nr = _divisions(self.ro - self.ri, h)
+        nr = divisions(self.ro - self.ri, h)
         dr = (self.ro - self.ri) / nr
         x, wx = gauss_legendre(order)
         pts, wts = [], []

@@ -1,6 +1,6 @@
 """Linear-Gaussian Kalman filter and Rauch-Tung-Striebel smoother.
 
-Model (frames t = 0..T-1), used with the discrete mechanics of ``meshfree.statespace``
+Model (frames t = 0..T-1), used with the discrete mechanics of ``meshfree.tracking.statespace``
 (paper Eq. 24-25: ``x_{t+1} = A x_t + B f_t + w_t``, so ``u_t = B f_t``):
 
     x_0 ~ N(x0, P0)                       prior of the *first* frame (no prediction before it)

@@ -15,9 +15,10 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .errors import SceneError
+from ..errors import SceneError
 from .expressions import VectorField
 from .materials import Material
+
 
 GEOMETRY_KEYS = {
     "rectangle": {"origin": "vector", "size": "vector"},
@@ -155,7 +156,7 @@ class Scene:
     constraints, dynamics, discretization`` (normalised dicts) plus ``raw`` (the input dict) and
     ``source`` (file path or None).
 
-    ``materials`` maps region name -> :class:`meshfree.materials.Material`; ``regions`` is a list of
+    ``materials`` maps region name -> :class:`meshfree.scene.materials.Material`; ``regions`` is a list of
     ``{"name", "box"}`` in priority order (a point belongs to the first region whose box contains it,
     else to the implicit region ``all``).
     """

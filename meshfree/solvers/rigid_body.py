@@ -8,7 +8,8 @@ solutions without complaint, and the two backends return different ones.
 
 import numpy as np
 
-from .errors import NumericalError
+from ..errors import NumericalError
+
 
 # A rigid-body mode r counts as free when its energy in the system matrix, r.A r, is below FREE_MODE_RATIO
 # times its diagonal energy sum_i A_ii r_i^2 (and it is not touched by the multipliers' rows G). A free

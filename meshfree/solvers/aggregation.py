@@ -19,7 +19,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from .errors import NumericalError
+from ..errors import NumericalError
+
 
 BOX = 3                  # aggregate width in local node spacings (27 grid nodes in 3D)
 MIN_FRACTION = 0.5       # aggregates with fewer than MIN_FRACTION * BOX**dim members are merged

@@ -24,7 +24,8 @@ plane stress inverts the (xx, yy, xy) block of the rotated 3D compliance.
 
 import numpy as np
 
-from .errors import SceneError
+from ..errors import SceneError
+
 
 VOIGT_3D = ((0, 0), (1, 1), (2, 2), (0, 1), (1, 2), (2, 0))
 PLANE_INDEX = [0, 1, 3]  # xx, yy, xy inside the 3D Voigt order
@@ -193,3 +194,20 @@ class Material:
         if not self.is_anisotropic:
             return None
         return self._angles(np.asarray(points, dtype=float))
+
+
+def stiffness_at(scene, points, labels=None):
+    """Material matrix at points: (nv, nv) when uniform over the points, else (q, nv, nv). ``labels``
+    (the region index of each point, default :meth:`Scene.region_index`) chooses a side at interfaces."""
+    labels = scene.region_index(points) if labels is None else np.asarray(labels)
+    used = np.unique(labels)
+    names = scene.region_names
+    if len(used) == 1:
+        c = scene.materials[names[used[0]]].stiffness(points)
+        return c
+    nv = n_voigt(scene.dim)
+    out = np.empty((len(points), nv, nv))
+    for k in used:
+        mask = labels == k
+        out[mask] = scene.materials[names[k]].stiffness(points[mask])
+    return out

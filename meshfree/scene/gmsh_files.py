@@ -3,7 +3,7 @@
 :class:`GmshGeometry` reads the file with the gmsh Python API (``.geo`` files are parsed and meshed,
 with the mesh sizes written in the file, in a child Python process that hands over a binary ``.msh``
 file, see :func:`open_gmsh_file`; ``.msh`` files are read as they are), always with one thread so
-that the mesh is bit-reproducible, and offers what the analytic geometries of :mod:`meshfree.geometry`
+that the mesh is bit-reproducible, and offers what the analytic geometries of :mod:`meshfree.scene.geometry`
 offer:
 
 * ``boundary_names``: the physical groups of dimension ``dim - 1``, by name (an unnamed group is
@@ -14,7 +14,7 @@ offer:
 * ``boundary_quadrature(name, h, order)``: Gauss points on every boundary facet of the group
   (``h`` ignored, one segment per facet, normals pointing out of the adjacent cell);
 * ``cell_quadrature(order)`` and ``conforming_quadrature(h, order)``: collapsed Gauss rules
-  (:func:`meshfree.quadrature.simplex_rule`) on the mesh simplices.
+  (:func:`meshfree.scene.quadrature.simplex_rule`) on the mesh simplices.
 
 Only linear simplices (triangles in 2D, tetrahedra in 3D) are accepted. Every problem with the file
 (unreadable, no elements, missing boundary groups) raises :class:`SceneError` with key
@@ -37,9 +37,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import SceneError
-from .geometry import _Geometry
+from ..errors import SceneError
+from .domain import _Geometry
 from .quadrature import gauss_legendre, simplex_rule
+
 
 _SESSION_DEPTH = 0
 _SIMPLEX_TYPES = {2: 2, 3: 4}   # gmsh element type of the linear triangle / tetrahedron

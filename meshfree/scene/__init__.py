@@ -1,0 +1,23 @@
+"""The scene contract: what a problem is, independent of the method that solves it.
+
+A scene (a TOML file, read as data: nothing in it runs) gives the geometry, the materials and their
+regions, the loads, the essential conditions, an optional exact solution and the discretisation keys of
+each backend. Both backends take a :class:`Scene` and nothing else. The modules:
+
+================  ==================================================================================
+``contract``      :class:`Scene` (reading, checking, overrides), :func:`apply_overrides`
+``materials``     linear elastic laws (isotropic, transversely isotropic with fibres), Voigt algebra
+``expressions``   the safe arithmetic of load, constraint and exact-solution expressions
+``domain``        what every geometry kind offers (the base class), grid divisions
+``geometry``      the analytic kinds: rectangle / box, annulus, spherical shell
+``gmsh_files``    ``.geo`` / ``.msh`` files, checked before gmsh reads them, and their meshes
+``quadrature``    Gauss rules on intervals, boxes and simplices, and cell grids
+================  ==================================================================================
+"""
+
+from .contract import OVERRIDE_SHORTCUTS, Scene, apply_overrides
+from .expressions import Expression, VectorField
+from .materials import Material, n_voigt, stiffness_at
+
+__all__ = ["Scene", "apply_overrides", "OVERRIDE_SHORTCUTS", "Material", "Expression", "VectorField", "n_voigt",
+           "stiffness_at"]
