@@ -459,6 +459,13 @@ def cmd_check(args):
     return 0
 
 
+def cmd_keys(args):
+    """mfbench keys: every key a scene file may hold (type, default, meaning), as Markdown."""
+    from .scene.reference import markdown
+    print(markdown(), end="")
+    return 0
+
+
 def main(argv=None):
     parser = OneLineParser(prog="mfbench", description="Solve a scene with the EFGM or FEM backend, or compare "
                            "the backends' error against cost on it.")
@@ -480,10 +487,11 @@ def main(argv=None):
                    help="efgm, fem:1, fem:2 (default: efgm fem:1)")
     c.add_argument("--levels", type=int, default=3, help="spacings h, h/2, ... (1 to 8, default 3)")
     c.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a scene key, as for solve")
+    sub.add_parser("keys", help="every key a scene file may hold: type, default and meaning (Markdown)")
     args = parser.parse_args(argv)
     try:
         with terminate_as_exit():
-            return {"compare": cmd_compare, "check": cmd_check}.get(args.command, cmd_solve)(args)
+            return {"compare": cmd_compare, "check": cmd_check, "keys": cmd_keys}.get(args.command, cmd_solve)(args)
     except KeyboardInterrupt:
         print("interrupted: nothing written", file=sys.stderr)
         return 130

@@ -161,6 +161,8 @@ class Scene:
     else to the implicit region ``all``).
     """
 
+    READER = _Reader            # reads and checks each key (meshfree.scene.reference records what it reads)
+
     def __init__(self, raw, source=None):
         self.raw = raw
         self.source = str(source) if source is not None else None
@@ -212,7 +214,7 @@ class Scene:
 
     # ------------------------------------------------------------------ parsing
     def _parse(self, raw):
-        rd = _Reader(self.source)
+        rd = self.READER(self.source)
         top_keys = {"name", "description", "dim", "plane", "constants", "geometry", "regions", "materials",
                     "loads", "constraints", "dynamics", "discretization", "solver", "exact"}
         rd.no_unknown(raw, top_keys, "")
