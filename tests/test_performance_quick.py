@@ -134,7 +134,7 @@ def test_common_accuracy_is_the_finest_both_reach_and_needs_no_extrapolation():
 
 
 def test_interleaved_timing_runs_the_callables_round_by_round_and_takes_each_median(monkeypatch):
-    import studies.performance.study as study
+    from studies.performance import common, study
     now, calls = [0.0], []
     costs = {"a": [100.0, 5.0, 1.0, 3.0], "b": [100.0, 10.0, 30.0, 20.0]}    # warm-up first
 
@@ -145,7 +145,8 @@ def test_interleaved_timing_runs_the_callables_round_by_round_and_takes_each_med
             return name
         return f
 
-    monkeypatch.setattr(study.time, "perf_counter", lambda: now[0])
+    monkeypatch.setattr(common.time, "perf_counter", lambda: now[0])     # the module that times
+    assert study.Bench is common.Bench                   # still importable from the driver
     timed = study.Bench(repeats=3, single_above_dofs=10).time_interleaved({"a": make("a"), "b": make("b")})
     assert calls == ["a", "b"] * 4                       # one warm-up round, then 3 timed rounds
     assert timed == {"a": (3.0, 3, "a"), "b": (20.0, 3, "b")}     # medians without the warm-up

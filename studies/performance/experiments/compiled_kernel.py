@@ -28,7 +28,7 @@ except ImportError:                                      # pragma: no cover - op
     sys.exit("compiled_kernel: needs numba (apt-get install python3-numba); the library does not use it")
 
 from meshfree.efgm import mls, neighbours, workers
-from studies.performance.study import loop_shape_functions, shape_case
+from studies.performance.shape import loop_shape_functions, shape_case
 
 FM = dict(cache=True, fastmath=True, boundscheck=False, nogil=True)     # nogil: two threads run it at once
 
