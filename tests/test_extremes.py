@@ -165,13 +165,13 @@ def test_saddle_point_condition_is_scaled(tables):
 def test_range_rules_on_constructed_tables():
     """kind 'absolute' (a distance from the reference solution, the same tolerance for every method) and
     kind 'deviation' (two-sided: an error that drops by more than the tolerance also ends the range)."""
-    from studies.extremes import study
+    from studies.extremes import ranges
     base = {"failed": False, "failure_kind": ""}
     df = pd.DataFrame([dict(base, method="a", knob=k, deviation=d) for k, d in
                        ((1, 0.5), (10, 0.009), (100, 0.0), (1000, 0.004), (1e4, 0.02))]
                       + [dict(base, method="b", knob=k, deviation=d) for k, d in
                          ((1, 0.001), (10, 0.0), (100, 0.0), (1000, 0.0), (1e4, -1.0))])
-    rows = {r["method"]: r for r in study.range_rows(df, "knob", ["deviation"], lambda k: 100, 0.01, "absolute")}
+    rows = {r["method"]: r for r in ranges.range_rows(df, "knob", ["deviation"], lambda k: 100, 0.01, "absolute")}
     assert (rows["a"]["range_lo"], rows["a"]["range_hi"]) == (10, 1000)
     assert (rows["b"]["range_lo"], rows["b"]["range_hi"]) == (1, 1000)        # -1 (not measured) is not within
     assert rows["a"]["tolerance"] == "deviation <= 0.01"
@@ -181,8 +181,35 @@ def test_range_rules_on_constructed_tables():
                          ((0.3, 0.025), (0.4, 0.0366), (0.45, 0.054))]
                       + [dict(base, method="down", knob=nu, energy_error=e) for nu, e in
                          ((0.3, 0.10), (0.4, 0.07), (0.45, 0.06))])
-    rows = {r["method"]: r for r in study.range_rows(df, "knob", ["energy_error"], lambda k: 0.3, 0.0, "deviation",
+    rows = {r["method"]: r for r in ranges.range_rows(df, "knob", ["energy_error"], lambda k: 0.3, 0.0, "deviation",
                                                       absolute=0.02)}
     assert rows["p1"]["range_hi"] == 0.3 and rows["efgm"]["range_hi"] == 0.4        # +0.051 vs +0.0116
     assert rows["down"]["range_hi"] == 0.3 and rows["down"]["hi_limited_by"] == "tolerance"   # -0.03: two-sided
     assert rows["p1"]["tolerance"] == "|energy_error - reference| <= 0.02"
+
+
+def test_the_study_module_keeps_the_names_other_code_takes_from_it():
+    """The study is split by concern into modules; the names other code imports from studies.extremes.study
+    (the command, the cantilever scene and the graded nodes of tests/test_efgm_models.py, the range rule) are
+    the modules' own objects, re-exported."""
+    from studies.extremes import ranges, scenes, study
+    assert study.cantilever_scene is scenes.cantilever_scene and study.graded_nodes is scenes.graded_nodes
+    assert study.range_rows is ranges.range_rows and callable(study.main)
+    assert set(study.__all__) <= set(dir(study))
+
+
+def test_figure_axes_are_labelled_in_words(tables, tmp_path, monkeypatch):
+    """Every axis of every figure has a label, and none is a raw column name of the tables."""
+    import matplotlib.pyplot as plt
+    from studies.extremes import common, figures
+    drawn = []
+    monkeypatch.setattr(figures, "_save", lambda fig, out: drawn.append(fig))
+    for name in SWEEPS:
+        figures.FIGURES[name](tables[name], tmp_path / name)
+    assert len(drawn) == len(SWEEPS)
+    columns = {c for cols in common.COLUMNS.values() for c in cols} | {"incompressibility", "offset_plot"}
+    labels = [label for fig in drawn for ax in fig.axes for label in (ax.get_xlabel(), ax.get_ylabel())]
+    for fig in drawn:
+        plt.close(fig)
+    assert all(labels), labels
+    assert not [label for label in labels if label in columns], labels
