@@ -56,6 +56,15 @@ def grade(wins, losses):
     return NOT
 
 
+def lower(verdict):
+    """The next band down ("holds" -> "mostly holds", ..., "does not hold" stays): a claim whose side is
+    worse on a second, stated criterion (e.g. it fails significantly more often) loses one band."""
+    bands = GRADES[:-1]
+    if verdict not in bands:
+        return verdict
+    return bands[min(bands.index(verdict) + 1, len(bands) - 1)]
+
+
 def outcome(ratio, margin):
     """"win", "loss" or "tie" of a case whose cost (or error) ratio claimed side / other side is ``ratio``:
     a win below 1 / (1 + margin), a loss above 1 + margin, a tie in between (both ends included). ``ratio``

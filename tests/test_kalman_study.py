@@ -72,25 +72,24 @@ def _grid(sides, defensible=True):
     return pd.DataFrame(rows)
 
 
-@pytest.mark.parametrize("sides,expected", [
-    (("yes", "yes", "yes"), "holds"),
-    (("no", "no", "no"), "does not hold"),
-    (("yes", "no", "unresolved"), "depends on the set-up: EFGM better (CI below 1) in 1 of 3 cells: 2.912 dB, "
-                                  "dilation 1.25, interface none, column, FEM better (CI above 1) in 1 of 3 cells: "
-                                  "2.912 dB, dilation 1.5, interface none, column, unresolved (CI contains 1) in 1 of "
-                                  "3 cells: 2.912 dB, dilation 2, interface none, column"),
-    (("yes", "yes", "unresolved"), "depends on the set-up: EFGM better (CI below 1) in 2 of 3 cells, unresolved "
-                                   "(CI contains 1) in 1 of 3 cells: 2.912 dB, dilation 2, interface none, column"),
-    (("yes", "unresolved", "yes"), "depends on the set-up"),
+@pytest.mark.parametrize("sides,expected,text", [
+    (("yes", "yes", "yes"), "holds", "3 of 3 decided cases"),
+    (("no", "no", "no"), "does not hold", "0 of 3 decided cases"),
+    (("yes", "no", "unresolved"), "mixed", "1 of 2 decided cases (1 tie left out)"),
+    (("yes", "yes", "unresolved"), "holds", "2 of 2 decided cases (1 tie left out)"),
+    (("yes", "no", "no"), "mostly does not hold", "1 of 3 decided cases"),
+    (("unresolved",) * 3, "undecided", "0 of 0 decided cases (3 ties left out)"),
 ])
-def test_the_verdict_rule(sides, expected):
-    verdict, cells = ks.verdict_table2(_grid(sides))
-    assert verdict.startswith(expected) and len(cells) == 3
+def test_the_verdict_rule(sides, expected, text):
+    """The graded rule of studies.verdicts over the defensible cells: CI below 1 a win, above 1 a loss,
+    containing 1 a tie."""
+    verdict, cells, counted = ks.verdict_table2(_grid(sides))
+    assert verdict == expected and counted == text and len(cells) == 3
 
 
 def test_no_defensible_cell_cannot_be_judged():
-    verdict, cells = ks.verdict_table2(_grid(("yes", "yes", "yes"), defensible=False))
-    assert verdict.startswith("cannot be judged") and cells.empty
+    verdict, cells, text = ks.verdict_table2(_grid(("yes", "yes", "yes"), defensible=False))
+    assert verdict == "undecided" and text.startswith("no defensible cell") and cells.empty
 
 
 @pytest.mark.parametrize("ratio,half,side", [(0.9, 0.05, "yes"), (1.1, 0.05, "no"), (0.97, 0.05, "unresolved")])
@@ -135,5 +134,5 @@ def test_the_quick_study_writes_baselines_grid_and_time_series(quick_run):
     readme = (quick_run / "README.md").read_text()
     assert "The verdict rule, fixed before the numbers" in readme and "Table 2 claim" in readme.splitlines()[2]
     claims = __import__("json").loads((quick_run / "claims.json").read_text())
-    verdict, _ = ks.verdict_table2(grid)
-    assert claims[0]["verdict"] == verdict
+    verdict, _, text = ks.verdict_table2(grid)
+    assert claims[0]["verdict"] == verdict and text in claims[0]["ours"]

@@ -204,11 +204,25 @@ def synthetic_runs(efgm_offset):
     return pd.DataFrame(rows)
 
 
-@pytest.mark.parametrize("offsets, word", [((0.0, 0.5, 0.5), "holds"), ((0.5, 0.0, 0.0), "does not hold"),
-                                            ((0.0, 0.5, 0.0), "partly holds"), ((0.0, -0.5, -0.5), "does not hold")])
+# the graded rule of studies.verdicts: two wins -> holds; two ties -> undecided; a win and a tie (ties left
+# out) -> holds; two losses -> does not hold
+@pytest.mark.parametrize("offsets, word", [((0.0, 0.5, 0.5), "holds"), ((0.5, 0.0, 0.0), "undecided"),
+                                            ((0.0, 0.5, 0.0), "holds"), ((0.0, -0.5, -0.5), "does not hold"),
+                                            ((0.0, 0.5, -0.5), "mixed")])
 def test_verdict_rule(offsets, word):
     from studies.snake import cells
     runs = synthetic_runs(offsets)
     paired = cells.paired_table(runs, 0.95)
     got, det = cells.verdict(paired, runs, {"noise_db": 5.0, "min_deformation": 8.0, "confidence": 0.95}, "gvf")
     assert got == word and det["cells"] == 2 and det["pairs"] == 10
+
+
+def test_failing_significantly_more_often_costs_one_band():
+    from studies.snake import cells
+    runs = synthetic_runs((0.0, 0.5, 0.5))
+    efgm = runs.method == "efgm"
+    runs.loc[efgm & (runs.deformation >= 8), "failed"] = True       # EFGM fails in all 10 covered pairs, FEM in none
+    paired = cells.paired_table(runs, 0.95)
+    got, det = cells.verdict(paired, runs, {"noise_db": 5.0, "min_deformation": 8.0, "confidence": 0.95}, "gvf")
+    assert det["failures"] == "FEM fails less" and det["mcnemar_p"] < 0.01
+    assert got == "mostly holds"

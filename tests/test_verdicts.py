@@ -63,3 +63,10 @@ def test_rule_text_names_every_band():
     for word in ("80 %", "60 %", "40 %", "20 %", "holds", "mostly holds", "mixed", "mostly does not hold",
                  "does not hold", "ties", "undecided"):
         assert word in verdicts.RULE_TEXT
+
+
+def test_lower_drops_one_band_and_stops_at_the_bottom():
+    from studies.verdicts import lower
+    assert [lower(g) for g in ("holds", "mostly holds", "mixed", "mostly does not hold", "does not hold",
+                               "undecided")] == ["mostly holds", "mixed", "mostly does not hold", "does not hold",
+                                                 "does not hold", "undecided"]

@@ -10,6 +10,8 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
+from studies import verdicts
+
 CELL = ["variant", "target", "noise_db", "deformation"]
 SCORES = ["mean_dist", "hausdorff", "dice"]
 BODIES = ["efgm", "fem_p1"]
@@ -85,12 +87,12 @@ def covered(table, claim):
 
 
 def verdict(paired, runs, claim, variant):
-    """The rule (README, written before the numbers). Accuracy: in each covered cell the interval of
-    FEM - EFGM of the symmetric mean distance lies above 0 (EFGM better), below 0 (FEM better), or contains
-    it. Robustness: exact McNemar test of the paired failures over all covered runs at level 1 - confidence.
-    Holds: EFGM better in every covered cell and FEM not failing significantly less. Does not hold: EFGM
-    better in no covered cell and EFGM not failing significantly less. Otherwise partly holds.
-    Returns (verdict, details)."""
+    """The rule (README, written before the numbers), the graded rule every study that counts cases uses
+    (:mod:`studies.verdicts`). Accuracy: each covered cell is a win when the interval of FEM - EFGM of
+    the symmetric mean distance lies above 0 (EFGM better), a loss when it lies below 0 (FEM better), a tie
+    when it contains 0; the share of wins among the decided cells grades the claim. Robustness: the exact
+    McNemar test of the paired failures over all covered runs at level 1 - confidence; when FEM fails
+    significantly less, the grade drops one band (:func:`studies.verdicts.lower`). Returns (verdict, details)."""
     cells = covered(paired[paired.variant == variant], claim)
     body = covered(runs[(runs.variant == variant) & runs.method.isin(BODIES)], claim)
     e = body[body.method == "efgm"].set_index(["target", "deformation", "seed"]).sort_index()
@@ -101,13 +103,9 @@ def verdict(paired, runs, claim, variant):
     fails = "EFGM fails less" if p < alpha and b > c else "FEM fails less" if p < alpha and c > b else \
         "no difference shown"
     counts = {s: int((cells.side == s).sum()) for s in ("EFGM better", "FEM better", "unresolved")}
-    n = len(cells)
-    if n and counts["EFGM better"] == n and fails != "FEM fails less":
-        word = "holds"
-    elif counts["EFGM better"] == 0 and fails != "EFGM fails less":
-        word = "does not hold"
-    else:
-        word = "partly holds"
-    return word, {"cells": n, **counts, "pairs": len(both), "efgm_failed": int(e.loc[both, "failed"].sum()),
+    word = verdicts.grade(counts["EFGM better"], counts["FEM better"])
+    if fails == "FEM fails less":
+        word = verdicts.lower(word)
+    return word, {"cells": len(cells), **counts, "pairs": len(both), "efgm_failed": int(e.loc[both, "failed"].sum()),
                   "fem_failed": int(f.loc[both, "failed"].sum()), "efgm_only_succeeded": b, "fem_only_succeeded": c,
                   "mcnemar_p": p, "failures": fails}

@@ -4,6 +4,7 @@ cause of the collapse, the pressure variant and the table at the claim's noise l
 import numpy as np
 
 from studies.output import atomic_write_text, write_json
+from studies.verdicts import RULE_TEXT as GRADED_RULE
 from studies.snake import cells as cellstats
 
 CLAIM = ("Meshfree (EFGM) handles the large deformation of an annulus snake better than linear FEM without "
@@ -22,8 +23,9 @@ def cell(cells, variant, target, noise, d, method):
 
 
 def verdict_sentence(word, det):
+    decided = det['EFGM better'] + det['FEM better']
     return (f"EFGM better in {det['EFGM better']} of {det['cells']} covered cells, FEM better in {det['FEM better']}, "
-            f"unresolved in {det['unresolved']}; failed runs EFGM {det['efgm_failed']} and FEM {det['fem_failed']} of "
+            f"unresolved (ties) in {det['unresolved']}, so {det['EFGM better']} wins of {decided} decided cells; failed runs EFGM {det['efgm_failed']} and FEM {det['fem_failed']} of "
             f"{det['pairs']} pairs (EFGM alone succeeded in {det['efgm_only_succeeded']}, FEM alone in "
             f"{det['fem_only_succeeded']}; exact McNemar p = {det['mcnemar_p']:.2g}: {det['failures']}) -> "
             f"**{word}**")
@@ -128,10 +130,10 @@ def write(out, cfg, quick, runs, cells, paired, baselines, diagnosis, traces, fi
         f"same images) and gets a {100 * claim['confidence']:g} % Student-t interval over the draws: EFGM is better in "
         "the cell when the interval lies above 0, FEM when it lies below, otherwise the cell is unresolved. Failures "
         f"are compared over all covered runs pair by pair with the exact McNemar test at {100 * (1 - claim['confidence']):g} %. "
-        "The claim **holds** only if EFGM is better in every covered cell and FEM does not fail significantly less; it "
-        "**does not hold** if EFGM is better in no covered cell and does not fail significantly less; otherwise it "
-        "**partly holds**. The rule is applied to the paper's set-up (the GVF force alone) and, separately, to the "
-        "pressure variant.", "",
+        "A cell where EFGM is better is a win, one where FEM is better a loss, an unresolved cell a tie; the share "
+        "of wins grades the claim (below), and when FEM fails significantly less often the grade drops one band. "
+        "The rule is applied to the paper's set-up (the GVF force alone) and, separately, to the pressure variant.",
+        "", GRADED_RULE, "",
         f"- GVF force (the paper's set-up): {verdict_sentence(*verdicts['gvf'])}."]
     if "pressure" in verdicts:
         lines.append(f"- with the hole pressure: {verdict_sentence(*verdicts['pressure'])}.")
