@@ -64,7 +64,7 @@ What is measured:
   drift moves their ratios less. Every comparison
   (the loop, dolfinx) runs EFGM in one thread; the shape functions are also timed with the library's
   default threads (`meshfree.efgm.mls.threads()`: `MESHFREE_THREADS`, else the cores, at most 4; here
-  {summary.get('threads', 1)}), whose entries are the same to the last bit, and the issue's per-point targets
+  {summary.get('threads', 1)}), whose entries are the same to the last bit, and the benchmark's per-point targets
   (2 cores) are judged on that time. The calling thread finds each block's candidate runs (their
   count sizes the next block, as in one thread), worker threads do the rest of each job of blocks. The
   gain is modest and moves with the host: before the jobs of several blocks (2026-12-22, same process,
