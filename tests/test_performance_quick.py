@@ -43,7 +43,8 @@ def test_benchmark_quick_runs_and_fast_path_matches_loop():
     for method in ("efgm", "fem"):
         k = summary["kalman"][method]
         assert k["dofs"] == 132
-        assert 0 < k["filter_s"] < k["filter_and_smoother_s"]        # the smoother adds its backward pass
+        # both timed, separately: their order is not asserted (a loaded machine reversed it once)
+        assert k["filter_s"] > 0 and k["filter_and_smoother_s"] > 0
     # same-run time to accuracy on another problem (quick: the annulus, two levels per backend):
     # errors fall with refinement, and the ratios (or their bounds) are finite positive numbers
     ann = summary["problems"]["annulus"]
