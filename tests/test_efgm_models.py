@@ -370,8 +370,8 @@ def test_wide_3d_cg_runs_on_block_copies_with_the_same_iterations():
     pytest.importorskip("petsc4py")
     from pathlib import Path
     from petsc4py import PETSc
-    from meshfree.efgm import (petsc_solve, amg_options, cg_configure, discretize, petsc_aij, solve_linear,
-                               wide_3d)
+    from meshfree.efgm import discretize
+    from meshfree.solvers import amg_options, cg_configure, petsc_aij, petsc_solve, solve_linear, wide_3d
     path = Path(__file__).parents[1] / "examples" / "cantilever_3d.toml"
     model = discretize(meshfree.Scene.from_toml(path).with_overrides(spacing=0.25))
     A, b = model.system()

@@ -61,7 +61,7 @@ def disk(tmp_path):
 @pytest.mark.parametrize("args,line", [
     ([], "mfbench: error: the following arguments are required: command"),
     (["frobnicate"], "mfbench: error: argument command: invalid choice: 'frobnicate' (choose from 'solve', 'check', "
-                    "'compare')"),
+                    "'compare', 'keys')"),
     (["solve", CANTILEVER], "mfbench solve: error: the following arguments are required: --out"),
     (["solve", CANTILEVER, "--out", "OUT", "--backend", "bogus"],
      "mfbench solve: error: argument --backend: invalid choice: 'bogus' (choose from 'efgm', 'fem')"),
