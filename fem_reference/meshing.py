@@ -11,7 +11,10 @@
   nodes satisfy ``domain.on_boundary``. Gmsh-file geometries are meshed directly from their file
   (``.geo``: with the mesh sizes in the file; ``.msh``: as stored); their physical groups are kept
   by name, with one physical group per gmsh entity so that overlapping groups stay representable.
-  The mesh geometry is always affine (P1), also for degree 2 spaces.
+  The mesh geometry is always affine (P1), also for degree 2 spaces. The ``lv_ellipsoid`` phantom is
+  meshed once, by the scene contract: its dolfinx mesh is made of exactly ``scene.domain.vertices`` and
+  ``.cells`` (the EFGM nodes and cells, P1 on the same nodes), its boundary facets tagged from
+  ``scene.domain.facets`` (:func:`domain_mesh`).
 * ``discretization.fem.mesh = "nodes"``: a Delaunay triangulation/tetrahedralisation of exactly
   ``scene.node_positions()`` (qhull with joggle ``QJ``, after a small generic shear so that
   co-spherical grid nodes give a conforming triangulation); flat simplices on the hull and simplices
@@ -46,9 +49,15 @@ class MeshData:
         self.kind = kind
 
 
+# geometry kinds whose domain is already a mesh built in this process (vertices, cells, named facets)
+DOMAIN_MESH_KINDS = ("lv_ellipsoid",)
+
+
 def build_mesh(scene):
     if scene.discretization["fem"]["mesh"] == "nodes":
         return nodes_mesh(scene)
+    if scene.geometry["kind"] in DOMAIN_MESH_KINDS:
+        return domain_mesh(scene)
     return gmsh_mesh(scene)
 
 
@@ -287,6 +296,48 @@ def tag_boundary_facets(mesh, domain, names):
         values[on] = k + 1
     keep = values > 0
     return compat.meshtags(mesh, fdim, facets[keep], values[keep])
+
+
+def tag_named_facets(mesh, named_facets, names):
+    """MeshTags of the exterior facets of a mesh made from a vertex list (:func:`compat.create_mesh`): value
+    k+1 where the facet's vertices, as indices of that list, are a facet of ``named_facets[names[k]]``
+    ((nf, dim) vertex indices; the first name wins); other exterior facets stay untagged."""
+    dim = mesh.topology.dim
+    fdim = dim - 1
+    mesh.topology.create_connectivity(fdim, dim)
+    mesh.topology.create_connectivity(fdim, 0)
+    facets = np.asarray(compat.dolfinx.mesh.exterior_facet_indices(mesh.topology), dtype=np.int32)
+    verts = compat._as_2d(mesh.topology.connectivity(fdim, 0).array, dim)[facets]
+    original = compat.input_global_indices(mesh)[_vertex_to_geometry(mesh)[verts]]      # (nf, dim)
+    n = int(max(original.max(initial=0), max((int(np.max(f, initial=0)) for f in named_facets.values()),
+                                             default=0))) + 1
+    if n ** dim >= 2 ** 63:
+        raise NumericalError(f"{n} vertices are too many to key the facets of the mesh")
+
+    def keys(f):                        # one integer per facet, independent of the vertex order
+        f = np.sort(np.asarray(f, dtype=np.int64), axis=1)
+        return np.ravel_multi_index(f.T, (n,) * dim)
+    mesh_keys = keys(original)
+    values = np.zeros(len(facets), dtype=np.int32)
+    for k in reversed(range(len(names))):
+        values[np.isin(mesh_keys, keys(named_facets[names[k]]))] = k + 1
+    keep = values > 0
+    return compat.meshtags(mesh, fdim, facets[keep], values[keep])
+
+
+def domain_mesh(scene):
+    """The dolfinx mesh of a geometry that is a mesh (``vertices`` (n, dim), ``cells`` (nc, dim+1), ``facets``
+    {boundary name: (nf, dim)}), with boundary tags 1, 2, ... in the order of ``boundary_names``. Its kind is
+    "nodes" (input order = the scene's node order) when the scene's nodes are the vertices, else "gmsh"."""
+    domain = scene.domain
+    vertices = np.asarray(domain.vertices, dtype=float)
+    mesh = compat.create_mesh(domain.cells, vertices)
+    names = list(domain.boundary_names)
+    facet_tags = tag_named_facets(mesh, domain.facets, names)
+    boundary_tags = {n: (k + 1,) for k, n in enumerate(names)}
+    nodes = scene.node_positions()
+    kind = "nodes" if nodes.shape == vertices.shape and np.array_equal(nodes, vertices) else "gmsh"
+    return MeshData(mesh, facet_tags, boundary_tags, None, kind)
 
 
 def nodes_mesh(scene):

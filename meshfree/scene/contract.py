@@ -17,17 +17,24 @@ from scipy.spatial import cKDTree
 
 from ..errors import SceneError
 from .expressions import VectorField
+from .lv import BASE_Z, DEFAULT_SCALE, ENDO, EPI, HELIX_ENDO, HELIX_EPI, MAX_NODES, estimated_nodes
 from .materials import Material
 
 
+# The keys of each geometry kind and their types; a key given as (type, default) is optional (a default of
+# None is chosen by the geometry: the lv_ellipsoid's mesh size follows its scale).
 GEOMETRY_KEYS = {
     "rectangle": {"origin": "vector", "size": "vector"},
     "annulus": {"center": "vector", "inner_radius": "positive", "outer_radius": "positive"},
     "box": {"origin": "vector", "size": "vector"},
     "spherical_shell": {"center": "vector", "inner_radius": "positive", "outer_radius": "positive"},
     "gmsh": {"file": "string"},
+    "lv_ellipsoid": {"scale": ("positive", DEFAULT_SCALE), "mesh_size": ("positive", None),
+                     "endo": ("vector", list(ENDO)), "epi": ("vector", list(EPI)), "base_z": ("number", BASE_Z)},
 }
-GEOMETRY_DIM = {"rectangle": 2, "annulus": 2, "box": 3, "spherical_shell": 3}
+GEOMETRY_DIM = {"rectangle": 2, "annulus": 2, "box": 3, "spherical_shell": 3, "lv_ellipsoid": 3}
+# kinds whose domain is a mesh: the nodes are its vertices, and spacing (optional) describes its edges
+MESHED_KINDS = ("gmsh", "lv_ellipsoid")
 LOAD_KINDS = ("pressure", "traction", "body_force")
 BC_METHODS = ("penalty", "nitsche", "lagrange", "dirichlet")
 
@@ -259,7 +266,8 @@ class Scene:
         rd.no_unknown(g, set(spec) | {"kind"}, "geometry")
         geo = {"kind": kind}
         for key, typ in spec.items():
-            geo[key] = rd.get(g, key, "geometry", typ, required=True)
+            typ, default, required = (*typ, False) if isinstance(typ, tuple) else (typ, None, True)
+            geo[key] = rd.get(g, key, "geometry", typ, required=required, default=copy.deepcopy(default))
         if kind in GEOMETRY_DIM and GEOMETRY_DIM[kind] != self.dim:
             rd.fail("geometry.kind", f"{kind} is a {GEOMETRY_DIM[kind]}D geometry but dim = {self.dim}")
         for key in ("origin", "size", "center"):
@@ -284,9 +292,34 @@ class Scene:
             if path.suffix not in (".geo", ".msh"):
                 rd.fail("geometry.file", "must be a .geo or .msh file")
             geo["path"] = str(path)
+        if kind == "lv_ellipsoid":
+            self._check_lv(rd, geo)
         self.geometry = geo
         from .geometry import build_geometry  # deferred: geometry imports gmsh only when needed
         self.domain = build_geometry(geo, self.dim, source=self.source)
+
+    def _check_lv(self, rd, geo):
+        for key in ("endo", "epi"):
+            if len(geo[key]) != 2 or min(geo[key]) <= 0:
+                rd.fail(f"geometry.{key}", "must be two positive semi-axes [short, long] (mm, before scale)")
+            for v in geo[key]:
+                self._check_length(rd, f"geometry.{key}", v * geo["scale"])
+        (a0, b0), (a1, b1) = geo["endo"], geo["epi"]
+        if not (a1 > a0 and b1 > b0):
+            rd.fail("geometry.epi", f"both semi-axes must exceed the endocardium's {geo['endo']}, got {geo['epi']}")
+        if not -b0 < geo["base_z"] < b0:
+            rd.fail("geometry.base_z", f"the base plane must cut the cavity: -{b0:g} < base_z < {b0:g} (mm, before "
+                    f"scale), got {geo['base_z']!r}")
+        s = geo["scale"]
+        endo, epi, base = (a0 * s, b0 * s), (a1 * s, b1 * s), geo["base_z"] * s
+        h = geo["mesh_size"]
+        if h is not None:
+            if h > epi[1]:
+                rd.fail("geometry.mesh_size", f"{h!r} is longer than the ventricle ({epi[1]:g} mm)")
+            n = estimated_nodes(endo, epi, base, h)
+            if n > MAX_NODES:
+                rd.fail("geometry.mesh_size", f"{h!r} gives about {n:.3g} mesh vertices (more than {MAX_NODES:.0e}); "
+                        "raise it")
 
     def _parse_regions(self, rd, raw):
         self.regions = []
@@ -300,13 +333,15 @@ class Scene:
             names.add(name)
             box = r.get("box")
             if box is None:
-                if self.geometry["kind"] == "gmsh":
+                if self.geometry["kind"] in MESHED_KINDS:
                     if name in self.domain.region_names:
                         self.regions.append({"name": name, "box": None})
                         continue
                     known = ", ".join(map(repr, self.domain.region_names)) or "none"
-                    rd.fail(f"{path}.name", f"no physical group {name!r} of dimension {self.dim} in the gmsh file "
-                            f"(known: {known}); or give the region a box")
+                    kind = self.geometry["kind"]
+                    where = (f"physical group {name!r} of dimension {self.dim} in the gmsh file" if kind == "gmsh"
+                             else f"region {name!r} in the {kind}")
+                    rd.fail(f"{path}.name", f"no {where} (known: {known}); or give the region a box")
                 rd.fail(f"{path}.box", "missing key")
             ok = (isinstance(box, list) and len(box) == self.dim
                   and all(isinstance(b, list) and len(b) == 2 and all(_is_number(x) for x in b) and b[0] < b[1]
@@ -362,7 +397,7 @@ class Scene:
                 self._check_modulus(rd, f"{path}.E", spec["E"])
             else:
                 allowed = {"region", "model", "E_fiber", "E_cross", "nu", "density", "shear_modulus"}
-                allowed |= {"fiber_angle"} if self.dim == 2 else {"fiber"}
+                allowed |= {"fiber_angle"} if self.dim == 2 else {"fiber", "helix_endo", "helix_epi"}
                 rd.no_unknown(m, allowed, path)
                 for key in ("E_fiber", "E_cross"):
                     spec[key] = rd.get(m, key, path, "number", required=True)
@@ -376,8 +411,14 @@ class Scene:
                     rd.fail(f"{path}.{key}", "missing key (fibre orientation in degrees)")
                 value = m[key]
                 ncomp = 1 if self.dim == 2 else 2
-                spec["_fiber_field"] = VectorField(value, ncomp, self.constants, key=f"{path}.{key}",
-                                                   source=self.source)
+                if self.dim == 3 and isinstance(value, str) and value == "helix":
+                    spec["_fiber_field"] = self._helix_field(rd, m, path)
+                else:
+                    for k in ("helix_endo", "helix_epi"):
+                        if k in m:
+                            rd.fail(f"{path}.{k}", "only with fiber = 'helix'")
+                    spec["_fiber_field"] = VectorField(value, ncomp, self.constants, key=f"{path}.{key}",
+                                                       source=self.source)
             spec["nu"] = rd.get(m, "nu", path, "number", required=True)
             if not -1 < spec["nu"] < 0.5:
                 rd.fail(f"{path}.nu", f"Poisson's ratio must lie in (-1, 0.5), got {spec['nu']}")
@@ -395,6 +436,22 @@ class Scene:
             if covered and name not in self.materials:
                 rd.fail("materials", f"region {name!r} has no material")
 
+    def _helix_field(self, rd, m, path):
+        """The rule-based helix fibres of an lv_ellipsoid (:meth:`meshfree.scene.lv.LVGeometry.fiber_angles`)
+        as a field of (azimuth, elevation) in degrees."""
+        if self.geometry["kind"] != "lv_ellipsoid":
+            rd.fail(f"{path}.fiber", f"'helix' follows the wall of geometry kind lv_ellipsoid, not "
+                    f"{self.geometry['kind']}; give [azimuth, elevation] expressions")
+        angles = []
+        for k, default in (("helix_endo", HELIX_ENDO), ("helix_epi", HELIX_EPI)):
+            a = rd.get(m, k, path, "number", default=default)
+            if not -90 <= a <= 90:
+                rd.fail(f"{path}.{k}", f"a helix angle lies in [-90, 90] degrees, got {a!r}")
+            angles.append(float(a))
+        domain = self.domain
+        return VectorField(lambda points, t=0.0: domain.fiber_angles(points, *angles), 2, key=f"{path}.fiber",
+                           source=self.source)
+
     # A gmsh file sets its own mesh size; the scene's spacing only scales the EFGM supports and the penalty and
     # Nitsche parameters (alpha, beta ~ E / h), so it must describe that mesh: within this factor of the
     # median edge length of its cells (default: the median itself).
@@ -410,8 +467,12 @@ class Scene:
             return median
         f = self.GMSH_SPACING_FACTOR
         if not median / f <= spacing <= median * f:
-            rd.fail("discretization.spacing", f"{spacing:g} does not describe the mesh of {self.geometry['file']}, whose "
-                    f"median edge length is {median:.4g}: a gmsh file sets its own mesh size (refine it there), and "
+            if self.geometry["kind"] == "lv_ellipsoid":
+                mesh, sets = "the lv_ellipsoid", "geometry.mesh_size sets its mesh size (refine it there)"
+            else:
+                mesh, sets = self.geometry["file"], "a gmsh file sets its own mesh size (refine it there)"
+            rd.fail("discretization.spacing", f"{spacing:g} does not describe the mesh of {mesh}, whose "
+                    f"median edge length is {median:.4g}: {sets}, and "
                     f"spacing only scales the EFGM supports and the penalty / Nitsche parameters; give a value within "
                     f"a factor {f:g} of {median:.4g}, or leave spacing out")
         return spacing
@@ -510,16 +571,16 @@ class Scene:
     def _parse_discretization(self, rd, raw):
         d = rd.table(raw, "discretization", "discretization", required=True)
         rd.no_unknown(d, {"spacing", "nodes", "jitter", "seed", "efgm", "fem"}, "discretization")
-        gmsh_file = self.geometry["kind"] == "gmsh"
-        spacing = rd.get(d, "spacing", "discretization", "number", required=not gmsh_file)
-        if gmsh_file:
+        meshed = self.geometry["kind"] in MESHED_KINDS
+        spacing = rd.get(d, "spacing", "discretization", "number", required=not meshed)
+        if meshed:
             spacing = self._gmsh_spacing(rd, spacing)
         if spacing <= 0:
             rd.fail("discretization.spacing", f"must be > 0, got {spacing}")
         self._check_length(rd, "discretization.spacing", spacing, "the spacing")
         lo, hi = self.domain.bbox
         estimate = float(np.prod(np.maximum(np.asarray(hi, float) - np.asarray(lo, float), 0.0) / spacing + 1.0))
-        if self.geometry["kind"] != "gmsh" and isinstance(d.get("nodes", "grid"), str) and estimate > MAX_GRID_NODES:
+        if not meshed and isinstance(d.get("nodes", "grid"), str) and estimate > MAX_GRID_NODES:
             rd.fail("discretization.spacing", f"{spacing!r} gives about {estimate:.3g} grid nodes (more than "
                     f"{MAX_GRID_NODES:.0e}): far more than this machine can solve; raise the spacing")
         nodes = d.get("nodes", "grid")

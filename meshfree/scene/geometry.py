@@ -1,5 +1,8 @@
 """Geometry kinds of the scene contract: node sets, inside tests, boundary quadrature and normals.
 
+:func:`build_geometry` builds every kind: the analytic ones here, ``gmsh`` (a file,
+:mod:`meshfree.scene.gmsh_files`) and ``lv_ellipsoid`` (the left-ventricle phantom, :mod:`meshfree.scene.lv`).
+
 Every geometry offers, with points first in every array:
 
 * ``bbox`` -> (lo (dim,), hi (dim,)); ``measure`` (area or volume);
@@ -30,6 +33,9 @@ def build_geometry(spec, dim, source=None):
     if kind == "gmsh":
         from .gmsh_files import GmshGeometry
         return GmshGeometry(spec["path"], dim, source=source)
+    if kind == "lv_ellipsoid":
+        from .lv import LVGeometry
+        return LVGeometry(spec["scale"], spec["mesh_size"], spec["endo"], spec["epi"], spec["base_z"], source=source)
     raise SceneError(f"unknown geometry kind {kind!r}", key="geometry.kind", source=source)
 
 

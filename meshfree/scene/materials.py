@@ -77,6 +77,16 @@ def fiber_rotation(theta, phi=0.0):
     return rz @ ry
 
 
+def direction_angles(directions):
+    """(azimuth theta, elevation phi) in degrees (n, 2) of unit directions (n, 3): the angles whose
+    :func:`fiber_rotation` has the direction as its first column, (cos phi cos theta, cos phi sin theta,
+    sin phi); phi in [-90, 90]. A transversely isotropic stiffness depends only on this column (the
+    material is isotropic about the fibre), so a direction field becomes an angle field without loss."""
+    d = np.asarray(directions, dtype=float)
+    d = d / np.linalg.norm(d, axis=1)[:, None]
+    return np.rad2deg(np.stack([np.arctan2(d[:, 1], d[:, 0]), np.arcsin(np.clip(d[:, 2], -1.0, 1.0))], 1))
+
+
 def _voigt_to_tensor(c):
     t = np.zeros(c.shape[:-2] + (3, 3, 3, 3))
     for a, (i, j) in enumerate(VOIGT_3D):
@@ -152,7 +162,9 @@ class Material:
             self.nu = spec["nu"]
             self._c0 = transversely_isotropic_3d(spec["E_fiber"], spec["E_cross"], spec["nu"],
                                                  spec.get("shear_modulus"))
-            self._angles = spec["_fiber_field"]  # VectorField of (theta,) or (theta, phi) in degrees
+            # VectorField of (theta,) or (theta, phi) in degrees (the helix fibres of an lv_ellipsoid give it
+            # as a callable of the points, through direction_angles)
+            self._angles = spec["_fiber_field"]
             self._const = None
             if self._angles.is_constant:
                 self._const = self._rotated(np.zeros((1, dim)))[0]

@@ -19,9 +19,9 @@ KIND_NAMES = {"string": "string", "number": "number", "positive": "number > 0", 
 # keys the parser reads without a typed check: their form and default
 FORMS = {
     "constants.<name>": ("number", "", ""),
-    "regions[].box": ("dim pairs [min, max]", "", "required for analytic geometry"),
+    "regions[].box": ("dim pairs [min, max]", "", "required, except for a region of a gmsh file or lv_ellipsoid"),
     "materials[].fiber_angle": ("expression (degrees)", "", "required, 2D transversely isotropic"),
-    "materials[].fiber": ("2 expressions (degrees)", "", "required, 3D transversely isotropic"),
+    "materials[].fiber": ("2 expressions (degrees) or helix", "", "required, 3D transversely isotropic"),
     "loads[].value": ("expression(s)", "", "required"),
     "constraints[].value": ("expression(s)", "0", ""),
     "constraints[].components": ("list of component indices", "all", ""),
@@ -40,15 +40,21 @@ MEANING = {
     "constants": "named numbers that expressions may use",
     "constants.<name>": "one constant",
     "geometry": "the domain",
-    "geometry.kind": "rectangle, annulus (2D); box, spherical_shell (3D); gmsh (a .geo or .msh file)",
+    "geometry.kind": "rectangle, annulus (2D); box, spherical_shell, lv_ellipsoid (3D); gmsh (a .geo or .msh file)",
     "geometry.origin": "lower corner (rectangle, box)",
     "geometry.size": "extent per axis (rectangle, box)",
     "geometry.center": "centre (annulus, spherical shell)",
     "geometry.inner_radius": "inner radius (annulus, spherical shell)",
     "geometry.outer_radius": "outer radius (annulus, spherical shell)",
     "geometry.file": "the gmsh file, relative to the scene file; checked before gmsh reads it",
+    "geometry.scale": "lv_ellipsoid: factor on every length of the Land et al. 2015 ventricle (mm)",
+    "geometry.mesh_size": "lv_ellipsoid: gmsh characteristic length in mm, after scaling",
+    "geometry.endo": "lv_ellipsoid: endocardial semi-axes [short, long] in mm, before scale",
+    "geometry.epi": "lv_ellipsoid: epicardial semi-axes [short, long] in mm, before scale",
+    "geometry.base_z": "lv_ellipsoid: the base plane z (mm, before scale); the shell is kept below it",
     "regions": "named parts of the domain, in priority order; the rest is region 'all'",
-    "regions[].name": "the region's name (a physical group of a gmsh file, or any name with a box)",
+    "regions[].name": "the region's name (a physical group of a gmsh file, myocardium of an lv_ellipsoid, or any "
+                      "name with a box)",
     "regions[].box": "the region as a box [[xmin, xmax], [ymin, ymax], ...]",
     "materials": "one linear elastic material per region",
     "materials[].region": "the region it fills",
@@ -60,7 +66,10 @@ MEANING = {
     "materials[].E_cross": "Young's modulus across the fibre",
     "materials[].shear_modulus": "shear modulus in the fibre planes (default from E_cross and nu)",
     "materials[].fiber_angle": "fibre angle from the x axis, may vary in space",
-    "materials[].fiber": "fibre direction as [azimuth, elevation]",
+    "materials[].fiber": "fibre direction as [azimuth, elevation], or helix (lv_ellipsoid: rule-based helix fibres)",
+    "materials[].helix_endo": "helix fibres: the helix angle at the endocardium (degrees, from the circumferential "
+                              "towards the apex-to-base direction)",
+    "materials[].helix_epi": "helix fibres: the helix angle at the epicardium (degrees), linear through the wall",
     "loads": "tractions, pressures and body forces",
     "loads[].kind": "pressure (along the inward normal), traction or body_force",
     "loads[].value": "the load: one expression for a pressure, dim for the others; may depend on x, y, z, t",
@@ -79,7 +88,8 @@ MEANING = {
     "dynamics.dt": "time step",
     "dynamics.density": "density of materials that give none",
     "discretization": "how both backends discretise the scene",
-    "discretization.spacing": "node spacing h (a gmsh file sets its own mesh; spacing then describes it)",
+    "discretization.spacing": "node spacing h (a gmsh file or lv_ellipsoid sets its own mesh; spacing then "
+                              "describes it)",
     "discretization.nodes": "the node set: a grid of spacing h, a jittered grid, or explicit points",
     "discretization.jitter": "jitter as a fraction of h, in [0, 0.5)",
     "discretization.seed": "seed of the jitter",
@@ -169,7 +179,14 @@ def specimens():
            "loads": [{"kind": "pressure", "boundary": "xmax", "value": 1.0}],
            "constraints": [{"boundary": "xmin", "method": "nitsche", "beta": 100.0}],
            "discretization": {"spacing": 0.5}}
-    out = [base, box]
+    lv = {"name": "lv", "dim": 3, "geometry": {"kind": "lv_ellipsoid", "scale": 1.0, "mesh_size": 2.0,
+                                               "endo": [7.0, 17.0], "epi": [10.0, 20.0], "base_z": 5.0},
+          "regions": [{"name": "myocardium"}],
+          "materials": [{"region": "myocardium", "model": "transversely_isotropic", "E_fiber": 2.0, "E_cross": 1.0,
+                         "nu": 0.3, "fiber": "helix", "helix_endo": 60.0, "helix_epi": -60.0}],
+          "loads": [{"kind": "pressure", "boundary": "endo", "value": 1.0}],
+          "constraints": [{"boundary": "base"}], "discretization": {}}
+    out = [base, box, lv]
     for s in shells:
         out.append({**s, "materials": [{"model": "isotropic", "E": 1.0, "nu": 0.3}],
                     "constraints": [{"boundary": "outer"}], "discretization": {"spacing": 0.5}})
@@ -177,7 +194,8 @@ def specimens():
 
 
 # notes the recorded call cannot know (it saw one branch)
-NOTES = {"discretization.spacing": "required, except with a gmsh file",
+NOTES = {"discretization.spacing": "required, except with a gmsh file or lv_ellipsoid (then its median edge)",
+         "geometry.mesh_size": "3.65 x scale / 2.5 (about the paper's 1746 nodes)",
          "geometry.origin": "required", "geometry.size": "required", "geometry.center": "required",
          "geometry.inner_radius": "required", "geometry.outer_radius": "required", "geometry.file": "required"}
 
@@ -216,7 +234,8 @@ def key_rows():
         rows.append((key, form, default, note, MEANING.get(key, "")))
     for kind, spec in GEOMETRY_KEYS.items():                 # the geometry kinds' keys are declared as data
         for key, typ in spec.items():
-            log["keys"].setdefault(f"geometry.{key}", {"kind": typ, "required": True, "default": None,
+            typ, default, required = (*typ, False) if isinstance(typ, tuple) else (typ, None, True)
+            log["keys"].setdefault(f"geometry.{key}", {"kind": typ, "required": required, "default": default,
                                                        "choices": None})
     known = set(log["keys"]) | set(FORMS)
     for table, allowed in log["tables"].items():
