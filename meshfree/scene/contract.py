@@ -17,7 +17,7 @@ from scipy.spatial import cKDTree
 
 from ..errors import SceneError
 from .expressions import VectorField
-from .lv import BASE_Z, DEFAULT_SCALE, ENDO, EPI, HELIX_ENDO, HELIX_EPI, MAX_NODES, estimated_nodes
+from .lv import BASE_Z, DEFAULT_SCALE, ENDO, EPI, HELIX_ENDO, HELIX_EPI, MAX_NODES, HelixFibres, estimated_nodes
 from .materials import Material
 
 
@@ -448,9 +448,7 @@ class Scene:
             if not -90 <= a <= 90:
                 rd.fail(f"{path}.{k}", f"a helix angle lies in [-90, 90] degrees, got {a!r}")
             angles.append(float(a))
-        domain = self.domain
-        return VectorField(lambda points, t=0.0: domain.fiber_angles(points, *angles), 2, key=f"{path}.fiber",
-                           source=self.source)
+        return VectorField(HelixFibres(self.domain, *angles), 2, key=f"{path}.fiber", source=self.source)
 
     # A gmsh file sets its own mesh size; the scene's spacing only scales the EFGM supports and the penalty and
     # Nitsche parameters (alpha, beta ~ E / h), so it must describe that mesh: within this factor of the

@@ -30,7 +30,8 @@ named facets, quadrature and point location) that also knows the analytic shell:
   is measured from the circumferential direction towards the apex-to-base longitudinal direction: +60 at
   the endocardium is the usual right-handed endocardial helix, -60 at the epicardium the left-handed
   epicardial one; :meth:`LVGeometry.fiber_angles` gives the same directions as (azimuth, elevation), the
-  angles :class:`meshfree.scene.materials.Material` takes.
+  angles :class:`meshfree.scene.materials.Material` takes, and :class:`HelixFibres` is that field as a
+  material's fibre field (``fiber = "helix"`` in a scene).
 """
 
 import math
@@ -207,31 +208,38 @@ class LVGeometry(GmshGeometry):
         to the base (+z), c = l x r (the direction of increasing azimuth). On the long axis the meridian
         is taken in the xz plane (azimuth 0)."""
         p = np.atleast_2d(np.asarray(points, dtype=float))
-        t = self.transmural_coordinate(p)
+        return self._frame(p, self.transmural_coordinate(p))
+
+    def _frame(self, p, t):
         a, b = self._axes(t)
         rho = np.hypot(p[:, 0], p[:, 1])
         phi = np.arctan2(p[:, 1], p[:, 0])
         e_rho = np.stack([np.cos(phi), np.sin(phi), np.zeros_like(phi)], 1)
         e_z = np.array([0.0, 0.0, 1.0])
         n_rho, n_z = rho / (a * a), p[:, 2] / (b * b)           # the normal in the meridian plane
+        size = np.hypot(n_rho, n_z)
+        centre = size == 0                      # the ellipsoids' centre (in the cavity) has no normal: r = e_z
+        size[centre] = 1.0
+        n_rho, n_z = n_rho / size, n_z / size
+        n_z[centre] = 1.0
         r = n_rho[:, None] * e_rho + n_z[:, None] * e_z
-        r /= np.linalg.norm(r, axis=1)[:, None]
         l = -n_z[:, None] * e_rho + n_rho[:, None] * e_z         # noqa: E741 - the cardiac frame's name
-        l /= np.linalg.norm(l, axis=1)[:, None]
         c = np.cross(l, r)
         return np.stack([c, l, r], axis=2)
 
-    def helix_angle_at(self, points, helix_endo=HELIX_ENDO, helix_epi=HELIX_EPI):
+    def helix_angle_at(self, points, helix_endo=HELIX_ENDO, helix_epi=HELIX_EPI, t=None):
         """The rule's helix angle (n_points,) in degrees: linear in t, t clipped to [0, 1] (the flat mesh
         facets lie just inside the endocardial ellipsoid's cavity and the epicardial one, t slightly
-        beyond [0, 1] at their quadrature points)."""
-        t = np.clip(self.transmural_coordinate(points), 0.0, 1.0)
-        return helix_endo + t * (helix_epi - helix_endo)
+        beyond [0, 1] at their quadrature points). ``t``: the transmural coordinates, if known."""
+        t = self.transmural_coordinate(points) if t is None else t
+        return helix_endo + np.clip(t, 0.0, 1.0) * (helix_epi - helix_endo)
 
     def fiber_directions(self, points, helix_endo=HELIX_ENDO, helix_epi=HELIX_EPI):
         """Unit fibre directions (n_points, 3): f = cos(a) c + sin(a) l, a = :meth:`helix_angle_at`."""
-        frame = self.cardiac_frame(points)
-        a = np.deg2rad(self.helix_angle_at(points, helix_endo, helix_epi))
+        p = np.atleast_2d(np.asarray(points, dtype=float))
+        t = self.transmural_coordinate(p)
+        frame = self._frame(p, t)
+        a = np.deg2rad(self.helix_angle_at(p, helix_endo, helix_epi, t=t))
         return np.cos(a)[:, None] * frame[:, :, 0] + np.sin(a)[:, None] * frame[:, :, 1]
 
     def fiber_angles(self, points, helix_endo=HELIX_ENDO, helix_epi=HELIX_EPI):
@@ -248,3 +256,16 @@ class LVGeometry(GmshGeometry):
         flip = fc < 0
         fc, fl = np.where(flip, -fc, fc), np.where(flip, -fl, fl)
         return np.rad2deg(np.arctan2(fl, fc))
+
+
+class HelixFibres:
+    """The helix fibres of an :class:`LVGeometry` as the fibre field of a material: ``field(points, t)`` returns
+    (azimuth, elevation) in degrees (n_points, 2) (:meth:`LVGeometry.fiber_angles`; ``t``, the time, is
+    ignored). A class rather than a closure, so that a scene that holds it can be pickled."""
+
+    def __init__(self, geometry, helix_endo=HELIX_ENDO, helix_epi=HELIX_EPI):
+        self.geometry = geometry
+        self.helix_endo, self.helix_epi = float(helix_endo), float(helix_epi)
+
+    def __call__(self, points, t=0.0):
+        return self.geometry.fiber_angles(points, self.helix_endo, self.helix_epi)
