@@ -336,6 +336,15 @@ def _mc(mc, table, form, method, kind="filtered"):
     return (float(d["mean"].iloc[0]), float(d["ci95"].iloc[0])) if len(d) else (np.nan, np.nan)
 
 
+def snr_trend(cells):
+    """One sentence: the median EFGM/FEM ratio of the defensible cells at each SNR of the grid."""
+    if cells.empty:
+        return ""
+    med = cells.groupby("snr_db").ratio.median()
+    return ("Over the grid the ratio depends on the noise: median " + ", ".join(
+        f"{v:.2f} at {s:g} dB" for s, v in med.items()) + ".")
+
+
 def write_readme(out, tables, mc, base, grid, verdict, cfg, n_seeds, quick, truth_stats, q_used):
     r2, c2 = _mc(mc, 2, "consistent", "efgm/fem")
     r1, c1 = _mc(mc, 1, "consistent", "efgm/fem")
@@ -357,7 +366,8 @@ def write_readme(out, tables, mc, base, grid, verdict, cfg, n_seeds, quick, trut
         f"**Table 2 claim (EFGM recovers the motion better than linear FEM under anisotropy): {verdict[0]}** "
         f"({verdict[2]} of the condition grid). "
         f"At the paper's point, consistent formulation, {n_seeds} seeds: EFGM/FEM ratio of mean errors {r2:.3f} ± {c2:.3f} "
-        f"(paper 0.66). **Table 1 claim (equal under isotropy): {t1_verdict}** ({r1:.3f} ± {c1:.3f}; paper 1.01).",
+        f"(paper 0.66){', a tie: its CI contains 1' if r2 - c2 <= 1 <= r2 + c2 else ''}. {snr_trend(verdict[1])} "
+        f"**Table 1 claim (equal under isotropy): {t1_verdict}** ({r1:.3f} ± {c1:.3f}; paper 1.01).",
         "",
         "The verdict rule, fixed before the numbers: the Table 2 claim is judged on the condition grid (below), "
         "over its defensible cells of the consistent formulation; a cell is defensible when both filters beat the "
