@@ -80,6 +80,10 @@ def compare(scene, backends=DEFAULT_BACKENDS, levels=3, progress=None):
     if scene.geometry["kind"] == "gmsh":
         raise SceneError("a gmsh file scene's mesh size is set in its file, so spacing cannot refine it; "
                          "compare needs an analytic geometry", key="geometry.kind", source=scene.source)
+    if scene.geometry["kind"] == "lv_ellipsoid":
+        raise SceneError("the LV phantom's mesh size is geometry.mesh_size, so spacing cannot refine it; "
+                         "compare needs an analytic geometry (compare mesh_size values by hand)",
+                         key="geometry.kind", source=scene.source)
     if not 1 <= int(levels) <= 8:
         raise SceneError(f"levels must be 1 to 8, got {levels}", key="--levels")
     parsed = [parse_backend(b) for b in backends]

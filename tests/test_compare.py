@@ -89,3 +89,10 @@ def test_a_gmsh_file_scene_is_refused_in_one_line(tmp_path):
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1
     assert "[geometry.kind]" in p.stderr and "mesh size is set in its file" in p.stderr
     assert not (tmp_path / "cmp").exists()
+
+
+def test_the_lv_phantom_is_refused_in_one_line(tmp_path):
+    p = _cli(ROOT / "examples" / "lv_phantom.toml", "--out", tmp_path / "cmp")
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1
+    assert "[geometry.kind]" in p.stderr and "geometry.mesh_size" in p.stderr
+    assert not (tmp_path / "cmp").exists()

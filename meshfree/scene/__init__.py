@@ -11,6 +11,8 @@ each backend. Both backends take a :class:`Scene` and nothing else. The modules:
 ``domain``        what every geometry kind offers (the base class), grid divisions
 ``geometry``      the analytic kinds: rectangle / box, annulus, spherical shell
 ``gmsh_files``    ``.geo`` / ``.msh`` files, checked before gmsh reads them, and their meshes
+``lv``            the left-ventricle phantom (truncated ellipsoidal shell), its helix fibres and cardiac frame
+``reference``     the reference of every scene key, generated from the parser (``mfbench keys``)
 ``quadrature``    Gauss rules on intervals, boxes and simplices, and cell grids
 ================  ==================================================================================
 """
