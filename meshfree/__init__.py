@@ -35,8 +35,29 @@ The packages and modules:
 
 from .errors import ExpressionError, NumericalError, SceneError, SingularMomentError
 from .scene import Scene
-from .efgm import discretize, shape_functions, solve
 from .results import PHASES, Result
+
+# the EFGM entry points load the backend on first use, so that importing the scene contract or the
+# solvers (as fem_reference does) does not load the EFGM backend
+_EFGM = ("discretize", "shape_functions", "solve")
+
+
+def __getattr__(name):
+    if name in _EFGM:
+        from . import efgm
+        return getattr(efgm, name)
+    if not name.startswith("_"):              # a subpackage or module not imported yet: meshfree.efgm.solve
+        import importlib
+        try:
+            return importlib.import_module(f"{__name__}.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name != f"{__name__}.{name}":
+                raise
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EFGM))
 
 __all__ = ["Scene", "SceneError", "ExpressionError", "SingularMomentError", "NumericalError",
            "shape_functions", "discretize", "solve", "Result", "PHASES"]

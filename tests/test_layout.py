@@ -135,5 +135,19 @@ def test_product_text_never_names_an_issue_number():
                 text = p.read_text()
             except UnicodeDecodeError:
                 continue
-            hits += [(str(p.relative_to(ROOT)), m) for m in re.findall(r"\b[Ii]ssues? ?#?\d+\b", text)]
+            hits += [(str(p.relative_to(ROOT)), m) for m in re.findall(r"\b[Ii]ssues? ?#?\d+\b|\b[Ii]ssue's\b|\bthe issue\b", text)]
     assert not hits, hits[:10]
+
+
+def test_importing_the_fem_reference_does_not_load_the_efgm_backend():
+    """Not only the source: at run time, the reference and the solver layer load no EFGM module."""
+    import subprocess
+    import sys
+    code = ("import sys, fem_reference, meshfree.solvers, meshfree.scene\n"
+            "print(sorted(m for m in sys.modules if m.startswith('meshfree.efgm')))\n"
+            "import meshfree\n"
+            "meshfree.solve\n"
+            "print('meshfree.efgm.backend' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split("\n")[:2] == ["[]", "True"], out.stdout

@@ -162,7 +162,7 @@ def test_loop_text_states_the_3d_budget_from_the_run():
     # the slowest loop and the slowest vectorised case of each dimension; 194 / 40 = 4.85 us
     assert "150 us in 2D, 194 us in 3D" in text and "3.70 -> 14.80 us" in text
     assert f"40x in 3D needs {194.0 / 40:.1f} us per point in one thread" in text
-    # the pair of targets presumes a loop of 3 * 40 and 15 * 40 us per point
+    # the pair of per-point targets presumes a loop of 3 * 40 and 15 * 40 us per point
     assert "at least 120 us per point in 2D and 600 us per point in 3D" in text
     assert "600 us per point in 3D; this loop costs 150 and 194 us." in text
     assert loop_text({"shape": {"2d_grid": shape["2d_scattered"]}}) == ""      # one dimension: nothing to say

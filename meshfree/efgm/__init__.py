@@ -8,7 +8,7 @@ and returns a :class:`meshfree.results.Result`. The parts, one module each:
 ``backend``        the entry points: :func:`discretize`, :func:`solve`, the zero-energy check
 ``model``          :class:`EFGMModel` (shape functions at any point, the system), support sizes
 ``mls``            moving least squares shape functions (:func:`shape_functions`), adaptive supports
-``neighbours``     the neighbour search on a cell grid (:class:`NodeGrid`)
+``neighbours``     the neighbour search on a cell grid (:class:`.neighbours.NodeGrid`)
 ``moments``        weights, bases and the small dense algebra of the moment matrices
 ``workers``        the worker threads of the shape functions and the assembly
 ``operators``      strain, traction and vector operators on shape-function matrices
@@ -17,6 +17,14 @@ and returns a :class:`meshfree.results.Result`. The parts, one module each:
 ``boundary``       loads and essential conditions (penalty, Nitsche, Lagrange multipliers)
 ``interfaces``     Nitsche coupling of material interfaces under visibility
 =================  =================================================================================
+
+Public API (this package): :func:`discretize`, :func:`solve`, :func:`check_zero_energy`, :class:`EFGMModel`,
+:func:`support_radii`, :func:`node_region_bits`; the shape functions :func:`shape_functions`,
+:func:`adaptive_shape_functions`, :func:`adaptive_radii`, :func:`find_neighbours`, :func:`local_spacing`,
+:func:`moment_condition`; the operators and K: :func:`stiffness_matrix`, :func:`strain_operator`,
+:func:`vector_operator`, :func:`material_operator`, :func:`traction_operator`; the quadrature
+:func:`domain_quadrature`, :func:`background_cells`; threads :func:`threads`, :func:`set_threads`,
+:func:`using_threads`.
 
 The linear solvers are :mod:`meshfree.solvers`, shared with the FEM reference.
 """

@@ -34,7 +34,7 @@ def stiffness_matrix(grads, c, weights, block=None):
     take at most MAX_MATERIAL_GROUPS distinct pairs (regions of constant material): then one product per
     material over its points. K stays exactly symmetric.
     Falls back to the product with D and explicit symmetrisation if some C_q is not positive definite.
-    The blocks' products run in :func:`meshfree.threads` worker threads (scipy's sparse products
+    The blocks' products run in :func:`meshfree.efgm.workers.threads` worker threads (scipy's sparse products
     release the GIL) and are summed in the blocks' order, so K is the same to the last bit for any
     number of threads.
     """
@@ -112,7 +112,7 @@ def stiffness_matrix(grads, c, weights, block=None):
 def _row_entries(start, count):
     """Rows of a CSR matrix taken out as a smaller CSR: for rows whose entries begin at ``start`` (their
     indptr values) and number ``count``, the new row pointer (len + 1, int64) and the positions of their
-    entries in the old arrays, row by row (:func:`meshfree.run_positions`)."""
+    entries in the old arrays, row by row (:func:`meshfree.efgm.neighbours.run_positions`)."""
     count = np.asarray(count, dtype=np.int64)
     pointer = np.zeros(len(count) + 1, dtype=np.int64)
     np.cumsum(count, out=pointer[1:])

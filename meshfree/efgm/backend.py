@@ -25,7 +25,7 @@ from .quadrature import boundary_order, check_quadrature_count, domain_quadratur
 
 
 def discretize(scene, **overrides):
-    """Build the EFGM model of ``scene`` (see module docstring). Returns :class:`EFGMModel`."""
+    """Build the EFGM model of ``scene`` (see :mod:`meshfree.efgm.backend`). Returns :class:`EFGMModel`."""
     scene = scene.with_overrides(**overrides)
     timer = PhaseTimer()
     dim = scene.dim

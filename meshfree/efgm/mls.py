@@ -11,15 +11,15 @@ All evaluation is batched: neighbours are padded to a fixed width with a mask, a
 (n_points, n_neighbours). Implementation notes (the performance study, ``studies/performance``,
 measures each choice):
 
-* neighbour search bins the nodes on a uniform cell grid (cell = a third of the largest support); the
-  candidates of a point are contiguous runs of cell-sorted nodes, one per cell of the leading axes,
-  cut to the chord of the largest support ball (circles: about 2/3 fewer candidates than the
-  enclosing box in 3D), filtered by each node's own support and sorted by node index, all in
-  whole-array operations; per-candidate values come from ``ndarray.take`` with intp indices (the
-  point of each candidate from a running sum of steps, :func:`_segment_ids`, not a repeat per
-  coordinate), the fastest NumPy gather (1.09-1.13x faster shape functions than repeats and int32
-  fancy indexing, then 1.04x from the running sum; same bits);
-* the small symmetric moment matrices are stored entry-wise, ``A[a][b]`` an (n_points,) array, and
+* the neighbour search (:mod:`.neighbours`) bins the nodes on a uniform cell grid (cell = a third of the
+  largest support); the candidates of a point are contiguous runs of cell-sorted nodes, one per cell of the
+  leading axes, cut to the chord of the largest support ball (circles: about 2/3 fewer candidates than the
+  enclosing box in 3D), filtered by each node's own support and sorted by node index, all in whole-array
+  operations; per-candidate values come from ``ndarray.take`` with intp indices (the point of each candidate
+  from a running sum of steps, :func:`meshfree.efgm.neighbours._segment_ids`, not a repeat per coordinate),
+  the fastest NumPy gather (1.09-1.13x faster shape functions than repeats and int32 fancy indexing, then
+  1.04x from the running sum; same bits);
+* the small symmetric moment matrices (:mod:`.moments`) are stored entry-wise, ``A[a][b]`` an (n_points,) array, and
   factorised by an unrolled Cholesky over the basis axis (n_basis <= 10), which also gives the cheap
   bound cond_2(A) <= tr(A) tr(A^-1) (at most n_basis^2 times too large); only points whose bound
   exceeds the limit get the exact SVD condition number, so the accept/reject decisions and the
@@ -30,23 +30,23 @@ measures each choice):
   own widest row (scattered nodes: the widest row is ~1.5-2x the mean; 2D, padded entries 1.08x the
   real ones with jobs, 1.25x with one block per job), and the entries are written straight into CSR
   order; the value and gradient matrices share one sparsity pattern;
-* with more than one thread (:func:`threads`), the calling thread finds each block's candidate runs,
-  whose count sizes the next block, and worker threads do the rest of each job of blocks; blocks and
-  jobs are cut as in one thread, so the entries are the same to the last bit. :func:`in_order` runs such
-  jobs; the stiffness assembly (:func:`meshfree.efgm.stiffness_matrix`) runs its blocks with it too.
+* with more than one thread (:func:`meshfree.efgm.workers.threads`), the calling thread finds each block's
+  candidate runs, whose count sizes the next block, and worker threads do the rest of each job of blocks;
+  blocks and jobs are cut as in one thread, so the entries are the same to the last bit.
+  :func:`meshfree.efgm.workers.in_order` runs such jobs; the stiffness assembly
+  (:func:`meshfree.efgm.stiffness_matrix`) runs its blocks with it too.
 """
 
 import numpy as np
 import scipy.sparse as sp
-
 from scipy.spatial import cKDTree
-import os
-
 
 from ..errors import SceneError, SingularMomentError
-from .moments import SAFETY, WEIGHTS, _forward, _backward, _basis_list, _cholesky, _combine, _cond_bound, _dot, _moment_matrix, _svd_condition, n_basis
+from .moments import WEIGHTS  # noqa: F401  (re-exported: the weights a scene may name)
+from .moments import (SAFETY, _backward, _basis_list, _cholesky, _combine, _cond_bound, _dot, _forward,
+                      _moment_matrix, _svd_condition, n_basis)
 from .neighbours import Neighbours, _Support, _radius_array
-from .workers import _forget_pools, in_order, threads
+from .workers import in_order, threads
 
 
 BASES = ("linear", "quadratic")
@@ -65,8 +65,6 @@ MIN_CHUNK = 512
 FIRST_BLOCK = 2048
 
 
-if hasattr(os, "register_at_fork"):
-    os.register_at_fork(after_in_child=_forget_pools)
 
 
 class _Blocks:

@@ -57,15 +57,6 @@ def _weight(r, kind):
     return w, dw
 
 
-def _basis_values(xi, basis):
-    """Basis p(xi) for xi (..., dim) -> (..., n_basis): [1, xi_k, xi_j xi_k (j <= k)]."""
-    dim = xi.shape[-1]
-    cols = [np.ones(xi.shape[:-1])] + [xi[..., k] for k in range(dim)]
-    if basis == "quadratic":
-        cols += [xi[..., j] * xi[..., k] for j in range(dim) for k in range(j, dim)]
-    return np.stack(cols, axis=-1)
-
-
 def _basis_list(diff, scale, basis):
     """Shifted, scaled basis at the neighbours as a list of (m, k) arrays; None stands for the constant 1."""
     xi = [(-d) / scale[:, None] for d in diff]                           # (x_I - x) / s

@@ -16,7 +16,7 @@ class Neighbours:
     """Padded neighbour lists of evaluation points.
 
     index (n_points, n_neighbours) node indices (0 where padded), mask (n_points, n_neighbours) bool,
-    count (n_points,). Rows from :func:`find_neighbours` are sorted by node index, padding last.
+    count (n_points,). Rows from :func:`meshfree.efgm.mls.find_neighbours` are sorted by node index, padding last.
     """
 
     def __init__(self, index, mask):

@@ -56,7 +56,7 @@ def check_quadrature_count(scene, n_nodes, n_points):
     point-strains than DOFs beyond the rigid-body motions it has zero-energy modes for certain; raises
     NumericalError naming the quadrature keys. (A necessary condition only: one Gauss point per cell
     passes it on the 3D block at h = 0.25 and still leaves 19 such modes, which the solve's
-    :func:`check_zero_energy` catches.)"""
+    :func:`meshfree.efgm.backend.check_zero_energy` catches.)"""
     dim = scene.dim
     rank = n_voigt(dim) * n_points
     free = dim * n_nodes - (3 if dim == 2 else 6)

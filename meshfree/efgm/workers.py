@@ -75,6 +75,10 @@ def _forget_pools():
     _pools_lock = threading.Lock()
 
 
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pools)
+
+
 def in_order(jobs, n_threads):
     """Run ``jobs``, an iterable of (tag, fn, args) that the caller may produce lazily, and yield
     (tag, fn(*args)) in the order of the jobs. With ``n_threads`` > 1 the calls run in the shared pool

@@ -15,6 +15,10 @@ each backend. Both backends take a :class:`Scene` and nothing else. The modules:
 ``reference``     the reference of every scene key, generated from the parser (``mfbench keys``)
 ``quadrature``    Gauss rules on intervals, boxes and simplices, and cell grids
 ================  ==================================================================================
+
+Public API (this package): :class:`Scene`, :func:`apply_overrides`, ``OVERRIDE_SHORTCUTS`` (the short
+override names), :class:`Material`, :class:`Expression`, :class:`VectorField`, :func:`n_voigt` and
+:func:`stiffness_at` (the material matrix at points, both backends).
 """
 
 from .contract import OVERRIDE_SHORTCUTS, Scene, apply_overrides

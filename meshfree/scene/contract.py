@@ -1,9 +1,10 @@
 """The scene: a declarative, backend-neutral description of one elasticity problem.
 
 A scene comes from a TOML file (:meth:`Scene.from_toml`) or a Python dict with the same keys
-(:meth:`Scene.from_dict`); Python callables are accepted wherever an expression string is. Validation
-is strict: unknown keys, missing keys, wrong types and out-of-range values raise :class:`SceneError`
-naming the key (dotted path) and the file. See README.md for the full key reference.
+(:meth:`Scene.from_dict`); Python callables are accepted wherever an expression string is. Validation is
+strict: unknown keys, missing keys, wrong types and out-of-range values raise :class:`SceneError` naming the
+key (dotted path) and the file. Every key, with its type, default and meaning: ``docs/scene_keys.md``
+(``mfbench keys``).
 """
 
 import copy

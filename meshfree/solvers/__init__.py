@@ -15,6 +15,13 @@ picks by size. The modules:
 ``rigid_body``    rigid-body modes and the check that constraints remove them
 ================  ==================================================================================
 
+Public API (this package): :func:`solve_linear`, :func:`solver_info`; the direct solvers :func:`mumps_solve`,
+:func:`superlu_inertia`; CG + multigrid :func:`amg_cg_solve`, :func:`cg_configure`, :func:`amg_options`,
+:func:`give_up_test`, :func:`galerkin_operators`, :func:`aggregation_levels`, :func:`petsc_block_copies`,
+:func:`set_rigid_body_near_null_space`, :func:`wide_3d`; PETSc :func:`petsc_aij`, :func:`petsc_solve`;
+the checks :func:`softest_mode`, :func:`zero_energy_ratio`, :func:`rigid_body_modes`,
+:func:`check_rigid_body_modes`.
+
 The constants of the automatic choice (``AMG_MIN_NNZ``, ``AMG_MIN_NNZ_3D``, ``AMG_TRY_NNZ_3D``,
 ``CG_GIVE_UP_ITERATIONS``, ``CG_STALL_WINDOW``, ...) are public and documented where they are defined.
 """

@@ -11,7 +11,7 @@ are the next level's near-null space, and the coarse nodes (the aggregates' cent
 way with ``box`` times the width, until fewer than ``coarse_dofs`` DOFs remain.
 
 The hierarchy is independent of the solver library: :func:`hierarchy` returns scipy prolongators, and
-``meshfree.efgm`` runs them with PETSc's PCMG (Galerkin coarse operators, SOR smoothing, LU on the
+:mod:`meshfree.solvers.iterative` runs them with PETSc's PCMG (Galerkin coarse operators, SOR smoothing, LU on the
 coarsest level). Library code: no output.
 """
 

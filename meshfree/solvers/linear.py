@@ -46,12 +46,13 @@ def solve_linear(A, b, G=None, g=None, method="auto", tol=1e-10, nodes=None, inf
     unstable symmetric Nitsche term, which LDL^T with pivoting would otherwise solve without complaint
     (the check needs the MUMPS path, PETSC_MIN_SIZE unknowns or more; CG fails on such a matrix and falls
     back to it). With ``definite_small=True`` too, systems without multipliers that SuperLU solves (below
-    PETSC_MIN_SIZE) are checked as well, at the cost of a second factorisation (:func:`superlu_inertia`);
-    :func:`solve` asks for it when the scene has Nitsche terms, the one known source of indefiniteness.
+    PETSC_MIN_SIZE) are checked as well, at the cost of a second factorisation (:func:`superlu_inertia`); the
+    EFGM backend (:func:`meshfree.efgm.backend.solve`) asks for it when the scene has Nitsche terms, the one
+    known source of indefiniteness.
     With a dict ``soft_mode``, a direct solve also runs SOFT_MODE_STEPS steps of inverse iteration with
     its factorisation (a seeded random start; on the saddle point, the constrained inverse) and stores
     the unit vector it converges to, A's softest mode, as ``soft_mode["vector"]`` (the first n entries);
-    CG solves leave it empty (see :func:`zero_energy_ratio`)."""
+    CG solves leave it empty (see :func:`meshfree.solvers.checks.zero_energy_ratio`)."""
     n = A.shape[0]
     # kept in CSR: PETSc takes CSR, and only the SuperLU fallback needs a CSC copy
     if G is not None:

@@ -63,7 +63,7 @@ What is measured:
   interleaved, round by round (one warm-up each, then the median of each over the rounds), so that the host's
   drift moves their ratios less. Every comparison
   (the loop, dolfinx) runs EFGM in one thread; the shape functions are also timed with the library's
-  default threads (`meshfree.efgm.mls.threads()`: `MESHFREE_THREADS`, else the cores, at most 4; here
+  default threads (`meshfree.efgm.threads()`: `MESHFREE_THREADS`, else the cores, at most 4; here
   {summary.get('threads', 1)}), whose entries are the same to the last bit, and the benchmark's per-point targets
   (2 cores) are judged on that time. The calling thread finds each block's candidate runs (their
   count sizes the next block, as in one thread), worker threads do the rest of each job of blocks. The

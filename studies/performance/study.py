@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from meshfree.efgm import mls, workers
+from meshfree.efgm import workers
 from meshfree.exact import error_norms
 from meshfree.provenance import provenance
 from studies import config as configuration
@@ -40,7 +40,7 @@ from .readme import write_readme
 from .report import figure, growth_text, kdtree_text, loop_text, ratio_table, targets
 from .shape import bench_shape, loop_shape_functions, shape_case
 
-# names other code imports from here (the sweeps moved to their own modules)
+# names other code imports from here (the sweeps live in their own modules)
 __all__ = ["REPO", "CANTILEVER", "MAX_EXTRAPOLATION", "Bench", "cantilever", "error_norms", "loop_shape_functions",
            "shape_case", "time_to", "ratio_bound", "ratio_text", "time_text", "common_accuracy", "common_text",
            "problem_spacings", "bench_problems", "loop_text", "kdtree_text", "growth_text", "ratio_table",
@@ -97,7 +97,7 @@ def main(argv=None):
     q = cfg["quick"] if args.quick else {}
     # every comparison runs EFGM in one thread, as dolfinx runs in one process; the shape functions are
     # also timed with the library's default number of threads (both cores here), reported beside
-    threads = mls.threads()
+    threads = workers.threads()
     previous_env = os.environ.get(workers.THREADS_ENV)
     os.environ[workers.THREADS_ENV] = "1"                      # also for the scaling sizes' own processes
     try:

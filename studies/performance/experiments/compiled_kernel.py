@@ -8,7 +8,7 @@ values and gradients, writing CSR rows in one pass; fastmath, no bounds checks. 
 straightforward one (the moment matrix and its factor in small arrays; 2D and 3D) and, for 3D, one that keeps
 the moment matrix, its factor and the right-hand sides in scalars (registers) instead. The fastest of them
 (registers in 3D) also runs on both cores ("2 threads": two halves of the points, the same entries to the
-last bit, checked), the issue's machine, against the loop in one thread.
+last bit, checked), the target machine's 2 cores, against the loop in one thread.
 
 Needs numba, which the project does not install (Debian: ``apt-get install python3-numba``, 0.56.4 works
 with Debian's numpy 1.24). Run: ``.venv/bin/python -m studies.performance.experiments.compiled_kernel``.
@@ -379,7 +379,7 @@ def main():
               "loop": lambda: loop_shape_functions(nodes, sub, r)}
         if case["dim"] == 3:
             fs["registers"] = lambda: shape_functions_compiled(nodes, pts, r, registers=True)
-        # both cores (the machine): the fastest kernel on two halves of the points, two threads
+        # both cores (the target machine): the fastest kernel on two halves of the points, two threads
         fs["2 threads"] = lambda: shape_functions_compiled(nodes, pts, r, registers=case["dim"] == 3, threads=2)
         P0, G0 = fs["library"]()
         got = {k: fs[k]() for k in fs if k not in ("library", "loop")}
