@@ -4,6 +4,7 @@ Speed targets are not asserted here (they belong to `make bench` on a quiet mach
 """
 
 import json
+import os
 
 import numpy as np
 import pandas as pd
@@ -16,10 +17,9 @@ from studies.output import REPO
 
 def test_benchmark_quick_runs_and_fast_path_matches_loop():
     from studies import performance
-    from meshfree.efgm import mls
-    before = (workers._threads, mls.os.environ.get(workers.THREADS_ENV))
+    before = (workers._threads, os.environ.get(workers.THREADS_ENV))
     assert performance.main(["--quick"]) == 0
-    assert (workers._threads, mls.os.environ.get(workers.THREADS_ENV)) == before      # the one-thread run is undone
+    assert (workers._threads, os.environ.get(workers.THREADS_ENV)) == before      # the one-thread run is undone
     out = REPO / "results" / "_quick" / "performance"
     summary = json.loads((out / "summary.json").read_text())
     for name, s in summary["shape"].items():
