@@ -225,12 +225,9 @@ def key_rows():
         READER = staticmethod(lambda source: _Recorder(source, log))
     for raw in specimens():
         Recording.from_dict(raw)
-    rows, seen = [], set()
+    rows = []
 
-    def add(key, form, default, note):
-        if key in seen:
-            return
-        seen.add(key)
+    def add(key, form, default, note):                      # _ordered lists each key once
         rows.append((key, form, default, note, MEANING.get(key, "")))
     for kind, spec in GEOMETRY_KEYS.items():                 # the geometry kinds' keys are declared as data
         for key, typ in spec.items():
