@@ -247,8 +247,9 @@ def gvf(f, spacing, mu=0.2, tol=1e-8, maxiter=2000) -> np.ndarray:
     non-finite result.
     """
     # Measured on 75 x 75 x 16 voxels at (1.27, 1.27, 4.86) mm (edge map of a blurred sphere of
-    # radius 20 mm, mu = 0.2, tol = 1e-8): 360-410 CG iterations per component, 1.0-1.25 s wall in
-    # total on 2 cores while another process kept one core busy (SciPy 1.10, NumPy 1.24).
+    # radius 20 mm, mu = 0.2, tol = 1e-8): 360-410 CG iterations per component, 1.0-1.3 s wall in
+    # total (typical of 28 runs; single runs up to 3.5 s) on 2 cores while another process kept one
+    # core busy (SciPy 1.10, NumPy 1.24).
     f = _as_volume(f, "edge map")
     h = _as_spacing(spacing)
     mu = float(mu)
