@@ -59,3 +59,25 @@ def efgm_fibre_interpolation(nodes, points, *, node_labels=None, point_labels=No
                                  condition_limit=max(condition_limit, 1e12), point_labels=point_labels,
                                  node_bits=bits)
     return Phi
+
+
+def active_stress_load(model, points, weights, directions, tension=1.0):
+    """Load vector (dofs,) of an active fibre stress sigma_a = T f (x) f, for any backend's model.
+
+    The stress adds to the elastic one (sigma = C : eps + sigma_a), so equilibrium gives
+    K U = f_ext - int B^T sigma_a dx; this returns the second term, -sum_q w_q B(x_q)^T sigma_a(x_q), from the
+    model's gradient matrices at the quadrature points (m, dim) with weights (m,), unit fibre directions
+    (m, dim) and the tension T (scalar or (m,)). A positive tension shortens the fibres. The dofs are
+    node-major (node * dim + component), as both backends number them.
+    """
+    points = np.asarray(points, dtype=float)
+    d = np.asarray(directions, dtype=float)
+    dim = d.shape[1]
+    w = np.asarray(weights, dtype=float) * np.broadcast_to(np.asarray(tension, dtype=float), len(points))
+    G = model.gradient(points)
+    out = np.zeros((G[0].shape[1], dim))
+    for k in range(dim):
+        Gt = G[k].T.tocsr()
+        for j in range(dim):
+            out[:, j] -= Gt @ (w * d[:, j] * d[:, k])
+    return out.ravel()

@@ -46,10 +46,11 @@ class ElasticSnake:
     boundary: (points (q, 2), weights (q,)) reference boundary quadrature in pixel coordinates (x, y);
     tau: time step; force_scale: multiplies the sampled force;
     pressure: None, or (outward normals (q, 2) of the reference body, pressure (q,)) at the boundary
-    quadrature points, in the units of the image force (module docstring).
+    quadrature points, in the units of the image force (module docstring), 2D only;
+    stiffness: the matrix of the step (default model.K; e.g. K + K^b to hold part of the body).
     """
 
-    def __init__(self, model, boundary, tau, force_scale=1.0, pressure=None):
+    def __init__(self, model, boundary, tau, force_scale=1.0, pressure=None, stiffness=None):
         self.model = model
         self.points, self.weights = boundary
         self.Phi = model.interpolation(self.points)
@@ -58,19 +59,26 @@ class ElasticSnake:
         self.force_scale = force_scale
         self.pressure = None
         if pressure is not None:
+            if self.points.shape[1] != 2:
+                raise ValueError("a pressure on the snake is implemented in 2D only")
             normals, p = (np.asarray(a, dtype=float) for a in pressure)
             on = np.flatnonzero(p != 0)                 # gradients only where a pressure acts
             g = model.gradient(self.points[on])
             self.pressure = (on, normals[on], p[on], g[0], g[1])
-        n = model.K.shape[0]
-        self._lu = spla.splu((sp.identity(n, format="csc") + tau * model.K).tocsc())
+        K = model.K if stiffness is None else stiffness
+        n = K.shape[0]
+        self._lu = spla.splu((sp.identity(n, format="csc") + tau * K).tocsc())
+
+    @property
+    def dim(self):
+        return self.points.shape[1]
 
     def positions(self, U, points=None, Phi=None):
-        """Current positions of reference points (m, 2)."""
+        """Current positions of reference points (m, dim)."""
         if Phi is None:
             Phi = self.Phi if points is None else self.model.interpolation(points)
             points = self.points if points is None else points
-        return points + Phi @ U.reshape(-1, 2)
+        return points + Phi @ U.reshape(-1, self.dim)
 
     def pressure_force(self, U):
         """(q, 2) pressure traction per reference length at the boundary quadrature points, -p cof(F) N."""
@@ -85,23 +93,31 @@ class ElasticSnake:
         return out
 
     def evolve(self, fx, fy, max_iterations=500, tol=0.01, U0=None, history_every=0):
-        """Evolve from U0 (default 0) in the force field (fx, fy) (rows, cols). ``history_every = k > 0``
+        """Evolve from U0 (default 0) in the 2D force field (fx, fy) (rows, cols). ``history_every = k > 0``
         keeps (iteration, U) every k steps in ``SnakeRun.history``."""
-        shape = fx.shape
-        limit = 2.0 * max(shape)
+        limit = 2.0 * max(fx.shape)
+        return self.evolve_in(lambda x: sample(fx, fy, x), max_iterations, tol, U0, history_every,
+                              lambda x: np.abs(x - self.points).max() <= limit)
+
+    def evolve_in(self, force, max_iterations=500, tol=0.01, U0=None, history_every=0, within=None):
+        """Evolve from U0 (default 0) in a force field given as ``force(x)`` -> (q, dim), the (unscaled)
+        image force at the current boundary points x (q, dim); ``within(x)`` -> False stops the run as
+        divergent (the boundary left the image). Any dimension; see :meth:`evolve` for the rest."""
         U = np.zeros(self.model.K.shape[0]) if U0 is None else U0.copy()
         x = self.positions(U)
         history = [(0, U.copy())] if history_every else []
         for it in range(1, max_iterations + 1):
-            force = self.force_scale * sample(fx, fy, x) + self.pressure_force(U)
-            F = (self._PhiT @ (self.weights[:, None] * force)).reshape(-1)
+            f = self.force_scale * force(x)
+            if self.pressure is not None:
+                f = f + self.pressure_force(U)
+            F = (self._PhiT @ (self.weights[:, None] * f)).reshape(-1)
             U = self._lu.solve(U + self.tau * F)
             x_new = self.positions(U)
             if history_every and it % history_every == 0:
                 history.append((it, U.copy()))
             if not np.all(np.isfinite(x_new)):
                 return SnakeRun(U, it, False, "diverged: NaN in the unknowns", history)
-            if np.abs(x_new - self.points).max() > limit:
+            if within is not None and not within(x_new):
                 return SnakeRun(U, it, False, "diverged: boundary left the image", history)
             step = float(np.abs(x_new - x).max())
             x = x_new
@@ -114,10 +130,9 @@ class ElasticSnake:
     def jacobian_determinants(self, U, points):
         """det(I + grad u) at points (m,): <= 0 means the map folds (an inverted region)."""
         g = self.model.gradient(points)
-        u = U.reshape(-1, 2)
-        dux = g[0] @ u          # (m, 2): d u / dx
-        duy = g[1] @ u
-        return (1 + dux[:, 0]) * (1 + duy[:, 1]) - duy[:, 0] * dux[:, 1]
+        u = U.reshape(-1, self.dim)
+        F = np.eye(self.dim) + np.stack([gk @ u for gk in g], axis=2)     # (m, component, derivative)
+        return np.linalg.det(F)
 
 
 def _orient(p1, p2, p3):

@@ -1,0 +1,188 @@
+"""Tracking the myocardium through one image sequence: the elastic body with EFGM and with P1, two baselines.
+
+The body is the phantom itself (the tracked models' nodes: ``phantom.mesh_size``), isotropic, E and nu of
+``[snake]``, its base held in the base plane (z only, a penalty of ``snake.base_penalty`` E / h, the same
+condition as the truth's: the image plane of the base is known; free, the body drifts along the axis). Its endocardial and
+epicardial surfaces feel the normalised 3D GVF of the frame, times ``snake.force_scale``, mapped to the
+unknowns by F = int Phi^T t dA over the reference surfaces (the 2D study's Eq. 18-20 in 3D). Frame 1 starts
+from the phantom's geometry, every later frame from the previous frame's result (the displacement is
+measured from frame 1's geometry throughout: linear kinematics, no re-meshing, as in the paper). The surfaces
+within ``snake.base_margin`` of the base plane feel no image force (the cut base is an edge of the image
+that is no myocardial boundary); they follow the rest elastically.
+
+A run fails at the first frame where the evolution diverges (NaN, a surface point leaving the image) or the
+body folds (det(I + grad u) <= 0 at a cell centroid); the failed frame and all later ones are counted as
+failures and not scored.
+
+Baselines, scored the same way: "static", the frame-1 geometry held still (what no tracking scores), and
+"threshold", a model-free surface per frame (the image smoothed by a Gaussian, thresholded at
+``baseline.level``, its largest connected component, marching cubes).
+
+Scores per frame against the true endo and epi surfaces (meshfree.imaging.metrics), away from the base
+(points within ``score.base_margin`` of the base plane are not scored: the base is cut, not imaged): the
+paper's positional error (the distance of each tracked boundary node to the true surface: mean and sd),
+and the symmetric mean surface distance and Hausdorff distance of the surfaces.
+"""
+
+import numpy as np
+from scipy import ndimage
+
+import meshfree
+from meshfree.imaging import metrics, snake, volume
+from studies.lv_tracking import images
+from studies.lv_tracking import truth as truth_module
+
+METHODS = ("efgm", "fem_p1")
+BASELINES = ("static", "threshold")
+
+
+def backend(method):
+    if method == "efgm":
+        return meshfree
+    import fem_reference
+    return fem_reference
+
+
+def body_scene(cfg, quick):
+    s, ph = cfg["snake"], cfg["phantom"]
+    raw = truth_module.phantom_raw(cfg, truth_module.pick(ph, "mesh_size", quick), s["E"], s["E"], s["nu"])
+    raw["materials"] = [{"model": "isotropic", "E": s["E"], "nu": s["nu"]}]
+    raw["loads"] = []
+    raw["constraints"] = [{"boundary": "base", "components": [2], "method": "penalty",
+                           "alpha_factor": s["base_penalty"]}]
+    raw["discretization"] = {"efgm": {"quadrature": {"order": s["efgm_quadrature_order"]}}}
+    return meshfree.Scene.from_dict(raw)
+
+
+class Body:
+    """One method's elastic body: the model, its snake, the surface vertices and the centroids."""
+
+    def __init__(self, cfg, scene, method):
+        s = cfg["snake"]
+        geo = scene.domain
+        self.method, self.geometry = method, geo
+        self.model = backend(method).discretize(scene)
+        pts, w = [], []
+        for name in ("endo", "epi"):
+            p, wq, _, _ = geo.boundary_quadrature(name, None, s["boundary_order"])
+            pts.append(p)
+            w.append(wq)
+        pts, w = np.concatenate(pts), np.concatenate(w)
+        w = np.where(pts[:, 2] < geo.base_z - s["base_margin"], w, 0.0)     # no image force next to the cut base
+        self.snake = snake.ElasticSnake(self.model, (pts, w), s["tau"], s["force_scale"],
+                                        stiffness=(self.model.K + self.model.Kb).tocsr())
+        self.triangles = np.concatenate([geo.facets["endo"], geo.facets["epi"]])
+        self.surface_nodes = np.unique(self.triangles)
+        self.P_vertices = self.model.interpolation(geo.vertices)
+        self.centroids = geo.vertices[geo.cells].mean(1)
+
+    def vertices(self, U):
+        return self.geometry.vertices + self.P_vertices @ U.reshape(-1, 3)
+
+
+def edge_force(cfg, image, grid):
+    """The normalised GVF (3, nx, ny, nz) of an image: edge map of the smoothed image, steady 3D GVF."""
+    g = cfg["gvf"]
+    f = volume.edge_map(image, grid.spacing, g["edge_sigma"])
+    return volume.normalize(volume.gvf(f, grid.spacing, g["mu"], tol=g["tol"]))
+
+
+def inside_image(grid):
+    lo = np.array(grid.origin)
+    hi = lo + (np.array(grid.shape) - 1) * np.array(grid.spacing)
+    return lambda x: bool(np.all((x >= lo) & (x <= hi)))
+
+
+def threshold_surface(cfg, image, grid):
+    """(vertices, triangles) of the model-free surface, or None when nothing passes the threshold."""
+    from skimage import measure
+    b = cfg["baseline"]
+    sm = ndimage.gaussian_filter(image, [b["smooth_sigma"] / h for h in grid.spacing], mode="nearest")
+    mask = sm > b["level"]
+    labels, n = ndimage.label(mask)
+    if n == 0:
+        return None
+    sizes = ndimage.sum(mask, labels, index=np.arange(1, n + 1))
+    keep = labels == (1 + int(np.argmax(sizes)))
+    field = np.where(keep, sm, np.minimum(sm, b["level"] - 1e-6))
+    padded = np.pad(field, 1, mode="constant", constant_values=float(field.min()))     # closed surfaces
+    verts, faces, _, _ = measure.marching_cubes(padded, b["level"], spacing=grid.spacing)
+    return verts + np.array(grid.origin) - np.array(grid.spacing), faces
+
+
+def cropped(vertices, triangles, z_max):
+    """The triangles whose three vertices lie below z_max."""
+    keep = np.all(vertices[triangles][:, :, 2] < z_max, axis=1)
+    return vertices, triangles[keep]
+
+
+def score(cfg, vertices, triangles, truth_vertices, truth_triangles, z_max, nodes=None):
+    """Scores (dict) of a surface against the truth's, both cropped below z_max; ``nodes``: the vertices whose
+    distance is the paper's positional error (default: every vertex of the cropped surface)."""
+    sp = cfg["score"]["sample_spacing"]
+    v, t = cropped(vertices, triangles, z_max)
+    tv, tt = cropped(truth_vertices, truth_triangles, z_max)
+    d = metrics.surface_distances(v, t, tv, tt, sp)
+    idx = np.unique(t) if nodes is None else nodes[vertices[nodes, 2] < z_max]
+    node_d = metrics.point_surface_distance(vertices[idx], tv, tt)
+    return {"node_error_mean": float(node_d.mean()), "node_error_sd": float(node_d.std()),
+            "msd": d.mean, "hausdorff": d.hausdorff, "to_truth": d.mean_to_truth, "from_truth": d.mean_from_truth,
+            "n_points": int(len(idx))}
+
+
+def run_sequence(cfg, quick, truth, clean, grid, snr_db, seed, keep=False):
+    """Track one noisy sequence (snr_db, seed) with both methods and score both baselines.
+
+    Returns (rows, failures, kept): one row per (frame, method) with the scores, one row per (method) with the
+    failure record, and (when ``keep``) the tracked vertices per frame and method for the figures."""
+    rng = np.random.default_rng([int(cfg["seed"]), int(round(10 * snr_db)), int(seed)])
+    scene = body_scene(cfg, quick)
+    bodies = {m: Body(cfg, scene, m) for m in METHODS}
+    s = cfg["snake"]
+    z_max = truth.geometry.base_z - cfg["score"]["base_margin"]
+    within = inside_image(grid)
+    U = {m: np.zeros(bodies[m].model.K.shape[0]) for m in METHODS}
+    failed = {m: None for m in METHODS}
+    rows, kept = [], {m: [] for m in METHODS + BASELINES}
+    base_geo = bodies[METHODS[0]]
+    for k in range(truth.frames):
+        image, sigma = images.noisy(cfg, clean[k], snr_db, rng)
+        w = edge_force(cfg, image, grid)
+        tv, tt = truth.surface(k)
+        common = {"frame": k + 1, "time_ms": float(truth.times[k]), "snr_db": snr_db, "seed": seed}
+        for m in METHODS:
+            b = bodies[m]
+            if failed[m] is not None:
+                rows.append({**common, "method": m, "failed": True})
+                continue
+            run = b.snake.evolve_in(lambda x: volume.sample(w, x, grid), s["max_iterations"], s["tol"], U[m],
+                                    within=within)
+            reason = run.failure
+            if reason is None:
+                det = b.snake.jacobian_determinants(run.U, b.centroids)
+                if np.min(det) <= 0:
+                    reason = f"folded: det(I + grad u) = {np.min(det):.3g} at {int(np.sum(det <= 0))} centroids"
+            if reason is not None:
+                failed[m] = {"method": m, "snr_db": snr_db, "seed": seed, "frame": k + 1, "reason": reason}
+                rows.append({**common, "method": m, "failed": True})
+                continue
+            U[m] = run.U
+            verts = b.vertices(run.U)
+            rows.append({**common, "method": m, "failed": False, "iterations": run.iterations,
+                         "converged": run.converged,
+                         **score(cfg, verts, b.triangles, tv, tt, z_max, b.surface_nodes)})
+            if keep:
+                kept[m].append(verts)
+        rows.append({**common, "method": "static", "failed": False,
+                     **score(cfg, base_geo.geometry.vertices, base_geo.triangles, tv, tt, z_max,
+                             base_geo.surface_nodes)})
+        surf = threshold_surface(cfg, image, grid)
+        if surf is None:
+            rows.append({**common, "method": "threshold", "failed": True})
+        else:
+            rows.append({**common, "method": "threshold", "failed": False, **score(cfg, *surf, tv, tt, z_max)})
+        if keep:
+            kept["threshold"].append(surf)
+    failures = [failed[m] or {"method": m, "snr_db": snr_db, "seed": seed, "frame": 0, "reason": ""}
+                for m in METHODS]
+    return rows, failures, (kept if keep else None)
