@@ -23,6 +23,9 @@ be printed before its numbers.
 
 import math
 
+import numpy as np
+from scipy import stats
+
 HOLDS, MOSTLY, MIXED, MOSTLY_NOT, NOT, UNDECIDED = ("holds", "mostly holds", "mixed", "mostly does not hold",
                                                      "does not hold", "undecided")
 GRADES = (HOLDS, MOSTLY, MIXED, MOSTLY_NOT, NOT, UNDECIDED)
@@ -94,3 +97,19 @@ def summary(outcomes):
     if ties:
         text += f" ({ties} {'tie' if ties == 1 else 'ties'} left out)"
     return grade(wins, losses), text
+
+
+def t_interval(values, confidence):
+    """(mean, half-width) of the Student-t interval of the mean of at least 2 values."""
+    v = np.asarray(values, dtype=float)
+    if len(v) < 2:
+        raise ValueError("an interval needs at least 2 values")
+    return float(np.mean(v)), float(stats.t.ppf(0.5 + confidence / 2, len(v) - 1) * np.std(v, ddof=1) / np.sqrt(len(v)))
+
+
+def mcnemar(efgm_failed, fem_failed):
+    """Exact McNemar test on paired failures: (b = EFGM succeeded where FEM failed, c = the reverse,
+    two-sided p of b against c under equal failure rates; 1 when no pair is discordant)."""
+    e, f = np.asarray(efgm_failed, bool), np.asarray(fem_failed, bool)
+    b, c = int(np.sum(~e & f)), int(np.sum(e & ~f))
+    return b, c, (float(stats.binomtest(b, b + c, 0.5).pvalue) if b + c else 1.0)

@@ -229,7 +229,7 @@ def neumann_laplacian(shape, spacing) -> sp.csr_matrix:
     return lap.tocsr()
 
 
-def gvf(f, spacing, mu=0.2, tol=1e-8, maxiter=2000) -> np.ndarray:
+def gvf(f, spacing, mu=0.2, tol=1e-8, maxiter=2000, x0=None) -> np.ndarray:
     """Steady gradient vector flow ``(3, nx, ny, nz)`` of an edge map ``f`` (nx, ny, nz).
 
     Solves ``mu ∇²w − b (w − ∇f) = 0``, ``b = |∇f|²``, with Neumann border
@@ -239,7 +239,8 @@ def gvf(f, spacing, mu=0.2, tol=1e-8, maxiter=2000) -> np.ndarray:
     ``L`` is negative semi-definite with the constants as its null space and
     ``diag(b)`` is positive on a constant; each component is solved by
     conjugate gradients (Jacobi preconditioner, relative residual ``tol``,
-    at most ``maxiter`` iterations) started from ``∂_k f``.  ``b ≡ 0``
+    at most ``maxiter`` iterations) started from ``∂_k f``, or from ``x0`` (3, nx, ny, nz) when given (e.g. the
+    field of the previous frame of a sequence: fewer iterations, the same tolerance).  ``b ≡ 0``
     (constant ``f``) gives the zero field.
 
     Raises :class:`GVFError` for bad input, ``mu <= 0``, a CG solve that does
@@ -262,6 +263,10 @@ def gvf(f, spacing, mu=0.2, tol=1e-8, maxiter=2000) -> np.ndarray:
     if maxiter < 1:
         raise GVFError(f"maxiter must be >= 1, got {maxiter!r}")
 
+    if x0 is not None:
+        x0 = np.asarray(x0, dtype=float)
+        if x0.shape != (3,) + f.shape or not np.all(np.isfinite(x0)):
+            raise GVFError(f"x0 must be a finite field of shape {(3,) + f.shape}, got {x0.shape}")
     grad = _gradient(f, h)
     b = np.einsum("k...,k...->...", grad, grad)
     if float(b.max()) == 0.0:
@@ -277,7 +282,8 @@ def gvf(f, spacing, mu=0.2, tol=1e-8, maxiter=2000) -> np.ndarray:
         if not np.any(rhs):                          # SPD matrix, zero right-hand side
             out[k] = 0.0
             continue
-        sol, info = spla.cg(a, rhs, x0=gk.copy(), maxiter=maxiter, M=precond,
+        start = gk.copy() if x0 is None else np.array(x0[k], dtype=float).ravel()
+        sol, info = spla.cg(a, rhs, x0=start, maxiter=maxiter, M=precond,
                             atol=0.0, **{_CG_RTOL: tol})
         if not np.all(np.isfinite(sol)):
             raise GVFError(f"GVF component {'xyz'[k]}: CG produced non-finite values")

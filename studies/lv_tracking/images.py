@@ -16,6 +16,8 @@ give a much smaller noise at the same dB: images.csv lists both.)
 
 import numpy as np
 
+from meshfree.errors import NumericalError
+
 from meshfree.imaging import volume
 
 
@@ -35,7 +37,7 @@ INVERSE_TOL = 1e-5          # mm: the inverse map's last step where a point's cl
 def _classes(truth, k, x):
     """Intensity class of points x at frame k: 0 background, 1 blood, 2 myocardium; a signed transmural
     distance (mm, > 0 in the myocardium) of their reference points and their distance to the base plane.
-    RuntimeError when the inverse map has not converged at a point within 1 mm of the shell's boundary."""
+    NumericalError when the inverse map has not converged at a point within 1 mm of the shell's boundary."""
     g = truth.geometry
     X, step = truth.inverse(x, k, tol=INVERSE_TOL)
     t = g.transmural_coordinate(X)
@@ -49,7 +51,7 @@ def _classes(truth, k, x):
     open_ = step >= INVERSE_TOL
     near = open_ & ((np.abs(depth) < 1.0 + step) | ((base < 1.0 + step) & (t < 1)))
     if near.any():
-        raise RuntimeError(f"the inverse map of frame {k + 1} did not converge at {int(near.sum())} points near "
+        raise NumericalError(f"the inverse map of frame {k + 1} did not converge at {int(near.sum())} points near "
                            f"the wall (largest last step {step[near].max():.2e} mm)")
     return cls, depth, base
 

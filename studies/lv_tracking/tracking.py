@@ -80,11 +80,13 @@ class Body:
         return self.geometry.vertices + self.P_vertices @ U.reshape(-1, 3)
 
 
-def edge_force(cfg, image, grid):
-    """The normalised GVF (3, nx, ny, nz) of an image: edge map of the smoothed image, steady 3D GVF."""
+def edge_force(cfg, image, grid, previous=None):
+    """(normalised GVF, GVF) (3, nx, ny, nz) of an image: edge map of the smoothed image, steady 3D GVF; its
+    CG solves start from ``previous`` (the previous frame's GVF) when given."""
     g = cfg["gvf"]
     f = volume.edge_map(image, grid.spacing, g["edge_sigma"])
-    return volume.normalize(volume.gvf(f, grid.spacing, g["mu"], tol=g["tol"]))
+    w = volume.gvf(f, grid.spacing, g["mu"], tol=g["tol"], x0=previous)
+    return volume.normalize(w), w
 
 
 def inside_image(grid):
@@ -110,31 +112,50 @@ def threshold_surface(cfg, image, grid):
     return verts + np.array(grid.origin) - np.array(grid.spacing), faces
 
 
-def cropped(vertices, triangles, z_max):
-    """The triangles whose three vertices lie below z_max."""
-    keep = np.all(vertices[triangles][:, :, 2] < z_max, axis=1)
-    return vertices, triangles[keep]
-
-
 def score(cfg, vertices, triangles, truth_vertices, truth_triangles, z_max, nodes=None):
-    """Scores (dict) of a surface against the truth's, both cropped below z_max; ``nodes``: the vertices whose
-    distance is the paper's positional error (default: every vertex of the cropped surface)."""
+    """Scores (dict) of a surface against the truth's. Only points below z_max are scored, each against the
+    whole other surface: the area samples (sub-triangles of edge at most score.sample_spacing) of both
+    surfaces for the symmetric mean distance and Hausdorff, and ``nodes`` (default: every vertex) for the
+    paper's positional error."""
     sp = cfg["score"]["sample_spacing"]
-    v, t = cropped(vertices, triangles, z_max)
-    tv, tt = cropped(truth_vertices, truth_triangles, z_max)
-    d = metrics.surface_distances(v, t, tv, tt, sp)
-    idx = np.unique(t) if nodes is None else nodes[vertices[nodes, 2] < z_max]
-    node_d = metrics.point_surface_distance(vertices[idx], tv, tt)
+    xa, wa = metrics.surface_samples(vertices, triangles, sp)
+    xb, wb = metrics.surface_samples(truth_vertices, truth_triangles, sp)
+    ka, kb = xa[:, 2] < z_max, xb[:, 2] < z_max
+    d_ab = metrics.point_surface_distance(xa[ka], truth_vertices, truth_triangles)
+    d_ba = metrics.point_surface_distance(xb[kb], vertices, triangles)
+    idx = np.unique(triangles) if nodes is None else nodes
+    idx = idx[vertices[idx, 2] < z_max]
+    node_d = metrics.point_surface_distance(vertices[idx], truth_vertices, truth_triangles)
+    sa, sb = float(np.dot(wa[ka], d_ab)), float(np.dot(wb[kb], d_ba))
+    la, lb = float(wa[ka].sum()), float(wb[kb].sum())
     return {"node_error_mean": float(node_d.mean()), "node_error_sd": float(node_d.std()),
-            "msd": d.mean, "hausdorff": d.hausdorff, "to_truth": d.mean_to_truth, "from_truth": d.mean_from_truth,
-            "n_points": int(len(idx))}
+            "msd": (sa + sb) / (la + lb), "hausdorff": float(max(d_ab.max(), d_ba.max(), node_d.max())),
+            "to_truth": sa / la, "from_truth": sb / lb, "n_points": int(len(idx))}
+
+
+def static_rows(cfg, quick, truth, snrs):
+    """The frame-1 shape held still, scored per frame (it does not depend on the noise: one row per SNR and
+    frame, seed 0)."""
+    geo = body_scene(cfg, quick).domain
+    tri = np.concatenate([geo.facets["endo"], geo.facets["epi"]])
+    nodes = np.unique(tri)
+    z_max = truth.geometry.base_z - cfg["score"]["base_margin"]
+    rows = []
+    for k in range(truth.frames):
+        tv, tt = truth.surface(k)
+        sc = score(cfg, geo.vertices, tri, tv, tt, z_max, nodes)
+        rows += [{"frame": k + 1, "time_ms": float(truth.times[k]), "snr_db": snr, "seed": 0, "method": "static",
+                  "failed": False, **sc} for snr in snrs]
+    return rows
 
 
 def run_sequence(cfg, quick, truth, clean, grid, snr_db, seed, keep=False):
     """Track one noisy sequence (snr_db, seed) with both methods and score both baselines.
 
-    Returns (rows, failures, kept): one row per (frame, method) with the scores, one row per (method) with the
-    failure record, and (when ``keep``) the tracked vertices per frame and method for the figures."""
+    Returns (rows, failures, kept): one row per (frame, method) with the scores, one row per method with the
+    failure record (frame 0: no failure), and (when ``keep``) the noisy images and the tracked vertices per
+    frame ("efgm_vertices", "fem_p1_vertices": up to the first failed frame) and each body's surface triangles
+    ("bodies") for the figures."""
     rng = np.random.default_rng([int(cfg["seed"]), int(round(10 * snr_db)), int(seed)])
     scene = body_scene(cfg, quick)
     bodies = {m: Body(cfg, scene, m) for m in METHODS}
@@ -143,11 +164,13 @@ def run_sequence(cfg, quick, truth, clean, grid, snr_db, seed, keep=False):
     within = inside_image(grid)
     U = {m: np.zeros(bodies[m].model.K.shape[0]) for m in METHODS}
     failed = {m: None for m in METHODS}
-    rows, kept = [], {m: [] for m in METHODS + BASELINES}
-    base_geo = bodies[METHODS[0]]
+    rows = []
+    kept = {"efgm_vertices": [], "fem_p1_vertices": [], "images": [],
+            "bodies": {m: bodies[m].triangles for m in METHODS}}
+    raw = None
     for k in range(truth.frames):
         image, sigma = images.noisy(cfg, clean[k], snr_db, rng)
-        w = edge_force(cfg, image, grid)
+        w, raw = edge_force(cfg, image, grid, raw)
         tv, tt = truth.surface(k)
         common = {"frame": k + 1, "time_ms": float(truth.times[k]), "snr_db": snr_db, "seed": seed}
         for m in METHODS:
@@ -172,17 +195,14 @@ def run_sequence(cfg, quick, truth, clean, grid, snr_db, seed, keep=False):
                          "converged": run.converged,
                          **score(cfg, verts, b.triangles, tv, tt, z_max, b.surface_nodes)})
             if keep:
-                kept[m].append(verts)
-        rows.append({**common, "method": "static", "failed": False,
-                     **score(cfg, base_geo.geometry.vertices, base_geo.triangles, tv, tt, z_max,
-                             base_geo.surface_nodes)})
+                kept[f"{m}_vertices"].append(verts)
         surf = threshold_surface(cfg, image, grid)
         if surf is None:
             rows.append({**common, "method": "threshold", "failed": True})
         else:
             rows.append({**common, "method": "threshold", "failed": False, **score(cfg, *surf, tv, tt, z_max)})
         if keep:
-            kept["threshold"].append(surf)
+            kept["images"].append(image)
     failures = [failed[m] or {"method": m, "snr_db": snr_db, "seed": seed, "frame": 0, "reason": ""}
                 for m in METHODS]
     return rows, failures, (kept if keep else None)

@@ -203,14 +203,14 @@ def compute(cfg, quick, cache_dir):
     """The :class:`Truth` of the configuration, cached in ``cache_dir`` by every input that determines it."""
     t = cfg["truth"]
     times = frame_times(cfg, quick)
-    key = _key({"phantom": cfg["phantom"], "truth": cfg["truth"], "quick": bool(quick), "version": VERSION})
+    key = cache_key({"phantom": cfg["phantom"], "truth": cfg["truth"], "quick": bool(quick), "version": VERSION})
     path = Path(cache_dir) / f"lv_truth_{key}.npz"
     scene = truth_scene(cfg, quick)
     geometry = scene.domain
     lo, hi = geometry.bbox
     grid = volume.Grid.covering(lo, hi, (GRID_SPACING,) * 3, margin=GRID_MARGIN)
     shape_v, shape_g = (2, len(geometry.vertices), 3), (2, 3) + tuple(grid.shape)
-    cached = _read(path, {"unit_vertex": shape_v, "unit_grid": shape_g, "amplitudes": (2, len(times))})
+    cached = read_cache(path, {"unit_vertex": shape_v, "unit_grid": shape_g, "amplitudes": (2, len(times))})
     if cached is None:
         start = time.perf_counter()
         unit_vertex, unit_grid, stats = _solve(cfg, scene, geometry, grid)
@@ -220,9 +220,10 @@ def compute(cfg, quick, cache_dir):
         stats["seconds"] = time.perf_counter() - start
         cached = {"unit_vertex": unit_vertex, "unit_grid": unit_grid, "amplitudes": np.stack([pressure, tension]),
                   "stats": stats}
-        _write(path, cached)
+        write_cache(path, cached)
     truth = Truth(times, cached["amplitudes"][0], cached["amplitudes"][1], geometry, cached["unit_vertex"], grid,
                   cached["unit_grid"], cached["stats"])
+    truth.key = key
     _summarise(truth)
     return truth
 
@@ -286,11 +287,12 @@ def _summarise(truth):
     truth.stats["end_systole_frame"] = int(np.argmin(vol)) + 1
 
 
-def _key(obj):
+def cache_key(obj):
+    """A short hash of a JSON-able object: the cache entry's name."""
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def _read(path, shapes):
+def read_cache(path, shapes):
     """The cached arrays and stats, or None when absent or unusable (truncated, wrong shapes, non-finite)."""
     try:
         with np.load(path, allow_pickle=False) as data:
@@ -303,7 +305,7 @@ def _read(path, shapes):
     return out if good and isinstance(out["stats"], dict) else None
 
 
-def _write(path, arrays):
+def write_cache(path, arrays):
     """Atomically: a unique temporary file beside ``path``, then os.replace."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".npz", dir=path.parent)

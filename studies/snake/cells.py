@@ -6,23 +6,14 @@ are Student-t intervals of the mean over the draws (n - 1 degrees of freedom: wi
 would be 30 % too narrow). EFGM and FEM run on the same images, so their difference is taken draw by draw.
 """
 
-import numpy as np
 import pandas as pd
-from scipy import stats
 
 from studies import verdicts
+from studies.verdicts import mcnemar, t_interval  # noqa: F401 - used here and by the report
 
 CELL = ["variant", "target", "noise_db", "deformation"]
 SCORES = ["mean_dist", "hausdorff", "dice"]
 BODIES = ["efgm", "fem_p1"]
-
-
-def t_interval(values, confidence):
-    """(mean, half-width) of the Student-t interval of the mean of at least 2 values."""
-    v = np.asarray(values, dtype=float)
-    if len(v) < 2:
-        raise ValueError("an interval needs at least 2 values")
-    return float(np.mean(v)), float(stats.t.ppf(0.5 + confidence / 2, len(v) - 1) * np.std(v, ddof=1) / np.sqrt(len(v)))
 
 
 def noisy(runs):
@@ -70,14 +61,6 @@ def paired_table(runs, confidence):
                                                                                          confidence)
         rows.append(row)
     return pd.DataFrame(rows)
-
-
-def mcnemar(efgm_failed, fem_failed):
-    """Exact McNemar test on paired failures: (b = EFGM succeeded where FEM failed, c = the reverse,
-    two-sided p of b against c under equal failure rates; 1 when no pair is discordant)."""
-    e, f = np.asarray(efgm_failed, bool), np.asarray(fem_failed, bool)
-    b, c = int(np.sum(~e & f)), int(np.sum(e & ~f))
-    return b, c, (float(stats.binomtest(b, b + c, 0.5).pvalue) if b + c else 1.0)
 
 
 def covered(table, claim):

@@ -1,0 +1,187 @@
+"""Tables, the verdict and the generated README and claims.json of the LV tracking study."""
+
+import numpy as np
+import pandas as pd
+
+from studies import verdicts
+from studies.output import atomic_write_text, write_json
+from studies.verdicts import RULE_TEXT as GRADED_RULE
+from studies.verdicts import mcnemar, t_interval
+
+CLAIM = ("Meshfree (EFGM) tolerates the large deformation of the 3D myocardium better than linear FEM "
+         "without refinement (Fig. 4, Section IV.A.1)")
+METHODS = ("efgm", "fem_p1")
+ALL = ("efgm", "fem_p1", "static", "threshold")
+LABEL = {"efgm": "EFGM", "fem_p1": "P1 FEM", "static": "frame 1 held still", "threshold": "threshold + marching cubes"}
+
+
+def summary_table(frames, cfg):
+    """Per SNR and method: the paper's positional error over all scored frames and seeds (mean +- sd of the
+    per-frame node means), the symmetric mean surface distance, Hausdorff, scored and failed frames."""
+    rows = []
+    vox = cfg["image"]["spacing"][0]
+    for (snr, method), g in frames.groupby(["snr_db", "method"], sort=True):
+        ok = g[~g.failed.astype(bool)]
+        rows.append({"snr_db": snr, "method": method, "frames_scored": len(ok), "frames_failed": int(g.failed.sum()),
+                     "node_error_mm": ok.node_error_mean.mean(), "node_error_sd_mm": ok.node_error_mean.std(ddof=1),
+                     "node_error_voxels": ok.node_error_mean.mean() / vox,
+                     "within_frame_sd_mm": ok.node_error_sd.mean(), "msd_mm": ok.msd.mean(),
+                     "hausdorff_mm": ok.hausdorff.mean()})
+    return pd.DataFrame(rows)
+
+
+def cell_table(frames, cfg, paper):
+    """One row per (SNR, frame): the static baseline's error (is the frame covered?), and FEM - EFGM of the
+    node error seed by seed with its interval and side; seeds where one method failed are counted."""
+    claim = cfg["claim"]
+    rows = []
+    for (snr, frame), g in frames.groupby(["snr_db", "frame"], sort=True):
+        static = g[g.method == "static"].node_error_mean.mean()
+        e = g[g.method == "efgm"].set_index("seed")
+        f = g[g.method == "fem_p1"].set_index("seed")
+        ok = e.index[~e.failed.astype(bool)].intersection(f.index[~f.failed.astype(bool)])
+        row = {"snr_db": snr, "frame": frame, "static_error": static, "covered": bool(static >= claim["min_static_error"]),
+               "seeds": len(ok), "efgm_failed": int(e.failed.sum()), "fem_failed": int(f.failed.sum())}
+        if len(ok):
+            row["efgm_error"] = e.loc[ok, "node_error_mean"].mean()
+            row["fem_error"] = f.loc[ok, "node_error_mean"].mean()
+            th = g[(g.method == "threshold") & g.seed.isin(ok)]
+            row["threshold_error"] = th.node_error_mean.mean()
+        if len(ok) >= 2:
+            diff = f.loc[ok, "node_error_mean"] - e.loc[ok, "node_error_mean"]
+            row["fem_minus_efgm"], row["fem_minus_efgm_ci"] = t_interval(diff, claim["confidence"])
+            lo, hi = row["fem_minus_efgm"] - row["fem_minus_efgm_ci"], row["fem_minus_efgm"] + row["fem_minus_efgm_ci"]
+            row["outcome"] = "win" if lo > 0 else "loss" if hi < 0 else "tie"
+        elif row["efgm_failed"] != row["fem_failed"]:
+            row["outcome"] = "win" if row["fem_failed"] > row["efgm_failed"] else "loss"
+        else:
+            row["outcome"] = "tie"
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def verdict(cells, failures, frames, cfg, paper):
+    """The rule (README, fixed before the numbers): the covered cells (frames whose static error is at least
+    claim.min_static_error) at every SNR are wins, losses or ties by the interval of FEM - EFGM over the seeds;
+    graded by studies.verdicts; one band down when FEM fails significantly less often (exact McNemar over the
+    runs, level 1 - confidence). Returns (verdict, details)."""
+    c = cells[cells.covered]
+    wins, losses, ties = verdicts.tally(c.outcome)
+    word = verdicts.grade(wins, losses)
+    fe = failures[failures.method == "efgm"].set_index(["snr_db", "seed"]).sort_index()
+    ff = failures[failures.method == "fem_p1"].set_index(["snr_db", "seed"]).sort_index()
+    b, cc, p = mcnemar(fe.frame > 0, ff.frame > 0)
+    alpha = 1 - cfg["claim"]["confidence"]
+    fails = "EFGM fails less" if p < alpha and b > cc else "FEM fails less" if p < alpha and cc > b else \
+        "no difference shown"
+    if fails == "FEM fails less":
+        word = verdicts.lower(word)
+    return word, {"cells": len(c), "wins": wins, "losses": losses, "ties": ties, "runs": len(fe),
+                  "efgm_failed": int((fe.frame > 0).sum()), "fem_failed": int((ff.frame > 0).sum()),
+                  "mcnemar_p": p, "failures": fails}
+
+
+def pm(a, b, digits=3):
+    return f"{a:.{digits}g} ± {b:.2g}" if np.isfinite(b) else f"{a:.{digits}g}"
+
+
+def verdict_sentence(word, d):
+    return (f"{d['wins']} wins, {d['losses']} losses and {d['ties']} ties over {d['cells']} covered (SNR, frame) "
+            f"cells; runs that failed: EFGM {d['efgm_failed']}, P1 {d['fem_failed']} of {d['runs']} (exact McNemar "
+            f"p = {d['mcnemar_p']:.2g}: {d['failures']}) -> **{word}**")
+
+
+def write(out, cfg, quick, truth, summary, cells, failures, frames, verdict_, image_rows, paper, truth_seconds):
+    word, det = verdict_
+    st, t, im, sn = truth.stats, cfg["truth"], cfg["image"], cfg["snake"]
+    at = summary[summary.snr_db == paper].set_index("method")
+    lines = ["# 3D left-ventricle tracking (paper Fig. 4) — generated by `python -m studies.lv_tracking`"
+             + (" --quick" if quick else ""), ""]
+
+    def err(m):
+        if m not in at.index or not at.loc[m, "frames_scored"]:
+            return "no scored frame"
+        r = at.loc[m]
+        return f"{pm(r.node_error_mm, r.node_error_sd_mm)} mm ({r.node_error_voxels:.2g} voxels)"
+    lines += [f"**Claim ({CLAIM}): {word}.** At the paper's {paper:g} dB the positional error of the tracked "
+              f"boundary nodes over all frames and seeds (mean ± sd of the per-frame means) is EFGM {err('efgm')} and "
+              f"P1 {err('fem_p1')}; holding the frame-1 shape still scores {err('static')}, and a model-free "
+              f"threshold surface per frame {err('threshold')}. By the rule below: " + verdict_sentence(word, det) + ".",
+              ""]
+    lines += ["## Errors per method and SNR", "",
+              "| SNR (dB) | method | frames scored | frames failed | node error (mm) | node error (in-plane voxels) | "
+              "symmetric surface distance (mm) | Hausdorff (mm) |", "|---|---|---|---|---|---|---|---|"]
+    for _, r in summary.iterrows():
+        lines.append(f"| {r.snr_db:g} | {LABEL[r.method]} | {r.frames_scored} | {r.frames_failed} | "
+                     f"{pm(r.node_error_mm, r.node_error_sd_mm)} | {r.node_error_voxels:.3g} | {r.msd_mm:.3g} | "
+                     f"{r.hausdorff_mm:.3g} |")
+    lines += ["", "## The verdict rule (fixed before the numbers)", "",
+              f"The claim is about large deformations, so it covers the frames where the frame-1 shape held still is "
+              f"off by at least {cfg['claim']['min_static_error']:g} mm (one in-plane voxel), at every SNR. In each "
+              f"covered (SNR, frame) cell the difference P1 − EFGM of the node error is taken seed by seed (both "
+              f"methods see the same images) with a {100 * cfg['claim']['confidence']:g} % Student-t interval: a win "
+              "when it lies above 0, a loss below 0, a tie when it contains 0 (with one seed, or none where both "
+              "succeeded, a cell is a tie unless only one method failed there: a win for the other). Failures are "
+              "compared run by run with the exact McNemar test; when P1 fails significantly less often, the grade "
+              "drops one band.", "", GRADED_RULE, "",
+              f"- {verdict_sentence(word, det)}.", ""]
+    fails = failures[failures.frame > 0]
+    lines += ["## Failures", ""]
+    if fails.empty:
+        lines += ["No run failed: no divergence, no surface left the image, no fold (det(I + grad u) > 0 at every "
+                  "cell centroid of every frame, for both methods).", ""]
+    else:
+        lines += ["| method | SNR (dB) | seed | first failed frame | reason |", "|---|---|---|---|---|"]
+        lines += [f"| {LABEL[r.method]} | {r.snr_db:g} | {r.seed} | {r.frame} | {r.reason} |" for _, r in fails.iterrows()]
+        lines += [""]
+    ps = st["peak_strain"]
+    lines += ["## The phantom, the ground truth and the images", "",
+              f"- Phantom: the Land et al. (2015) LV shell × {cfg['phantom']['scale']:g} (meshfree.scene.lv), "
+              f"{len(truth_body_vertices(cfg, quick))} nodes for both tracked bodies (the paper: 1746). Helix fibres "
+              f"{cfg['phantom']['helix_endo']:+g}° (endo) to {cfg['phantom']['helix_epi']:+g}° (epi).",
+              f"- Ground truth (neither compared model): P2 tetrahedra on a finer mesh of the same shell "
+              f"({st['vertices']} vertices, {st['dofs']} dofs), transversely isotropic, E_f = {t['E_fiber']:g} kPa, "
+              f"E_cf = {t['E_cross']:g} kPa (ratio of the 2D study), ν = {t['nu']:g}; base held in z, in x and y by a "
+              f"{t['base_spring']:g} kPa/mm spring; quasi-static and linear, so the cycle is p(t) u_p + T(t) u_a. "
+              f"Active tension peak {st['tension_peak']:.3g} kPa at {st['peak_time']:g} ms (set so the mean mid-wall "
+              f"circumferential strain there is {t['target_circumferential']:g}), pressure peak "
+              f"{t['pressure_peak']:g} kPa. Strains at that frame (mean over mid-wall points): circumferential "
+              f"{ps['circumferential']:.3g}, longitudinal {ps['longitudinal']:.3g}, radial {ps['radial']:.3g} "
+              "(the physiological targets are about −0.15…−0.2, −0.1…−0.15, +0.3: this linear, nearly incompressible "
+              "model with a base held in z thickens and shortens less than a heart). Cavity volume "
+              f"{st['cavity_volume'][0] / 1e3:.3g} ml at frame 1, smallest at frame {st['end_systole_frame']} "
+              f"(ejection fraction {100 * st['ejection_fraction']:.3g} %). Solve time {st['seconds']:.3g} s; the "
+              f"truth and the clean images took {truth_seconds:.3g} s in this run (0 when cached).",
+              "- Why the pressure is small: the linear passive model inflates by about "
+              f"{100 * st['unit_strain_pressure'][0]:.2g} % circumferential strain per kPa, so a systolic pressure of "
+              "12 kPa would balloon it; the stiffening of contracting muscle is not modelled.",
+              f"- Images: {' × '.join(map(str, im['shape']))} voxels of {' × '.join(f'{s:g}' for s in im['spacing'])} mm, "
+              f"myocardium {im['myocardium']:g}, blood {im['blood']:g}, background {im['background']:g}, partial volume "
+              f"by {' × '.join(map(str, im['supersample']))} samples per voxel near the wall; Gaussian noise of sd "
+              "σ = contrast / 10^(SNR/20) (per SNR in `images.csv`, with the same noise in the 2D study's mean-power "
+              "definition).",
+              f"- Tracking: the elastic body (E = {sn['E']:g} kPa, ν = {sn['nu']:g}, isotropic), GVF force × "
+              f"{sn['force_scale']:g} kPa on endo and epi (none within {sn['base_margin']:g} mm of the base), base "
+              f"held in z; τ = {sn['tau']:g}, at most {sn['max_iterations']} steps per frame; GVF μ = "
+              f"{cfg['gvf']['mu']:g} on the edge map of the image smoothed by {cfg['gvf']['edge_sigma']:g} mm. The "
+              "same nodes, surfaces, forces and parameters for EFGM and P1; only the shape functions differ.",
+              f"- Scores: distances to the true endo and epi surfaces below z = base − {cfg['score']['base_margin']:g} mm "
+              "(meshfree.imaging.metrics: exact point-to-triangle distances). The node error is the paper's (each "
+              "tracked boundary node to the true surface); the symmetric surface distance counts both directions.",
+              ""]
+    lines += ["Files: `frames.csv` (the scores of every scored frame, method, SNR and seed), `evolution.csv` (steps "
+              "per frame of the elastic bodies, and whether they converged), `summary.csv`, `cells.csv` (the verdict's "
+              "cells), `failures.csv`, `truth.csv` (loads, cavity volume per frame), `images.csv`, `timings.csv`, "
+              "`fig4.png` (slices at frames 1, 4, 7, 10, 13), `error_per_frame.png`, `paraview/` (the tracked and "
+              "true surfaces per frame as `.vtu` with a `.pvd` time series per surface, and the Fig. 4 frames' noisy "
+              "images as `.vti`), `provenance.json`. Parameters: `config.toml`."]
+    atomic_write_text(out / "README.md", "\n".join(lines) + "\n")
+    claims = [{"study": "lv_tracking", "claim": CLAIM, "paper": "qualitative (figure; errors not tabulated)",
+               "ours": f"{paper:g} dB: EFGM {err('efgm')}, P1 {err('fem_p1')}, still {err('static')}; "
+                       + verdict_sentence(word, det).replace("**", ""), "verdict": word}]
+    write_json(claims, out / "claims.json")
+
+
+def truth_body_vertices(cfg, quick):
+    from studies.lv_tracking import tracking
+    return tracking.body_scene(cfg, quick).domain.vertices

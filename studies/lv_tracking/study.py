@@ -1,0 +1,178 @@
+"""3D left-ventricle tracking through a synthetic image sequence: EFGM vs P1 tetrahedra on the same nodes.
+
+Steps: the ground-truth cycle (studies.lv_tracking.truth, cached), the clean image of every frame
+(studies.lv_tracking.images, cached), then per noise level and seed one tracking task (both methods and both
+baselines on the same noisy images: studies.lv_tracking.tracking), then tables, figures, the ParaView files
+and the README (studies.lv_tracking.report).
+"""
+
+import json
+import multiprocessing
+import time
+from concurrent.futures import as_completed
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from tqdm import tqdm
+
+from meshfree.provenance import provenance
+from studies import config as configuration
+from studies.lv_tracking import figures, images, report, tracking
+from studies.lv_tracking import truth as truth_module
+from studies.output import REPO, results_dir, write_csv, write_json
+
+HERE = Path(__file__).resolve().parent
+CACHE = REPO / "results" / "_cache"
+
+
+def plain(cfg):
+    return json.loads(json.dumps(cfg))
+
+
+def clean_sequence(cfg, quick, truth, grid, jobs):
+    """The clean images (F, nx, ny, nz) of every frame, cached beside the truth by every input."""
+    key = truth_module.cache_key({"truth": truth.key, "phantom": cfg["phantom"], "t": cfg["truth"],
+                             "image": cfg["image"], "quick": bool(quick), "version": truth_module.VERSION})
+    path = CACHE / f"lv_images_{key}.npz"
+    shape = (truth.frames,) + tuple(grid.shape)
+    cached = truth_module.read_cache(path, {"clean": shape})
+    if cached is not None:
+        return cached["clean"]
+    frames = [None] * truth.frames
+    if jobs == 1:
+        for k in tqdm(range(truth.frames), desc="render", disable=None):
+            frames[k] = images.render(cfg, truth, grid, k)
+    else:
+        with configuration.worker_environment(), \
+                configuration.process_pool(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = {pool.submit(render_task, plain(cfg), quick, k): k for k in range(truth.frames)}
+            for fut in tqdm(as_completed(futures), total=len(futures), desc="render", disable=None):
+                frames[futures[fut]] = fut.result()
+    clean = np.stack(frames)
+    truth_module.write_cache(path, {"clean": clean, "stats": {"frames": truth.frames}})
+    return clean
+
+
+def render_task(cfg, quick, k):
+    truth = truth_module.compute(cfg, quick, CACHE)
+    return images.render(cfg, truth, images.image_grid(cfg, truth), k)
+
+
+def sequence_task(cfg, quick, snr_db, seed, keep, jobs):
+    truth = truth_module.compute(cfg, quick, CACHE)
+    grid = images.image_grid(cfg, truth)
+    clean = clean_sequence(cfg, quick, truth, grid, 1)
+    start = time.perf_counter()
+    rows, failures, kept = tracking.run_sequence(cfg, quick, truth, clean, grid, snr_db, seed, keep)
+    return rows, failures, kept, {"snr_db": snr_db, "seed": seed, "seconds": time.perf_counter() - start}
+
+
+def sequences(cfg, quick):
+    """(snr_db, seed) of every tracking task: the paper's SNR with ``seeds`` draws, the others with
+    ``seeds_other`` (quick: ``quick_snr_db`` with ``quick_seeds``)."""
+    im = cfg["image"]
+    if quick:
+        return [(s, k) for s in im["quick_snr_db"] for k in range(im["quick_seeds"])]
+    return [(s, k) for s in im["snr_db"] for k in range(im["seeds"] if s == im["paper_snr_db"] else im["seeds_other"])]
+
+
+def run_tasks(cfg, quick, tasks, jobs):
+    results = [None] * len(tasks)
+    c = plain(cfg)
+    if jobs == 1:
+        for i, (snr, seed, keep) in enumerate(tqdm(tasks, desc="track", disable=None)):
+            results[i] = sequence_task(c, quick, snr, seed, keep, 1)
+        return results
+    with configuration.worker_environment(), \
+            configuration.process_pool(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {pool.submit(sequence_task, c, quick, snr, seed, keep, 1): i for i, (snr, seed, keep) in enumerate(tasks)}
+        for fut in tqdm(as_completed(futures), total=len(futures), desc="track", disable=None):
+            results[futures[fut]] = fut.result()
+    return results
+
+
+RULES = {"seed": "count", "image.seeds": "count", "image.seeds_other": "count", "image.quick_seeds": "count",
+         "phantom.scale": "positive", "phantom.mesh_size": "positive", "phantom.quick_mesh_size": "positive",
+         "truth.mesh_size": "positive", "truth.quick_mesh_size": "positive", "truth.E_fiber": "positive",
+         "truth.E_cross": "positive", "truth.base_spring": "positive", "truth.period": "positive",
+         "truth.frames": "count", "truth.quick_frames": "count", "truth.twitch": "positive",
+         "image.supersample": "count", "image.shape": "count", "image.spacing": "positive",
+         "gvf.edge_sigma": "nonnegative", "gvf.mu": "positive", "gvf.tol": "positive",
+         "snake.E": "positive", "snake.force_scale": "positive", "snake.tau": "positive", "snake.tol": "positive",
+         "snake.max_iterations": "count", "snake.boundary_order": "count", "snake.efgm_quadrature_order": "count",
+         "snake.base_margin": "nonnegative", "snake.base_penalty": "positive",
+         "baseline.smooth_sigma": "nonnegative", "score.sample_spacing": "positive",
+         "score.base_margin": "nonnegative", "claim.confidence": "fraction"}
+
+
+@configuration.command
+def main(argv=None):
+    parser = configuration.ArgumentParser(prog="python -m studies.lv_tracking")
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--jobs", type=configuration.jobs_count, default=2,
+                        help=f"worker processes (1 to {configuration.MAX_JOBS}, default 2)")
+    parser.add_argument("--config", default=str(HERE / "config.toml"))
+    args = parser.parse_args(argv)
+    cfg = configuration.load(args.config, HERE / "config.toml")
+    configuration.check_rules(cfg, RULES)
+    start = time.perf_counter()
+    out = results_dir("lv_tracking", args.quick)
+    q = args.quick
+    t0 = time.perf_counter()
+    truth = truth_module.compute(cfg, q, CACHE)
+    grid = images.image_grid(cfg, truth)
+    clean = clean_sequence(cfg, q, truth, grid, args.jobs)
+    truth_seconds = time.perf_counter() - t0
+    paper = cfg["image"]["quick_snr_db"][0] if q else cfg["image"]["paper_snr_db"]
+    tasks = [(snr, seed, snr == paper and seed == 0) for snr, seed in sequences(cfg, q)]
+    results = run_tasks(cfg, q, tasks, args.jobs)
+    snrs = sorted({s for s, _ in sequences(cfg, q)})
+    frames = pd.DataFrame([r for res in results for r in res[0]] + tracking.static_rows(cfg, q, truth, snrs))
+    frames = frames.sort_values(["snr_db", "seed", "frame", "method"], kind="stable").reset_index(drop=True)
+    failures = pd.DataFrame([f for res in results for f in res[1]])
+    timings = pd.DataFrame([res[3] for res in results])
+    kept = next(res[2] for res in results if res[2] is not None)
+    truth_rows = pd.DataFrame(truth_table(truth))
+    image_rows = pd.DataFrame(image_table(cfg, clean, grid, snrs))
+    summary = report.summary_table(frames, cfg)
+    cells = report.cell_table(frames, cfg, paper)
+    verdict = report.verdict(cells, failures, frames, cfg, paper)
+    scored = frames[~frames.failed.astype(bool)]
+    write_csv(scored.drop(columns=["failed", "iterations", "converged"]), out / "frames.csv")
+    write_csv(scored[scored.method.isin(tracking.METHODS)][["snr_db", "seed", "frame", "method", "iterations",
+                                                             "converged"]], out / "evolution.csv")
+    write_csv(failures, out / "failures.csv")
+    write_csv(summary, out / "summary.csv")
+    write_csv(cells, out / "cells.csv")
+    write_csv(truth_rows, out / "truth.csv")
+    write_csv(image_rows, out / "images.csv")
+    write_csv(timings, out / "timings.csv")
+    figures.fig4(cfg, truth, clean, grid, kept, paper, out / "fig4")
+    figures.error_per_frame(frames, paper, out / "error_per_frame")
+    figures.paraview(cfg, truth, kept, clean, grid, paper, out / "paraview")
+    write_json(provenance(seed=cfg["seed"], parameters=cfg, timestamp=False), out / "provenance.json")
+    report.write(out, cfg, q, truth, summary, cells, failures, frames, verdict, image_rows, paper, truth_seconds)
+    write_json({"seconds": time.perf_counter() - start, "truth_seconds": truth_seconds}, out / "runtime.json")
+    return 0
+
+
+def truth_table(truth):
+    rows = []
+    for k in range(truth.frames):
+        rows.append({"frame": k + 1, "time_ms": float(truth.times[k]), "pressure_kpa": float(truth.pressure[k]),
+                     "tension_kpa": float(truth.tension[k]), "cavity_volume_ml": truth.stats["cavity_volume"][k] / 1e3,
+                     "max_displacement_mm": float(np.linalg.norm(truth.vertex_displacement(k), axis=1).max())})
+    return rows
+
+
+def image_table(cfg, clean, grid, snrs):
+    """Per SNR: the noise sd, and the same noise expressed in the 2D study's mean-power definition."""
+    im = cfg["image"]
+    power = float(np.mean(clean ** 2))
+    rows = []
+    for snr in snrs:
+        sigma = images.volume.noise_sigma(im["myocardium"] - im["blood"], snr)
+        rows.append({"snr_db": snr, "sigma": sigma, "power_snr_db": 10 * np.log10(power / sigma ** 2),
+                     "myocardium_fraction": float(np.mean(clean[0] > 0.5))})
+    return rows
