@@ -89,6 +89,28 @@ def test_snake_quick(reproduced):
         assert (reproduced / "snake" / name).exists()
 
 
+def test_lv_tracking_quick(reproduced):
+    """Both bodies start on the wall and stay well inside the field of view; the frame-1 shape held still is off
+    by more than a millimetre at the peak of the contraction, and both bodies follow part of it."""
+    import json
+    from studies.verdicts import GRADES
+    out = reproduced / "lv_tracking"
+    frames = pd.read_csv(out / "frames.csv")
+    assert set(frames.method) == {"efgm", "fem_p1", "static", "threshold"}
+    assert finite(frames, ["node_error_mean", "msd", "hausdorff"])
+    first = frames[frames.frame == 1].set_index("method")
+    assert first.loc["efgm", "node_error_mean"] < 0.6 and first.loc["fem_p1", "node_error_mean"] < 0.6
+    mean = frames.groupby("method").node_error_mean.mean()
+    assert frames[frames.method == "static"].node_error_mean.max() > 1.0
+    assert mean["efgm"] < mean["static"] and mean["fem_p1"] < mean["static"] and mean["threshold"] < 1.0
+    assert (frames.hausdorff < 20).all()                      # mm: no surface far off
+    claims = json.loads((out / "claims.json").read_text())
+    assert len(claims) == 1 and claims[0]["verdict"] in GRADES
+    for name in ("README.md", "fig4.png", "error_per_frame.png", "quadrature.csv", "paraview/truth.pvd",
+                 "paraview/efgm.pvd", "paraview/image_001.vti", "provenance.json"):
+        assert (out / name).exists(), name
+
+
 def test_kalman_quick(reproduced):
     for t in (1, 2):
         df = pd.read_csv(reproduced / "kalman" / f"table{t}.csv", dtype={"frame": str})

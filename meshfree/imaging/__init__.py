@@ -1,4 +1,5 @@
 """Images and segmentation, independent of the backend: synthetic image sequences with noise at a
-stated SNR (:mod:`.images`), gradient vector flow (:mod:`.gvf`), the GVF snake (:mod:`.snake`) and the
-symmetric contour and region measures that score a segmentation (:mod:`.metrics`). Import the modules:
-``from meshfree.imaging import gvf, images, metrics, snake``."""
+stated SNR (:mod:`.images`), gradient vector flow in 2D (:mod:`.gvf`) and on 3D volumes with anisotropic
+voxels (:mod:`.volume`), the elastic-body snake in 2D and 3D (:mod:`.snake`) and the symmetric contour,
+surface and region measures that score a segmentation (:mod:`.metrics`). Import the modules:
+``from meshfree.imaging import gvf, images, metrics, snake, volume``."""

@@ -91,7 +91,32 @@ def verdict_sentence(word, d):
             f"p = {d['mcnemar_p']:.2g}: {d['failures']}) -> **{word}**")
 
 
-def write(out, cfg, quick, truth, summary, cells, failures, frames, verdict_, image_rows, paper, truth_seconds):
+def quadrature_section(cfg, quad):
+    from studies.lv_tracking.quadrature import chosen_order
+    rows = quad.to_dict("records")
+    pick = chosen_order(rows, cfg["quadrature"]["tolerance"])
+    used = cfg["snake"]["efgm_quadrature_order"]
+    lines = ["## Which EFGM quadrature", "",
+             "The phantom with the truth's material and a unit endocardial pressure, solved on the tracked bodies' "
+             "nodes and scored against the P2 truth (relative L2 error of the nodal displacements; time of "
+             "discretize + solve, one run after a warm-up):", "",
+             "| method | Gauss points per direction and cell | quadrature points | seconds | relative L2 error |",
+             "|---|---|---|---|---|"]
+    for r in rows:
+        name = "EFGM" if r["method"] == "efgm" else "P1 FEM"
+        order = r["order"] if r["method"] == "efgm" else "-"
+        err = f"{r['relative_l2']:.3g}" if np.isfinite(r["relative_l2"]) else f"rejected: {r['rejected']}"
+        lines.append(f"| {name} | {order} | {r['points']} | {r['seconds']:.3g} | {err} |")
+    tol = 100 * cfg["quadrature"]["tolerance"]
+    lines += ["", f"Rule (before the numbers): the cheapest order whose error is within {tol:g} % of the most accurate "
+              f"order's. It picks order {pick}; the tracking uses order {used}"
+              + (" (the same)." if pick == used else " (configured before this table: the timings are of one run "
+                 "on a shared machine, so a close call may go either way between runs)."), ""]
+    return lines
+
+
+def write(out, cfg, quick, truth, summary, cells, failures, frames, verdict_, image_rows, paper, truth_seconds,
+          quad):
     word, det = verdict_
     st, t, im, sn = truth.stats, cfg["truth"], cfg["image"], cfg["snake"]
     at = summary[summary.snr_db == paper].set_index("method")
@@ -134,6 +159,7 @@ def write(out, cfg, quick, truth, summary, cells, failures, frames, verdict_, im
         lines += ["| method | SNR (dB) | seed | first failed frame | reason |", "|---|---|---|---|---|"]
         lines += [f"| {LABEL[r.method]} | {r.snr_db:g} | {r.seed} | {r.frame} | {r.reason} |" for _, r in fails.iterrows()]
         lines += [""]
+    lines += quadrature_section(cfg, quad)
     ps = st["peak_strain"]
     lines += ["## The phantom, the ground truth and the images", "",
               f"- Phantom: the Land et al. (2015) LV shell × {cfg['phantom']['scale']:g} (meshfree.scene.lv), "
@@ -172,7 +198,7 @@ def write(out, cfg, quick, truth, summary, cells, failures, frames, verdict_, im
     lines += ["Files: `frames.csv` (the scores of every scored frame, method, SNR and seed), `evolution.csv` (steps "
               "per frame of the elastic bodies, and whether they converged), `summary.csv`, `cells.csv` (the verdict's "
               "cells), `failures.csv`, `truth.csv` (loads, cavity volume per frame), `images.csv`, `timings.csv`, "
-              "`fig4.png` (slices at frames 1, 4, 7, 10, 13), `error_per_frame.png`, `paraview/` (the tracked and "
+              "`quadrature.csv` and `quadrature_timings.csv` (the EFGM rule above), `fig4.png` (slices at frames 1, 4, 7, 10, 13), `error_per_frame.png`, `paraview/` (the tracked and "
               "true surfaces per frame as `.vtu` with a `.pvd` time series per surface, and the Fig. 4 frames' noisy "
               "images as `.vti`), `provenance.json`. Parameters: `config.toml`."]
     atomic_write_text(out / "README.md", "\n".join(lines) + "\n")

@@ -18,7 +18,7 @@ from tqdm import tqdm
 
 from meshfree.provenance import provenance
 from studies import config as configuration
-from studies.lv_tracking import figures, images, report, tracking
+from studies.lv_tracking import figures, images, quadrature, report, tracking
 from studies.lv_tracking import truth as truth_module
 from studies.output import REPO, results_dir, write_csv, write_json
 
@@ -32,8 +32,8 @@ def plain(cfg):
 
 def clean_sequence(cfg, quick, truth, grid, jobs):
     """The clean images (F, nx, ny, nz) of every frame, cached beside the truth by every input."""
-    key = truth_module.cache_key({"truth": truth.key, "phantom": cfg["phantom"], "t": cfg["truth"],
-                             "image": cfg["image"], "quick": bool(quick), "version": truth_module.VERSION})
+    image = {k: cfg["image"][k] for k in ("shape", "spacing", "supersample", "myocardium", "blood", "background")}
+    key = truth_module.cache_key({"truth": truth.key, "image": image, "version": truth_module.VERSION})
     path = CACHE / f"lv_images_{key}.npz"
     shape = (truth.frames,) + tuple(grid.shape)
     cached = truth_module.read_cache(path, {"clean": shape})
@@ -103,7 +103,8 @@ RULES = {"seed": "count", "image.seeds": "count", "image.seeds_other": "count", 
          "snake.max_iterations": "count", "snake.boundary_order": "count", "snake.efgm_quadrature_order": "count",
          "snake.base_margin": "nonnegative", "snake.base_penalty": "positive",
          "baseline.smooth_sigma": "nonnegative", "score.sample_spacing": "positive",
-         "score.base_margin": "nonnegative", "claim.confidence": "fraction"}
+         "score.base_margin": "nonnegative", "claim.confidence": "fraction", "claim.min_static_error": "positive",
+         "quadrature.orders": "count", "quadrature.tolerance": "nonnegative"}
 
 
 @configuration.command
@@ -135,6 +136,7 @@ def main(argv=None):
     kept = next(res[2] for res in results if res[2] is not None)
     truth_rows = pd.DataFrame(truth_table(truth))
     image_rows = pd.DataFrame(image_table(cfg, clean, grid, snrs))
+    quad = pd.DataFrame(quadrature.quadrature_rows(cfg, q, truth))
     summary = report.summary_table(frames, cfg)
     cells = report.cell_table(frames, cfg, paper)
     verdict = report.verdict(cells, failures, frames, cfg, paper)
@@ -148,11 +150,13 @@ def main(argv=None):
     write_csv(truth_rows, out / "truth.csv")
     write_csv(image_rows, out / "images.csv")
     write_csv(timings, out / "timings.csv")
+    write_csv(quad.drop(columns=["seconds"]), out / "quadrature.csv")
+    write_csv(quad[["method", "order", "seconds"]], out / "quadrature_timings.csv")
     figures.fig4(cfg, truth, clean, grid, kept, paper, out / "fig4")
     figures.error_per_frame(frames, paper, out / "error_per_frame")
     figures.paraview(cfg, truth, kept, clean, grid, paper, out / "paraview")
     write_json(provenance(seed=cfg["seed"], parameters=cfg, timestamp=False), out / "provenance.json")
-    report.write(out, cfg, q, truth, summary, cells, failures, frames, verdict, image_rows, paper, truth_seconds)
+    report.write(out, cfg, q, truth, summary, cells, failures, frames, verdict, image_rows, paper, truth_seconds, quad)
     write_json({"seconds": time.perf_counter() - start, "truth_seconds": truth_seconds}, out / "runtime.json")
     return 0
 

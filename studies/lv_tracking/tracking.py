@@ -121,11 +121,11 @@ def score(cfg, vertices, triangles, truth_vertices, truth_triangles, z_max, node
     xa, wa = metrics.surface_samples(vertices, triangles, sp)
     xb, wb = metrics.surface_samples(truth_vertices, truth_triangles, sp)
     ka, kb = xa[:, 2] < z_max, xb[:, 2] < z_max
-    d_ab = metrics.point_surface_distance(xa[ka], truth_vertices, truth_triangles)
-    d_ba = metrics.point_surface_distance(xb[kb], vertices, triangles)
     idx = np.unique(triangles) if nodes is None else nodes
     idx = idx[vertices[idx, 2] < z_max]
-    node_d = metrics.point_surface_distance(vertices[idx], truth_vertices, truth_triangles)
+    d = metrics.point_surface_distance(np.vstack([xa[ka], vertices[idx]]), truth_vertices, truth_triangles)
+    d_ab, node_d = d[:int(ka.sum())], d[int(ka.sum()):]
+    d_ba = metrics.point_surface_distance(xb[kb], vertices, triangles)
     sa, sb = float(np.dot(wa[ka], d_ab)), float(np.dot(wb[kb], d_ba))
     la, lb = float(wa[ka].sum()), float(wb[kb].sum())
     return {"node_error_mean": float(node_d.mean()), "node_error_sd": float(node_d.std()),

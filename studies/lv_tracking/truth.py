@@ -49,6 +49,15 @@ def pick(table, key, quick):
     return table[f"quick_{key}"] if quick and f"quick_{key}" in table else table[key]
 
 
+def effective(table, quick):
+    """The values a run uses: ``quick_KEY`` replaces ``KEY`` in quick runs; the other mode's keys are dropped
+    (so that a change of the quick settings does not invalidate the full run's cache, and back)."""
+    out = {k: v for k, v in table.items() if not k.startswith("quick_")}
+    if quick:
+        out.update({k[6:]: v for k, v in table.items() if k.startswith("quick_")})
+    return out
+
+
 def frame_times(cfg, quick):
     """Frame times (ms): frame k (1-based) at (k - 1) period / frames (paper: 50 frames in 450 ms; the quick
     run samples the same cycle with fewer frames)."""
@@ -157,6 +166,10 @@ class Truth:
         """Displacement (nv, 3) of the fine mesh's vertices at frame k (0-based)."""
         return np.tensordot(self.amplitudes(k), self.unit_vertex, axes=1)
 
+    def unit_displacement(self, i, points):
+        """The response (m, 3) to the unit pressure (i = 0) or the unit tension (i = 1) at reference points."""
+        return volume.sample(self.unit_grid[i], points, self.grid)
+
     def displacement(self, k, points):
         """Displacement (m, 3) at reference points at frame k, trilinear on the reference grid."""
         a = self.amplitudes(k)
@@ -203,7 +216,7 @@ def compute(cfg, quick, cache_dir):
     """The :class:`Truth` of the configuration, cached in ``cache_dir`` by every input that determines it."""
     t = cfg["truth"]
     times = frame_times(cfg, quick)
-    key = cache_key({"phantom": cfg["phantom"], "truth": cfg["truth"], "quick": bool(quick), "version": VERSION})
+    key = cache_key({"phantom": effective(cfg["phantom"], quick), "truth": effective(t, quick), "version": VERSION})
     path = Path(cache_dir) / f"lv_truth_{key}.npz"
     scene = truth_scene(cfg, quick)
     geometry = scene.domain

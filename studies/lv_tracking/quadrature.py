@@ -1,0 +1,66 @@
+"""Which EFGM volume quadrature the tracked body uses: accuracy per second on the phantom.
+
+The phantom (the tracked bodies' nodes) with the truth's material, base conditions and a unit endocardial
+pressure is solved by EFGM with 1, 2 and 3 Gauss points per direction in each mesh tetrahedron (1, 8 and 27
+points per cell) and by P1 on the same nodes; each is scored by the relative L2 error of the nodal
+displacements against the P2 truth's unit-pressure response, and timed (discretize + solve, one run each
+after a warm-up solve of the coarse phantom by each backend).
+Rule, fixed before the numbers: the cheapest order whose error is within ``quadrature.tolerance`` of the
+most accurate order's is the one to use; the README says whether the configured order is that one.
+(The paper's rule, background cells with n_t^1.5 cells, is not offered for a gmsh mesh by the EFGM
+backend: a mesh's cells are its quadrature cells.)
+"""
+
+import time
+
+import numpy as np
+
+import meshfree
+from meshfree.errors import NumericalError
+from studies.lv_tracking import tracking
+from studies.lv_tracking import truth as truth_module
+
+
+def phantom_scene(cfg, quick, order=None):
+    t, ph = cfg["truth"], cfg["phantom"]
+    raw = truth_module.phantom_raw(cfg, truth_module.pick(ph, "mesh_size", quick), t["E_fiber"], t["E_cross"], t["nu"])
+    raw["constraints"][0].pop("method")          # each backend's default: EFGM penalty, FEM strong Dirichlet
+    raw["discretization"] = {"efgm": {"quadrature": {"order": int(order or 2)}}}
+    return meshfree.Scene.from_dict(raw)
+
+
+def quadrature_rows(cfg, quick, truth):
+    """One row per method and order: quadrature points, seconds, relative L2 error at the nodes."""
+    rows = []
+    reference = None
+    tracking.backend("efgm").solve(phantom_scene(cfg, True, 1))        # warm-up: imports and first-call costs
+    tracking.backend("fem_p1").solve(phantom_scene(cfg, True, 1))
+    for method, orders in (("efgm", cfg["quadrature"]["orders"]), ("fem_p1", [None])):
+        for order in orders:
+            scene = phantom_scene(cfg, quick, order)
+            nodes = scene.domain.vertices
+            if reference is None:
+                reference = truth.unit_displacement(0, nodes)
+            start = time.perf_counter()
+            try:
+                result = tracking.backend(method).solve(scene)
+            except NumericalError as exc:
+                rows.append({"method": method, "order": order or 0, "points": 0, "seconds": np.nan,
+                             "relative_l2": np.nan, "rejected": str(exc)[:120]})
+                continue
+            seconds = time.perf_counter() - start
+            u = result.displacement(nodes)
+            err = float(np.linalg.norm(u - reference) / np.linalg.norm(reference))
+            rows.append({"method": method, "order": order or 0, "points": int(result.stats.get("n_quadrature", 0)),
+                         "seconds": seconds, "relative_l2": err, "rejected": ""})
+    return rows
+
+
+def chosen_order(rows, tolerance):
+    """The cheapest EFGM order whose error is within ``tolerance`` (relative) of the smallest EFGM error."""
+    ok = [r for r in rows if r["method"] == "efgm" and np.isfinite(r["relative_l2"])]
+    if not ok:
+        return None
+    best = min(r["relative_l2"] for r in ok)
+    good = [r for r in ok if r["relative_l2"] <= best * (1 + tolerance)]
+    return int(min(good, key=lambda r: r["seconds"])["order"])
