@@ -81,6 +81,24 @@ def verdict(cells, failures, frames, cfg, paper):
                   "mcnemar_p": p, "failures": fails}
 
 
+def perspective(frames, cells, paper):
+    """What the verdict means in size: the EFGM - P1 difference relative to P1, the share of the static
+    baseline's error each body removes on the covered frames, and the model-free surface beside them."""
+    c = cells[cells.covered & (cells.snr_db == paper)]
+    if c.empty or "efgm_error" not in c:
+        return "No frame at the paper's SNR is a large deformation by the rule below."
+    e, f, s0, th = c.efgm_error.mean(), c.fem_error.mean(), c.static_error.mean(), c.threshold_error.mean()
+    text = (f"In size: on the {len(c)} large-deformation frames at {paper:g} dB (mean over the seeds) EFGM's node error "
+            f"is {100 * (f - e) / f:.2g} % smaller than P1's ({e:.3g} against {f:.3g} mm). Both bodies remove only part of "
+            f"the motion: the frame-1 shape held still is off by {s0:.3g} mm there, so EFGM removes "
+            f"{100 * (1 - e / s0):.2g} % and P1 {100 * (1 - f / s0):.2g} % of that error; both lag the moving wall "
+            "(`fig4.png`), and their error grows with the deformation (`error_per_frame.png`).")
+    if th < min(e, f):
+        text += (f" The model-free threshold surface, {th:.3g} mm, is better than both: on these images the elastic "
+                 "prior costs accuracy instead of adding it.")
+    return text
+
+
 def pm(a, b, digits=3):
     return f"{a:.{digits}g} ± {b:.2g}" if np.isfinite(b) else f"{a:.{digits}g}"
 
@@ -132,7 +150,7 @@ def write(out, cfg, quick, truth, summary, cells, failures, frames, verdict_, im
               f"boundary nodes over all frames and seeds (mean ± sd of the per-frame means) is EFGM {err('efgm')} and "
               f"P1 {err('fem_p1')}; holding the frame-1 shape still scores {err('static')}, and a model-free "
               f"threshold surface per frame {err('threshold')}. By the rule below: " + verdict_sentence(word, det) + ".",
-              ""]
+              "", perspective(frames, cells, paper), ""]
     lines += ["## Errors per method and SNR", "",
               "| SNR (dB) | method | frames scored | frames failed | node error (mm) | node error (in-plane voxels) | "
               "symmetric surface distance (mm) | Hausdorff (mm) |", "|---|---|---|---|---|---|---|---|"]
