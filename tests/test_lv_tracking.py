@@ -90,6 +90,22 @@ def test_the_truth_is_calibrated_and_starts_at_the_phantom(cfg, truth):
     assert 0.2 < st["ejection_fraction"] < 0.7
 
 
+def test_the_calibrated_strain_is_measured_from_the_motion_itself(cfg, truth):
+    """Independently of the calibration's algebra: central differences (0.05 mm) of the truth's displacement at
+    the mid-wall points at the peak of the tension, projected on the cardiac frame, give a mean circumferential
+    strain equal to the target within 3 % (trilinear grid field against the P2 model's own gradients)."""
+    g = truth.geometry
+    pts = truth_module.midwall_points(g)[::7]
+    k = int(np.argmax(truth.tension))
+    h = 0.05
+    grad = np.stack([(truth.displacement(k, pts + h * e) - truth.displacement(k, pts - h * e)) / (2 * h)
+                     for e in np.eye(3)], axis=2)                         # (m, component, derivative)
+    eps = 0.5 * (grad + grad.transpose(0, 2, 1))
+    c = g.cardiac_frame(pts)[:, :, 0]
+    e_cc = np.einsum("mi,mij,mj->m", c, eps, c).mean()
+    assert e_cc == pytest.approx(cfg["truth"]["target_circumferential"], rel=0.03)
+
+
 def test_the_inverse_map_inverts_the_motion(truth):
     """X + u(X) = x to 1e-5 mm at points of the deformed wall at the frame of the largest motion."""
     k = int(np.argmax([np.abs(truth.vertex_displacement(i)).max() for i in range(truth.frames)]))
@@ -108,6 +124,17 @@ def test_the_image_has_the_shells_volume_and_the_stated_noise(cfg, truth, grid):
     assert clean.min() >= 0 and clean.max() <= 1
     volume_mm3 = clean.sum() * np.prod(grid.spacing)
     assert volume_mm3 == pytest.approx(truth.geometry.analytic_volume, rel=0.01)
+    # at the peak of the tension: the rendered volume is the deformed mesh's (the model changes the wall's
+    # volume by about -12 %: linear, nu = 0.47, a hydrostatic part in the active stress)
+    k = int(np.argmax(truth.tension))
+    peak = images.render(cfg, truth, grid, k)
+    g = truth.geometry
+    x = (g.vertices + truth.vertex_displacement(k))[g.cells]
+    deformed = np.abs(np.einsum("ci,ci->c", x[:, 1] - x[:, 0], np.cross(x[:, 2] - x[:, 0], x[:, 3] - x[:, 0]))).sum() / 6
+    ratio = deformed / g.measure
+    assert ratio < 0.97
+    assert peak.sum() / clean.sum() == pytest.approx(ratio, rel=0.03)     # 1.6 %: the P2 field against linear tets
+    assert np.abs(peak - clean).max() == pytest.approx(1.0)            # the wall has moved by voxels
     noisy, sigma = images.noisy(cfg, clean, 5.0, np.random.default_rng(1))
     assert sigma == pytest.approx(1.0 / 10 ** 0.25)
     assert np.std(noisy - clean) == pytest.approx(sigma, rel=0.02)
@@ -170,3 +197,37 @@ def test_volume_gvf_warm_start_gives_the_same_field(grid):
     assert np.abs(w1 - w0).max() < 1e-6 * np.abs(w0).max()
     with pytest.raises(meshfree.imaging.gvf.GVFError):
         volume.gvf(f, grid.spacing, 0.2, x0=np.zeros((3, 2, 2, 2)))
+
+
+def test_background_cells_on_the_mesh_are_the_papers_rule_and_conforming_is_refused(cfg):
+    """mesh_cells = false integrates a gmsh mesh on the paper's background cells: every point inside the mesh,
+    about n_t^1.5 cells over the bounding box, the weights summing to the shell's volume within 3 % (cells cut
+    by the curved wall keep only their inside points); the conforming scheme on a mesh is its cells."""
+    from meshfree.efgm.quadrature import domain_quadrature
+    from studies.lv_tracking import quadrature
+    scene = quadrature.phantom_scene(cfg, True, "paper")
+    geo = scene.domain
+    pts, w = domain_quadrature(scene, geo.vertices)
+    assert geo.contains(pts).all()
+    assert w.sum() == pytest.approx(geo.measure, rel=0.03)
+    mesh_pts, mesh_w = domain_quadrature(quadrature.phantom_scene(cfg, True, 2), geo.vertices)
+    assert len(mesh_pts) == 8 * len(geo.cells) and mesh_w.sum() == pytest.approx(geo.measure, rel=1e-12)
+    raw = dict(scene.raw)
+    raw["discretization"] = {"efgm": {"quadrature": {"scheme": "conforming", "mesh_cells": False, "order": 2}}}
+    conf_pts, conf_w = domain_quadrature(meshfree.Scene.from_dict(raw), geo.vertices)
+    assert np.array_equal(conf_pts, mesh_pts) and np.array_equal(conf_w, mesh_w)
+
+
+def test_a_tracked_sequence_is_reproducible_and_scored(cfg, truth, grid):
+    """Two runs of the same (SNR, seed) on the first three frames give identical rows; the bodies start within
+    half an in-plane voxel of the wall and do not fail."""
+    import copy
+    short = copy.copy(truth)
+    short.times = truth.times[:3]
+    clean = [images.render(cfg, truth, grid, k) for k in range(3)]
+    a = tracking.run_sequence(cfg, True, short, clean, grid, 10.0, 0)
+    b = tracking.run_sequence(cfg, True, short, clean, grid, 10.0, 0)
+    assert a[0] == b[0]
+    assert [f["frame"] for f in a[1]] == [0, 0]
+    first = {r["method"]: r for r in a[0] if r["frame"] == 1}
+    assert first["efgm"]["msd"] < 0.5 * grid.spacing[0] and first["fem_p1"]["msd"] < 0.5 * grid.spacing[0]

@@ -104,8 +104,13 @@ def test_lv_tracking_quick(reproduced):
     assert frames[frames.method == "static"].node_error_mean.max() > 1.0
     assert mean["efgm"] < mean["static"] and mean["fem_p1"] < mean["static"] and mean["threshold"] < 1.0
     assert (frames.hausdorff < 20).all()                      # mm: no surface far off
+    failures = pd.read_csv(out / "failures.csv")
+    assert (failures.frame == 0).all()                      # no body failed in the quick run
+    summary = pd.read_csv(out / "summary.csv").set_index("method")
+    assert summary.loc["efgm", "frames_scored"] == summary.loc["fem_p1", "frames_scored"] == frames.frame.max()
     claims = json.loads((out / "claims.json").read_text())
     assert len(claims) == 1 and claims[0]["verdict"] in GRADES
+    assert "3D left-ventricle tracking" in (reproduced / "REPORT.md").read_text()
     for name in ("README.md", "fig4.png", "error_per_frame.png", "quadrature.csv", "paraview/truth.pvd",
                  "paraview/efgm.pvd", "paraview/image_001.vti", "provenance.json"):
         assert (out / name).exists(), name

@@ -13,12 +13,13 @@ from ..scene.quadrature import cell_gauss, cut_edges, grid_cells
 
 
 def domain_quadrature(scene, nodes):
-    """Volume Gauss points and weights of a scene: the cells of a gmsh mesh, else background cells (or the
-    conforming scheme) cut at the region boxes' faces whenever :func:`cuts_at_regions`, so that every
-    region's measure is integrated exactly and no point lies on a region boundary."""
+    """Volume Gauss points and weights of a scene: the cells of a gmsh mesh (unless ``mesh_cells`` is false),
+    else background cells (or the conforming scheme) cut at the region boxes' faces whenever
+    :func:`cuts_at_regions`, so that every region's measure is integrated exactly and no point lies on a
+    region boundary. Background cells on a gmsh mesh keep the Gauss points inside the mesh."""
     q = scene.discretization["efgm"]["quadrature"]
     h = scene.discretization["spacing"]
-    if hasattr(scene.domain, "cell_quadrature"):          # gmsh meshes integrate on their cells
+    if hasattr(scene.domain, "cell_quadrature") and q["mesh_cells"]:     # gmsh meshes integrate on their cells
         order = 3 if q["order"] == "paper" else q["order"]
         return scene.domain.cell_quadrature(order)
     planes = region_planes(scene) if cuts_at_regions(scene) else None

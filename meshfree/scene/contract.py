@@ -44,7 +44,8 @@ EFGM_DEFAULTS = {
     "adaptive": True, "min_neighbours": 0, "visibility": False, "interface": "none", "interface_beta": 10.0,
     "condition_limit": 1e10, "max_growth_steps": 12, "growth_factor": 1.2,
 }
-QUADRATURE_DEFAULTS = {"cells": "paper", "order": "paper", "scheme": "background", "boundary_order": 0}
+QUADRATURE_DEFAULTS = {"cells": "paper", "order": "paper", "scheme": "background", "boundary_order": 0,
+                       "mesh_cells": True}
 FEM_DEFAULTS = {"degree": 1, "mesh": "gmsh"}
 OVERRIDE_SHORTCUTS = {
     "spacing": "discretization.spacing", "nodes": "discretization.nodes",
@@ -644,6 +645,7 @@ class Scene:
         quad["order"] = order
         quad["scheme"] = rd.get(q, "scheme", qp, "string", default="background", choices=("background", "conforming"))
         quad["boundary_order"] = rd.get(q, "boundary_order", qp, "natural", default=0)
+        quad["mesh_cells"] = rd.get(q, "mesh_cells", qp, "bool", default=True)
         efgm["quadrature"] = quad
         f = rd.table(d, "fem", "discretization.fem")
         rd.no_unknown(f, set(FEM_DEFAULTS), "discretization.fem")

@@ -111,6 +111,7 @@ MEANING = {
     "discretization.efgm.quadrature.order": "Gauss points per direction: the paper's rule or a fixed number",
     "discretization.efgm.quadrature.scheme": "background cells or cells conforming to the geometry",
     "discretization.efgm.quadrature.boundary_order": "Gauss points per boundary piece (0: from order)",
+    "discretization.efgm.quadrature.mesh_cells": "gmsh geometry: integrate on the mesh's cells (true) or on the scheme's",
     "discretization.fem": "FEM keys (the EFGM backend ignores them)",
     "discretization.fem.degree": "Lagrange degree: 1 (P1) or 2 (P2)",
     "discretization.fem.mesh": "a gmsh mesh of the geometry, or a triangulation of the EFGM nodes",

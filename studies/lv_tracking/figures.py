@@ -18,10 +18,12 @@ STYLE = {"truth": ("truth", "#2ca02c", "-"), "efgm": ("EFGM", "#d62728", "-"), "
          "static": ("frame 1 held still", "0.5", ":"), "threshold": ("threshold + marching cubes", "#ff7f0e", "-.")}
 
 
-def fig4_frames(n_frames):
-    """The paper's Fig. 4 frames that the run has (1-based); the quick run's first, middle and last otherwise."""
+def fig4_frames(n_frames, extra=None):
+    """The paper's Fig. 4 frames that the run has (1-based; the quick run's first, middle and last otherwise),
+    and ``extra`` (the frame of the largest deformation, which the paper's frames do not reach)."""
     frames = [k for k in FIG4_FRAMES if k <= n_frames]
-    return frames if len(frames) >= 3 else sorted({1, (n_frames + 1) // 2, n_frames})
+    frames = frames if len(frames) >= 3 else [1, (n_frames + 1) // 2, n_frames]
+    return sorted(set(frames) | ({int(extra)} if extra else set()))
 
 
 def plane_segments(vertices, triangles, axis, value):
@@ -43,7 +45,7 @@ def plane_segments(vertices, triangles, axis, value):
 def fig4(cfg, truth, clean, grid, kept, snr, path):
     """Short-axis (top) and long-axis (bottom) slices at the Fig. 4 frames: the noisy image of the first seed
     at the paper's SNR, the true surfaces, and the EFGM and P1 surfaces."""
-    frames = fig4_frames(truth.frames)
+    frames = fig4_frames(truth.frames, truth.stats["end_systole_frame"])
     z_axis = grid.origin[2] + np.arange(grid.shape[2]) * grid.spacing[2]
     y_axis = grid.origin[1] + np.arange(grid.shape[1]) * grid.spacing[1]
     g = truth.geometry
@@ -78,19 +80,20 @@ def fig4(cfg, truth, clean, grid, kept, snr, path):
         axes[0, 0].set_ylabel(f"short axis, z = {z_axis[iz]:.1f} mm", fontsize=8)
         axes[1, 0].set_ylabel(f"long axis, y = {y_axis[iy]:.1f} mm", fontsize=8)
     axes[0, 0].legend(loc="upper left", fontsize=6, framealpha=0.8)
-    fig.suptitle(f"Fig. 4 analogue: the {snr:g} dB sequence (first seed), true and tracked surfaces", fontsize=10)
+    fig.suptitle(f"Fig. 4 analogue: the {snr:g} dB sequence (first seed), true and tracked surfaces; the last column "
+                 f"is the smallest cavity (frame {truth.stats['end_systole_frame']})", fontsize=10)
     fig.tight_layout()
     save_figure(fig, path)
     plt.close(fig)
 
 
 def error_per_frame(frames, snr, path):
-    """Node error per frame at the paper's SNR: mean over the seeds (band: min to max), both methods and both
-    baselines."""
+    """Symmetric surface distance per frame at the paper's SNR: mean over the seeds (band: min to max), both
+    methods and both baselines."""
     d = frames[(frames.snr_db == snr) & ~frames.failed.astype(bool)]
     fig, ax = plt.subplots(figsize=(7, 3.8))
     for m in ("efgm", "fem_p1", "static", "threshold"):
-        g = d[d.method == m].groupby("frame").node_error_mean
+        g = d[d.method == m].groupby("frame").msd
         if not len(g):
             continue
         label, colour, ls = STYLE[m]
@@ -98,8 +101,9 @@ def error_per_frame(frames, snr, path):
         ax.plot(mean.index, mean.values, ls, color=colour, label=label)
         ax.fill_between(mean.index, g.min().values, g.max().values, color=colour, alpha=0.15, linewidth=0)
     ax.set_xlabel("frame")
-    ax.set_ylabel("node error to the true surface (mm)")
-    ax.set_title(f"Positional error per frame, {snr:g} dB (mean over seeds; band: their range)", fontsize=10)
+    ax.set_ylabel("symmetric surface distance (mm)")
+    ax.set_title(f"Distance to the true surfaces per frame, {snr:g} dB (mean over seeds; band: their range)",
+                 fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -142,5 +146,6 @@ def paraview(cfg, truth, kept, clean, grid, snr, folder):
         body = "\n".join(f'    <DataSet timestep="{t:g}" file="{f}"/>' for t, f in entries)
         atomic_write_text(folder / f"{name}.pvd", '<?xml version="1.0"?>\n<VTKFile type="Collection" version="0.1">\n'
                           f"  <Collection>\n{body}\n  </Collection>\n</VTKFile>\n")
-    for frame in fig4_frames(truth.frames):
+    for frame in fig4_frames(truth.frames, truth.stats["end_systole_frame"]):
         volume.write_vti(folder / f"image_{frame:03d}.vti", kept["images"][frame - 1].astype(np.float32), grid)
+        volume.write_vti(folder / f"clean_{frame:03d}.vti", clean[frame - 1].astype(np.float32), grid)

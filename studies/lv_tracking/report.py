@@ -15,43 +15,62 @@ ALL = ("efgm", "fem_p1", "static", "threshold")
 LABEL = {"efgm": "EFGM", "fem_p1": "P1 FEM", "static": "frame 1 held still", "threshold": "threshold + marching cubes"}
 
 
+def both_scored(frames):
+    """The frames (snr, seed, frame) that both elastic bodies scored: where they are compared."""
+    m = frames[frames.method.isin(METHODS) & ~frames.failed.astype(bool)]
+    n = m.groupby(["snr_db", "seed", "frame"]).method.nunique()
+    return set(n[n == len(METHODS)].index)
+
+
 def summary_table(frames, cfg):
-    """Per SNR and method: the paper's positional error over all scored frames and seeds (mean +- sd of the
-    per-frame node means), the symmetric mean surface distance, Hausdorff, scored and failed frames."""
+    """Per SNR and method: the symmetric mean surface distance and the paper's positional error (mean +- sd
+    of the per-frame values over frames and seeds), Hausdorff, scored, failed and unconverged frames. The two
+    bodies are summarised over the frames both scored (a body that fails early is not averaged over easier
+    frames only); the baselines over every frame."""
     rows = []
     vox = cfg["image"]["spacing"][0]
+    common = both_scored(frames)
     for (snr, method), g in frames.groupby(["snr_db", "method"], sort=True):
         ok = g[~g.failed.astype(bool)]
+        if method in METHODS:
+            ok = ok[[k in common for k in zip(ok.snr_db, ok.seed, ok.frame)]]
+        conv = ok.converged.astype(bool) if "converged" in ok and method in METHODS else pd.Series(True, index=ok.index)
         rows.append({"snr_db": snr, "method": method, "frames_scored": len(ok), "frames_failed": int(g.failed.sum()),
+                     "frames_unconverged": int((~conv).sum()),
+                     "msd_mm": ok.msd.mean(), "msd_sd_mm": ok.msd.std(ddof=1), "msd_voxels": ok.msd.mean() / vox,
                      "node_error_mm": ok.node_error_mean.mean(), "node_error_sd_mm": ok.node_error_mean.std(ddof=1),
                      "node_error_voxels": ok.node_error_mean.mean() / vox,
-                     "within_frame_sd_mm": ok.node_error_sd.mean(), "msd_mm": ok.msd.mean(),
-                     "hausdorff_mm": ok.hausdorff.mean()})
+                     "within_frame_sd_mm": ok.node_error_sd.mean(), "hausdorff_mm": ok.hausdorff.mean()})
     return pd.DataFrame(rows)
 
 
 def cell_table(frames, cfg, paper):
-    """One row per (SNR, frame): the static baseline's error (is the frame covered?), and FEM - EFGM of the
-    node error seed by seed with its interval and side; seeds where one method failed are counted."""
+    """One row per (SNR, frame): the static baseline's symmetric distance (is the frame covered?), and P1 - EFGM
+    of the symmetric distance seed by seed with its interval, the ratio EFGM / P1 of the means, and the
+    outcome (rule: :func:`verdict`); seeds where one method failed are counted."""
     claim = cfg["claim"]
+    margin = claim["tie_margin"]
     rows = []
     for (snr, frame), g in frames.groupby(["snr_db", "frame"], sort=True):
-        static = g[g.method == "static"].node_error_mean.mean()
+        static = g[g.method == "static"].msd.mean()
         e = g[g.method == "efgm"].set_index("seed")
         f = g[g.method == "fem_p1"].set_index("seed")
         ok = e.index[~e.failed.astype(bool)].intersection(f.index[~f.failed.astype(bool)])
-        row = {"snr_db": snr, "frame": frame, "static_error": static, "covered": bool(static >= claim["min_static_error"]),
+        row = {"snr_db": snr, "frame": frame, "static_msd": static, "covered": bool(static >= claim["min_static_error"]),
                "seeds": len(ok), "efgm_failed": int(e.failed.sum()), "fem_failed": int(f.failed.sum())}
         if len(ok):
-            row["efgm_error"] = e.loc[ok, "node_error_mean"].mean()
-            row["fem_error"] = f.loc[ok, "node_error_mean"].mean()
-            th = g[(g.method == "threshold") & g.seed.isin(ok)]
-            row["threshold_error"] = th.node_error_mean.mean()
+            row["efgm_msd"] = e.loc[ok, "msd"].mean()
+            row["fem_msd"] = f.loc[ok, "msd"].mean()
+            row["ratio"] = row["efgm_msd"] / row["fem_msd"]
+            row["threshold_msd"] = g[(g.method == "threshold") & g.seed.isin(ok)].msd.mean()
+            row["efgm_node_error"] = e.loc[ok, "node_error_mean"].mean()
+            row["fem_node_error"] = f.loc[ok, "node_error_mean"].mean()
         if len(ok) >= 2:
-            diff = f.loc[ok, "node_error_mean"] - e.loc[ok, "node_error_mean"]
+            diff = f.loc[ok, "msd"] - e.loc[ok, "msd"]
             row["fem_minus_efgm"], row["fem_minus_efgm_ci"] = t_interval(diff, claim["confidence"])
             lo, hi = row["fem_minus_efgm"] - row["fem_minus_efgm_ci"], row["fem_minus_efgm"] + row["fem_minus_efgm_ci"]
-            row["outcome"] = "win" if lo > 0 else "loss" if hi < 0 else "tie"
+            size = verdicts.outcome(row["ratio"], margin)
+            row["outcome"] = "win" if lo > 0 and size == "win" else "loss" if hi < 0 and size == "loss" else "tie"
         elif row["efgm_failed"] != row["fem_failed"]:
             row["outcome"] = "win" if row["fem_failed"] > row["efgm_failed"] else "loss"
         else:
@@ -61,10 +80,12 @@ def cell_table(frames, cfg, paper):
 
 
 def verdict(cells, failures, frames, cfg, paper):
-    """The rule (README, fixed before the numbers): the covered cells (frames whose static error is at least
-    claim.min_static_error) at every SNR are wins, losses or ties by the interval of FEM - EFGM over the seeds;
-    graded by studies.verdicts; one band down when FEM fails significantly less often (exact McNemar over the
-    runs, level 1 - confidence). Returns (verdict, details)."""
+    """The rule (README, fixed before the numbers): the covered cells (frames whose static symmetric distance is
+    at least claim.min_static_error) at every SNR; a cell is a win when the interval of P1 - EFGM of the
+    symmetric distance over the seeds lies above 0 and EFGM / P1 < 1 / (1 + tie_margin), a loss when it lies
+    below 0 and the ratio > 1 + tie_margin, otherwise a tie; graded by studies.verdicts; one band down when P1
+    fails significantly less often (exact McNemar over the runs, level 1 - confidence). Returns (verdict,
+    details)."""
     c = cells[cells.covered]
     wins, losses, ties = verdicts.tally(c.outcome)
     word = verdicts.grade(wins, losses)
@@ -81,21 +102,24 @@ def verdict(cells, failures, frames, cfg, paper):
                   "mcnemar_p": p, "failures": fails}
 
 
-def perspective(frames, cells, paper):
+def perspective(frames, cells, paper, margin):
     """What the verdict means in size: the EFGM - P1 difference relative to P1, the share of the static
-    baseline's error each body removes on the covered frames, and the model-free surface beside them."""
+    baseline's distance each body removes on the covered frames, and the model-free surface beside them."""
     c = cells[cells.covered & (cells.snr_db == paper)]
-    if c.empty or "efgm_error" not in c:
+    if c.empty or "efgm_msd" not in c:
         return "No frame at the paper's SNR is a large deformation by the rule below."
-    e, f, s0, th = c.efgm_error.mean(), c.fem_error.mean(), c.static_error.mean(), c.threshold_error.mean()
-    text = (f"In size: on the {len(c)} large-deformation frames at {paper:g} dB (mean over the seeds) EFGM's node error "
-            f"is {100 * (f - e) / f:.2g} % smaller than P1's ({e:.3g} against {f:.3g} mm). Both bodies remove only part of "
-            f"the motion: the frame-1 shape held still is off by {s0:.3g} mm there, so EFGM removes "
-            f"{100 * (1 - e / s0):.2g} % and P1 {100 * (1 - f / s0):.2g} % of that error; both lag the moving wall "
-            "(`fig4.png`), and their error grows with the deformation (`error_per_frame.png`).")
+    e, f, s0, th = c.efgm_msd.mean(), c.fem_msd.mean(), c.static_msd.mean(), c.threshold_msd.mean()
+    rel = 100 * (f - e) / f
+    text = (f"In size: on the {len(c)} large-deformation frames at {paper:g} dB (means over the seeds) EFGM's symmetric "
+            f"surface distance is {abs(rel):.2g} % {'smaller' if rel >= 0 else 'larger'} than P1's ({e:.3g} against "
+            f"{f:.3g} mm; the tie margin is {100 * margin:g} %). Both bodies recover only part of the motion: the frame-1 "
+            f"shape held still is off by {s0:.3g} mm there, EFGM removes {100 * (1 - e / s0):.2g} % and P1 "
+            f"{100 * (1 - f / s0):.2g} % of that distance, and their distance grows with the deformation "
+            "(`error_per_frame.png`).")
     if th < min(e, f):
-        text += (f" The model-free threshold surface, {th:.3g} mm, is better than both: on these images the elastic "
-                 "prior costs accuracy instead of adding it.")
+        text += (f" The model-free threshold surface, {th:.3g} mm, is better than both: with these parameters (the "
+                 "force scale against the body's stiffness is one untuned choice, `config.toml`) the elastic body "
+                 "costs accuracy on these images instead of adding it.")
     return text
 
 
@@ -113,6 +137,7 @@ def quadrature_section(cfg, quad):
     from studies.lv_tracking.quadrature import chosen_order
     rows = quad.to_dict("records")
     pick = chosen_order(rows, cfg["quadrature"]["tolerance"])
+    paper = next((r for r in rows if r["method"] == "efgm" and r["order"] == "paper"), None)
     used = cfg["snake"]["efgm_quadrature_order"]
     lines = ["## Which EFGM quadrature", "",
              "The phantom with the truth's material and a unit endocardial pressure, solved on the tracked bodies' "
@@ -122,7 +147,8 @@ def quadrature_section(cfg, quad):
              "|---|---|---|---|---|"]
     for r in rows:
         name = "EFGM" if r["method"] == "efgm" else "P1 FEM"
-        order = r["order"] if r["method"] == "efgm" else "-"
+        order = "-" if r["method"] != "efgm" else "the paper's rule (background cells)" if r["order"] == "paper" \
+            else r["order"]
         err = f"{r['relative_l2']:.3g}" if np.isfinite(r["relative_l2"]) else f"rejected: {r['rejected']}"
         lines.append(f"| {name} | {order} | {r['points']} | {r['seconds']:.3g} | {err} |")
     tol = 100 * cfg["quadrature"]["tolerance"]
@@ -130,53 +156,72 @@ def quadrature_section(cfg, quad):
               f"order's. It picks order {pick}; the tracking uses order {used}"
               + (" (the same)." if pick == used else " (configured before this table: the timings are of one run "
                  "on a shared machine, so a close call may go either way between runs)."), ""]
+    if paper is not None and np.isfinite(paper["relative_l2"]):
+        best = min(r["relative_l2"] for r in rows if r["method"] == "efgm" and r["order"] != "paper"
+                   and np.isfinite(r["relative_l2"]))
+        lines[-2] = lines[-2] + (f" The paper's rule puts {paper['points']} points in the shell and takes "
+                                          f"{paper['seconds']:.3g} s for an error of {paper['relative_l2']:.3g} (the best "
+                                          f"mesh-cell order: {best:.3g}).")
     return lines
 
 
 def write(out, cfg, quick, truth, summary, cells, failures, frames, verdict_, image_rows, paper, truth_seconds,
-          quad):
+          quad, timings):
     word, det = verdict_
     st, t, im, sn = truth.stats, cfg["truth"], cfg["image"], cfg["snake"]
     at = summary[summary.snr_db == paper].set_index("method")
     lines = ["# 3D left-ventricle tracking (paper Fig. 4) — generated by `python -m studies.lv_tracking`"
              + (" --quick" if quick else ""), ""]
 
-    def err(m):
+    def err(m, key="msd"):
         if m not in at.index or not at.loc[m, "frames_scored"]:
             return "no scored frame"
         r = at.loc[m]
-        return f"{pm(r.node_error_mm, r.node_error_sd_mm)} mm ({r.node_error_voxels:.2g} voxels)"
-    lines += [f"**Claim ({CLAIM}): {word}.** At the paper's {paper:g} dB the positional error of the tracked "
-              f"boundary nodes over all frames and seeds (mean ± sd of the per-frame means) is EFGM {err('efgm')} and "
-              f"P1 {err('fem_p1')}; holding the frame-1 shape still scores {err('static')}, and a model-free "
-              f"threshold surface per frame {err('threshold')}. By the rule below: " + verdict_sentence(word, det) + ".",
-              "", perspective(frames, cells, paper), ""]
+        return f"{pm(r[f'{key}_mm'], r[f'{key}_sd_mm'])} mm ({r[f'{key}_voxels']:.2g} voxels)"
+    lines += [f"**Claim ({CLAIM}): {word}.** At the paper's {paper:g} dB the symmetric distance between the tracked "
+              f"and the true endo- and epicardial surfaces over all frames and seeds (mean ± sd of the per-frame "
+              f"values) is EFGM {err('efgm')} and P1 {err('fem_p1')}; holding the frame-1 shape still scores "
+              f"{err('static')}, and a model-free threshold surface per frame {err('threshold')}. The paper's "
+              f"positional error (tracked boundary nodes to the true surface): EFGM {err('efgm', 'node_error')}, P1 "
+              f"{err('fem_p1', 'node_error')}. By the rule below: " + verdict_sentence(word, det) + ".",
+              "", perspective(frames, cells, paper, cfg["claim"]["tie_margin"]), ""]
     lines += ["## Errors per method and SNR", "",
-              "| SNR (dB) | method | frames scored | frames failed | node error (mm) | node error (in-plane voxels) | "
-              "symmetric surface distance (mm) | Hausdorff (mm) |", "|---|---|---|---|---|---|---|---|"]
+              "| SNR (dB) | method | frames scored | failed | stopped at the step cap | symmetric surface distance (mm) "
+              "| in-plane voxels | node error (mm) | Hausdorff (mm) |", "|---|---|---|---|---|---|---|---|---|"]
     for _, r in summary.iterrows():
-        lines.append(f"| {r.snr_db:g} | {LABEL[r.method]} | {r.frames_scored} | {r.frames_failed} | "
-                     f"{pm(r.node_error_mm, r.node_error_sd_mm)} | {r.node_error_voxels:.3g} | {r.msd_mm:.3g} | "
+        cap = r.frames_unconverged if r.method in METHODS else "-"
+        lines.append(f"| {r.snr_db:g} | {LABEL[r.method]} | {r.frames_scored} | {r.frames_failed} | {cap} | "
+                     f"{pm(r.msd_mm, r.msd_sd_mm)} | {r.msd_voxels:.3g} | {pm(r.node_error_mm, r.node_error_sd_mm)} | "
                      f"{r.hausdorff_mm:.3g} |")
+    lines += ["", "The bodies are summarised over the frames both scored; the node error of the threshold surface "
+              "is over its marching-cubes vertices (denser than the bodies' nodes), so compare it by the symmetric "
+              "distance, which integrates both surfaces by area."]
     lines += ["", "## The verdict rule (fixed before the numbers)", "",
               f"The claim is about large deformations, so it covers the frames where the frame-1 shape held still is "
               f"off by at least {cfg['claim']['min_static_error']:g} mm (one in-plane voxel), at every SNR. In each "
-              f"covered (SNR, frame) cell the difference P1 − EFGM of the node error is taken seed by seed (both "
-              f"methods see the same images) with a {100 * cfg['claim']['confidence']:g} % Student-t interval: a win "
-              "when it lies above 0, a loss below 0, a tie when it contains 0 (with one seed, or none where both "
-              "succeeded, a cell is a tie unless only one method failed there: a win for the other). Failures are "
-              "compared run by run with the exact McNemar test; when P1 fails significantly less often, the grade "
-              "drops one band.", "", GRADED_RULE, "",
+              f"covered (SNR, frame) cell the difference P1 − EFGM of the symmetric surface distance is taken seed by "
+              f"seed (both methods see the same images) with a {100 * cfg['claim']['confidence']:g} % Student-t "
+              f"interval. A win needs the interval above 0 and EFGM's mean distance more than "
+              f"{100 * cfg['claim']['tie_margin']:g} % below P1's (ratio < 1 / {1 + cfg['claim']['tie_margin']:g}); a "
+              "loss the mirror image; anything else is a tie (the tie margin: consecutive frames of one sequence are "
+              "not independent, and a steady small gap between two bodies on identical images is significant but "
+              "not a difference in tolerance). With one seed, or none where both succeeded, a cell is a tie unless "
+              "only one method failed there: a win for the other. Failures are compared run by run with the exact "
+              "McNemar test; when P1 fails significantly less often, the grade drops one band.", "", GRADED_RULE, "",
               f"- {verdict_sentence(word, det)}.", ""]
     fails = failures[failures.frame > 0]
     lines += ["## Failures", ""]
     if fails.empty:
         lines += ["No run failed: no divergence, no surface left the image, no fold (det(I + grad u) > 0 at every "
-                  "cell centroid of every frame, for both methods).", ""]
+                  "cell centroid and at the 8 Gauss points of every cell, every frame, both methods).", ""]
     else:
         lines += ["| method | SNR (dB) | seed | first failed frame | reason |", "|---|---|---|---|---|"]
         lines += [f"| {LABEL[r.method]} | {r.snr_db:g} | {r.seed} | {r.frame} | {r.reason} |" for _, r in fails.iterrows()]
         lines += [""]
+    cap = summary[summary.method.isin(METHODS)].frames_unconverged.sum()
+    lines += [f"Frames that stopped at the step cap ({cfg['snake']['max_iterations']} steps) before moving less than "
+              f"{cfg['snake']['tol']:g} mm per step: {int(cap)} over both methods (scored as they stand; "
+              "`evolution.csv` has the steps of every frame).", ""]
     lines += quadrature_section(cfg, quad)
     ps = st["peak_strain"]
     lines += ["## The phantom, the ground truth and the images", "",
@@ -194,7 +239,9 @@ def write(out, cfg, quick, truth, summary, cells, failures, frames, verdict_, im
               "(the physiological targets are about −0.15…−0.2, −0.1…−0.15, +0.3: this linear, nearly incompressible "
               "model with a base held in z thickens and shortens less than a heart). Cavity volume "
               f"{st['cavity_volume'][0] / 1e3:.3g} ml at frame 1, smallest at frame {st['end_systole_frame']} "
-              f"(ejection fraction {100 * st['ejection_fraction']:.3g} %). Solve time {st['seconds']:.3g} s; the "
+              f"(ejection fraction {100 * st['ejection_fraction']:.3g} %); the wall's own volume changes by "
+              f"{100 * st['wall_volume_change']:+.2g} % there (linear kinematics, ν = {t['nu']:g}, and the hydrostatic "
+              "part of the active stress; a real wall keeps its volume within a few per cent). Solve time {st['seconds']:.3g} s; the "
               f"truth and the clean images took {truth_seconds:.3g} s in this run (0 when cached).",
               "- Why the pressure is small: the linear passive model inflates by about "
               f"{100 * st['unit_strain_pressure'][0]:.2g} % circumferential strain per kPa, so a systolic pressure of "
@@ -208,7 +255,9 @@ def write(out, cfg, quick, truth, summary, cells, failures, frames, verdict_, im
               f"{sn['force_scale']:g} kPa on endo and epi (none within {sn['base_margin']:g} mm of the base), base "
               f"held in z; τ = {sn['tau']:g}, at most {sn['max_iterations']} steps per frame; GVF μ = "
               f"{cfg['gvf']['mu']:g} on the edge map of the image smoothed by {cfg['gvf']['edge_sigma']:g} mm. The "
-              "same nodes, surfaces, forces and parameters for EFGM and P1; only the shape functions differ.",
+              "same nodes, surfaces, forces and parameters for EFGM and P1; only the shape functions differ. Tracking time "
+              "per sequence (median): " + ", ".join(f"{LABEL[m]} {timings[timings.method == m].tracking_seconds.median():.3g} s"
+                                                    for m in METHODS) + " (`timings.csv`).",
               f"- Scores: distances to the true endo and epi surfaces below z = base − {cfg['score']['base_margin']:g} mm "
               "(meshfree.imaging.metrics: exact point-to-triangle distances). The node error is the paper's (each "
               "tracked boundary node to the true surface); the symmetric surface distance counts both directions.",

@@ -33,7 +33,7 @@ def plain(cfg):
 def clean_sequence(cfg, quick, truth, grid, jobs):
     """The clean images (F, nx, ny, nz) of every frame, cached beside the truth by every input."""
     image = {k: cfg["image"][k] for k in ("shape", "spacing", "supersample", "myocardium", "blood", "background")}
-    key = truth_module.cache_key({"truth": truth.key, "image": image, "version": truth_module.VERSION})
+    key = truth_module.cache_key({"truth": truth.key, "image": image, "code": truth_module.source_hash(images.__file__)})
     path = CACHE / f"lv_images_{key}.npz"
     shape = (truth.frames,) + tuple(grid.shape)
     cached = truth_module.read_cache(path, {"clean": shape})
@@ -104,7 +104,9 @@ RULES = {"seed": "count", "image.seeds": "count", "image.seeds_other": "count", 
          "snake.base_margin": "nonnegative", "snake.base_penalty": "positive",
          "baseline.smooth_sigma": "nonnegative", "score.sample_spacing": "positive",
          "score.base_margin": "nonnegative", "claim.confidence": "fraction", "claim.min_static_error": "positive",
-         "quadrature.orders": "count", "quadrature.tolerance": "nonnegative"}
+         "quadrature.orders": "count", "quadrature.tolerance": "nonnegative", "claim.tie_margin": "nonnegative",
+         "truth.nu": "poisson", "snake.nu": "poisson", "baseline.level": "fraction", "truth.pressure_delay": "nonnegative",
+         "truth.pressure_peak": "nonnegative", "image.myocardium": "positive"}
 
 
 @configuration.command
@@ -117,6 +119,13 @@ def main(argv=None):
     args = parser.parse_args(argv)
     cfg = configuration.load(args.config, HERE / "config.toml")
     configuration.check_rules(cfg, RULES)
+    t = cfg["truth"]
+    if not t["pressure_delay"] < t["twitch"] <= t["period"]:
+        raise configuration.ConfigError(f"{cfg.source}: keys truth.pressure_delay < truth.twitch <= truth.period "
+                                        f"must hold, got {t['pressure_delay']:g}, {t['twitch']:g}, {t['period']:g}")
+    if not cfg["image"]["myocardium"] > max(cfg["image"]["blood"], cfg["image"]["background"]):
+        raise configuration.ConfigError(f"{cfg.source}: key image.myocardium must be brighter than image.blood "
+                                        "and image.background")
     start = time.perf_counter()
     out = results_dir("lv_tracking", args.quick)
     q = args.quick
@@ -132,7 +141,8 @@ def main(argv=None):
     frames = pd.DataFrame([r for res in results for r in res[0]] + tracking.static_rows(cfg, q, truth, snrs))
     frames = frames.sort_values(["snr_db", "seed", "frame", "method"], kind="stable").reset_index(drop=True)
     failures = pd.DataFrame([f for res in results for f in res[1]])
-    timings = pd.DataFrame([res[3] for res in results])
+    timings = failures[["snr_db", "seed", "method", "tracking_seconds"]].copy()
+    failures = failures.drop(columns=["tracking_seconds"])
     kept = next(res[2] for res in results if res[2] is not None)
     truth_rows = pd.DataFrame(truth_table(truth))
     image_rows = pd.DataFrame(image_table(cfg, clean, grid, snrs))
@@ -156,9 +166,19 @@ def main(argv=None):
     figures.error_per_frame(frames, paper, out / "error_per_frame")
     figures.paraview(cfg, truth, kept, clean, grid, paper, out / "paraview")
     write_json(provenance(seed=cfg["seed"], parameters=cfg, timestamp=False), out / "provenance.json")
-    report.write(out, cfg, q, truth, summary, cells, failures, frames, verdict, image_rows, paper, truth_seconds, quad)
-    write_json({"seconds": time.perf_counter() - start, "truth_seconds": truth_seconds}, out / "runtime.json")
+    report.write(out, cfg, q, truth, summary, cells, failures, frames, verdict, image_rows, paper, truth_seconds, quad,
+                 timings)
+    write_json({"seconds": time.perf_counter() - start, "truth_seconds": truth_seconds,
+                "peak_rss_mb": peak_rss_mb()}, out / "runtime.json")
     return 0
+
+
+def peak_rss_mb():
+    """The largest resident set of this process and of its largest finished worker (MB; Linux reports KB)."""
+    import resource
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    workers = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return max(own, workers) / 1024.0
 
 
 def truth_table(truth):

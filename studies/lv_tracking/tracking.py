@@ -11,8 +11,9 @@ within ``snake.base_margin`` of the base plane feel no image force (the cut base
 that is no myocardial boundary); they follow the rest elastically.
 
 A run fails at the first frame where the evolution diverges (NaN, a surface point leaving the image) or the
-body folds (det(I + grad u) <= 0 at a cell centroid); the failed frame and all later ones are counted as
-failures and not scored.
+body folds (det(I + grad u) <= 0 at a cell centroid or one of the 8 Gauss points of a cell); the failed frame
+and all later ones are counted as failures and not scored. A frame that stops at ``snake.max_iterations``
+steps without converging is scored and counted (``evolution.csv``, README).
 
 Baselines, scored the same way: "static", the frame-1 geometry held still (what no tracking scores), and
 "threshold", a model-free surface per frame (the image smoothed by a Gaussian, thresholded at
@@ -24,10 +25,13 @@ paper's positional error (the distance of each tracked boundary node to the true
 and the symmetric mean surface distance and Hausdorff distance of the surfaces.
 """
 
+import time
+
 import numpy as np
 from scipy import ndimage
 
 import meshfree
+from meshfree.errors import NumericalError
 from meshfree.imaging import metrics, snake, volume
 from studies.lv_tracking import images
 from studies.lv_tracking import truth as truth_module
@@ -74,7 +78,19 @@ class Body:
         self.triangles = np.concatenate([geo.facets["endo"], geo.facets["epi"]])
         self.surface_nodes = np.unique(self.triangles)
         self.P_vertices = self.model.interpolation(geo.vertices)
-        self.centroids = geo.vertices[geo.cells].mean(1)
+        # the fold check: det(I + grad u) at the centroids and the 8 Gauss points of every cell (the same points
+        # for both methods; for EFGM between its quadrature points too), gradient matrices built once
+        check, _ = geo.cell_quadrature(2)
+        self.check_points = np.vstack([geo.vertices[geo.cells].mean(1), check])
+        self.G = [g.tocsr() for g in self.model.gradient(self.check_points)]
+
+    def jacobians(self, U):
+        """det(I + grad u) (m,) at the check points."""
+        u = U.reshape(-1, 3)
+        F = np.eye(3) + np.stack([g @ u for g in self.G], axis=2)
+        return (F[:, 0, 0] * (F[:, 1, 1] * F[:, 2, 2] - F[:, 1, 2] * F[:, 2, 1])
+                - F[:, 0, 1] * (F[:, 1, 0] * F[:, 2, 2] - F[:, 1, 2] * F[:, 2, 0])
+                + F[:, 0, 2] * (F[:, 1, 0] * F[:, 2, 1] - F[:, 1, 1] * F[:, 2, 0]))
 
     def vertices(self, U):
         return self.geometry.vertices + self.P_vertices @ U.reshape(-1, 3)
@@ -123,14 +139,19 @@ def score(cfg, vertices, triangles, truth_vertices, truth_triangles, z_max, node
     ka, kb = xa[:, 2] < z_max, xb[:, 2] < z_max
     idx = np.unique(triangles) if nodes is None else nodes
     idx = idx[vertices[idx, 2] < z_max]
+    if not (len(idx) and ka.any() and kb.any()):
+        raise NumericalError(f"nothing to score below z = {z_max:g} mm (score.base_margin too large?)")
     d = metrics.point_surface_distance(np.vstack([xa[ka], vertices[idx]]), truth_vertices, truth_triangles)
     d_ab, node_d = d[:int(ka.sum())], d[int(ka.sum()):]
     d_ba = metrics.point_surface_distance(xb[kb], vertices, triangles)
     sa, sb = float(np.dot(wa[ka], d_ab)), float(np.dot(wb[kb], d_ba))
     la, lb = float(wa[ka].sum()), float(wb[kb].sum())
+    vox = cfg["image"]["spacing"][0]
     return {"node_error_mean": float(node_d.mean()), "node_error_sd": float(node_d.std()),
+            "node_error_voxels": float(node_d.mean()) / vox,
             "msd": (sa + sb) / (la + lb), "hausdorff": float(max(d_ab.max(), d_ba.max(), node_d.max())),
-            "to_truth": sa / la, "from_truth": sb / lb, "n_points": int(len(idx))}
+            "msd_voxels": (sa + sb) / (la + lb) / vox, "to_truth": sa / la, "from_truth": sb / lb,
+            "n_points": int(len(idx))}
 
 
 def static_rows(cfg, quick, truth, snrs):
@@ -156,7 +177,7 @@ def run_sequence(cfg, quick, truth, clean, grid, snr_db, seed, keep=False):
     failure record (frame 0: no failure), and (when ``keep``) the noisy images and the tracked vertices per
     frame ("efgm_vertices", "fem_p1_vertices": up to the first failed frame) and each body's surface triangles
     ("bodies") for the figures."""
-    rng = np.random.default_rng([int(cfg["seed"]), int(round(10 * snr_db)), int(seed)])
+    rng = np.random.default_rng([int(cfg["seed"]), int(round(1000 * snr_db)) % 2 ** 32, int(seed)])
     scene = body_scene(cfg, quick)
     bodies = {m: Body(cfg, scene, m) for m in METHODS}
     s = cfg["snake"]
@@ -164,6 +185,7 @@ def run_sequence(cfg, quick, truth, clean, grid, snr_db, seed, keep=False):
     within = inside_image(grid)
     U = {m: np.zeros(bodies[m].model.K.shape[0]) for m in METHODS}
     failed = {m: None for m in METHODS}
+    seconds = {m: 0.0 for m in METHODS}
     rows = []
     kept = {"efgm_vertices": [], "fem_p1_vertices": [], "images": [],
             "bodies": {m: bodies[m].triangles for m in METHODS}}
@@ -178,13 +200,16 @@ def run_sequence(cfg, quick, truth, clean, grid, snr_db, seed, keep=False):
             if failed[m] is not None:
                 rows.append({**common, "method": m, "failed": True})
                 continue
+            start = time.perf_counter()
             run = b.snake.evolve_in(lambda x: volume.sample(w, x, grid), s["max_iterations"], s["tol"], U[m],
                                     within=within)
+            seconds[m] += time.perf_counter() - start
             reason = run.failure
             if reason is None:
-                det = b.snake.jacobian_determinants(run.U, b.centroids)
+                det = b.jacobians(run.U)
                 if np.min(det) <= 0:
-                    reason = f"folded: det(I + grad u) = {np.min(det):.3g} at {int(np.sum(det <= 0))} centroids"
+                    reason = (f"folded: det(I + grad u) = {np.min(det):.3g} at {int(np.sum(det <= 0))} of "
+                              f"{len(det)} check points")
             if reason is not None:
                 failed[m] = {"method": m, "snr_db": snr_db, "seed": seed, "frame": k + 1, "reason": reason}
                 rows.append({**common, "method": m, "failed": True})
@@ -203,6 +228,6 @@ def run_sequence(cfg, quick, truth, clean, grid, snr_db, seed, keep=False):
             rows.append({**common, "method": "threshold", "failed": False, **score(cfg, *surf, tv, tt, z_max)})
         if keep:
             kept["images"].append(image)
-    failures = [failed[m] or {"method": m, "snr_db": snr_db, "seed": seed, "frame": 0, "reason": ""}
-                for m in METHODS]
+    failures = [{**(failed[m] or {"method": m, "snr_db": snr_db, "seed": seed, "frame": 0, "reason": ""}),
+                 "tracking_seconds": seconds[m]} for m in METHODS]
     return rows, failures, (kept if keep else None)

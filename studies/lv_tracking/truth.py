@@ -29,8 +29,11 @@ import numpy as np
 from scipy import ndimage
 
 import meshfree
+from meshfree import fibers
+from meshfree.errors import NumericalError
 from meshfree.fibers import active_stress_load
 from meshfree.imaging import volume
+from meshfree.scene import lv as lv_module
 from meshfree.scene.lv import LVGeometry
 from meshfree.solvers import solve_linear
 
@@ -216,7 +219,8 @@ def compute(cfg, quick, cache_dir):
     """The :class:`Truth` of the configuration, cached in ``cache_dir`` by every input that determines it."""
     t = cfg["truth"]
     times = frame_times(cfg, quick)
-    key = cache_key({"phantom": effective(cfg["phantom"], quick), "truth": effective(t, quick), "version": VERSION})
+    key = cache_key({"phantom": effective(cfg["phantom"], quick), "truth": effective(t, quick), "version": VERSION,
+                     "code": source_hash(__file__, lv_module.__file__, fibers.__file__)})
     path = Path(cache_dir) / f"lv_truth_{key}.npz"
     scene = truth_scene(cfg, quick)
     geometry = scene.domain
@@ -283,6 +287,9 @@ def _calibrate(cfg, stats, pressure, tension_shape, times):
     k = int(np.argmax(tension_shape))
     e_p, e_a = stats["unit_strain_pressure"][0], stats["unit_strain_tension"][0]
     peak = (cfg["truth"]["target_circumferential"] - pressure[k] * e_p) / (tension_shape[k] * e_a)
+    if not (np.isfinite(peak) and peak > 0):
+        raise NumericalError(f"no positive active tension gives the target circumferential strain (T_peak = "
+                             f"{peak:.3g} kPa from unit strains {e_p:.3g} per kPa of pressure, {e_a:.3g} of tension)")
     strain = [pressure[k] * a + peak * tension_shape[k] * b
               for a, b in zip(stats["unit_strain_pressure"], stats["unit_strain_tension"])]
     stats.update({"tension_peak": float(peak), "peak_frame": k + 1, "peak_time": float(times[k]),
@@ -298,6 +305,17 @@ def _summarise(truth):
     truth.stats["cavity_volume"] = vol
     truth.stats["ejection_fraction"] = 1.0 - min(vol) / vol[0]
     truth.stats["end_systole_frame"] = int(np.argmin(vol)) + 1
+    x = (g.vertices + truth.vertex_displacement(int(np.argmin(vol))))[g.cells]
+    wall = np.abs(np.einsum("ci,ci->c", x[:, 1] - x[:, 0], np.cross(x[:, 2] - x[:, 0], x[:, 3] - x[:, 0]))).sum() / 6
+    truth.stats["wall_volume_change"] = wall / g.measure - 1.0
+
+
+def source_hash(*paths):
+    """A short hash of source files: a cache entry is recomputed when the code that made it changes."""
+    h = hashlib.sha256()
+    for p in paths:
+        h.update(Path(p).read_bytes())
+    return h.hexdigest()[:16]
 
 
 def cache_key(obj):
