@@ -431,3 +431,15 @@ def command(main):
 if __name__ == "__main__":
     write_kinds()
     print(f"wrote {KINDS.relative_to(REPO)}")
+
+
+def study_parser(prog, config, jobs=True):
+    """The command line every study shares: ``--quick``, ``--jobs N`` (when ``jobs``; default 2) and ``--config
+    PATH`` (default: the study's shipped ``config``). Studies add their own options to it."""
+    parser = ArgumentParser(prog=prog)
+    parser.add_argument("--quick", action="store_true")
+    if jobs:
+        parser.add_argument("--jobs", type=jobs_count, default=2, help=f"worker processes (1 to {MAX_JOBS}, default 2)")
+    parser.add_argument("--config", default=str(config))
+    return parser
+

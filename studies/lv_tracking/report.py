@@ -265,9 +265,10 @@ def write(out, cfg, quick, truth, summary, cells, failures, frames, verdict_, im
     lines += ["Files: `frames.csv` (the scores of every scored frame, method, SNR and seed), `evolution.csv` (steps "
               "per frame of the elastic bodies, and whether they converged), `summary.csv`, `cells.csv` (the verdict's "
               "cells), `failures.csv`, `truth.csv` (loads, cavity volume per frame), `images.csv`, `timings.csv`, "
-              "`quadrature.csv` and `quadrature_timings.csv` (the EFGM rule above), `fig4.png` (slices at frames 1, 4, 7, 10, 13), `error_per_frame.png`, `paraview/` (the tracked and "
-              "true surfaces per frame as `.vtu` with a `.pvd` time series per surface, and the Fig. 4 frames' noisy "
-              "images as `.vti`), `provenance.json`. Parameters: `config.toml`."]
+              "`quadrature.csv` and `quadrature_timings.csv` (the EFGM rule above), `fig4.png` (slices at frames 1, 4, 7, "
+              "10, 13 and at the smallest cavity), `error_per_frame.png`, `paraview/` (the tracked and true surfaces "
+              "per frame as `.vtu` with a `.pvd` time series per surface; the clean and the noisy images of the Fig. 4 "
+              "frames as `.vti`), `provenance.json`. Parameters: `config.toml`."]
     atomic_write_text(out / "README.md", "\n".join(lines) + "\n")
     claims = [{"study": "lv_tracking", "claim": CLAIM, "paper": "qualitative (figure; errors not tabulated)",
                "ours": f"{paper:g} dB: EFGM {err('efgm')}, P1 {err('fem_p1')}, still {err('static')}; "

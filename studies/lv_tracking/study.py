@@ -111,11 +111,7 @@ RULES = {"seed": "count", "image.seeds": "count", "image.seeds_other": "count", 
 
 @configuration.command
 def main(argv=None):
-    parser = configuration.ArgumentParser(prog="python -m studies.lv_tracking")
-    parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--jobs", type=configuration.jobs_count, default=2,
-                        help=f"worker processes (1 to {configuration.MAX_JOBS}, default 2)")
-    parser.add_argument("--config", default=str(HERE / "config.toml"))
+    parser = configuration.study_parser("python -m studies.lv_tracking", HERE / "config.toml")
     args = parser.parse_args(argv)
     cfg = configuration.load(args.config, HERE / "config.toml")
     configuration.check_rules(cfg, RULES)

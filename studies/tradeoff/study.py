@@ -697,11 +697,7 @@ def check_values(cfg):
 # ============================================================================ main
 @configuration.command
 def main(argv=None):
-    parser = configuration.ArgumentParser(prog="python -m studies.tradeoff")
-    parser.add_argument("--quick", action="store_true")
-    parser.add_argument("--jobs", type=configuration.jobs_count, default=2,
-                        help=f"worker processes (1 to {configuration.MAX_JOBS}, default 2)")
-    parser.add_argument("--config", default=str(HERE / "config.toml"))
+    parser = configuration.study_parser("python -m studies.tradeoff", HERE / "config.toml")
     parser.add_argument("--report", action="store_true",
                         help="only rewrite README.md, claims.json and the figure from the existing tables")
     args = parser.parse_args(argv)
