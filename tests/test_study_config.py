@@ -16,7 +16,7 @@ import pytest
 from studies import config as configuration
 
 REPO = Path(__file__).resolve().parents[1]
-STUDIES = ["kalman", "fiber_fitting", "snake", "tradeoff", "extremes", "performance"]
+STUDIES = ["kalman", "fiber_fitting", "snake", "lv_tracking", "tradeoff", "extremes", "performance"]
 PERF = REPO / "studies" / "performance" / "config.toml"
 
 
@@ -95,7 +95,8 @@ def test_tables_name_a_missing_key_and_survive_pickling():
 
 # per study: a line of its config.toml and the dotted key it sets
 REQUIRED = {"kalman": ("nx = 11", "plate.nx"), "fiber_fitting": ("size = [2.0, 1.0]", "domain.size"),
-            "snake": ("shape = [128, 128]", "image.shape"), "tradeoff": ("timing_repeats = 3", "timing_repeats"),
+            "snake": ("shape = [128, 128]", "image.shape"), "lv_tracking": ("shape = [75, 75, 16]", "image.shape"),
+            "tradeoff": ("timing_repeats = 3", "timing_repeats"),
             "extremes": ("cond_max_dofs = 2000", "cantilever.cond_max_dofs"),
             "performance": ("large_repeats = 3", "large_repeats")}
 
