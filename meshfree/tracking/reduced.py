@@ -1,0 +1,474 @@
+"""Reduced-order (modal) Kalman filter for large elastic models.
+
+The full filter of :mod:`.kalman` is dense in the 2n states ``x = [V; V']``; for a 3D model with
+thousands of dofs that is unaffordable.  Here the displacement is approximated in a small basis,
+``V ~= Phi q`` with ``Phi`` (n, r), and the filter runs on the reduced state ``z = [q; q']`` (2r).
+Everything is backend-agnostic: the inputs are the (sparse) matrices M, C, K and a measurement matrix.
+
+Basis (``modal_basis``)
+-----------------------
+* The ``n_modes`` lowest generalised eigenpairs ``K phi = omega^2 M phi`` by shift-invert Lanczos
+  (``scipy.sparse.linalg.eigsh(K, k, M, sigma=sigma)``).  The default shift is a little *below* zero,
+  ``sigma = -1e-3 * min_i K_ii / M_ii`` (over ``K_ii > 0``), so ``K - sigma M`` is positive definite
+  even when K is singular and rigid / near-zero modes are the ones nearest to the shift.  Small
+  problems (``n_modes >= n - 1`` or ``n <= 200``) use the dense ``scipy.linalg.eigh`` instead.
+  The stiff (penalty) modes are simply not in the basis: only the lowest part of the spectrum is kept.
+* The eigenvectors are M-orthonormalised (Cholesky of ``Phi^T M Phi``).
+* Static correction vectors, one per load pattern ``f_j``: the static response ``K^-1 f_j`` (one
+  sparse LU of K; if K is singular, of the shifted ``K - sigma M``, i.e. the response with a small
+  mass-proportional spring to ground), with its component in the span of the basis removed
+  (M-orthogonal projection, applied twice), M-normalised and appended; a vector whose relative M-norm
+  after projection is below 1e-8 is numerically dependent and dropped.
+* Rayleigh-Ritz: the small dense ``Kr = Phi^T K Phi`` is diagonalised again and the basis rotated, so
+  the final basis is M- and K-orthogonal: ``Mr = I``, ``Kr = diag(omega2)``.  ``omega2`` are the
+  Rayleigh quotients ``phi^T K phi`` of the final basis vectors (for the pure modes, the eigenvalues).
+* ``static_capture[j]`` = ``1 - ||x_j - P x_j||_M / ||x_j||_M`` with ``x_j`` the static response to
+  ``f_j`` and ``P`` the M-orthogonal projector onto the *eigenmodes only* (before the correction
+  vectors are added): the share of the static response the modes capture on their own.
+
+Reduced dynamics (``reduced_system``)
+-------------------------------------
+``Mr q'' + Cr q' + Kr q = Phi^T f`` with ``Mr = I``, ``Kr = diag(omega2)`` and ``Cr = Phi^T C Phi``
+(diagonal for Rayleigh damping, a dense r x r matrix otherwise).  It is discretised exactly by
+``statespace.discretize`` on these small dense matrices (zero-order hold, stable for large omega).
+Process noise: white force noise of spectral density W (n, n) in the full model enters the modal
+equations as ``Phi^T W Phi``; a scalar q means ``W = q I`` (so the reduced density is ``q Phi^T Phi``).
+
+Filter (``ReducedKalman``, ``reduced_filter``)
+----------------------------------------------
+Model as in :mod:`.kalman` on z: ``z_{t+1} = A z_t + u_t + w_t``, ``y_t = Hr z_t + v_t`` with
+``Hr = [H Phi, 0]`` (H (m, n) observes displacements; an (m, 2n) H observing ``[V; V']`` gives
+``Hr = H blockdiag(Phi, Phi)``) and ``u_t = B Phi^T f_t`` for a known force.  As m >> 2r the update
+is in information form,
+
+    P_post^-1 = P_prior^-1 + Hr^T R^-1 Hr,   z_post = z_prior + P_post Hr^T R^-1 (y - Hr z_prior),
+
+where ``Hr^T R^-1 Hr`` (2r, 2r) is formed once from a Cholesky factor of R (dense), a symmetric LU
+(sparse) or a plain scaling (diagonal R: a scalar or an (m,) vector of variances); no m x m inverse
+is formed and each frame costs one (2r, m) product plus O(r^3).  Mapping a full prior
+``x0 ~ N(x0, P0)`` into the basis (``project_state``): ``z0 = T^+ x0``, ``P0_r = T^+ P0 T^+^T`` with
+``T^+ = blockdiag(Phi^T M, Phi^T M)`` (the M-orthogonal projection, the exact inverse of
+``T = blockdiag(Phi, Phi)`` when the basis is complete).  With all modes the reduced filter is the
+full filter in other coordinates: ``A = T A_r T^-1``, ``Q = T Q_r T^T`` and ``x = T z``.
+
+Errors: ``KalmanError`` with a one-line message for bad shapes, NaN/inf anywhere in the input
+(NaN in y is *not* a missing value here), M or R not symmetric positive definite, too many modes,
+a prior covariance or posterior information matrix that is not positive definite or is numerically
+singular (condition estimate above 1e14), or a non-finite state.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from .kalman import KalmanError
+from .statespace import DiscreteSystem, StateSpaceError, discretize
+
+__all__ = ["ModalBasis", "ReducedKalman", "modal_basis", "project_state", "reduced_filter",
+           "reduced_system", "to_full"]
+
+_SYM_TOL = 1e-10
+_DEPENDENT_TOL = 1e-8   # relative M-norm below which a correction vector is dropped
+_DENSE_N = 200          # problems up to this size use dense eigh
+_COND_MAX = 1e14        # largest accepted condition estimate of an information matrix
+
+
+class ModalBasis(NamedTuple):
+    """Reduced basis: ``Phi`` (n, r) M-orthonormal and K-orthogonal, ``omega2`` (r,) ascending
+    Rayleigh quotients (``Phi^T K Phi = diag(omega2)``), ``static_capture`` (n_loads,) share of each
+    load's static response captured by the eigenmodes alone, ``n_modes`` eigenmodes and
+    ``n_corrections`` static-correction vectors kept (``r = n_modes + n_corrections``)."""
+
+    Phi: np.ndarray
+    omega2: np.ndarray
+    static_capture: np.ndarray
+    n_modes: int
+    n_corrections: int
+
+
+def _square(X, name: str, n: int | None = None):
+    """Validated real square matrix, kept sparse (CSR) if sparse, else a float ndarray."""
+    if sp.issparse(X):
+        X = sp.csr_matrix(X, dtype=float)
+        data = X.data
+    else:
+        X = np.asarray(X)
+        if X.dtype.kind not in "biuf":
+            raise KalmanError(f"{name} must be a real matrix, got dtype {X.dtype}")
+        X = np.array(X, dtype=float)
+        data = X
+    if X.ndim != 2 or X.shape[0] != X.shape[1]:
+        raise KalmanError(f"{name} must be a square (n, n) matrix, got shape {X.shape}")
+    if n is not None and X.shape[0] != n:
+        raise KalmanError(f"{name} must have shape ({n}, {n}), got {X.shape}")
+    if not np.all(np.isfinite(data)):
+        raise KalmanError(f"{name} contains NaN or inf")
+    return X
+
+
+def _max_abs(X) -> float:
+    if sp.issparse(X):
+        return float(abs(X).max()) if X.nnz else 0.0
+    return float(np.max(np.abs(X), initial=0.0))
+
+
+def _check_symmetric(X, name: str) -> None:
+    if _max_abs(X - X.T) > _SYM_TOL * _max_abs(X):
+        raise KalmanError(f"{name} must be symmetric")
+
+
+def _lowest_eigenpairs(M, K, k: int, sigma: float):
+    n = M.shape[0]
+    if n <= _DENSE_N or k >= n - 1:
+        Md = M.toarray() if sp.issparse(M) else M
+        Kd = K.toarray() if sp.issparse(K) else K
+        return sla.eigh(0.5 * (Kd + Kd.T), 0.5 * (Md + Md.T), subset_by_index=[0, k - 1])
+    Ms, Ks = sp.csc_matrix(M), sp.csc_matrix(K)
+    vals, vecs = spla.eigsh(Ks, k, Ms, sigma=sigma, which="LM")
+    order = np.argsort(vals)
+    return vals[order], vecs[:, order]
+
+
+def _m_orthonormalise(Phi: np.ndarray, M) -> np.ndarray:
+    G = Phi.T @ (M @ Phi)
+    L = sla.cholesky(0.5 * (G + G.T), lower=True)
+    return sla.solve_triangular(L, Phi.T, lower=True).T          # Phi L^-T
+
+
+def _static_responses(K, M, F: np.ndarray, sigma: float) -> np.ndarray:
+    """K^-1 F (one sparse LU); the shifted K - sigma M if K is singular."""
+    scale = max(float(np.linalg.norm(F)), np.finfo(float).tiny)
+    for shift in (0.0, sigma):
+        A = sp.csc_matrix(K - shift * M)
+        try:
+            with np.errstate(all="ignore"):
+                X = spla.splu(A).solve(F)
+        except RuntimeError:                                    # exactly singular
+            continue
+        if np.all(np.isfinite(X)) and np.linalg.norm(A @ X - F) <= 1e-8 * scale:
+            return X
+    raise KalmanError("static correction: K (and the shifted K - sigma M) could not be factorised")
+
+
+def modal_basis(M, K, n_modes: int, loads=(), sigma: float | None = None) -> ModalBasis:
+    """Lowest ``n_modes`` eigenmodes of (K, M) plus static-correction vectors for ``loads``.
+
+    M : (n, n) SPD mass matrix, K : (n, n) symmetric PSD stiffness (sparse or dense).
+    n_modes : 1 <= n_modes <= n.
+    loads : load patterns, a sequence of (n,) vectors or an (n, n_loads) array (may be empty).
+    sigma : shift of the shift-invert Lanczos, default ``-1e-3 * min(K_ii / M_ii)`` (module docstring);
+        must be below the lowest eigenvalue (negative for a singular K).
+
+    Returns ModalBasis (module docstring).  Raises KalmanError on invalid input.
+    """
+    M = _square(M, "M")
+    n = M.shape[0]
+    K = _square(K, "K", n)
+    _check_symmetric(M, "M")
+    _check_symmetric(K, "K")
+    if isinstance(n_modes, bool) or not isinstance(n_modes, (int, np.integer)):
+        raise KalmanError(f"n_modes must be an integer, got {n_modes!r}")
+    n_modes = int(n_modes)
+    if not 1 <= n_modes <= n:
+        raise KalmanError(f"n_modes must be between 1 and the number of dofs {n}, got {n_modes}")
+    F = np.asarray(loads, dtype=float)
+    if F.size == 0:
+        F = np.zeros((n, 0))
+    elif F.ndim == 1:
+        F = F[:, None]
+    elif F.ndim == 2 and F.shape[0] != n and F.shape[1] == n:
+        F = F.T                                                 # a sequence of (n,) vectors
+    if F.ndim != 2 or F.shape[0] != n:
+        raise KalmanError(f"loads must be (n,) vectors or an ({n}, n_loads) array, got {np.shape(loads)}")
+    if not np.all(np.isfinite(F)):
+        raise KalmanError("loads contain NaN or inf")
+    dM = M.diagonal() if sp.issparse(M) else np.diag(M)
+    dK = K.diagonal() if sp.issparse(K) else np.diag(K)
+    if np.any(dM <= 0.0):
+        raise KalmanError("M is not positive definite (non-positive diagonal entry)")
+    if sigma is None:
+        ratio = dK[dK > 0.0] / dM[dK > 0.0]
+        sigma = -1e-3 * (float(ratio.min()) if ratio.size else 1.0)
+    sigma = float(sigma)
+    if not np.isfinite(sigma):
+        raise KalmanError(f"sigma must be finite, got {sigma}")
+
+    try:
+        _, Phi = _lowest_eigenpairs(M, K, n_modes, sigma)
+        Phi = _m_orthonormalise(Phi, M)
+    except (np.linalg.LinAlgError, ValueError, RuntimeError, spla.ArpackError) as exc:
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise KalmanError(f"modal_basis: eigensolution failed ({msg}); is M positive definite?") from None
+
+    capture = np.zeros(F.shape[1])
+    n_corr = 0
+    if F.shape[1]:
+        X = _static_responses(K, M, F, sigma)
+        MX = M @ X
+        norms = np.sqrt(np.maximum(np.einsum("ij,ij->j", X, MX), 0.0))
+        rest = X - Phi @ (Phi.T @ MX)
+        rest_norm = np.sqrt(np.maximum(np.einsum("ij,ij->j", rest, M @ rest), 0.0))
+        capture = np.where(norms > 0.0, 1.0 - rest_norm / np.where(norms > 0.0, norms, 1.0), 1.0)
+        for j in range(X.shape[1]):
+            if norms[j] == 0.0:
+                continue
+            v = X[:, j].copy()
+            for _ in range(2):                                 # projection twice (re-orthogonalisation)
+                v -= Phi @ (Phi.T @ (M @ v))
+            nv = float(np.sqrt(max(v @ (M @ v), 0.0)))
+            if nv < _DEPENDENT_TOL * norms[j]:
+                continue
+            Phi = np.column_stack([Phi, v / nv])
+            n_corr += 1
+
+    Kr = Phi.T @ (K @ Phi)
+    omega2, U = sla.eigh(0.5 * (Kr + Kr.T))                   # Rayleigh-Ritz: M- and K-orthogonal
+    Phi = Phi @ U
+    if not (np.all(np.isfinite(Phi)) and np.all(np.isfinite(omega2))):
+        raise KalmanError("modal_basis produced a non-finite basis")
+    return ModalBasis(Phi, omega2, capture, n_modes, n_corr)
+
+
+def _full_noise(basis: ModalBasis, process_noise):
+    if process_noise is None:
+        return None
+    Phi = basis.Phi
+    n = Phi.shape[0]
+    if np.ndim(process_noise) == 0 and not sp.issparse(process_noise):
+        q = float(process_noise)
+        if not (np.isfinite(q) and q >= 0.0):
+            raise KalmanError(f"scalar process_noise must be finite and >= 0, got {q}")
+        W = q * (Phi.T @ Phi)
+    else:
+        Wf = _square(process_noise, "process_noise", n)
+        _check_symmetric(Wf, "process_noise")
+        W = Phi.T @ (Wf @ Phi)
+    return 0.5 * (W + W.T)
+
+
+def reduced_system(basis: ModalBasis, C, dt: float, process_noise=None) -> DiscreteSystem:
+    """Exact discretisation of the reduced system ``q'' + Cr q' + diag(omega2) q = Phi^T f``.
+
+    basis : ModalBasis.  C : (n, n) full damping matrix (``Cr = Phi^T C Phi``).  dt : frame interval.
+    process_noise : None, a scalar q (full ``W = q I``) or a full (n, n) spectral density W; the
+        reduced density is ``Phi^T W Phi``.
+
+    Returns DiscreteSystem(A (2r, 2r), B (2r, r), Q (2r, 2r) or None) for ``z = [q; q']`` with
+    ``z_{t+1} = A z_t + B (Phi^T f_t) + w_t``.
+    """
+    Phi = np.asarray(basis.Phi, dtype=float)
+    n, r = Phi.shape
+    C = _square(C, "C", n)
+    Cr = Phi.T @ (C @ Phi)
+    W = _full_noise(basis, process_noise)
+    try:
+        return discretize(np.eye(r), Cr, np.diag(np.asarray(basis.omega2, dtype=float)), dt,
+                          process_noise=W)
+    except StateSpaceError as exc:
+        raise KalmanError(f"reduced_system: {exc}") from None
+
+
+def to_full(basis: ModalBasis, z):
+    """Full displacements and velocities ``(Phi q, Phi q')`` of reduced states z (2r,) or (T, 2r)."""
+    Phi = basis.Phi
+    r = Phi.shape[1]
+    z = np.asarray(z, dtype=float)
+    if z.shape[-1] != 2 * r or z.ndim not in (1, 2):
+        raise KalmanError(f"z must have shape (2r={2 * r},) or (T, {2 * r}), got {z.shape}")
+    return z[..., :r] @ Phi.T, z[..., r:] @ Phi.T
+
+
+def project_state(basis: ModalBasis, M, x, P=None):
+    """M-orthogonal projection of a full state x = [V; V'] (2n,) and covariance P (2n, 2n) onto the
+    basis: ``z = T^+ x``, ``P_r = T^+ P T^+^T``, ``T^+ = blockdiag(Phi^T M, Phi^T M)``.  Returns z, or
+    (z, P_r) if P is given."""
+    Phi = basis.Phi
+    n, r = Phi.shape
+    M = _square(M, "M", n)
+    PtM = np.asarray((M @ Phi).T)
+    Tp = sla.block_diag(PtM, PtM)
+    x = np.asarray(x, dtype=float)
+    if x.shape != (2 * n,):
+        raise KalmanError(f"x must have shape (2n={2 * n},), got {x.shape}")
+    z = Tp @ x
+    if P is None:
+        return z
+    P = np.asarray(P, dtype=float)
+    if P.shape != (2 * n, 2 * n):
+        raise KalmanError(f"P must have shape ({2 * n}, {2 * n}), got {P.shape}")
+    Pr = Tp @ P @ Tp.T
+    return z, 0.5 * (Pr + Pr.T)
+
+
+def _cholesky(X: np.ndarray, what: str):
+    """Lower Cholesky factor of an SPD (k, k) matrix; KalmanError if not PD or numerically singular."""
+    try:
+        L = sla.cholesky(0.5 * (X + X.T), lower=True, check_finite=False)
+    except np.linalg.LinAlgError:
+        raise KalmanError(f"{what} is not positive definite (Cholesky failed)") from None
+    d = np.diag(L)
+    if not np.all(np.isfinite(d)) or (d.size and (d.min() / d.max()) ** 2 < 1.0 / _COND_MAX):
+        raise KalmanError(f"{what} is numerically singular (condition estimate above {_COND_MAX:.0e})")
+    return L
+
+
+class ReducedKalman:
+    """Information-form Kalman filter on the reduced state z = [q; q'] (module docstring).
+
+    basis : ModalBasis.  system : DiscreteSystem of ``reduced_system`` (Q may be None: no noise).
+    H : (m, n) displacement observation (or (m, 2n) on [V; V']), dense or sparse.
+    R : measurement noise, a scalar variance, an (m,) vector of variances, or an (m, m) SPD matrix
+        (dense or sparse).
+    """
+
+    def __init__(self, basis: ModalBasis, system: DiscreteSystem, H, R):
+        Phi = np.asarray(basis.Phi, dtype=float)
+        n, r = Phi.shape
+        self.basis, self.r = basis, r
+        N = 2 * r
+        A = np.asarray(system.A, dtype=float)
+        if A.shape != (N, N):
+            raise KalmanError(f"system.A must have shape ({N}, {N}), got {A.shape}")
+        Q = np.zeros((N, N)) if system.Q is None else np.asarray(system.Q, dtype=float)
+        if Q.shape != (N, N):
+            raise KalmanError(f"system.Q must have shape ({N}, {N}), got {Q.shape}")
+        for name, arr in (("system.A", A), ("system.Q", Q)):
+            if not np.all(np.isfinite(arr)):
+                raise KalmanError(f"{name} contains NaN or inf")
+        ev = np.linalg.eigvalsh(0.5 * (Q + Q.T))
+        if ev[0] < -1e-10 * max(abs(ev).max(), np.finfo(float).tiny):
+            raise KalmanError("system.Q is not positive semi-definite")
+        self.A, self.Q = A, 0.5 * (Q + Q.T)
+
+        if not sp.issparse(H):
+            H = np.asarray(H, dtype=float)
+        if H.ndim != 2 or H.shape[1] not in (n, 2 * n):
+            raise KalmanError(f"H must have shape (m, {n}) or (m, {2 * n}), got {H.shape}")
+        if not np.all(np.isfinite(H.data if sp.issparse(H) else H)):
+            raise KalmanError("H contains NaN or inf")
+        m = H.shape[0]
+        if H.shape[1] == n:
+            Hr = np.hstack([np.asarray(H @ Phi), np.zeros((m, r))])
+        else:
+            Hr = np.hstack([np.asarray(H[:, :n] @ Phi), np.asarray(H[:, n:] @ Phi)])
+        self.m, self.Hr = m, Hr
+        self._RiHr = self._r_solver(R, m)(Hr)                  # R^-1 Hr, (m, 2r)
+        G = Hr.T @ self._RiHr
+        self.G = 0.5 * (G + G.T)                               # Hr^T R^-1 Hr
+
+    @staticmethod
+    def _r_solver(R, m: int):
+        """Function X -> R^-1 X after validating R (no m x m inverse is formed)."""
+        if sp.issparse(R):
+            R = sp.csc_matrix(R, dtype=float)
+            if R.shape != (m, m):
+                raise KalmanError(f"R must have shape ({m}, {m}), got {R.shape}")
+            if not np.all(np.isfinite(R.data)):
+                raise KalmanError("R contains NaN or inf")
+            _check_symmetric(R, "R")
+            if (R - sp.diags(R.diagonal())).count_nonzero() == 0:
+                R = R.diagonal()
+            else:
+                try:
+                    lu = spla.splu(R, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                                   options={"SymmetricMode": True})
+                except RuntimeError:
+                    raise KalmanError("R is not positive definite (singular)") from None
+                d = lu.U.diagonal()
+                if np.array_equal(lu.perm_r, lu.perm_c):
+                    if not np.all(d > 1e-14 * np.abs(d).max()):
+                        raise KalmanError("R is not positive definite")
+                    return lambda X: lu.solve(np.asarray(X, dtype=float))
+                R = R.toarray()                                 # unsymmetric pivoting: dense check
+        R = np.asarray(R, dtype=float)
+        if not np.all(np.isfinite(R)):
+            raise KalmanError("R contains NaN or inf")
+        if R.ndim == 0:
+            R = np.full(m, float(R))
+        if R.ndim == 1:
+            if R.shape != (m,):
+                raise KalmanError(f"R as variances must have shape ({m},), got {R.shape}")
+            if not np.all(R > 0.0):
+                raise KalmanError("R is not positive definite (non-positive variance)")
+            return lambda X: X / (R[:, None] if np.ndim(X) == 2 else R)
+        if R.shape != (m, m):
+            raise KalmanError(f"R must be a scalar, ({m},) or ({m}, {m}), got {R.shape}")
+        _check_symmetric(R, "R")
+        try:
+            cf = sla.cho_factor(0.5 * (R + R.T), lower=True, check_finite=False)
+        except np.linalg.LinAlgError:
+            raise KalmanError("R is not positive definite (Cholesky failed)") from None
+        return lambda X: sla.cho_solve(cf, X, check_finite=False)
+
+    def update(self, z, P, y, t: int = 0):
+        """Measurement update of prior (z, P) with y (m,); returns the posterior (z, P)."""
+        L = _cholesky(P, f"frame {t}: prior covariance")
+        I = np.eye(P.shape[0])
+        info = sla.cho_solve((L, True), I, check_finite=False) + self.G
+        Li = _cholesky(info, f"frame {t}: posterior information matrix")
+        Pp = sla.cho_solve((Li, True), I, check_finite=False)
+        Pp = 0.5 * (Pp + Pp.T)
+        zp = z + Pp @ (self._RiHr.T @ y - self.G @ z)
+        self._check(t, zp, Pp, "filtered")
+        return zp, Pp
+
+    def predict(self, z, P, u=None, t: int = 0):
+        """Prediction to the next frame: ``A z + u``, ``A P A^T + Q``."""
+        with np.errstate(over="ignore", invalid="ignore"):
+            zn = self.A @ z + (0.0 if u is None else u)
+            Pn = self.A @ P @ self.A.T + self.Q
+        Pn = 0.5 * (Pn + Pn.T)
+        self._check(t + 1, zn, Pn, "predicted")
+        return zn, Pn
+
+    @staticmethod
+    def _check(t, z, P, what):
+        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(P))):
+            raise KalmanError(f"frame {t}: {what} state or covariance is not finite")
+
+    def filter(self, y, x0_r, P0_r, u=None):
+        """Filtered means (T, 2r) and covariances (T, 2r, 2r); y (T, m), x0_r (2r,), P0_r (2r, 2r)
+        prior of frame 0, u (T-1, 2r) known input or None."""
+        N = 2 * self.r
+        y = np.asarray(y, dtype=float)
+        if y.ndim != 2 or y.shape[0] < 1 or y.shape[1] != self.m:
+            raise KalmanError(f"y must have shape (T, m={self.m}) with T >= 1, got {y.shape}")
+        bad = ~np.isfinite(y)
+        if bad.any():
+            raise KalmanError(f"y contains NaN or inf at frame {int(np.argwhere(bad)[0][0])}")
+        T = y.shape[0]
+        z = np.asarray(x0_r, dtype=float)
+        P = np.asarray(P0_r, dtype=float)
+        if z.shape != (N,):
+            raise KalmanError(f"x0_r must have shape ({N},), got {z.shape}")
+        if P.shape != (N, N):
+            raise KalmanError(f"P0_r must have shape ({N}, {N}), got {P.shape}")
+        for name, arr in (("x0_r", z), ("P0_r", P)):
+            if not np.all(np.isfinite(arr)):
+                raise KalmanError(f"{name} contains NaN or inf")
+        _check_symmetric(P, "P0_r")
+        if u is not None:
+            u = np.asarray(u, dtype=float)
+            if u.shape != (T - 1, N):
+                raise KalmanError(f"u must have shape (T-1={T - 1}, {N}), got {u.shape}")
+            if not np.all(np.isfinite(u)):
+                raise KalmanError("u contains NaN or inf")
+        means, covs = np.empty((T, N)), np.empty((T, N, N))
+        P = 0.5 * (P + P.T)
+        for t in range(T):
+            z, P = self.update(z, P, y[t], t)
+            means[t], covs[t] = z, P
+            if t < T - 1:
+                z, P = self.predict(z, P, None if u is None else u[t], t)
+        return means, covs
+
+
+def reduced_filter(y, basis: ModalBasis, system: DiscreteSystem, H, R, x0_r, P0_r, u=None):
+    """``ReducedKalman(basis, system, H, R).filter(y, x0_r, P0_r, u)``: filtered means (T, 2r) and
+    covariances (T, 2r, 2r) of z = [q; q'] (``to_full`` maps means to displacements / velocities)."""
+    return ReducedKalman(basis, system, H, R).filter(y, x0_r, P0_r, u)
