@@ -97,7 +97,9 @@ def verdict(cells, failures, frames, cfg, paper):
         "no difference shown"
     if fails == "FEM fails less":
         word = verdicts.lower(word)
-    return word, {"cells": len(c), "wins": wins, "losses": losses, "ties": ties, "runs": len(fe),
+    per_snr = "; ".join(f"{snr:g} dB: {w} wins, {lo} losses, {t} ties" for snr, g in c.groupby("snr_db", sort=True)
+                        for w, lo, t in [verdicts.tally(g.outcome)])
+    return word, {"cells": len(c), "wins": wins, "losses": losses, "ties": ties, "runs": len(fe), "per_snr": per_snr,
                   "efgm_failed": int((fe.frame > 0).sum()), "fem_failed": int((ff.frame > 0).sum()),
                   "mcnemar_p": p, "failures": fails}
 
@@ -129,7 +131,7 @@ def pm(a, b, digits=3):
 
 def verdict_sentence(word, d):
     return (f"{d['wins']} wins, {d['losses']} losses and {d['ties']} ties over {d['cells']} covered (SNR, frame) "
-            f"cells; runs that failed: EFGM {d['efgm_failed']}, P1 {d['fem_failed']} of {d['runs']} (exact McNemar "
+            f"cells ({d['per_snr'] or 'none covered'}); runs that failed: EFGM {d['efgm_failed']}, P1 {d['fem_failed']} of {d['runs']} (exact McNemar "
             f"p = {d['mcnemar_p']:.2g}: {d['failures']}) -> **{word}**")
 
 
