@@ -251,8 +251,11 @@ def write(out, cfg, quick, truth, summary, cells, failures, frames, verdict_, im
               f"- Images: {' × '.join(map(str, im['shape']))} voxels of {' × '.join(f'{s:g}' for s in im['spacing'])} mm, "
               f"myocardium {im['myocardium']:g}, blood {im['blood']:g}, background {im['background']:g}, partial volume "
               f"by {' × '.join(map(str, im['supersample']))} samples per voxel near the wall; Gaussian noise of sd "
-              "σ = contrast / 10^(SNR/20) (per SNR in `images.csv`, with the same noise in the 2D study's mean-power "
-              "definition).",
+              "σ = contrast / 10^(SNR/20) (per SNR in `images.csv`). The 2D snake study's mean-power definition "
+              "(10 log10 of the mean squared intensity over σ²) would call the same noise "
+              + ", ".join(f"{r.power_snr_db:.2g}" for r in image_rows.itertuples()) + " dB here: the myocardium fills "
+              f"{100 * image_rows.myocardium_fraction.iloc[0]:.2g} % of the field of view, so these images are far "
+              "noisier than the 2D study's at the same nominal SNR.",
               f"- Tracking: the elastic body (E = {sn['E']:g} kPa, ν = {sn['nu']:g}, isotropic), GVF force × "
               f"{sn['force_scale']:g} kPa on endo and epi (none within {sn['base_margin']:g} mm of the base), base "
               f"held in z; τ = {sn['tau']:g}, at most {sn['max_iterations']} steps per frame; GVF μ = "
