@@ -113,7 +113,7 @@ def solve(scene, **overrides):
     (``discretization__efgm__dilation=2.5``) or a shortcut: spacing, nodes, jitter, seed, degree (FEM), the
     keys of discretization.efgm (basis, weight, support, dilation, adaptive, min_neighbours, visibility,
     interface, interface_beta, condition_limit, growth_factor, max_growth_steps) and
-    quadrature_cells, quadrature_order, quadrature_scheme, quadrature_boundary_order.
+    quadrature_cells, quadrature_order, quadrature_scheme, quadrature_boundary_order, quadrature_mesh_cells.
     ``meshfree.scene.OVERRIDE_SHORTCUTS`` has the full list."""
     scene = scene.with_overrides(**overrides)
     scene.check_static()
