@@ -1,8 +1,6 @@
 """Tests of meshfree.tracking.reduced (modal basis, static correction, reduced discretisation and the
 information-form reduced Kalman filter) on a spring-mass chain fixed at one end."""
 
-import time
-
 import numpy as np
 import pytest
 import scipy.linalg as sla
@@ -11,7 +9,7 @@ import scipy.sparse as sp
 from meshfree.tracking import statespace
 from meshfree.tracking.kalman import KalmanError, kalman_filter
 from meshfree.tracking.reduced import (ReducedKalman, modal_basis, project_state, reduced_filter,
-                                       reduced_system, to_full)
+                                       reduced_force_system, reduced_system, to_full)
 
 
 def chain(n, seed=0, a=0.05, b=0.002):
@@ -186,23 +184,55 @@ def test_agreement_grows_with_modes():
     assert np.all(errs_corr < errs) and errs_corr[-1] < 0.001
 
 
-def test_step_timing_r40_m2000():
+def test_force_state_and_likelihood_equal_the_full_filter():
+    """With all modes, the held-force system (state [q; q'; g]) is the full one with its force as a state
+    (statespace.with_force_state) in other coordinates, f = M Phi g: the means, covariances and the
+    innovation log-likelihood agree with kalman_filter's."""
+    rng = np.random.default_rng(5)
+    n, m, T, dt, q, s = 12, 18, 20, 0.02, 1e-4, 1e-2
+    M, C, K, H, full, f, forces, x_true, y, rv, amp = _problem(n, m, T, dt, rng, q=q)
+    basis = modal_basis(M, K, n)
+    sysr = reduced_force_system(basis, C, dt, s, process_noise=q)
+    sysf = statespace.with_force_state(full, s)
+    assert sysr.A.shape == (3 * n, 3 * n) and sysf.A.shape == (3 * n, 3 * n)
+    Phi = basis.Phi
+    Tm = sla.block_diag(Phi, Phi, M.toarray() @ Phi if sp.issparse(M) else M @ Phi)
+    P0 = 1e-3 * amp ** 2 * np.eye(3 * n)
+    Hf = np.hstack([H.toarray(), np.zeros((m, 2 * n))])
+    mf, Pf, llf = kalman_filter(y, sysf.A, Hf, sysf.Q, rv * np.eye(m), np.zeros(3 * n), P0, return_loglik=True)
+    Ti = np.linalg.inv(Tm)
+    for Rarg in (rv, rv * np.eye(m), sp.identity(m, format="csc") * rv):
+        mr, Pr, llr = reduced_filter(y, basis, sysr, H, Rarg, np.zeros(3 * n), Ti @ P0 @ Ti.T, return_loglik=True)
+        assert np.max(np.abs(mr @ Tm.T - mf)) < 1e-8 * np.max(np.abs(mf))
+        assert np.max(np.abs(Tm @ Pr[-1] @ Tm.T - Pf[-1])) < 1e-8 * np.max(np.abs(Pf[-1]))
+        assert abs(llr - llf) < 1e-8 * abs(llf)
+    V, _ = to_full(basis, mr)
+    assert np.allclose(V, mf[:, :n], rtol=0, atol=1e-8 * amp)
+
+
+def test_information_update_equals_covariance_update():
+    """One information-form step at r = 40, m = 2000 (far more measurements than states) against the
+    covariance form P H^T (H P H^T + R)^-1 on the same numbers."""
     rng = np.random.default_rng(3)
     n, m, r = 1000, 2000, 40
     M, C, K = chain(n)
     basis = modal_basis(M, K, r)
     sysr = reduced_system(basis, C, 0.01, process_noise=1e-4)
     H = sp.random(m, n, density=0.003, random_state=4, format="csr") + sp.eye(m, n)
-    kf = ReducedKalman(basis, sysr, H, 1e-4 * (1.0 + rng.random(m)))
-    y = rng.standard_normal((10, m)) * 1e-2
-    t0 = time.perf_counter()
-    means, covs = kf.filter(y, np.zeros(2 * r), np.eye(2 * r))
-    step = (time.perf_counter() - t0) / 10
-    print(f"one filter step (update + predict) at r={r}, m={m}: {step * 1e3:.2f} ms")
-    assert means.shape == (10, 2 * r) and covs.shape == (10, 2 * r, 2 * r)
-    assert np.all(np.isfinite(means))
-    assert step < 0.5
-
+    Rv = 1e-4 * (1.0 + rng.random(m))
+    kf = ReducedKalman(basis, sysr, H, Rv)
+    y = rng.standard_normal(m) * 1e-2
+    z0, P0 = 1e-3 * rng.standard_normal(2 * r), np.eye(2 * r)
+    z, P, ll = kf.update(z0, P0, y, loglik=True)
+    Hr = kf.Hr
+    S = Hr @ P0 @ Hr.T + np.diag(Rv)
+    Kg = P0 @ Hr.T @ np.linalg.inv(S)
+    e = y - Hr @ z0
+    assert np.max(np.abs(z - (z0 + Kg @ e))) < 1e-8 * np.max(np.abs(z))
+    assert np.max(np.abs(P - (P0 - Kg @ Hr @ P0))) < 1e-8
+    sign, logdet = np.linalg.slogdet(S)
+    ll_direct = -0.5 * (e @ np.linalg.solve(S, e) + logdet + m * np.log(2 * np.pi))
+    assert sign > 0 and abs(ll - ll_direct) < 1e-8 * abs(ll_direct)
 
 def test_bad_input():
     rng = np.random.default_rng(5)

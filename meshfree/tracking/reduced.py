@@ -51,6 +51,15 @@ is formed and each frame costs one (2r, m) product plus O(r^3).  Mapping a full 
 ``T = blockdiag(Phi, Phi)`` when the basis is complete).  With all modes the reduced filter is the
 full filter in other coordinates: ``A = T A_r T^-1``, ``Q = T Q_r T^T`` and ``x = T z``.
 
+A held force (``reduced_force_system``): the state ``z = [q; q'; g]`` (3r) adds the modal force
+``g = Phi^T f``, held over each frame and drifting as a random walk (``statespace.with_force_state``); it
+is not observed (``Hr`` has zero columns for it).  This is the model of a load that is unknown but slow,
+which holds a quasi-static displacement between frames.
+
+Likelihood (``filter(..., return_loglik=True)``): the innovation log-likelihood of the measurements,
+computed in the same information form (Woodbury and the determinant lemma, ``update``), for calibrating
+the noise levels as the full filter's is used.
+
 Errors: ``KalmanError`` with a one-line message for bad shapes, NaN/inf anywhere in the input
 (NaN in y is *not* a missing value here), M or R not symmetric positive definite, too many modes,
 a prior covariance or posterior information matrix that is not positive definite or is numerically
@@ -67,10 +76,10 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from .kalman import KalmanError
-from .statespace import DiscreteSystem, StateSpaceError, discretize
+from .statespace import DiscreteSystem, StateSpaceError, discretize, with_force_state
 
 __all__ = ["ModalBasis", "ReducedKalman", "modal_basis", "project_state", "reduced_filter",
-           "reduced_system", "to_full"]
+           "reduced_force_system", "reduced_system", "to_full"]
 
 _SYM_TOL = 1e-10
 _DEPENDENT_TOL = 1e-8   # relative M-norm below which a correction vector is dropped
@@ -273,14 +282,29 @@ def reduced_system(basis: ModalBasis, C, dt: float, process_noise=None) -> Discr
         raise KalmanError(f"reduced_system: {exc}") from None
 
 
+def reduced_force_system(basis: ModalBasis, C, dt: float, force_noise, process_noise=None) -> DiscreteSystem:
+    """The reduced system with its modal force as a drifting state (``statespace.with_force_state``):
+    ``z = [q; q'; g]`` (3r) with ``g = Phi^T f`` held over each frame and ``g_{k+1} = g_k + e_k``.
+    ``force_noise``: a scalar s (the full force's increments ``s I``, so ``Cov e = s Phi^T Phi``) or a full
+    (n, n) covariance W_f of the increments (``Phi^T W_f Phi``); ``process_noise`` as in
+    :func:`reduced_system`."""
+    system = reduced_system(basis, C, dt, process_noise=process_noise)
+    Wf = _full_noise(basis, force_noise)
+    try:
+        return with_force_state(system, Wf)
+    except StateSpaceError as exc:
+        raise KalmanError(f"reduced_force_system: {exc}") from None
+
+
 def to_full(basis: ModalBasis, z):
-    """Full displacements and velocities ``(Phi q, Phi q')`` of reduced states z (2r,) or (T, 2r)."""
+    """Full displacements and velocities ``(Phi q, Phi q')`` of reduced states z (2r,) or (T, 2r); the
+    states of :func:`reduced_force_system` (3r: their force part is dropped) are accepted too."""
     Phi = basis.Phi
     r = Phi.shape[1]
     z = np.asarray(z, dtype=float)
-    if z.shape[-1] != 2 * r or z.ndim not in (1, 2):
-        raise KalmanError(f"z must have shape (2r={2 * r},) or (T, {2 * r}), got {z.shape}")
-    return z[..., :r] @ Phi.T, z[..., r:] @ Phi.T
+    if z.shape[-1] not in (2 * r, 3 * r) or z.ndim not in (1, 2):
+        raise KalmanError(f"z must have shape (2r={2 * r},) or (T, {2 * r}) (or 3r with force states), got {z.shape}")
+    return z[..., :r] @ Phi.T, z[..., r:2 * r] @ Phi.T
 
 
 def project_state(basis: ModalBasis, M, x, P=None):
@@ -330,10 +354,12 @@ class ReducedKalman:
         Phi = np.asarray(basis.Phi, dtype=float)
         n, r = Phi.shape
         self.basis, self.r = basis, r
-        N = 2 * r
         A = np.asarray(system.A, dtype=float)
-        if A.shape != (N, N):
-            raise KalmanError(f"system.A must have shape ({N}, {N}), got {A.shape}")
+        N = A.shape[0] if A.ndim == 2 else -1
+        if A.ndim != 2 or A.shape != (N, N) or N < 2 * r:
+            raise KalmanError(f"system.A must be square with at least 2r = {2 * r} states ([q; q'] first, then "
+                              f"any unobserved ones such as a held force), got shape {A.shape}")
+        self.N = N
         Q = np.zeros((N, N)) if system.Q is None else np.asarray(system.Q, dtype=float)
         if Q.shape != (N, N):
             raise KalmanError(f"system.Q must have shape ({N}, {N}), got {Q.shape}")
@@ -353,17 +379,18 @@ class ReducedKalman:
             raise KalmanError("H contains NaN or inf")
         m = H.shape[0]
         if H.shape[1] == n:
-            Hr = np.hstack([np.asarray(H @ Phi), np.zeros((m, r))])
+            Hr = np.hstack([np.asarray(H @ Phi), np.zeros((m, N - r))])
         else:
-            Hr = np.hstack([np.asarray(H[:, :n] @ Phi), np.asarray(H[:, n:] @ Phi)])
+            Hr = np.hstack([np.asarray(H[:, :n] @ Phi), np.asarray(H[:, n:] @ Phi), np.zeros((m, N - 2 * r))])
         self.m, self.Hr = m, Hr
-        self._RiHr = self._r_solver(R, m)(Hr)                  # R^-1 Hr, (m, 2r)
+        self._solve_R, self._logdet_R = self._r_solver(R, m)
+        self._RiHr = self._solve_R(Hr)                         # R^-1 Hr, (m, N)
         G = Hr.T @ self._RiHr
         self.G = 0.5 * (G + G.T)                               # Hr^T R^-1 Hr
 
     @staticmethod
     def _r_solver(R, m: int):
-        """Function X -> R^-1 X after validating R (no m x m inverse is formed)."""
+        """(function X -> R^-1 X, log det R) after validating R (no m x m inverse is formed)."""
         if sp.issparse(R):
             R = sp.csc_matrix(R, dtype=float)
             if R.shape != (m, m):
@@ -383,7 +410,7 @@ class ReducedKalman:
                 if np.array_equal(lu.perm_r, lu.perm_c):
                     if not np.all(d > 1e-14 * np.abs(d).max()):
                         raise KalmanError("R is not positive definite")
-                    return lambda X: lu.solve(np.asarray(X, dtype=float))
+                    return (lambda X: lu.solve(np.asarray(X, dtype=float))), float(np.sum(np.log(d)))
                 R = R.toarray()                                 # unsymmetric pivoting: dense check
         R = np.asarray(R, dtype=float)
         if not np.all(np.isfinite(R)):
@@ -395,7 +422,7 @@ class ReducedKalman:
                 raise KalmanError(f"R as variances must have shape ({m},), got {R.shape}")
             if not np.all(R > 0.0):
                 raise KalmanError("R is not positive definite (non-positive variance)")
-            return lambda X: X / (R[:, None] if np.ndim(X) == 2 else R)
+            return (lambda X: X / (R[:, None] if np.ndim(X) == 2 else R)), float(np.sum(np.log(R)))
         if R.shape != (m, m):
             raise KalmanError(f"R must be a scalar, ({m},) or ({m}, {m}), got {R.shape}")
         _check_symmetric(R, "R")
@@ -403,19 +430,34 @@ class ReducedKalman:
             cf = sla.cho_factor(0.5 * (R + R.T), lower=True, check_finite=False)
         except np.linalg.LinAlgError:
             raise KalmanError("R is not positive definite (Cholesky failed)") from None
-        return lambda X: sla.cho_solve(cf, X, check_finite=False)
+        return (lambda X: sla.cho_solve(cf, X, check_finite=False)), 2.0 * float(np.sum(np.log(np.diag(cf[0]))))
 
-    def update(self, z, P, y, t: int = 0):
-        """Measurement update of prior (z, P) with y (m,); returns the posterior (z, P)."""
+    def update(self, z, P, y, t: int = 0, loglik: bool = False):
+        """Measurement update of prior (z, P) with y (m,); returns the posterior (z, P) [, the log-likelihood
+        of y under the prior, log N(y; Hr z, Hr P Hr^T + R), if ``loglik``].
+
+        The likelihood without the m x m innovation covariance S = Hr P Hr^T + R: with b = Hr^T R^-1 e
+        (e = y - Hr z) and the posterior information J = P^-1 + G, Woodbury gives
+        e^T S^-1 e = e^T R^-1 e - b^T J^-1 b, and the determinant lemma log det S = log det R + log det P
+        + log det J."""
         L = _cholesky(P, f"frame {t}: prior covariance")
         I = np.eye(P.shape[0])
         info = sla.cho_solve((L, True), I, check_finite=False) + self.G
         Li = _cholesky(info, f"frame {t}: posterior information matrix")
         Pp = sla.cho_solve((Li, True), I, check_finite=False)
         Pp = 0.5 * (Pp + Pp.T)
-        zp = z + Pp @ (self._RiHr.T @ y - self.G @ z)
+        b = self._RiHr.T @ y - self.G @ z                      # Hr^T R^-1 (y - Hr z)
+        zp = z + Pp @ b
         self._check(t, zp, Pp, "filtered")
-        return zp, Pp
+        if not loglik:
+            return zp, Pp
+        e = y - self.Hr @ z
+        quad = float(e @ self._solve_R(e)) - float(b @ Pp @ b)
+        logdet = self._logdet_R + 2.0 * float(np.sum(np.log(np.diag(L)))) + 2.0 * float(np.sum(np.log(np.diag(Li))))
+        ll = -0.5 * (quad + logdet + self.m * np.log(2.0 * np.pi))
+        if not np.isfinite(ll):
+            raise KalmanError(f"frame {t}: the log-likelihood is not finite")
+        return zp, Pp, ll
 
     def predict(self, z, P, u=None, t: int = 0):
         """Prediction to the next frame: ``A z + u``, ``A P A^T + Q``."""
@@ -431,10 +473,11 @@ class ReducedKalman:
         if not (np.all(np.isfinite(z)) and np.all(np.isfinite(P))):
             raise KalmanError(f"frame {t}: {what} state or covariance is not finite")
 
-    def filter(self, y, x0_r, P0_r, u=None):
-        """Filtered means (T, 2r) and covariances (T, 2r, 2r); y (T, m), x0_r (2r,), P0_r (2r, 2r)
-        prior of frame 0, u (T-1, 2r) known input or None."""
-        N = 2 * self.r
+    def filter(self, y, x0_r, P0_r, u=None, return_loglik: bool = False):
+        """Filtered means (T, N) and covariances (T, N, N) [, the total log-likelihood of y if
+        ``return_loglik``]; y (T, m), x0_r (N,), P0_r (N, N) prior of frame 0, u (T-1, N) known input or None
+        (N = 2r, or the size of a system with more states, such as :func:`reduced_force_system`'s 3r)."""
+        N = self.N
         y = np.asarray(y, dtype=float)
         if y.ndim != 2 or y.shape[0] < 1 or y.shape[1] != self.m:
             raise KalmanError(f"y must have shape (T, m={self.m}) with T >= 1, got {y.shape}")
@@ -460,15 +503,21 @@ class ReducedKalman:
                 raise KalmanError("u contains NaN or inf")
         means, covs = np.empty((T, N)), np.empty((T, N, N))
         P = 0.5 * (P + P.T)
+        total = 0.0
         for t in range(T):
-            z, P = self.update(z, P, y[t], t)
+            if return_loglik:
+                z, P, ll = self.update(z, P, y[t], t, loglik=True)
+                total += ll
+            else:
+                z, P = self.update(z, P, y[t], t)
             means[t], covs[t] = z, P
             if t < T - 1:
                 z, P = self.predict(z, P, None if u is None else u[t], t)
-        return means, covs
+        return (means, covs, total) if return_loglik else (means, covs)
 
 
-def reduced_filter(y, basis: ModalBasis, system: DiscreteSystem, H, R, x0_r, P0_r, u=None):
-    """``ReducedKalman(basis, system, H, R).filter(y, x0_r, P0_r, u)``: filtered means (T, 2r) and
-    covariances (T, 2r, 2r) of z = [q; q'] (``to_full`` maps means to displacements / velocities)."""
-    return ReducedKalman(basis, system, H, R).filter(y, x0_r, P0_r, u)
+def reduced_filter(y, basis: ModalBasis, system: DiscreteSystem, H, R, x0_r, P0_r, u=None, return_loglik=False):
+    """``ReducedKalman(basis, system, H, R).filter(y, x0_r, P0_r, u, return_loglik)``: filtered means (T, N)
+    and covariances (T, N, N) of z = [q; q'] (and a held force for :func:`reduced_force_system`;
+    ``to_full`` maps means to displacements / velocities) [, the log-likelihood]."""
+    return ReducedKalman(basis, system, H, R).filter(y, x0_r, P0_r, u, return_loglik)

@@ -68,7 +68,7 @@ import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 
-__all__ = ["StateSpaceError", "DiscreteSystem", "discretize", "simulate"]
+__all__ = ["StateSpaceError", "DiscreteSystem", "discretize", "simulate", "with_force_state"]
 
 _THETA = 0.25  # target norm of A*h before doubling
 _N_TAYLOR = 18  # terms; truncation error <= (2*_THETA)^19 / 19! ~ 1e-23 relative
@@ -324,3 +324,38 @@ def simulate(A, B, x0, forces) -> np.ndarray:
     for t, f in enumerate(forces):
         states[t + 1] = A @ states[t] + B @ f
     return states
+
+
+def with_force_state(system: DiscreteSystem, force_noise) -> DiscreteSystem:
+    """The system with its force as a state: a force held over each frame that drifts as a random walk.
+
+    The state becomes ``[x; f]`` with ``x_{k+1} = A x_k + B f_k + w_k`` and ``f_{k+1} = f_k + e_k``,
+    ``e_k ~ N(0, W_f)``: the model of a load that is unknown but changes little from frame to frame (it
+    holds a quasi-static displacement, which white force noise alone would let relax). ``force_noise``:
+    a scalar s >= 0 (``W_f = s I``) or a (k, k) symmetric PSD matrix, k the number of force components
+    (columns of B).
+
+    Returns DiscreteSystem(A (N + k, N + k), B (N + k, k) = [B; 0] for a known force added to the
+    drifting one, Q (N + k, N + k) = blockdiag(Q or 0, W_f)).
+    """
+    A = np.asarray(system.A, dtype=float)
+    B = np.asarray(system.B, dtype=float)
+    N, k = B.shape
+    if A.shape != (N, N):
+        raise StateSpaceError(f"system.A must have shape ({N}, {N}) for B of shape {B.shape}, got {A.shape}")
+    if np.ndim(force_noise) == 0:
+        s = float(force_noise)
+        if not (np.isfinite(s) and s >= 0.0):
+            raise StateSpaceError(f"a scalar force_noise must be finite and >= 0, got {force_noise!r}")
+        Wf = s * np.eye(k)
+    else:
+        Wf = _symmetrise(_dense(force_noise, "force_noise", k), "force_noise")
+        if np.linalg.eigvalsh(Wf)[0] < -1e-12 * max(np.max(np.abs(Wf)), np.finfo(float).tiny):
+            raise StateSpaceError("force_noise must be positive semi-definite")
+    Aa = np.block([[A, B], [np.zeros((k, N)), np.eye(k)]])
+    Ba = np.vstack([B, np.zeros((k, k))])
+    Q = np.zeros((N, N)) if system.Q is None else np.asarray(system.Q, dtype=float)
+    Qa = np.zeros((N + k, N + k))
+    Qa[:N, :N] = Q
+    Qa[N:, N:] = Wf
+    return DiscreteSystem(Aa, Ba, Qa)
