@@ -17,18 +17,20 @@ import time
 from meshfree.provenance import provenance
 from studies.output import REPO, atomic_write_text, results_dir, write_json
 
-STUDIES = ["kalman", "fiber_fitting", "snake", "lv_tracking", "tradeoff", "extremes"]
+STUDIES = ["kalman", "fiber_fitting", "snake", "lv_tracking", "lv_motion", "tradeoff", "extremes"]
 TITLES = {"kalman": "Two-material Kalman motion recovery (Tables 1-2, Fig. 7)",
           "fiber_fitting": "Fibre-orientation fitting (Fig. 2)",
           "snake": "Annulus GVF-snake segmentation (Fig. 3)",
           "lv_tracking": "3D left-ventricle tracking through images (Fig. 4)",
+          "lv_motion": "3D left-ventricle motion and strain recovery (Figs. 8-10)",
           "tradeoff": "Speed-accuracy trade-off",
           "extremes": "Stability at the extremes",
           "performance": "Performance benchmark (make bench; its last run)"}
 
 
 # the figure each study shows in the report (the rest are linked); a missing file is skipped
-KEY_FIGURES = {"kalman": "grid.png", "fiber_fitting": "fig2.png", "snake": "fig3.png", "lv_tracking": "fig4.png", "tradeoff": "pareto.png",
+KEY_FIGURES = {"kalman": "grid.png", "fiber_fitting": "fig2.png", "snake": "fig3.png", "lv_tracking": "fig4.png", "lv_motion": "bullseye.png",
+               "tradeoff": "pareto.png",
                "extremes": "poisson.png", "performance": None}
 MAX_TABLE_ROWS = 15
 # the code each study's results depend on: the library, both backends, the shared study modules, its own folder

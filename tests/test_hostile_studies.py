@@ -188,13 +188,13 @@ def test_the_recorded_kinds_of_the_shipped_configs_are_current():
     """studies/config_kinds.json is what ``python -m studies.config`` writes from the shipped files."""
     table = {name: configuration.kinds(tomllib.loads((REPO / name).read_text()))
              for name in configuration.shipped_configs()}
-    assert len(table) == 7 and "studies/tradeoff/config.toml" in table and "studies/lv_tracking/config.toml" in table
+    assert len(table) == 8 and "studies/tradeoff/config.toml" in table and "studies/lv_tracking/config.toml" in table
     expected = json.dumps(table, indent=1, sort_keys=True) + "\n"
     assert configuration.KINDS.read_text() == expected, "stale: run python -m studies.config"
 
 
-@pytest.mark.parametrize("study", ["kalman", "fiber_fitting", "snake", "lv_tracking", "tradeoff", "extremes",
-                                   "performance"])
+@pytest.mark.parametrize("study", ["kalman", "fiber_fitting", "snake", "lv_tracking", "lv_motion", "tradeoff",
+                                   "extremes", "performance"])
 def test_every_shipped_config_passes_the_check_against_its_record(study):
     ref = REPO / "studies" / study / "config.toml"
     assert configuration._reference_kinds(ref, ref) is not None              # checked, not skipped

@@ -263,6 +263,12 @@ def test_bad_input():
         reduced_filter(y, basis, sysr, H, rv, z0, -np.eye(10))
     with pytest.raises(KalmanError, match="y must have shape"):
         reduced_filter(y[:, :-1], basis, sysr, H, rv, z0, P0)
-    # a posterior information matrix that is numerically singular is reported, not returned
+    # a covariance that is numerically singular is reported, not returned: two unobserved velocity states
+    # correlated to 1 - 1e-16 (a merely badly scaled one is fine: the check scales by the diagonal first)
+    Pbad = np.eye(10)
+    Pbad[8, 9] = Pbad[9, 8] = 1.0 - 1e-16
     with pytest.raises(KalmanError, match="numerically singular"):
-        reduced_filter(y, basis, sysr, H, rv * 1e-30, z0, P0)
+        reduced_filter(y, basis, sysr, H, rv, z0, Pbad)
+    scaled = np.diag(np.r_[np.full(5, 1e-8), np.full(5, 1e8)])         # unscaled condition 1e16
+    means, _ = reduced_filter(y, basis, sysr, H, rv, z0, scaled)
+    assert np.all(np.isfinite(means))

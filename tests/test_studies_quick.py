@@ -116,6 +116,35 @@ def test_lv_tracking_quick(reproduced):
         assert (out / name).exists(), name
 
 
+def test_lv_motion_quick(reproduced):
+    """Protocol (a): both filters remove most of the zero-motion error and beat the model-free baseline; the
+    noise-free fits are far below the filters; strains beat the zero-strain estimate; the tables are complete."""
+    import json
+    from studies.verdicts import GRADES
+    out = reproduced / "lv_motion"
+    frames = pd.read_csv(out / "frames.csv")
+    assert finite(frames, ["error_mean", "error_sd"])
+    a = frames[frames.protocol == "a"].groupby("method").error_mean.mean()
+    for m in ("efgm", "fem_p1"):
+        assert a[m] < 0.4 * a["zero_motion"] and a[m] < 1.05 * a["nearest"]
+        assert a[f"{m}_noise_free"] < 0.5 * a[m]
+    rmse = pd.read_csv(out / "strain_rmse.csv")
+    r = rmse[rmse.protocol == "a"].groupby(["method", "component"]).rmse_segments.mean()
+    for comp in ("circumferential", "radial"):
+        assert r[("efgm", comp)] < 0.3 * r[("zero_strain", comp)] and r[("fem_p1", comp)] < 0.3 * r[("zero_strain", comp)]
+    cells = pd.read_csv(out / "cells.csv")
+    assert set(cells.metric) == {"position", "circumferential", "longitudinal", "radial"}
+    assert set(cells.outcome) <= {"win", "loss", "tie"}
+    claims = json.loads((out / "claims.json").read_text())
+    assert len(claims) == 1 and claims[0]["verdict"] in GRADES
+    check = pd.read_csv(out / "check.csv")
+    assert (check.max_difference_mm > 0).all() and set(check.method) == {"efgm", "fem_p1"}
+    assert "3D left-ventricle motion" in (reproduced / "REPORT.md").read_text()
+    for name in ("README.md", "bullseye.png", "trajectories.png", "error_per_frame.png", "check.png",
+                 "paraview/lv_motion.pvd", "paraview/lv_motion_001.vtu", "provenance.json", "closure.csv"):
+        assert (out / name).exists(), name
+
+
 def test_kalman_quick(reproduced):
     for t in (1, 2):
         df = pd.read_csv(reproduced / "kalman" / f"table{t}.csv", dtype={"frame": str})

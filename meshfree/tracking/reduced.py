@@ -330,15 +330,24 @@ def project_state(basis: ModalBasis, M, x, P=None):
 
 
 def _cholesky(X: np.ndarray, what: str):
-    """Lower Cholesky factor of an SPD (k, k) matrix; KalmanError if not PD or numerically singular."""
+    """Lower Cholesky factor of an SPD (k, k) matrix; KalmanError if not PD or numerically singular.
+
+    The condition is judged after Jacobi scaling (X / sqrt(d d^T), d = diag X): the states of a filter
+    carry different units (displacement, velocity, force), and a covariance that is merely badly scaled
+    is factorised as accurately as its scaled form (the factor is diag(sqrt d) times the scaled one's)."""
+    X = 0.5 * (X + X.T)
+    d = np.diag(X)
+    if not (np.all(np.isfinite(d)) and np.all(d > 0.0)):
+        raise KalmanError(f"{what} is not positive definite (non-positive diagonal entry)")
+    sd = np.sqrt(d)
     try:
-        L = sla.cholesky(0.5 * (X + X.T), lower=True, check_finite=False)
+        Ls = sla.cholesky(X / np.outer(sd, sd), lower=True, check_finite=False)
     except np.linalg.LinAlgError:
         raise KalmanError(f"{what} is not positive definite (Cholesky failed)") from None
-    d = np.diag(L)
-    if not np.all(np.isfinite(d)) or (d.size and (d.min() / d.max()) ** 2 < 1.0 / _COND_MAX):
-        raise KalmanError(f"{what} is numerically singular (condition estimate above {_COND_MAX:.0e})")
-    return L
+    g = np.diag(Ls)
+    if not np.all(np.isfinite(g)) or (g.size and (g.min() / g.max()) ** 2 < 1.0 / _COND_MAX):
+        raise KalmanError(f"{what} is numerically singular (condition estimate above {_COND_MAX:.0e} after scaling)")
+    return sd[:, None] * Ls
 
 
 class ReducedKalman:

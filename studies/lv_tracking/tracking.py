@@ -170,40 +170,39 @@ def static_rows(cfg, quick, truth, snrs):
     return rows
 
 
-def run_sequence(cfg, quick, truth, clean, grid, snr_db, seed, keep=False):
-    """Track one noisy sequence (snr_db, seed) with both methods and score both baselines.
+def noise_rng(cfg, snr_db, seed):
+    """The noise generator of the sequence (snr_db, seed)."""
+    return np.random.default_rng([int(cfg["seed"]), int(round(1000 * snr_db)) % 2 ** 32, int(seed)])
 
-    Returns (rows, failures, kept): one row per (frame, method) with the scores, one row per method with the
-    failure record (frame 0: no failure), and (when ``keep``) the noisy images and the tracked vertices per
-    frame ("efgm_vertices", "fem_p1_vertices": up to the first failed frame) and each body's surface triangles
-    ("bodies") for the figures."""
-    rng = np.random.default_rng([int(cfg["seed"]), int(round(1000 * snr_db)) % 2 ** 32, int(seed)])
+
+def track(cfg, quick, truth, clean, grid, snr_db, seed):
+    """Track one noisy sequence (snr_db, seed) with both methods, frame by frame: yields (k, image, bodies,
+    states) per frame k (0-based), ``states[method]`` = (displacement U, iterations, converged, None) or
+    (None, None, None, reason) at the first failed frame and after it (module docstring), and the
+    tracking seconds so far in ``bodies[method].seconds``."""
+    rng = noise_rng(cfg, snr_db, seed)
     scene = body_scene(cfg, quick)
     bodies = {m: Body(cfg, scene, m) for m in METHODS}
     s = cfg["snake"]
-    z_max = truth.geometry.base_z - cfg["score"]["base_margin"]
     within = inside_image(grid)
     U = {m: np.zeros(bodies[m].model.K.shape[0]) for m in METHODS}
     failed = {m: None for m in METHODS}
-    seconds = {m: 0.0 for m in METHODS}
-    rows = []
-    kept = {"efgm_vertices": [], "fem_p1_vertices": [], "images": [],
-            "bodies": {m: bodies[m].triangles for m in METHODS}}
+    for b in bodies.values():
+        b.seconds = 0.0
     raw = None
     for k in range(truth.frames):
-        image, sigma = images.noisy(cfg, clean[k], snr_db, rng)
+        image, _ = images.noisy(cfg, clean[k], snr_db, rng)
         w, raw = edge_force(cfg, image, grid, raw)
-        tv, tt = truth.surface(k)
-        common = {"frame": k + 1, "time_ms": float(truth.times[k]), "snr_db": snr_db, "seed": seed}
+        states = {}
         for m in METHODS:
             b = bodies[m]
             if failed[m] is not None:
-                rows.append({**common, "method": m, "failed": True})
+                states[m] = (None, None, None, failed[m])
                 continue
             start = time.perf_counter()
             run = b.snake.evolve_in(lambda x: volume.sample(w, x, grid), s["max_iterations"], s["tol"], U[m],
                                     within=within)
-            seconds[m] += time.perf_counter() - start
+            b.seconds += time.perf_counter() - start
             reason = run.failure
             if reason is None:
                 det = b.jacobians(run.U)
@@ -211,13 +210,39 @@ def run_sequence(cfg, quick, truth, clean, grid, snr_db, seed, keep=False):
                     reason = (f"folded: det(I + grad u) = {np.min(det):.3g} at {int(np.sum(det <= 0))} of "
                               f"{len(det)} check points")
             if reason is not None:
-                failed[m] = {"method": m, "snr_db": snr_db, "seed": seed, "frame": k + 1, "reason": reason}
-                rows.append({**common, "method": m, "failed": True})
+                failed[m] = reason
+                states[m] = (None, None, None, reason)
                 continue
             U[m] = run.U
-            verts = b.vertices(run.U)
-            rows.append({**common, "method": m, "failed": False, "iterations": run.iterations,
-                         "converged": run.converged,
+            states[m] = (run.U, run.iterations, run.converged, None)
+        yield k, image, bodies, states
+
+
+def run_sequence(cfg, quick, truth, clean, grid, snr_db, seed, keep=False):
+    """Track one noisy sequence (snr_db, seed) with both methods and score both baselines.
+
+    Returns (rows, failures, kept): one row per (frame, method) with the scores, one row per method with the
+    failure record (frame 0: no failure), and (when ``keep``) the noisy images and the tracked vertices per
+    frame ("efgm_vertices", "fem_p1_vertices": up to the first failed frame) and each body's surface triangles
+    ("bodies") for the figures."""
+    z_max = truth.geometry.base_z - cfg["score"]["base_margin"]
+    failed = {m: None for m in METHODS}
+    rows = []
+    kept = {"efgm_vertices": [], "fem_p1_vertices": [], "images": []}
+    bodies = {}
+    for k, image, bodies, states in track(cfg, quick, truth, clean, grid, snr_db, seed):
+        tv, tt = truth.surface(k)
+        common = {"frame": k + 1, "time_ms": float(truth.times[k]), "snr_db": snr_db, "seed": seed}
+        for m in METHODS:
+            b = bodies[m]
+            U, iterations, converged, reason = states[m]
+            if reason is not None:
+                if failed[m] is None:
+                    failed[m] = {"method": m, "snr_db": snr_db, "seed": seed, "frame": k + 1, "reason": reason}
+                rows.append({**common, "method": m, "failed": True})
+                continue
+            verts = b.vertices(U)
+            rows.append({**common, "method": m, "failed": False, "iterations": iterations, "converged": converged,
                          **score(cfg, verts, b.triangles, tv, tt, z_max, b.surface_nodes)})
             if keep:
                 kept[f"{m}_vertices"].append(verts)
@@ -228,6 +253,7 @@ def run_sequence(cfg, quick, truth, clean, grid, snr_db, seed, keep=False):
             rows.append({**common, "method": "threshold", "failed": False, **score(cfg, *surf, tv, tt, z_max)})
         if keep:
             kept["images"].append(image)
+    kept["bodies"] = {m: bodies[m].triangles for m in METHODS}
     failures = [{**(failed[m] or {"method": m, "snr_db": snr_db, "seed": seed, "frame": 0, "reason": ""}),
-                 "tracking_seconds": seconds[m]} for m in METHODS]
+                 "tracking_seconds": bodies[m].seconds} for m in METHODS]
     return rows, failures, (kept if keep else None)

@@ -245,16 +245,22 @@ def compute(cfg, quick, cache_dir):
     return truth
 
 
-def _solve(cfg, scene, geometry, grid):
-    """Unit responses (pressure 1 kPa, tension 1 kPa) at the vertices and on the grid, and the unit strains."""
+def unit_solutions(scene):
+    """(the P2 model, [U_p, U_a]): its solutions for the unit pressure and the unit active tension."""
     import fem_reference
+    geometry = scene.domain
     model = fem_reference.discretize(scene)
     A, b_p = model.system()
     pts, w = geometry.cell_quadrature(3)
     b_a = active_stress_load(model, pts, w, geometry.fiber_directions(pts, scene.raw["materials"][0]["helix_endo"],
                                                                           scene.raw["materials"][0]["helix_epi"]))
     b_a[model.dirichlet_dofs] = 0.0                      # zero prescribed values: the eliminated rows stay 0
-    U = [solve_linear(A, b, method="direct")[0] for b in (b_p, b_a)]
+    return model, [solve_linear(A, b, method="direct")[0] for b in (b_p, b_a)]
+
+
+def _solve(cfg, scene, geometry, grid):
+    """Unit responses (pressure 1 kPa, tension 1 kPa) at the vertices and on the grid, and the unit strains."""
+    model, U = unit_solutions(scene)
     vertices = geometry.vertices
     P = model.interpolation(vertices)
     unit_vertex = np.stack([P @ u.reshape(-1, 3) for u in U])

@@ -1,0 +1,84 @@
+"""The reduced filter against the full filter on a coarse LV, and the mode count it gives.
+
+On a coarse mesh of the same shell (``check.mesh_size``) the full filter (meshfree.tracking.kalman, dense,
+the state [V; V'; f] of 3n) is affordable. Both see protocol (a) at the paper's SNR (seed 0) with the same
+force noise (calibrated by the reduced filter with the most modes) and the same prior (the full prior
+v I projected onto the basis). Per mode count: the largest over the frames of the mean positional
+difference between the two filters at the nodes, absolute and relative to the full filter's own mean error
+in that frame, and each filter's own error against the truth (README: the full filter is the less
+accurate one here, so agreement with it does not pick the mode count; the study picks it by likelihood).
+"""
+
+import time
+
+import numpy as np
+
+from meshfree.tracking import statespace
+from meshfree.tracking.kalman import kalman_filter
+from studies.lv_motion import model as model_module
+from studies.lv_motion import truth as exact_module
+
+
+def run(tcfg, cfg, quick, truth, cache_dir, progress=None):
+    """Rows of the check table (one per method and mode count)."""
+    c = cfg["check"]
+    mesh_size = c["quick_mesh_size"] if quick else c["mesh_size"]
+    modes = list(c["quick_modes"] if quick else c["modes"])
+    dt = float(truth.times[1] - truth.times[0])
+    rows = []
+    fcfg = cfg["filter"]
+    for method in model_module.METHODS:
+        rec = model_module.Recovery(tcfg, cfg, method, mesh_size, dt)
+        geo = rec.geometry
+        n = rec.n
+        modes_m = sorted({min(k, n - 3) for k in modes})
+        exact = exact_module.evaluate(tcfg, quick, truth, geo.vertices, cache_dir)
+        U = exact.displacements()
+        nodes = model_module.surface_nodes(geo)
+        z = U[:, nodes].reshape(len(U), -1)
+        sigma2 = boundary_variance(z, cfg["boundary"]["paper_snr_db"])
+        y = z + np.sqrt(sigma2) * noise(cfg, "boundary", cfg["boundary"]["paper_snr_db"], 0).standard_normal(z.shape)
+        y_cal = z + np.sqrt(sigma2) * noise(cfg, "boundary", cfg["boundary"]["paper_snr_db"],
+                                            fcfg["calibration_seed"]).standard_normal(z.shape)
+        H = rec.measurement_matrix(nodes)
+        biggest = rec
+        rec.set_basis(modes_m[-1])
+        s, _ = biggest.calibrate(H, sigma2, y_cal, fcfg["force_noise_grid"], fcfg["initial_variance"])
+        # the full filter
+        mdl = rec.model
+        start = time.perf_counter()
+        full = statespace.with_force_state(statespace.discretize(mdl.M, mdl.C, rec.Kt, dt), s)
+        Hf = np.hstack([H.toarray(), np.zeros((H.shape[0], 2 * n))])
+        v = fcfg["initial_variance"]
+        mf, _ = kalman_filter(y, full.A, Hf, full.Q, sigma2 * np.eye(H.shape[0]), np.zeros(3 * n), v * np.eye(3 * n))
+        full_seconds = time.perf_counter() - start
+        full_nodes = rec.at_nodes(mf[:, :n])
+        full_err = np.linalg.norm(full_nodes - U, axis=2).mean(1)
+        for k in modes_m:
+            rec.set_basis(k)
+            r_rec = rec
+            start = time.perf_counter()
+            V = r_rec.filter(H, sigma2, y, s, v)
+            seconds = time.perf_counter() - start
+            diff = np.linalg.norm(r_rec.at_nodes(V) - full_nodes, axis=2).mean(1)
+            err = np.linalg.norm(r_rec.at_nodes(V) - U, axis=2).mean(1)
+            rel = diff[1:] / full_err[1:]
+            rows.append({"method": method, "nodes": int(len(geo.vertices)), "dofs": int(n), "modes": int(k),
+                         "states": int(3 * r_rec.r), "force_noise": s, "max_difference_mm": float(diff.max()),
+                         "max_relative_difference": float(rel.max()), "mean_error_reduced_mm": float(err.mean()),
+                         "mean_error_full_mm": float(full_err.mean()), "reduced_seconds": seconds,
+                         "full_seconds": full_seconds})
+            if progress is not None:
+                progress.update(1)
+    return rows
+
+
+def boundary_variance(z, snr_db):
+    """sigma^2 = mean(z^2) / 10^(SNR/10) over every measured value of every frame (the 2D study's)."""
+    return float(np.mean(z ** 2) / 10 ** (snr_db / 10))
+
+
+def noise(cfg, protocol, snr_db, seed):
+    """The noise generator of a protocol (a) draw."""
+    tag = {"boundary": 1, "images": 2}[protocol]
+    return np.random.default_rng([int(cfg["seed"]), tag, int(round(1000 * snr_db)) % 2 ** 32, int(seed)])

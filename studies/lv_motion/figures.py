@@ -1,0 +1,155 @@
+"""Figures and ParaView files of the LV motion study."""
+
+import os
+import tempfile
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from studies.lv_motion import aha  # noqa: E402
+from studies.output import atomic_write_text, save_figure  # noqa: E402
+
+STYLE = {"efgm": ("EFGM", "#d62728", "-"), "fem_p1": ("P1 FEM", "#1f77b4", "--"),
+         "zero_motion": ("zero motion", "0.5", ":"), "nearest": ("nearest measured (model-free)", "#ff7f0e", "-."),
+         "efgm_noise_free": ("EFGM noise-free fit", "#d62728", ":"),
+         "fem_p1_noise_free": ("P1 noise-free fit", "#1f77b4", ":"),
+         "efgm_tracked": ("EFGM tracker itself", "#9467bd", "-."), "fem_p1_tracked": ("P1 tracker itself", "#17becf", "-."),
+         "truth": ("truth", "#2ca02c", "-")}
+PROTOCOLS = {"a": "(a) true boundary displacements + noise", "b": "(b) boundary tracked through the images"}
+
+
+def error_per_frame(frames, paper, stem):
+    """Mean positional error per frame (mean over the seeds) at all vertices and mid-wall ones, per protocol
+    at the paper's SNR."""
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
+    for col, protocol in enumerate(("a", "b")):
+        d = frames[(frames.protocol == protocol) & (frames.snr_db == paper)]
+        for row, (key, what) in enumerate((("error_mean", "all vertices"), ("midwall_mean", "mid-wall vertices"))):
+            ax = axes[row, col]
+            for method, (label, colour, ls) in STYLE.items():
+                g = d[d.method == method].groupby("frame")[key].mean()
+                if len(g):
+                    ax.plot(g.index, g.values, ls, color=colour, label=label, lw=1.5)
+            ax.set_title(f"{PROTOCOLS[protocol]}, {paper:g} dB: {what}", fontsize=9)
+            ax.set_ylabel("positional error (mm)")
+            ax.grid(alpha=0.3)
+    for ax in axes[1]:
+        ax.set_xlabel("frame")
+    axes[0, 0].legend(fontsize=7)
+    save_figure(fig, stem)
+    plt.close(fig)
+
+
+def bullseyes(strain, paper, stem):
+    """Figs. 9-10 analogue: end-systolic strain per AHA segment (mean over the seeds), truth, EFGM and P1,
+    rows circumferential, longitudinal, radial; one panel set per protocol at the paper's SNR."""
+    protocols = [p for p in ("a", "b") if ((strain.protocol == p) & (strain.snr_db == paper)).any()]
+    fig, axes = plt.subplots(3, 3 * len(protocols), figsize=(4.2 * 3 * len(protocols) / 1.6, 9.5))
+    axes = np.atleast_2d(axes)
+    for p_i, protocol in enumerate(protocols):
+        d = strain[(strain.protocol == protocol) & (strain.snr_db == paper)]
+        for c, comp in enumerate(aha.STRAIN_NAMES):
+            dc = d[d.component == comp]
+            truth = dc.groupby("segment").truth.first()
+            lim = max(float(np.nanmax(np.abs(truth.values))), 1e-6)
+            for j, (label, values) in enumerate((("truth", truth),
+                                                 ("EFGM", dc[dc.method == "efgm"].groupby("segment").value.mean()),
+                                                 ("P1", dc[dc.method == "fem_p1"].groupby("segment").value.mean()))):
+                vals = np.full(aha.N_SEGMENTS, np.nan)
+                idx = values.index.to_numpy(dtype=int) - 1
+                vals[idx] = values.values
+                ax = axes[c, 3 * p_i + j]
+                aha.bullseye(ax, vals, title=f"({protocol}) {label}: {comp}", vmin=-lim, vmax=lim)
+    fig.suptitle(f"End-systolic strain per AHA segment at {paper:g} dB (mean over the seeds; segment 17 excluded)",
+                 fontsize=10)
+    save_figure(fig, stem)
+    plt.close(fig)
+
+
+def trajectories(geometry, scene, kept, picks, stem):
+    """Fig. 8 analogue: paths of the picked endocardial vertices over the cycle (seed 0, paper SNR), truth and
+    both methods, over the true end-systolic endocardium."""
+    protocols = [p for p in ("a", "b") if (p, "efgm") in kept]
+    fig = plt.figure(figsize=(6 * len(protocols), 6))
+    v = geometry.vertices
+    tri = geometry.facets["endo"]
+    es = v + scene.U[scene.es]
+    for i, protocol in enumerate(protocols):
+        ax = fig.add_subplot(1, len(protocols), i + 1, projection="3d")
+        ax.plot_trisurf(es[:, 0], es[:, 1], es[:, 2], triangles=tri, color="0.85", alpha=0.25, lw=0)
+        series = [("truth", scene.U)] + [(m, kept[(protocol, m)]) for m in ("efgm", "fem_p1") if (protocol, m) in kept]
+        for name, disp in series:
+            label, colour, ls = STYLE[name]
+            pos = v[picks][None] + disp[:, picks]
+            for j in range(len(picks)):
+                ax.plot(pos[:, j, 0], pos[:, j, 1], pos[:, j, 2], ls, color=colour, lw=1.0,
+                        label=label if j == 0 else None)
+        ax.set_title(PROTOCOLS[protocol], fontsize=9)
+        ax.set_xlabel("x (mm)")
+        ax.set_ylabel("y (mm)")
+        ax.set_zlabel("z (mm)")
+        ax.legend(fontsize=7)
+    save_figure(fig, stem)
+    plt.close(fig)
+
+
+def check_curve(check, stem):
+    """The reduced filter against the full one on the coarse LV: difference and errors vs the mode count."""
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for method in ("efgm", "fem_p1"):
+        label, colour, ls = STYLE[method]
+        d = check[check.method == method].sort_values("modes")
+        axes[0].loglog(d.modes, d.max_difference_mm, "o" + ls, color=colour, label=label)
+        axes[1].semilogx(d.modes, d.mean_error_reduced_mm, "o" + ls, color=colour, label=f"{label} reduced")
+        axes[1].axhline(float(d.mean_error_full_mm.iloc[0]), color=colour, ls=":", label=f"{label} full filter")
+    axes[0].set_ylabel("largest per-frame mean difference\nreduced - full filter (mm)")
+    axes[1].set_ylabel("mean positional error vs truth (mm)")
+    for ax in axes:
+        ax.set_xlabel("eigenmodes (+ 2 static corrections)")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7)
+    save_figure(fig, stem)
+    plt.close(fig)
+
+
+def paraview(geometry, scene, recs, kept, kept_V, folder):
+    """One .vtu per frame of the phantom's tetrahedra (protocol (a), paper SNR, seed 0): point data the true
+    and recovered displacements and the errors, cell data the strain components in the cardiac frame (truth,
+    EFGM, P1); one .pvd time series."""
+    import meshio
+    folder.mkdir(parents=True, exist_ok=True)
+    v = geometry.vertices
+    cells = [("tetra", np.asarray(geometry.cells, dtype=np.int32))]
+    entries = []
+    methods = [m for m in ("efgm", "fem_p1") if ("a", m) in kept]
+    Vs = {m: kept_V[("a", m)] for m in methods if ("a", m) in kept_V}
+    for k in range(len(scene.U)):
+        point = {"u_truth": scene.U[k].astype(np.float32)}
+        cell = {}
+        e_true = aha.project_strain(scene.frame, scene.exact_cells.gradient(k))
+        for c, name in enumerate(("Ecc", "Ell", "Err")):
+            cell[f"{name}_truth"] = [e_true[:, c].astype(np.float32)]
+        for m in methods:
+            point[f"u_{m}"] = kept[("a", m)][k].astype(np.float32)
+            point[f"error_{m}"] = np.linalg.norm(kept[("a", m)][k] - scene.U[k], axis=1).astype(np.float32)
+            if m in Vs:
+                e = aha.project_strain(scene.frame, recs[m].gradients(Vs[m][k]))
+                for c, name in enumerate(("Ecc", "Ell", "Err")):
+                    cell[f"{name}_{m}"] = [e[:, c].astype(np.float32)]
+        name = f"lv_motion_{k + 1:03d}.vtu"
+        mesh = meshio.Mesh(v, cells, point_data=point, cell_data=cell)
+        fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".vtu", dir=folder)
+        os.close(fd)
+        try:
+            meshio.write(tmp, mesh, file_format="vtu", binary=True, compression="zlib")
+            os.replace(tmp, folder / name)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        entries.append((float(scene.truth.times[k]), name))
+    body = "\n".join(f'    <DataSet timestep="{t:g}" file="{f}"/>' for t, f in entries)
+    atomic_write_text(folder / "lv_motion.pvd", '<?xml version="1.0"?>\n<VTKFile type="Collection" version="0.1">\n'
+                      f"  <Collection>\n{body}\n  </Collection>\n</VTKFile>\n")

@@ -1,0 +1,438 @@
+"""3D LV motion recovery and strain from boundary data: the reduced-order Kalman filter with EFGM and P1.
+
+Steps: the LV tracking study's ground-truth cycle (cached) evaluated exactly at the phantom's vertices and
+cell centroids (studies.lv_motion.truth); the reduced filter against the full one on a coarse LV
+(studies.lv_motion.check); per model the mode count of the largest likelihood; protocol (a), the true
+boundary displacements plus noise, per SNR and seed; protocol (b), the boundary motion tracked through the
+LV tracking study's images, per seed; then tables, figures, ParaView files and the README
+(studies.lv_motion.report).
+"""
+
+import json
+import multiprocessing
+import time
+from concurrent.futures import as_completed
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from scipy.spatial import cKDTree
+from tqdm import tqdm
+
+from meshfree.errors import NumericalError
+from meshfree.provenance import provenance
+from studies import config as configuration
+from studies.lv_motion import aha, check, figures, report
+from studies.lv_motion import model as model_module
+from studies.lv_motion import truth as exact_module
+from studies.lv_tracking import images as tracking_images
+from studies.lv_tracking import study as tracking_study
+from studies.lv_tracking import tracking
+from studies.lv_tracking import truth as tracking_truth
+from studies.output import REPO, results_dir, write_csv, write_json
+
+HERE = Path(__file__).resolve().parent
+CACHE = REPO / "results" / "_cache"
+TRACKING_CONFIG = HERE.parent / "lv_tracking" / "config.toml"
+METHODS = model_module.METHODS
+
+
+def plain(cfg):
+    return json.loads(json.dumps(cfg))
+
+
+# ----------------------------------------------------------------------------------------------- protocol (b)
+def track_task(tcfg, quick, snr_db, seed):
+    """The LV tracking study's tracker on one noisy sequence: per method the tracked displacement of every
+    phantom vertex per frame (F, nv, 3), or None with the reason of the failure."""
+    truth = tracking_truth.compute(tcfg, quick, CACHE)
+    grid = tracking_images.image_grid(tcfg, truth)
+    clean = tracking_study.clean_sequence(tcfg, quick, truth, grid, 1)
+    disp = {m: [] for m in METHODS}
+    reasons = {m: "" for m in METHODS}
+    bodies = {}
+    for k, _image, bodies, states in tracking.track(tcfg, quick, truth, clean, grid, snr_db, seed):
+        for m in METHODS:
+            U, _, _, reason = states[m]
+            if reason is not None:
+                reasons[m] = reasons[m] or f"frame {k + 1}: {reason}"
+                continue
+            disp[m].append(bodies[m].P_vertices @ U.reshape(-1, 3))
+    out = {m: (np.stack(disp[m]) if not reasons[m] else None) for m in METHODS}
+    return {"snr_db": snr_db, "seed": seed, "displacement": out, "reasons": reasons,
+            "seconds": {m: bodies[m].seconds for m in METHODS}}
+
+
+def run_tracking(tcfg, quick, tasks, jobs):
+    results = {}
+    c = plain(tcfg)
+    if jobs == 1:
+        for snr, seed in tqdm(tasks, desc="track", disable=None):
+            results[(snr, seed)] = track_task(c, quick, snr, seed)
+        return results
+    with configuration.worker_environment(), \
+            configuration.process_pool(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {pool.submit(track_task, c, quick, snr, seed): (snr, seed) for snr, seed in tasks}
+        for fut in tqdm(as_completed(futures), total=len(futures), desc="track", disable=None):
+            results[futures[fut]] = fut.result()
+    return results
+
+
+# ----------------------------------------------------------------------------------------------- scoring
+class Scene:
+    """What every condition is scored on: the truth at the vertices and centroids, node sets, frames."""
+
+    def __init__(self, cfg, truth, geometry, exact_nodes, exact_cells, cell_volumes):
+        self.truth, self.geometry = truth, geometry
+        self.U = exact_nodes.displacements()                          # (F, nv, 3)
+        self.exact_cells = exact_cells
+        v = geometry.vertices
+        on_surface = np.unique(np.concatenate([f.ravel() for f in geometry.facets.values()]))
+        interior = np.setdiff1d(np.arange(len(v)), on_surface)
+        t = geometry.transmural_coordinate(v[interior])
+        self.midwall = interior[np.abs(t - 0.5) < cfg["score"]["midwall"]]
+        self.centroids = v[geometry.cells].mean(1)
+        self.weights = cell_volumes
+        self.frame = geometry.cardiac_frame(self.centroids)
+        self.segments = aha.segments(geometry, self.centroids)
+        self.es = int(truth.stats["end_systole_frame"]) - 1
+        self.true_strain = aha.project_strain(self.frame, exact_cells.gradient(self.es))
+        self.true_segments = self.segment_means(self.true_strain)
+
+    def segment_means(self, strain):
+        """(17, 3) volume-weighted means per segment (segment 17, the apex cap, NaN: the frame is undefined
+        on the axis)."""
+        out = np.full((aha.N_SEGMENTS, 3), np.nan)
+        w = self.weights
+        for c in range(3):
+            num = np.bincount(self.segments, weights=w * strain[:, c], minlength=aha.N_SEGMENTS + 1)[1:]
+            den = np.bincount(self.segments, weights=w, minlength=aha.N_SEGMENTS + 1)[1:]
+            out[:, c] = np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
+        out[16] = np.nan
+        return out
+
+    def frame_rows(self, est, common):
+        """Rows per frame: the mean and sd of the positional error over all vertices and mid-wall ones."""
+        E = np.linalg.norm(est - self.U, axis=2)
+        mid = E[:, self.midwall] if len(self.midwall) else np.full((len(E), 1), np.nan)   # coarse meshes: none
+        rows = []
+        for k in range(len(E)):
+            rows.append({**common, "frame": k + 1, "time_ms": float(self.truth.times[k]),
+                         "error_mean": float(E[k].mean()), "error_sd": float(E[k].std()),
+                         "midwall_mean": float(mid[k].mean()), "midwall_sd": float(mid[k].std())})
+        return rows
+
+    def strain_rows(self, strain, common):
+        """Segment values and RMSEs at end-systole of one estimate's strain (m, 3) at the centroids."""
+        seg = self.segment_means(strain)
+        keep = self.segments != 17
+        rows, rmse = [], []
+        for c, name in enumerate(aha.STRAIN_NAMES):
+            for s in range(16):
+                rows.append({**common, "segment": s + 1, "component": name, "value": float(seg[s, c]),
+                             "truth": float(self.true_segments[s, c])})
+            d = seg[:16, c] - self.true_segments[:16, c]
+            dp = (strain[keep, c] - self.true_strain[keep, c])
+            rmse.append({**common, "component": name, "rmse_segments": float(np.sqrt(np.nanmean(d ** 2))),
+                         "rmse_points": float(np.sqrt(np.average(dp ** 2, weights=self.weights[keep])))})
+        return rows, rmse
+
+
+def nearest_baseline(geometry, nodes, y, k):
+    """The model-free baseline: each vertex gets the mean measured displacement of its k nearest measured
+    nodes (y (F, len(nodes), 3) in x, y, z)."""
+    tree = cKDTree(geometry.vertices[nodes])
+    _, idx = tree.query(geometry.vertices, k=min(k, len(nodes)))
+    idx = np.atleast_2d(idx.T).T
+    return y[:, idx].mean(2)
+
+
+# ----------------------------------------------------------------------------------------------- the study
+def choose_modes(cfg, quick, recs, H, sigma2, y_cal):
+    """Per model: the mode count of the largest calibration likelihood among the candidates (each with its
+    own calibrated force noise), unless ``basis.modes`` fixes it. Returns (choice {method: modes}, rows)."""
+    fixed = int(cfg["basis"]["modes"])
+    cands = [fixed] if fixed > 0 else list(tracking_truth.pick(cfg["basis"], "candidates", quick))
+    f = cfg["filter"]
+    rows, choice = [], {}
+    for m, rec in recs.items():
+        best = None
+        for k in cands:
+            rec.set_basis(k)
+            s, ll = rec.calibrate(H[m], sigma2, y_cal, f["force_noise_grid"], f["initial_variance"])
+            top = float(np.max(ll))
+            rows.append({"method": m, "modes": int(k), "states": int(3 * rec.r), "force_noise": s,
+                         "log_likelihood": top, "static_capture_pressure": float(rec.basis.static_capture[0]),
+                         "static_capture_tension": float(rec.basis.static_capture[1]),
+                         "lowest_period_ms": float(2 * np.pi / np.sqrt(rec.basis.omega2[0]))})
+            if best is None or top > best[1]:
+                best = (k, top)
+        choice[m] = int(best[0])
+        rec.set_basis(choice[m])
+    return choice, rows
+
+
+def boundary_conditions(cfg, quick):
+    b = cfg["boundary"]
+    snrs = tracking_truth.pick(b, "snr_db", quick)
+    out = []
+    for snr in snrs:
+        n = b["quick_seeds"] if quick else (b["seeds"] if snr == b["paper_snr_db"] else b["seeds_other"])
+        out.append((float(snr), list(range(int(n)))))
+    return out
+
+
+RULES = {"seed": "count", "model.E_fiber": "positive", "model.E_cross": "positive", "model.nu": "poisson",
+         "model.density": "positive", "model.rayleigh": "nonnegative", "model.base_penalty": "positive",
+         "model.efgm_quadrature_order": "count", "basis.candidates": "count", "basis.quick_candidates": "count",
+         "check.mesh_size": "positive", "check.quick_mesh_size": "positive", "check.modes": "count",
+         "check.quick_modes": "count", "filter.initial_variance": "positive", "filter.force_noise_grid": "positive",
+         "filter.calibration_seed": "count", "boundary.seeds": "count", "boundary.seeds_other": "count",
+         "boundary.quick_seeds": "count", "images.seeds": "count", "images.quick_seeds": "count",
+         "images.tangential_factor": "nonnegative", "score.midwall": "positive", "score.trajectory_points": "count",
+         "score.neighbours": "count", "claim.confidence": "fraction", "claim.tie_margin": "nonnegative",
+         "basis.modes": "nonnegative"}
+
+
+@configuration.command
+def main(argv=None):
+    parser = configuration.study_parser("python -m studies.lv_motion", HERE / "config.toml")
+    args = parser.parse_args(argv)
+    cfg = configuration.load(args.config, HERE / "config.toml")
+    configuration.check_rules(cfg, RULES)
+    tcfg = configuration.load(TRACKING_CONFIG, TRACKING_CONFIG)
+    q = args.quick
+    start = time.perf_counter()
+    out = results_dir("lv_motion", q)
+    timings = {}
+    t0 = time.perf_counter()
+    truth = tracking_truth.compute(tcfg, q, CACHE)
+    dt = float(truth.times[1] - truth.times[0])
+    mesh_size = tracking_truth.pick(tcfg["phantom"], "mesh_size", q)
+    # the tracked sequences of protocol (b) run in the workers while this process does protocol (a)
+    im = cfg["images"]
+    b_tasks = [(float(s), k) for s in im["snr_db"] for k in range(int(im["quick_seeds"] if q else im["seeds"]))]
+    b_tasks += [(float(s), int(cfg["filter"]["calibration_seed"])) for s in im["snr_db"]]
+    tracking_study.clean_sequence(tcfg, q, truth, tracking_images.image_grid(tcfg, truth), args.jobs)
+    timings["truth_and_images_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    tracked = run_tracking(tcfg, q, b_tasks, args.jobs)
+    timings["tracking_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    with tqdm(total=2 * len(check_modes(cfg, q)), desc="check", disable=None) as bar:
+        check_rows = check.run(tcfg, cfg, q, truth, CACHE, bar)
+    timings["check_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    recs = {m: model_module.Recovery(tcfg, cfg, m, mesh_size, dt) for m in METHODS}
+    geometry = recs["efgm"].geometry
+    for m in METHODS:
+        if not np.array_equal(recs[m].geometry.vertices, geometry.vertices):
+            raise NumericalError("the two models' meshes differ (gmsh is not deterministic here)")
+    cells = geometry.vertices[geometry.cells]
+    volumes = np.abs(np.einsum("ci,ci->c", cells[:, 1] - cells[:, 0],
+                               np.cross(cells[:, 2] - cells[:, 0], cells[:, 3] - cells[:, 0]))) / 6.0
+    centroids = cells.mean(1)
+    for rec in recs.values():
+        rec.strain_points(centroids)
+    exact_nodes = exact_module.evaluate(tcfg, q, truth, geometry.vertices, CACHE)
+    exact_cells = exact_module.evaluate(tcfg, q, truth, centroids, CACHE)
+    scene = Scene(cfg, truth, geometry, exact_nodes, exact_cells, volumes)
+    timings["models_s"] = time.perf_counter() - t0
+
+    f = cfg["filter"]
+    paper = float(cfg["boundary"]["paper_snr_db"])
+    nodes_a = model_module.surface_nodes(geometry)
+    z_a = scene.U[:, nodes_a].reshape(truth.frames, -1)
+    H_a = {m: recs[m].measurement_matrix(nodes_a) for m in METHODS}
+    sig_paper = check.boundary_variance(z_a, paper)
+    y_cal = z_a + np.sqrt(sig_paper) * check.noise(cfg, "boundary", paper, f["calibration_seed"]).standard_normal(z_a.shape)
+    t0 = time.perf_counter()
+    choice, mode_rows = choose_modes(cfg, q, recs, H_a, sig_paper, y_cal)
+    timings["mode_choice_s"] = time.perf_counter() - t0
+
+    frames, strain, rmse, calib, closure, traj = [], [], [], [], [], []
+    filter_seconds = {m: [] for m in METHODS}
+    kept, kept_V = {}, {}
+    # ------------------------------------------------------------------ protocol (a)
+    t0 = time.perf_counter()
+    conds = boundary_conditions(cfg, q)
+    for snr, seeds in tqdm(conds, desc="boundary", disable=None):
+        sigma2 = check.boundary_variance(z_a, snr)
+        cal = z_a + np.sqrt(sigma2) * check.noise(cfg, "boundary", snr, f["calibration_seed"]).standard_normal(z_a.shape)
+        common = {"protocol": "a", "snr_db": snr}
+        s_of = {}
+        for m in METHODS:
+            s_of[m], ll = recs[m].calibrate(H_a[m], sigma2, cal, f["force_noise_grid"], f["initial_variance"])
+            calib.append({**common, "method": m, "modes": choice[m], "force_noise": s_of[m], "sigma_normal_mm":
+                          float(np.sqrt(sigma2)), "sigma_tangential_mm": float(np.sqrt(sigma2)),
+                          "log_likelihood": float(np.max(ll))})
+            fit = recs[m].at_nodes(recs[m].boundary_fit(H_a[m], z_a))
+            frames += scene.frame_rows(fit, {**common, "seed": 0, "method": f"{m}_noise_free"})
+        frames += scene.frame_rows(np.zeros_like(scene.U), {**common, "seed": 0, "method": "zero_motion"})
+        r0, e0 = scene.strain_rows(np.zeros((len(centroids), 3)), {**common, "seed": 0, "method": "zero_strain"})
+        strain += r0
+        rmse += e0
+        for seed in seeds:
+            y = z_a + np.sqrt(sigma2) * check.noise(cfg, "boundary", snr, seed).standard_normal(z_a.shape)
+            ymeas = y.reshape(truth.frames, -1, 3)
+            frames += scene.frame_rows(nearest_baseline(geometry, nodes_a, ymeas, cfg["score"]["neighbours"]),
+                                       {**common, "seed": seed, "method": "nearest"})
+            for m in METHODS:
+                est, seconds = recover(recs[m], H_a[m], sigma2, y, s_of[m], f)
+                filter_seconds[m].append(seconds / truth.frames)
+                _score(scene, recs[m], est, {**common, "seed": seed, "method": m}, frames, strain, rmse)
+                if snr == paper and seed == 0:
+                    kept[("a", m)] = est
+                    kept_V[("a", m)] = recs[m].last_V
+    timings["protocol_a_s"] = time.perf_counter() - t0
+
+    # ------------------------------------------------------------------ protocol (b)
+    t0 = time.perf_counter()
+    margin = tcfg["snake"]["base_margin"]
+    v = geometry.vertices
+    nodes_b = nodes_a[v[nodes_a, 2] < geometry.base_z - margin]
+    normals = model_module.vertex_normals(geometry, nodes_b)
+    rot = model_module.rotation(normals)
+    failures = []
+    for snr in sorted({s for s, _ in b_tasks}):
+        common = {"protocol": "b", "snr_db": snr}
+        cal_task = tracked[(snr, int(f["calibration_seed"]))]
+        frames += scene.frame_rows(np.zeros_like(scene.U), {**common, "seed": 0, "method": "zero_motion"})
+        r0, e0 = scene.strain_rows(np.zeros((len(centroids), 3)), {**common, "seed": 0, "method": "zero_strain"})
+        strain += r0
+        rmse += e0
+        z_b = scene.U[:, nodes_b]
+        for m in METHODS:
+            cal_disp = cal_task["displacement"][m]
+            if cal_disp is None:
+                raise NumericalError(f"protocol (b): the {model_module.LABELS[m]} tracker failed on the calibration "
+                                     f"sequence ({cal_task['reasons'][m]})")
+            res = (cal_disp[:, nodes_b] - z_b)                              # (F, k, 3)
+            rn = np.einsum("fki,ki->fk", res, normals)
+            var_n = float(np.mean(rn ** 2))
+            tang = res - rn[..., None] * normals[None]
+            factor = float(cfg["images"]["tangential_factor"])
+            var_t = factor * var_n if factor > 0 else float(np.mean(np.sum(tang ** 2, axis=2)) / 2.0)
+            Rv = np.tile([var_n, var_t, var_t], len(nodes_b))
+            Hb = recs[m].measurement_matrix(nodes_b, rotate=rot)
+            ycal = (rot @ cal_disp[:, nodes_b].reshape(truth.frames, -1).T).T
+            s, ll = recs[m].calibrate(Hb, Rv, ycal, f["force_noise_grid"], f["initial_variance"])
+            calib.append({**common, "method": m, "modes": choice[m], "force_noise": s,
+                          "sigma_normal_mm": float(np.sqrt(var_n)), "sigma_tangential_mm": float(np.sqrt(var_t)),
+                          "log_likelihood": float(np.max(ll))})
+            zb_rot = (rot @ z_b.reshape(truth.frames, -1).T).T
+            frames += scene.frame_rows(recs[m].at_nodes(recs[m].boundary_fit(Hb, zb_rot)),
+                                       {**common, "seed": 0, "method": f"{m}_noise_free"})
+            for (snr_k, seed), task in sorted(tracked.items()):
+                if snr_k != snr or seed == int(f["calibration_seed"]):
+                    continue
+                disp = task["displacement"][m]
+                failures.append({"snr_db": snr, "seed": seed, "method": m, "failed": disp is None,
+                                 "reason": task["reasons"][m], "tracking_seconds": task["seconds"][m]})
+                if disp is None:
+                    continue
+                y = (rot @ disp[:, nodes_b].reshape(truth.frames, -1).T).T
+                est, seconds = recover(recs[m], Hb, Rv, y, s, f)
+                filter_seconds[m].append(seconds / truth.frames)
+                _score(scene, recs[m], est, {**common, "seed": seed, "method": m}, frames, strain, rmse)
+                frames += scene.frame_rows(disp, {**common, "seed": seed, "method": f"{m}_tracked"})
+                if seed == 0:
+                    kept[("b", m)] = est
+        for (snr_k, seed), task in sorted(tracked.items()):
+            if snr_k == snr and seed != int(f["calibration_seed"]):
+                good = [task["displacement"][m] for m in METHODS if task["displacement"][m] is not None]
+                if good:
+                    frames += scene.frame_rows(nearest_baseline(geometry, nodes_b, good[0][:, nodes_b],
+                                                                cfg["score"]["neighbours"]),
+                                               {**common, "seed": seed, "method": "nearest"})
+    timings["protocol_b_s"] = time.perf_counter() - t0
+
+    # ------------------------------------------------------------------ trajectories and closure
+    picks = trajectory_nodes(geometry, cfg["score"]["trajectory_points"], margin)
+    for (protocol, m), est in sorted(kept.items()):
+        for name, series in (("truth", scene.U), (m, est)):
+            if name == "truth" and m != METHODS[0]:
+                continue
+            pos = geometry.vertices[picks][None] + series[:, picks]
+            closure.append({"protocol": protocol, "method": name,
+                            "closure_mm": float(np.linalg.norm(pos[-1] - pos[0], axis=1).mean()),
+                            "path_length_mm": float(np.linalg.norm(np.diff(pos, axis=0), axis=2).sum(0).mean())})
+            for j, node in enumerate(picks):
+                for k in range(truth.frames):
+                    traj.append({"protocol": protocol, "method": name, "point": j, "node": int(node), "frame": k + 1,
+                                 "x": pos[k, j, 0], "y": pos[k, j, 1], "z": pos[k, j, 2]})
+
+    frames = pd.DataFrame(frames)
+    strain = pd.DataFrame(strain)
+    rmse = pd.DataFrame(rmse)
+    cells_table = report.cell_table(frames, rmse, cfg)
+    verdict = report.verdict(cells_table)
+    basis_rows = pd.DataFrame(mode_rows)
+    timing_rows = pd.DataFrame([{"method": m, "modes": choice[m], "states": 3 * recs[m].r,
+                                 "filter_seconds_per_frame_median": float(np.median(filter_seconds[m]))}
+                                for m in METHODS])
+    write_csv(frames, out / "frames.csv")
+    write_csv(strain, out / "strain_segments.csv")
+    write_csv(rmse, out / "strain_rmse.csv")
+    write_csv(pd.DataFrame(calib), out / "calibration.csv")
+    write_csv(basis_rows, out / "basis.csv")
+    check_df = pd.DataFrame(check_rows)
+    write_csv(check_df.drop(columns=["reduced_seconds", "full_seconds"]), out / "check.csv")
+    write_csv(pd.DataFrame(closure), out / "closure.csv")
+    write_csv(pd.DataFrame(traj), out / "trajectories.csv")
+    write_csv(pd.DataFrame(failures), out / "failures.csv")
+    write_csv(cells_table, out / "cells.csv")
+    figures.error_per_frame(frames, paper, out / "error_per_frame")
+    figures.bullseyes(strain, paper, out / "bullseye")
+    figures.trajectories(geometry, scene, kept, picks, out / "trajectories")
+    figures.check_curve(check_df, out / "check")
+    figures.paraview(geometry, scene, recs, kept, kept_V, out / "paraview")
+    timings["seconds"] = time.perf_counter() - start
+    timings["peak_rss_mb"] = tracking_study.peak_rss_mb()
+    run_timings = {"timings": timings, "filter": timing_rows.to_dict("records"),
+                   "check_seconds": check_df[["method", "modes", "reduced_seconds", "full_seconds"]].to_dict("records")}
+    write_json(provenance(seed=cfg["seed"], parameters={"lv_motion": cfg, "lv_tracking": tcfg}, timestamp=False),
+               out / "provenance.json")
+    report.write(out, cfg, tcfg, q, truth, scene, frames, rmse, cells_table, verdict, basis_rows, choice, check_df,
+                 pd.DataFrame(calib), pd.DataFrame(closure), pd.DataFrame(failures), run_timings, paper)
+    write_json(run_timings, out / "runtime.json")
+    return 0
+
+
+def check_modes(cfg, quick):
+    return tracking_truth.pick(cfg["check"], "modes", quick)
+
+
+def recover(rec, H, R, y, s, f):
+    """(displacements at the vertices (F, nv, 3), filter seconds) of one filter run."""
+    t = time.perf_counter()
+    V = rec.filter(H, R, y, s, f["initial_variance"])
+    seconds = time.perf_counter() - t
+    rec.last_V = V
+    return rec.at_nodes(V), seconds
+
+
+def _score(scene, rec, est, common, frames, strain, rmse):
+    frames += scene.frame_rows(est, common)
+    e = aha.project_strain(scene.frame, rec.gradients(rec.last_V[scene.es]))
+    r, e_rows = scene.strain_rows(e, common)
+    strain += r
+    rmse += e_rows
+
+
+def trajectory_nodes(geometry, count, margin):
+    """About ``count`` endocardial vertices below the base margin, spread evenly (farthest-point order from
+    the one nearest the apex)."""
+    v = geometry.vertices
+    endo = np.unique(geometry.facets["endo"].ravel())
+    endo = endo[v[endo, 2] < geometry.base_z - margin]
+    chosen = [endo[int(np.argmin(v[endo, 2]))]]
+    d = np.linalg.norm(v[endo] - v[chosen[0]], axis=1)
+    while len(chosen) < min(count, len(endo)):
+        j = int(np.argmax(d))
+        chosen.append(endo[j])
+        d = np.minimum(d, np.linalg.norm(v[endo] - v[endo[j]], axis=1))
+    return np.array(chosen)
