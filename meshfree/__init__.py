@@ -56,8 +56,21 @@ def __getattr__(name):
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
+def backend(name):
+    """The backend module of ``name``: ``"efgm"`` (:mod:`meshfree.efgm`) or a name starting with ``"fem"``
+    (``"fem"``, ``"fem_p1"``, ``"fem:2"``: :mod:`fem_reference`, the dolfinx backend, imported on first
+    use). Both offer ``discretize(scene)`` and ``solve(scene)`` under the same scene contract."""
+    if name == "efgm":
+        from . import efgm
+        return efgm
+    if isinstance(name, str) and name.startswith("fem"):
+        import fem_reference
+        return fem_reference
+    raise ValueError(f"unknown backend {name!r}: use efgm or fem")
+
+
 def __dir__():
     return sorted(set(globals()) | set(_EFGM))
 
 __all__ = ["Scene", "SceneError", "ExpressionError", "SingularMomentError", "NumericalError",
-           "shape_functions", "discretize", "solve", "Result", "PHASES"]
+           "shape_functions", "discretize", "solve", "backend", "Result", "PHASES"]

@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import backend
 from .errors import NumericalError, SceneError
 from .provenance import provenance
 from .scene import Scene, apply_overrides
@@ -231,14 +232,6 @@ def _parse_value(text):
         return text
 
 
-def _backend(name):
-    if name == "efgm":
-        from . import efgm
-        return efgm
-    import fem_reference
-    return fem_reference
-
-
 def _write_vtu(result, path):
     """The solution on its display mesh (triangles / tetrahedra) with displacement, strain, stress, von Mises,
     region and fibre direction at the vertices (:meth:`meshfree.results.Result.to_meshio`)."""
@@ -376,13 +369,13 @@ def _publish(tmp, out):
 def cmd_solve(args):
     scene = _scene(args)
     out = _output_folder(args.out)
-    backend = _backend(args.backend)
+    module = backend(args.backend)
     tmp = _staging_folder(out)
     start = time.perf_counter()
     try:
-        result = backend.solve(scene)
+        result = module.solve(scene)
         seconds = time.perf_counter() - start
-        _write_outputs(args, scene, result, backend, tmp, out)
+        _write_outputs(args, scene, result, module, tmp, out)
         _publish(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -445,7 +438,7 @@ def cmd_check(args):
     """mfbench check: the sizes and memory of a solve, before it runs; warnings where the cost is avoidable."""
     from .dryrun import efgm_estimate, warnings
     scene = _scene(args)
-    est = efgm_estimate(scene) if args.backend == "efgm" else _backend("fem").estimate(scene)
+    est = efgm_estimate(scene) if args.backend == "efgm" else backend("fem").estimate(scene)
     parts = [f"{est['n_nodes']} nodes", f"{est['dofs']} dofs"]
     if "n_quadrature" in est:
         parts += [f"{est['n_quadrature']} quadrature points ({est['points_per_node']:.1f} per node, "

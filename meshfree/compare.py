@@ -13,6 +13,7 @@ import time
 
 import numpy as np
 
+from . import backend
 from .errors import SceneError
 from .results import reset_rss_high_water, rss_high_water_mb
 
@@ -28,14 +29,6 @@ def parse_backend(text):
     if name == "fem" and degree in ("", "1", "2"):
         return "fem", int(degree or 1)
     raise SceneError(f"unknown backend {text!r}: use efgm, fem:1 or fem:2", key="--backends")
-
-
-def _module(name):
-    if name == "efgm":
-        from . import efgm
-        return efgm
-    import fem_reference
-    return fem_reference
 
 
 def scene_at(scene, spacing, degree=None):
@@ -69,7 +62,7 @@ def reference_fields(scene, spacing, points):
             step[j] = h
             grads[:, :, j] = (scene.exact(points + step) - scene.exact(points - step)) / (2 * h)
         return u, 0.5 * (grads + np.swapaxes(grads, 1, 2)), "exact"
-    result = _module("fem").solve(scene_at(scene, spacing, 2))
+    result = backend("fem").solve(scene_at(scene, spacing, 2))
     u, e = _fields(result, points)
     return u, e, f"fem:2 at spacing {spacing:g}"
 
@@ -96,14 +89,14 @@ def compare(scene, backends=DEFAULT_BACKENDS, levels=3, progress=None):
     rows = []
     for name, degree in parsed:
         label = name if degree is None else f"{name}:{degree}"
-        _module(name).solve(scene_at(scene, spacings[0], degree))      # warm-up (imports, JIT), not timed
+        backend(name).solve(scene_at(scene, spacings[0], degree))      # warm-up (imports, JIT), not timed
         for level, h in enumerate(spacings):
             if progress:
                 progress(f"{label} level {level} (spacing {h:g})")
             sc = scene_at(scene, h, degree)
             reset_rss_high_water()
             start = time.perf_counter()
-            result = _module(name).solve(sc)
+            result = backend(name).solve(sc)
             seconds = time.perf_counter() - start
             peak = rss_high_water_mb()
             u, e = _fields(result, points)

@@ -50,7 +50,7 @@ def test_the_active_stress_load_does_the_work_of_the_stress_on_any_linear_field(
     """For a linear displacement u = A x, b_a . U = -int T f.(A f) dx exactly (both backends reproduce linear
     fields): checked with the phantom's helix fibres and T = 1 kPa, to 1e-9 relative."""
     scene = tracking.body_scene(cfg, True)
-    model = tracking.backend(method).discretize(scene)
+    model = meshfree.backend(method).discretize(scene)
     geo = scene.domain
     pts, w = geo.cell_quadrature(2)
     f = geo.fiber_directions(pts)
@@ -175,7 +175,7 @@ def test_the_3d_elastic_body_measures_folds_and_translates_rigidly(cfg):
     pts, w, _, _ = geo.boundary_quadrature("epi", None, 2)
     A = np.array([[0.2, 0.1, 0.0], [-0.1, -0.3, 0.05], [0.0, 0.2, 0.1]])
     for method in ("efgm", "fem_p1"):
-        model = tracking.backend(method).discretize(scene)
+        model = meshfree.backend(method).discretize(scene)
         body = snake.ElasticSnake(model, (pts, w), tau=1e-3)
         U = (np.asarray(model.nodes) @ A.T).ravel()
         centroids = geo.vertices[geo.cells].mean(1)

@@ -5,10 +5,11 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg  # noqa: F401  (sp.linalg.norm)
 
+import meshfree
 from meshfree.errors import NumericalError, SceneError
 from meshfree.exact import error_norms, voigt_strain
 from studies.extremes.common import COND_CAP, FAILURES, NA
-from studies.extremes.scenes import backend, cantilever_exact
+from studies.extremes.scenes import cantilever_exact
 from studies.output import REPO
 
 
@@ -71,7 +72,7 @@ def reference_fields(key, scene, backend_name, points):
     error quadrature ``points``, solved once per worker process and ``key``; None if it fails."""
     if key not in _REFERENCES:
         try:
-            result = backend(backend_name).solve(scene)
+            result = meshfree.backend(backend_name).solve(scene)
             _REFERENCES[key] = (result.displacement(points), voigt_strain(result.strain(points)))
         except FAILURES:
             _REFERENCES[key] = None
@@ -119,7 +120,7 @@ def measure(scene, backend_name, exact, error_quadrature, bc_quadrature, max_dof
                deviation_energy=NA, deviation=NA, system_cond=NA, moment_cond_max=NA, n_nodes=NA, dofs=NA,
                mean_neighbours=NA)
     try:
-        result = backend(backend_name).solve(scene)
+        result = meshfree.backend(backend_name).solve(scene)
     except FAILURES as exc:
         return failure(row, _solve_stage(exc), exc)
     model = result.model

@@ -11,13 +11,6 @@ from meshfree.exact import timoshenko_cantilever
 from studies.extremes.common import CANTILEVER, SOURCE
 
 
-def backend(name):
-    if name == "efgm":
-        return meshfree
-    import fem_reference
-    return fem_reference
-
-
 def _shift(expr):
     """Expression in local coordinates -> the same expression in translated coordinates."""
     return re.sub(r"\by\b", "(y-y0)", re.sub(r"\bx\b", "(x-x0)", expr))

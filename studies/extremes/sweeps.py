@@ -7,10 +7,11 @@ import tomllib
 import numpy as np
 import pandas as pd
 
+import meshfree
 from meshfree.errors import NumericalError
 from studies.extremes.common import COLUMNS, FAILURES, KALMAN_CONFIG, NA, SNAKE_CONFIG, TEXT
 from studies.extremes.measure import blank_row, failure, measure, measure_cantilever
-from studies.extremes.scenes import backend, cantilever_scene, graded_nodes, holed_nodes, patch_exact, patch_scene
+from studies.extremes.scenes import cantilever_scene, graded_nodes, holed_nodes, patch_exact, patch_scene
 
 
 # ============================================================================ cases
@@ -134,7 +135,7 @@ def run_cg(cfg, case):
         row.update(solver=ran["solver"], fallback=bool(ran["fallback"]),
                    cg_iterations=int(ran["fallback_iterations"] if ran["fallback"] else ran["iterations"]))
         try:
-            direct = backend(be).solve(scene.with_overrides(solver__method="direct"))
+            direct = meshfree.backend(be).solve(scene.with_overrides(solver__method="direct"))
         except FAILURES as exc:
             return [failure(dict(row, **out), "solve", exc)]
         row["cg_difference"] = float(np.linalg.norm(result.U - direct.U) / np.linalg.norm(direct.U))

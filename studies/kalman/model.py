@@ -20,13 +20,6 @@ from meshfree.tracking import statespace
 EDGES = ("left", "right")
 
 
-def backend(name):
-    if name == "efgm":
-        return meshfree
-    import fem_reference
-    return fem_reference
-
-
 def plate_size(cfg):
     p = cfg["plate"]
     return [(p["nx"] - 1) * p["spacing"], (p["ny"] - 1) * p["spacing"]]
@@ -208,7 +201,7 @@ def ground_truth(cfg, cache_dir, dense_points, position="column"):
     cached = _read_truth(path, (len(frame_times(cfg)), len(plate_nodes(cfg)), len(dense_points)))
     if cached is not None:
         return cached
-    fem = backend("fem")
+    fem = meshfree.backend("fem")
     model = fem.discretize(truth_scene(cfg, position))
     times = frame_times(cfg)
     f_unit = model.f
@@ -269,7 +262,7 @@ class FilterModel:
     """
 
     def __init__(self, cfg, method, anisotropic, rb_operator=None, variant=None):
-        be = backend(method)
+        be = meshfree.backend(method)
         self.variant = dict(PAPER, **(variant or {}))
         model = be.discretize(model_scene(cfg, anisotropic, variant=self.variant))
         nodes = plate_nodes(cfg)
@@ -293,7 +286,7 @@ class FilterModel:
     def rb_operator(cfg, method, anisotropic, n, variant=None):
         """Columns: R^b for a unit hat-shaped prescribed displacement at each measured edge node and
         component (the penalty right-hand side is linear in the prescribed field)."""
-        be = backend(method)
+        be = meshfree.backend(method)
         nodes = plate_nodes(cfg)
         edge = edge_node_index(cfg, nodes)
         per_edge = len(edge) // 2

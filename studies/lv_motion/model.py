@@ -30,13 +30,6 @@ METHODS = ("efgm", "fem_p1")
 LABELS = {"efgm": "EFGM", "fem_p1": "P1"}
 
 
-def backend(method):
-    if method == "efgm":
-        return meshfree
-    import fem_reference
-    return fem_reference
-
-
 def model_scene(tcfg, cfg, mesh_size):
     """The compared model's scene on the phantom meshed at ``mesh_size``; its load is the unit pressure."""
     m, t = cfg["model"], tcfg["truth"]
@@ -107,7 +100,7 @@ class Recovery:
         self.method = method
         self.scene = model_scene(tcfg, cfg, mesh_size)
         self.geometry = self.scene.domain
-        self.model = backend(method).discretize(self.scene)
+        self.model = meshfree.backend(method).discretize(self.scene)
         mdl = self.model
         self.n = mdl.K.shape[0]
         self.Kt = (mdl.K + mdl.Kb).tocsr()

@@ -18,7 +18,6 @@ import numpy as np
 
 import meshfree
 from meshfree.errors import NumericalError
-from studies.lv_tracking import tracking
 from studies.lv_tracking import truth as truth_module
 
 
@@ -40,8 +39,8 @@ def quadrature_rows(cfg, quick, truth):
     """One row per method and order: quadrature points, seconds, relative L2 error at the nodes."""
     rows = []
     reference = None
-    tracking.backend("efgm").solve(phantom_scene(cfg, True, 1))        # warm-up: imports and first-call costs
-    tracking.backend("fem_p1").solve(phantom_scene(cfg, True, 1))
+    meshfree.backend("efgm").solve(phantom_scene(cfg, True, 1))        # warm-up: imports and first-call costs
+    meshfree.backend("fem_p1").solve(phantom_scene(cfg, True, 1))
     for method, orders in (("efgm", list(cfg["quadrature"]["orders"]) + ["paper"]), ("fem_p1", [None])):
         for order in orders:
             scene = phantom_scene(cfg, quick, order)
@@ -50,7 +49,7 @@ def quadrature_rows(cfg, quick, truth):
                 reference = truth.unit_displacement(0, nodes)
             start = time.perf_counter()
             try:
-                result = tracking.backend(method).solve(scene)
+                result = meshfree.backend(method).solve(scene)
             except NumericalError as exc:
                 rows.append({"method": method, "order": str(order or 0), "points": 0, "seconds": np.nan,
                              "relative_l2": np.nan, "rejected": str(exc)[:120]})

@@ -40,13 +40,6 @@ METHODS = ("efgm", "fem_p1")
 BASELINES = ("static", "threshold")
 
 
-def backend(method):
-    if method == "efgm":
-        return meshfree
-    import fem_reference
-    return fem_reference
-
-
 def body_scene(cfg, quick):
     s, ph = cfg["snake"], cfg["phantom"]
     raw = truth_module.phantom_raw(cfg, truth_module.pick(ph, "mesh_size", quick), s["E"], s["E"], s["nu"])
@@ -65,7 +58,7 @@ class Body:
         s = cfg["snake"]
         geo = scene.domain
         self.method, self.geometry = method, geo
-        self.model = backend(method).discretize(scene)
+        self.model = meshfree.backend(method).discretize(scene)
         pts, w = [], []
         for name in ("endo", "epi"):
             p, wq, _, _ = geo.boundary_quadrature(name, None, s["boundary_order"])

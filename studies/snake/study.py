@@ -44,13 +44,6 @@ TARGETS = ("circle", "shifted", "ellipse", "nonconvex")
 VARIANTS = ("gvf", "pressure")
 
 
-def backend(method):
-    if method == "efgm":
-        return meshfree
-    import fem_reference
-    return fem_reference
-
-
 # ============================================================================ geometry and images
 def target_geometry(cfg, target):
     """(image, true inner contour (n, 2), true outer contour (n, 2)) of a clean target."""
@@ -140,7 +133,7 @@ def fold_samples(cfg, d, inner_radius=None):
     linear triangles on the body's nodes (so for P1 the check is exactly 'no inverted element')."""
     key = (json.dumps(cfg["image"], sort_keys=True), json.dumps(cfg["snake"], sort_keys=True), d, inner_radius)
     if key not in _FOLD_SAMPLES:
-        model = backend("fem_p1").discretize(snake_scene(cfg, d, inner_radius))
+        model = meshfree.backend("fem_p1").discretize(snake_scene(cfg, d, inner_radius))
         _FOLD_SAMPLES[key] = model.nodes[np.asarray(model.cell_dofs)[:, :3]].mean(axis=1)
     return _FOLD_SAMPLES[key]
 
@@ -157,7 +150,7 @@ def run_snake(cfg, method, d, fx, fy, pressure=0.0, inner_radius=None, E=None, t
     if pressure and forces_on is not None:
         raise ValueError("a hole pressure needs the force weights of both boundaries")
     scene = snake_scene(cfg, d, inner_radius, E)
-    model = backend(method).discretize(scene)
+    model = meshfree.backend(method).discretize(scene)
     s = cfg["snake"]
     pts, w, normals, p = [], [], [], []
     for b in ("inner", "outer"):
