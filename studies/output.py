@@ -12,10 +12,13 @@ give byte-identical CSVs.
 """
 
 import contextlib
+import json
 import os
 import shutil
 import tempfile
 from pathlib import Path
+
+import numpy as np
 
 from meshfree.cli import replace_folder, strict_json
 
@@ -204,3 +207,35 @@ def save_figure(fig, path_stem):
                 raise
     finally:
         plt.close(fig)
+
+
+def read_npz(path, shapes):
+    """A cache entry written by :func:`write_npz`: {name: array} for ``shapes`` ({name: shape}) and "stats"
+    (a dict), or None when it is absent or unusable (truncated, not a zip, a missing array, bad JSON, not
+    float, a wrong shape, non-finite values): the caller computes it again."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            out = {k: np.asarray(data[k]) for k in shapes}
+            out["stats"] = json.loads(str(data["stats"]))
+    except Exception:
+        return None
+    good = all(out[k].dtype.kind == "f" and out[k].shape == tuple(s) and bool(np.all(np.isfinite(out[k])))
+               for k, s in shapes.items())
+    return out if good and isinstance(out["stats"], dict) else None
+
+
+def write_npz(path, arrays):
+    """Write a cache entry atomically: the arrays of ``arrays`` and its "stats" dict (as JSON) to a unique
+    temporary file beside ``path``, then os.replace, so concurrent runs never see a partial entry."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".npz", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, **{k: v for k, v in arrays.items() if k != "stats"}, stats=json.dumps(arrays["stats"]))
+        os.chmod(tmp, _umask_mode())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise

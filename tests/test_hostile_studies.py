@@ -387,7 +387,7 @@ def test_an_unusable_truth_cache_entry_is_computed_again_and_replaced(truth, tmp
 def test_a_good_truth_cache_entry_is_read_not_recomputed(truth, tmp_path, monkeypatch):
     from studies.kalman import model as km
     (tmp_path / truth["name"]).write_bytes(truth["bytes"])
-    monkeypatch.setattr(km, "backend", lambda name: pytest.fail("recomputed a good cache entry"))
+    monkeypatch.setattr(km.meshfree, "backend", lambda name: pytest.fail("recomputed a good cache entry"))
     nodes, dense, stats = km.ground_truth(truth["cfg"], tmp_path, truth["dense"])
     assert np.array_equal(nodes, truth["nodes"]) and stats == truth["stats"]
 

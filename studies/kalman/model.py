@@ -6,8 +6,6 @@ R^b and ``interpolation(points)``, for EFGM and FEM alike.
 
 import hashlib
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +13,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 import meshfree
+from studies.output import read_npz, write_npz
 from meshfree.tracking import statespace
 
 EDGES = ("left", "right")
@@ -220,37 +219,14 @@ def ground_truth(cfg, cache_dir, dense_points, position="column"):
 def _read_truth(path, shape):
     """The cached (nodes, dense, stats) at ``path``, or None when it is absent or unusable; ``shape``:
     (frames, nodes, dense points) expected."""
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            nodes, dense, stats = data["nodes"], data["dense"], json.loads(str(data["stats"]))
-    except Exception:                         # absent, truncated, not a zip, a missing array, bad JSON
-        return None
     frames, n_nodes, n_dense = shape
-    good = (nodes.dtype.kind == "f" and dense.dtype.kind == "f"          # not text, objects or complex
-            and nodes.shape == (frames, n_nodes, 2) and dense.shape == (frames, n_dense, 2)
-            and bool(np.all(np.isfinite(nodes))) and bool(np.all(np.isfinite(dense))) and isinstance(stats, dict))
-    return (nodes, dense, stats) if good else None
+    out = read_npz(path, {"nodes": (frames, n_nodes, 2), "dense": (frames, n_dense, 2)})
+    return None if out is None else (out["nodes"], out["dense"], out["stats"])
 
 
 def _write_truth(path, at_nodes, at_dense, stats):
-    """Write a cache entry atomically: a unique temporary file beside ``path``, then os.replace."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".npz", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, nodes=at_nodes, dense=at_dense, stats=json.dumps(stats))
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def _umask():
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+    """Write a cache entry atomically (studies.output.write_npz)."""
+    write_npz(path, {"nodes": at_nodes, "dense": at_dense, "stats": stats})
 
 
 class FilterModel:

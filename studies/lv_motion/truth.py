@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from studies.lv_tracking import truth as tracking_truth
+from studies.output import read_npz, write_npz
 
 VERSION = 1
 
@@ -46,7 +47,7 @@ def evaluate(tcfg, quick, truth, points, cache_dir):
                                     "code": tracking_truth.source_hash(__file__, tracking_truth.__file__)})
     path = cache_dir / f"lv_exact_{key}.npz"
     m = len(points)
-    cached = tracking_truth.read_cache(path, {"values": (2, m, 3), "gradients": (2, m, 3, 3)})
+    cached = read_npz(path, {"values": (2, m, 3), "gradients": (2, m, 3, 3)})
     if cached is None:
         model, U = tracking_truth.unit_solutions(tracking_truth.truth_scene(tcfg, quick))
         P = model.interpolation(points)
@@ -54,5 +55,5 @@ def evaluate(tcfg, quick, truth, points, cache_dir):
         values = np.stack([P @ u.reshape(-1, 3) for u in U])
         gradients = np.stack([np.stack([g @ u.reshape(-1, 3) for g in G], 2) for u in U])
         cached = {"values": values, "gradients": gradients, "stats": {"points": m}}
-        tracking_truth.write_cache(path, cached)
+        write_npz(path, cached)
     return Exact(cached["values"], cached["gradients"], np.stack([truth.pressure, truth.tension]))

@@ -20,7 +20,7 @@ from meshfree.provenance import provenance
 from studies import config as configuration
 from studies.lv_tracking import figures, images, quadrature, report, tracking
 from studies.lv_tracking import truth as truth_module
-from studies.output import REPO, results_dir, write_csv, write_json
+from studies.output import REPO, read_npz, results_dir, write_csv, write_json, write_npz
 
 HERE = Path(__file__).resolve().parent
 CACHE = REPO / "results" / "_cache"
@@ -36,7 +36,7 @@ def clean_sequence(cfg, quick, truth, grid, jobs):
     key = truth_module.cache_key({"truth": truth.key, "image": image, "code": truth_module.source_hash(images.__file__)})
     path = CACHE / f"lv_images_{key}.npz"
     shape = (truth.frames,) + tuple(grid.shape)
-    cached = truth_module.read_cache(path, {"clean": shape})
+    cached = read_npz(path, {"clean": shape})
     if cached is not None:
         return cached["clean"]
     frames = [None] * truth.frames
@@ -50,7 +50,7 @@ def clean_sequence(cfg, quick, truth, grid, jobs):
             for fut in tqdm(as_completed(futures), total=len(futures), desc="render", disable=None):
                 frames[futures[fut]] = fut.result()
     clean = np.stack(frames)
-    truth_module.write_cache(path, {"clean": clean, "stats": {"frames": truth.frames}})
+    write_npz(path, {"clean": clean, "stats": {"frames": truth.frames}})
     return clean
 
 

@@ -19,8 +19,6 @@ inverse map of the image renderer is defined everywhere.
 
 import hashlib
 import json
-import os
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +34,7 @@ from meshfree.imaging import volume
 from meshfree.scene import lv as lv_module
 from meshfree.scene.lv import LVGeometry
 from meshfree.solvers import solve_linear
+from studies.output import read_npz, write_npz
 
 VERSION = 2
 GRID_SPACING = 1.0          # mm: the reference grid that holds u_p and u_a for the renderer
@@ -227,7 +226,7 @@ def compute(cfg, quick, cache_dir):
     lo, hi = geometry.bbox
     grid = volume.Grid.covering(lo, hi, (GRID_SPACING,) * 3, margin=GRID_MARGIN)
     shape_v, shape_g = (2, len(geometry.vertices), 3), (2, 3) + tuple(grid.shape)
-    cached = read_cache(path, {"unit_vertex": shape_v, "unit_grid": shape_g, "amplitudes": (2, len(times))})
+    cached = read_npz(path, {"unit_vertex": shape_v, "unit_grid": shape_g, "amplitudes": (2, len(times))})
     if cached is None:
         start = time.perf_counter()
         unit_vertex, unit_grid, stats = _solve(cfg, scene, geometry, grid)
@@ -237,7 +236,7 @@ def compute(cfg, quick, cache_dir):
         stats["seconds"] = time.perf_counter() - start
         cached = {"unit_vertex": unit_vertex, "unit_grid": unit_grid, "amplitudes": np.stack([pressure, tension]),
                   "stats": stats}
-        write_cache(path, cached)
+        write_npz(path, cached)
     truth = Truth(times, cached["amplitudes"][0], cached["amplitudes"][1], geometry, cached["unit_vertex"], grid,
                   cached["unit_grid"], cached["stats"])
     truth.key = key
@@ -327,30 +326,3 @@ def source_hash(*paths):
 def cache_key(obj):
     """A short hash of a JSON-able object: the cache entry's name."""
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
-
-
-def read_cache(path, shapes):
-    """The cached arrays and stats, or None when absent or unusable (truncated, wrong shapes, non-finite)."""
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            out = {k: np.asarray(data[k]) for k in shapes}
-            out["stats"] = json.loads(str(data["stats"]))
-    except Exception:
-        return None
-    good = all(out[k].dtype.kind == "f" and out[k].shape == s and np.all(np.isfinite(out[k]))
-               for k, s in shapes.items())
-    return out if good and isinstance(out["stats"], dict) else None
-
-
-def write_cache(path, arrays):
-    """Atomically: a unique temporary file beside ``path``, then os.replace."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".npz", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **{k: v for k, v in arrays.items() if k != "stats"}, stats=json.dumps(arrays["stats"]))
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
