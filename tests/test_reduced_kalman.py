@@ -8,7 +8,7 @@ import scipy.sparse as sp
 
 from meshfree.tracking import statespace
 from meshfree.tracking.kalman import KalmanError, kalman_filter
-from meshfree.tracking.reduced import (ReducedKalman, modal_basis, project_state, reduced_filter,
+from meshfree.tracking.reduced import (ReducedKalman, lowest_modes, modal_basis, project_state, reduced_filter,
                                        reduced_force_system, reduced_system, to_full)
 
 
@@ -208,6 +208,25 @@ def test_force_state_and_likelihood_equal_the_full_filter():
         assert abs(llr - llf) < 1e-8 * abs(llf)
     V, _ = to_full(basis, mr)
     assert np.allclose(V, mf[:, :n], rtol=0, atol=1e-8 * amp)
+
+
+def test_bases_from_one_eigensolution_equal_their_own():
+    """modal_basis with the modes of one larger eigensolution (lowest_modes) spans what it spans alone, with
+    and without static corrections (M-orthogonal projectors equal to 1e-8)."""
+    M, C, K = chain(120)
+    f = np.zeros(120)
+    f[-1] = 1.0
+    modes = lowest_modes(M, K, 30)
+    for k in (3, 10, 30):
+        for loads in ((), f):
+            a = modal_basis(M, K, k, loads=loads)
+            b = modal_basis(M, K, k, loads=loads, modes=modes)
+            Pa = a.Phi @ a.Phi.T @ M
+            Pb = b.Phi @ b.Phi.T @ M
+            assert a.Phi.shape == b.Phi.shape and np.max(np.abs(Pa - Pb)) < 1e-8
+            assert np.allclose(a.omega2, b.omega2, rtol=1e-8)
+    with pytest.raises(KalmanError, match="modes must be"):
+        modal_basis(M, K, 31, modes=modes)
 
 
 def test_information_update_equals_covariance_update():

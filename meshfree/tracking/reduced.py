@@ -78,7 +78,7 @@ import scipy.sparse.linalg as spla
 from .kalman import KalmanError
 from .statespace import DiscreteSystem, StateSpaceError, discretize, with_force_state
 
-__all__ = ["ModalBasis", "ReducedKalman", "modal_basis", "project_state", "reduced_filter",
+__all__ = ["ModalBasis", "ReducedKalman", "lowest_modes", "modal_basis", "project_state", "reduced_filter",
            "reduced_force_system", "reduced_system", "to_full"]
 
 _SYM_TOL = 1e-10
@@ -164,7 +164,7 @@ def _static_responses(K, M, F: np.ndarray, sigma: float) -> np.ndarray:
     raise KalmanError("static correction: K (and the shifted K - sigma M) could not be factorised")
 
 
-def modal_basis(M, K, n_modes: int, loads=(), sigma: float | None = None) -> ModalBasis:
+def modal_basis(M, K, n_modes: int, loads=(), sigma: float | None = None, modes=None) -> ModalBasis:
     """Lowest ``n_modes`` eigenmodes of (K, M) plus static-correction vectors for ``loads``.
 
     M : (n, n) SPD mass matrix, K : (n, n) symmetric PSD stiffness (sparse or dense).
@@ -172,6 +172,9 @@ def modal_basis(M, K, n_modes: int, loads=(), sigma: float | None = None) -> Mod
     loads : load patterns, a sequence of (n,) vectors or an (n, n_loads) array (may be empty).
     sigma : shift of the shift-invert Lanczos, default ``-1e-3 * min(K_ii / M_ii)`` (module docstring);
         must be below the lowest eigenvalue (negative for a singular K).
+    modes : optional (n, k >= n_modes) lowest eigenvectors in ascending order, computed before (e.g. by
+        :func:`lowest_modes` for the largest of several counts): their first ``n_modes`` columns are used
+        instead of a new eigensolution.
 
     Returns ModalBasis (module docstring).  Raises KalmanError on invalid input.
     """
@@ -208,7 +211,13 @@ def modal_basis(M, K, n_modes: int, loads=(), sigma: float | None = None) -> Mod
         raise KalmanError(f"sigma must be finite, got {sigma}")
 
     try:
-        _, Phi = _lowest_eigenpairs(M, K, n_modes, sigma)
+        if modes is None:
+            _, Phi = _lowest_eigenpairs(M, K, n_modes, sigma)
+        else:
+            Phi = np.asarray(modes, dtype=float)
+            if Phi.ndim != 2 or Phi.shape[0] != n or Phi.shape[1] < n_modes or not np.all(np.isfinite(Phi)):
+                raise KalmanError(f"modes must be a finite (n={n}, k >= {n_modes}) array, got shape {Phi.shape}")
+            Phi = Phi[:, :n_modes]
         Phi = _m_orthonormalise(Phi, M)
     except (np.linalg.LinAlgError, ValueError, RuntimeError, spla.ArpackError) as exc:
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
@@ -241,6 +250,13 @@ def modal_basis(M, K, n_modes: int, loads=(), sigma: float | None = None) -> Mod
     if not (np.all(np.isfinite(Phi)) and np.all(np.isfinite(omega2))):
         raise KalmanError("modal_basis produced a non-finite basis")
     return ModalBasis(Phi, omega2, capture, n_modes, n_corr)
+
+
+def lowest_modes(M, K, n_modes: int, sigma: float | None = None):
+    """The lowest ``n_modes`` eigenvectors (n, n_modes) of (K, M), M-orthonormal, ascending: the eigenmodes
+    of :func:`modal_basis` without its corrections (pass them as its ``modes`` to build several bases from
+    one eigensolution)."""
+    return modal_basis(M, K, n_modes, sigma=sigma).Phi
 
 
 def _full_noise(basis: ModalBasis, process_noise):

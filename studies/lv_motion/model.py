@@ -96,7 +96,7 @@ class Recovery:
     ``nodes``: the points where displacements are reported (the phantom's vertices); ``strain_points``:
     where strains are (the cell centroids)."""
 
-    def __init__(self, tcfg, cfg, method, mesh_size, dt, n_modes=None):
+    def __init__(self, tcfg, cfg, method, mesh_size, dt, n_modes=None, max_modes=0):
         self.method = method
         self.scene = model_scene(tcfg, cfg, mesh_size)
         self.geometry = self.scene.domain
@@ -109,15 +109,22 @@ class Recovery:
         self.P_nodes = mdl.interpolation(self.geometry.vertices)
         self.G_strain = None
         self._bases = {}
+        self._modes = None
+        self.max_modes = int(max_modes)
         if n_modes is not None:
             self.set_basis(n_modes)
 
-    def set_basis(self, n_modes):
-        """Use the lowest ``n_modes`` eigenmodes plus the two static corrections (computed once per count)."""
-        if n_modes not in self._bases:
-            basis = reduced.modal_basis(self.model.M, self.Kt, int(n_modes), loads=self.loads)
-            self._bases[n_modes] = (basis, reduced.reduced_force_system(basis, self.model.C, self.dt, 1.0))
-        self.basis, self._unit_system = self._bases[n_modes]
+    def set_basis(self, n_modes, corrections=True):
+        """Use the lowest ``n_modes`` eigenmodes plus (``corrections``) the two static corrections; one
+        eigensolution for up to ``max_modes`` serves every count."""
+        key = (int(n_modes), bool(corrections))
+        if key not in self._bases:
+            if self._modes is None or self._modes.shape[1] < n_modes:
+                self._modes = reduced.lowest_modes(self.model.M, self.Kt, max(int(n_modes), self.max_modes))
+            basis = reduced.modal_basis(self.model.M, self.Kt, int(n_modes), loads=self.loads if corrections else (),
+                                        modes=self._modes)
+            self._bases[key] = (basis, reduced.reduced_force_system(basis, self.model.C, self.dt, 1.0))
+        self.basis, self._unit_system = self._bases[key]
         self._prior_unit = None
 
     def strain_points(self, points):

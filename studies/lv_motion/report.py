@@ -10,26 +10,27 @@ from studies.verdicts import t_interval
 METRICS = ("position", "circumferential", "longitudinal", "radial")
 
 
-def per_seed(frames, rmse):
+def per_seed(frames, rmse, methods):
     """(protocol, snr_db, seed, method) -> the mean positional error over frames and vertices, and the
     segment strain RMSE per component."""
-    pos = frames[frames.method.isin(("efgm", "fem_p1"))].groupby(["protocol", "snr_db", "seed", "method"])
+    pos = frames[frames.method.isin(methods)].groupby(["protocol", "snr_db", "seed", "method"])
     out = pos.error_mean.mean().rename("position").reset_index()
-    r = rmse[rmse.method.isin(("efgm", "fem_p1"))].pivot_table(index=["protocol", "snr_db", "seed", "method"],
-                                                               columns="component", values="rmse_segments")
+    r = rmse[rmse.method.isin(methods)].pivot_table(index=["protocol", "snr_db", "seed", "method"],
+                                                    columns="component", values="rmse_segments")
     return out.merge(r.reset_index(), on=["protocol", "snr_db", "seed", "method"])
 
 
-def cell_table(frames, rmse, cfg):
-    """One cell per (protocol, SNR, metric): the means of EFGM and P1 over the seeds, the interval of the
-    per-seed difference P1 - EFGM, and the outcome (win: EFGM lower by more than the tie margin and the
-    interval above 0; loss: the reverse; otherwise a tie)."""
+def cell_table(frames, rmse, cfg, suffix=""):
+    """One cell per (protocol, SNR, metric): the means of EFGM and P1 (the basis variant ``suffix``) over the
+    seeds, the interval of the per-seed difference P1 - EFGM, and the outcome (win: EFGM lower by more than
+    the tie margin and the interval above 0; loss: the reverse; otherwise a tie)."""
     c = cfg["claim"]
-    d = per_seed(frames, rmse)
+    me_, mp_ = "efgm" + suffix, "fem_p1" + suffix
+    d = per_seed(frames, rmse, (me_, mp_))
     rows = []
     for (protocol, snr), g in d.groupby(["protocol", "snr_db"]):
-        e = g[g.method == "efgm"].set_index("seed")
-        p = g[g.method == "fem_p1"].set_index("seed")
+        e = g[g.method == me_].set_index("seed")
+        p = g[g.method == mp_].set_index("seed")
         seeds = e.index.intersection(p.index)
         for metric in METRICS:
             diff = (p.loc[seeds, metric] - e.loc[seeds, metric]).to_numpy()
@@ -41,16 +42,22 @@ def cell_table(frames, rmse, cfg):
                 out = "tie"
             if out == "loss" and not mean_diff + half < 0:
                 out = "tie"
-            rows.append({"protocol": protocol, "snr_db": snr, "metric": metric, "seeds": int(len(seeds)),
+            rows.append({"basis": "modes only" if suffix else "modes + load corrections", "protocol": protocol,
+                         "snr_db": snr, "metric": metric, "seeds": int(len(seeds)),
                          "efgm": me, "fem_p1": mp, "ratio": ratio, "fem_minus_efgm": mean_diff,
                          "fem_minus_efgm_ci": half, "outcome": out})
     return pd.DataFrame(rows)
 
 
 def verdict(cells):
-    word, text = verdicts.summary(list(cells.outcome))
-    return {"verdict": word, "text": text, "wins": int((cells.outcome == "win").sum()),
-            "losses": int((cells.outcome == "loss").sum()), "ties": int((cells.outcome == "tie").sum())}
+    """The graded verdict over the cells, overall and per protocol."""
+    def one(c):
+        word, text = verdicts.summary(list(c.outcome))
+        return {"verdict": word, "text": text, "wins": int((c.outcome == "win").sum()),
+                "losses": int((c.outcome == "loss").sum()), "ties": int((c.outcome == "tie").sum())}
+    out = one(cells)
+    out["protocols"] = {p: one(g) for p, g in cells.groupby("protocol")}
+    return out
 
 
 def _mean_sd(frames, protocol, snr, method, key="error_mean"):
@@ -62,20 +69,44 @@ def _mean_sd(frames, protocol, snr, method, key="error_mean"):
     return f"{per_seed.mean():.3f} ± {d[sd_key].mean():.3f}"
 
 
-def write(out, cfg, tcfg, quick, truth, scene, frames, rmse, cells, verdict_, basis, choice, check, calib, closure,
-          failures, run_timings, paper):
+def write(out, cfg, tcfg, quick, truth, scene, frames, rmse, cells, verdict_, cells_modes, verdict_modes, basis,
+          choice, check, calib, closure, failures, run_timings, paper):
     es = scene.es + 1
+    pa, pb = verdict_["protocols"].get("a"), verdict_["protocols"].get("b")
+    err = per_seed(frames, rmse, ("efgm", "fem_p1", "efgm_modes_only", "fem_p1_modes_only"))
+    at = err[(err.snr_db == paper)].groupby(["protocol", "method"]).position.mean()
+    zero = frames[(frames.method == "zero_motion") & (frames.snr_db == paper)].groupby("protocol").error_mean.mean()
+    tracked = frames[frames.method.isin(("efgm_tracked", "fem_p1_tracked"))].groupby("method").error_mean.mean()
+
+    def g(protocol, method):
+        return float(at.get((protocol, method), np.nan))
     lines = ["# 3D LV motion recovery and strain from boundary data (paper Figs. 8-10)", ""]
-    lines.append(
-        f"**Claim: EFGM recovers the LV's motion and strain better than P1 here: {verdict_['verdict']}** "
-        f"({verdict_['wins']} wins, {verdict_['losses']} losses, {verdict_['ties']} ties over the (protocol, SNR, "
-        f"metric) cells). The reduced-order Kalman filter recovers the dense motion of the phantom from its "
-        f"boundary displacements with both models; positional errors and end-systolic strains are scored against "
-        f"the ground truth beside the zero-motion, model-free (nearest measured nodes) and noise-free-model "
-        f"baselines." + (" Quick run: coarse phantom, few frames and seeds; not the study's numbers." if quick else ""))
+    lead = (f"**Claim: EFGM recovers the LV's motion and strain better than P1 here: {verdict_['verdict']}** "
+            f"({verdict_['wins']} wins, {verdict_['losses']} losses, {verdict_['ties']} ties over the (protocol, SNR, "
+            "metric) cells).")
+    if pa is not None:
+        ma = verdict_modes["protocols"].get("a", {})
+        lead += (f" With the true boundary displacements plus noise (protocol a) the claim **{pa['verdict']}** "
+                 f"({pa['wins']} wins, {pa['losses']} losses, {pa['ties']} ties): at {paper:g} dB the mean "
+                 f"positional error is {g('a', 'efgm'):.3f} mm (EFGM) against {g('a', 'fem_p1'):.3f} mm (P1), "
+                 f"where not moving at all scores {float(zero.get('a', np.nan)):.2f} mm. Most of that accuracy "
+                 "comes from the basis knowing the two load patterns (pressure, active tension) as static "
+                 f"corrections: with the eigenmodes alone the errors are {g('a', 'efgm_modes_only'):.3f} and "
+                 f"{g('a', 'fem_p1_modes_only'):.3f} mm, and the claim, judged the same way, "
+                 f"**{ma.get('verdict', '-')}** ({ma.get('wins', 0)} wins, {ma.get('losses', 0)} losses, "
+                 f"{ma.get('ties', 0)} ties).")
+    if pb is not None:
+        lead += (f" With the boundary tracked through the images (protocol b) the claim **{pb['verdict']}** "
+                 f"({pb['wins']} wins, {pb['losses']} losses, {pb['ties']} ties): the tracker's own error "
+                 f"({float(tracked.mean()):.2f} mm) passes through, {g('b', 'efgm'):.2f} and {g('b', 'fem_p1'):.2f} mm "
+                 f"against {float(zero.get('b', np.nan)):.2f} mm for no motion.")
+    if quick:
+        lead += " Quick run: coarse phantom, few frames and seeds; not the study's numbers."
+    lines.append(lead)
     lines += ["", "| protocol, SNR | method | positional error (mm), all vertices | mid-wall vertices |",
               "|---|---|---|---|"]
-    methods = ["efgm", "fem_p1", "nearest", "zero_motion", "efgm_noise_free", "fem_p1_noise_free", "efgm_tracked",
+    methods = ["efgm", "fem_p1", "efgm_modes_only", "fem_p1_modes_only", "nearest", "zero_motion", "efgm_noise_free",
+               "fem_p1_noise_free", "efgm_modes_only_noise_free", "fem_p1_modes_only_noise_free", "efgm_tracked",
                "fem_p1_tracked"]
     for (protocol, snr), _ in frames.groupby(["protocol", "snr_db"]):
         for m in methods:
@@ -84,7 +115,9 @@ def write(out, cfg, tcfg, quick, truth, scene, frames, rmse, cells, verdict_, ba
                 continue
             lines.append(f"| ({protocol}) {snr:g} dB | {m} | {a} | {_mean_sd(frames, protocol, snr, m, 'midwall_mean')} |")
     lines += ["", "Mean over seeds and frames; ± the mean over frames of the sd over vertices. `nearest`: each "
-              "vertex takes the mean measurement of its nearest measured nodes (no model); `*_noise_free`: the "
+              "vertex takes the mean measurement of its nearest measured nodes (no model; in protocol (b) the EFGM "
+              "tracker's boundary); `*_modes_only`: the same filter with the eigenmodes alone (no load "
+              "patterns); `*_noise_free`: the "
               "basis' least-squares fit to the exact boundary displacements of each frame (what the model can "
               "represent); `*_tracked`: protocol (b)'s input itself at the vertices (the tracked body).", ""]
     lines += ["## End-systolic strain (frame %d), RMSE over AHA segments 1-16" % es, "",
@@ -108,17 +141,23 @@ def write(out, cfg, tcfg, quick, truth, scene, frames, rmse, cells, verdict_, ba
     for _, c in cells.iterrows():
         lines.append(f"| {c.protocol} | {c.snr_db:g} | {c.metric} | {c.seeds} | {c.efgm:.4f} | {c.fem_p1:.4f} | "
                      f"{c.ratio:.3f} | {c.fem_minus_efgm:+.4f} ± {c.fem_minus_efgm_ci:.4f} | {c.outcome} |")
+    lines += ["", f"With the eigenmodes alone (no load patterns in the basis), the same rule gives "
+              f"**{verdict_modes['verdict']}** ({verdict_modes['wins']} wins, {verdict_modes['losses']} losses, "
+              f"{verdict_modes['ties']} ties; cells.csv, basis \"modes only\")."]
     lines += ["", "## The reduced filter", ""]
-    for m in ("efgm", "fem_p1"):
-        b = basis[basis.method == m]
-        chosen = b[b.modes == choice[m]].iloc[0]
-        lines.append(f"- {m}: {choice[m]} eigenmodes + 2 static corrections ({int(chosen.states)} states), chosen "
-                     f"by the largest calibration likelihood among {', '.join(str(k) for k in b.modes)}; the modes "
-                     f"alone capture {chosen.static_capture_pressure:.1%} of the static pressure response and "
-                     f"{chosen.static_capture_tension:.1%} of the active-tension one (the corrections add the rest); "
-                     f"lowest period {chosen.lowest_period_ms:.0f} ms.")
+    for suffix, what in (("", "eigenmodes + 2 static corrections"), ("_modes_only", "eigenmodes alone")):
+        for m in ("efgm", "fem_p1"):
+            b = basis[(basis.method == m) & (basis.corrections == (suffix == ""))]
+            if not len(b) or m not in choice.get(suffix, {}):
+                continue
+            chosen = b[b.modes == choice[suffix][m]].iloc[0]
+            lines.append(f"- {m}{suffix}: {choice[suffix][m]} {what} ({int(chosen.states)} states), chosen by the "
+                         f"largest calibration likelihood among {', '.join(str(k) for k in b.modes)}; the "
+                         f"eigenmodes alone capture {chosen.static_capture_pressure:.1%} of the static pressure "
+                         f"response and {chosen.static_capture_tension:.1%} of the active-tension one; lowest "
+                         f"period {chosen.lowest_period_ms:.0f} ms.")
     ft = {r["method"]: r for r in run_timings["filter"]}
-    lines.append("- Filter time per frame (median over runs): " + ", ".join(
+    lines.append("- Filter time per frame (median over runs, after the model and basis are built): " + ", ".join(
         f"{m} {ft[m]['filter_seconds_per_frame_median'] * 1e3:.1f} ms" for m in ft) + ".")
     if len(check):
         lines += ["", "Against the full filter on a coarse LV (%d vertices, %d dofs; protocol (a), %g dB, seed 0; "

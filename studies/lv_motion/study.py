@@ -35,6 +35,9 @@ HERE = Path(__file__).resolve().parent
 CACHE = REPO / "results" / "_cache"
 TRACKING_CONFIG = HERE.parent / "lv_tracking" / "config.toml"
 METHODS = model_module.METHODS
+# the reduced bases compared: the study's (eigenmodes + the static corrections of the two load patterns) and
+# the eigenmodes alone (what the filter recovers without knowing the load patterns); label suffixes
+VARIANTS = (("", True), ("_modes_only", False))
 
 
 def plain(cfg):
@@ -148,9 +151,10 @@ def nearest_baseline(geometry, nodes, y, k):
 
 
 # ----------------------------------------------------------------------------------------------- the study
-def choose_modes(cfg, quick, recs, H, sigma2, y_cal):
+def choose_modes(cfg, quick, recs, H, sigma2, y_cal, corrections=True):
     """Per model: the mode count of the largest calibration likelihood among the candidates (each with its
-    own calibrated force noise), unless ``basis.modes`` fixes it. Returns (choice {method: modes}, rows)."""
+    own calibrated force noise), unless ``basis.modes`` fixes it; with or without the static corrections.
+    Returns (choice {method: modes}, rows)."""
     fixed = int(cfg["basis"]["modes"])
     cands = [fixed] if fixed > 0 else list(tracking_truth.pick(cfg["basis"], "candidates", quick))
     f = cfg["filter"]
@@ -158,17 +162,21 @@ def choose_modes(cfg, quick, recs, H, sigma2, y_cal):
     for m, rec in recs.items():
         best = None
         for k in cands:
-            rec.set_basis(k)
+            rec.set_basis(k, corrections)
             s, ll = rec.calibrate(H[m], sigma2, y_cal, f["force_noise_grid"], f["initial_variance"])
             top = float(np.max(ll))
-            rows.append({"method": m, "modes": int(k), "states": int(3 * rec.r), "force_noise": s,
-                         "log_likelihood": top, "static_capture_pressure": float(rec.basis.static_capture[0]),
-                         "static_capture_tension": float(rec.basis.static_capture[1]),
+            states = int(3 * rec.r)
+            if not corrections:                        # what the same modes capture: the corrected basis' record
+                rec.set_basis(k, True)
+            capture = rec.basis.static_capture
+            rows.append({"method": m, "corrections": bool(corrections), "modes": int(k), "states": states,
+                         "force_noise": s,
+                         "log_likelihood": top, "static_capture_pressure": float(capture[0]),
+                         "static_capture_tension": float(capture[1]),
                          "lowest_period_ms": float(2 * np.pi / np.sqrt(rec.basis.omega2[0]))})
             if best is None or top > best[1]:
                 best = (k, top)
         choice[m] = int(best[0])
-        rec.set_basis(choice[m])
     return choice, rows
 
 
@@ -226,7 +234,9 @@ def main(argv=None):
     timings["check_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    recs = {m: model_module.Recovery(tcfg, cfg, m, mesh_size, dt) for m in METHODS}
+    cands = tracking_truth.pick(cfg["basis"], "candidates", q)
+    top = max(int(cfg["basis"]["modes"]), max(cands))
+    recs = {m: model_module.Recovery(tcfg, cfg, m, mesh_size, dt, max_modes=top) for m in METHODS}
     geometry = recs["efgm"].geometry
     for m in METHODS:
         if not np.array_equal(recs[m].geometry.vertices, geometry.vertices):
@@ -250,11 +260,21 @@ def main(argv=None):
     sig_paper = check.boundary_variance(z_a, paper)
     y_cal = z_a + np.sqrt(sig_paper) * check.noise(cfg, "boundary", paper, f["calibration_seed"]).standard_normal(z_a.shape)
     t0 = time.perf_counter()
-    choice, mode_rows = choose_modes(cfg, q, recs, H_a, sig_paper, y_cal)
+    choice, mode_rows = {}, []
+    for suffix, corrections in VARIANTS:
+        choice[suffix], rows = choose_modes(cfg, q, recs, H_a, sig_paper, y_cal, corrections)
+        mode_rows += rows
     timings["mode_choice_s"] = time.perf_counter() - t0
 
+    def models():
+        """(method, label, model) of every basis variant: the study's (load-pattern corrections) first."""
+        for suffix, corrections in VARIANTS:
+            for m in METHODS:
+                recs[m].set_basis(choice[suffix][m], corrections)
+                yield m, m + suffix, recs[m]
+
     frames, strain, rmse, calib, closure, traj = [], [], [], [], [], []
-    filter_seconds = {m: [] for m in METHODS}
+    filter_seconds = {m + suffix: [] for m in METHODS for suffix, _ in VARIANTS}
     kept, kept_V = {}, {}
     # ------------------------------------------------------------------ protocol (a)
     t0 = time.perf_counter()
@@ -264,13 +284,13 @@ def main(argv=None):
         cal = z_a + np.sqrt(sigma2) * check.noise(cfg, "boundary", snr, f["calibration_seed"]).standard_normal(z_a.shape)
         common = {"protocol": "a", "snr_db": snr}
         s_of = {}
-        for m in METHODS:
-            s_of[m], ll = recs[m].calibrate(H_a[m], sigma2, cal, f["force_noise_grid"], f["initial_variance"])
-            calib.append({**common, "method": m, "modes": choice[m], "force_noise": s_of[m], "sigma_normal_mm":
-                          float(np.sqrt(sigma2)), "sigma_tangential_mm": float(np.sqrt(sigma2)),
+        for m, label, rec in models():
+            s_of[label], ll = rec.calibrate(H_a[m], sigma2, cal, f["force_noise_grid"], f["initial_variance"])
+            calib.append({**common, "method": label, "modes": rec.basis.n_modes, "force_noise": s_of[label],
+                          "sigma_normal_mm": float(np.sqrt(sigma2)), "sigma_tangential_mm": float(np.sqrt(sigma2)),
                           "log_likelihood": float(np.max(ll))})
-            fit = recs[m].at_nodes(recs[m].boundary_fit(H_a[m], z_a))
-            frames += scene.frame_rows(fit, {**common, "seed": 0, "method": f"{m}_noise_free"})
+            fit = rec.at_nodes(rec.boundary_fit(H_a[m], z_a))
+            frames += scene.frame_rows(fit, {**common, "seed": 0, "method": f"{label}_noise_free"})
         frames += scene.frame_rows(np.zeros_like(scene.U), {**common, "seed": 0, "method": "zero_motion"})
         r0, e0 = scene.strain_rows(np.zeros((len(centroids), 3)), {**common, "seed": 0, "method": "zero_strain"})
         strain += r0
@@ -280,11 +300,11 @@ def main(argv=None):
             ymeas = y.reshape(truth.frames, -1, 3)
             frames += scene.frame_rows(nearest_baseline(geometry, nodes_a, ymeas, cfg["score"]["neighbours"]),
                                        {**common, "seed": seed, "method": "nearest"})
-            for m in METHODS:
-                est, seconds = recover(recs[m], H_a[m], sigma2, y, s_of[m], f)
-                filter_seconds[m].append(seconds / truth.frames)
-                _score(scene, recs[m], est, {**common, "seed": seed, "method": m}, frames, strain, rmse)
-                if snr == paper and seed == 0:
+            for m, label, rec in models():
+                est, seconds = recover(rec, H_a[m], sigma2, y, s_of[label], f)
+                filter_seconds[label].append(seconds / truth.frames)
+                _score(scene, rec, est, {**common, "seed": seed, "method": label}, frames, strain, rmse)
+                if snr == paper and seed == 0 and label == m:
                     kept[("a", m)] = est
                     kept_V[("a", m)] = recs[m].last_V
     timings["protocol_a_s"] = time.perf_counter() - t0
@@ -305,42 +325,39 @@ def main(argv=None):
         strain += r0
         rmse += e0
         z_b = scene.U[:, nodes_b]
-        for m in METHODS:
+        for m, label, rec in models():
             cal_disp = cal_task["displacement"][m]
             if cal_disp is None:
                 raise NumericalError(f"protocol (b): the {model_module.LABELS[m]} tracker failed on the calibration "
                                      f"sequence ({cal_task['reasons'][m]})")
-            res = (cal_disp[:, nodes_b] - z_b)                              # (F, k, 3)
-            rn = np.einsum("fki,ki->fk", res, normals)
-            var_n = float(np.mean(rn ** 2))
-            tang = res - rn[..., None] * normals[None]
-            factor = float(cfg["images"]["tangential_factor"])
-            var_t = factor * var_n if factor > 0 else float(np.mean(np.sum(tang ** 2, axis=2)) / 2.0)
+            var_n, var_t = tracker_variances(cal_disp[:, nodes_b] - z_b, normals, cfg["images"]["tangential_factor"])
             Rv = np.tile([var_n, var_t, var_t], len(nodes_b))
-            Hb = recs[m].measurement_matrix(nodes_b, rotate=rot)
+            Hb = rec.measurement_matrix(nodes_b, rotate=rot)
             ycal = (rot @ cal_disp[:, nodes_b].reshape(truth.frames, -1).T).T
-            s, ll = recs[m].calibrate(Hb, Rv, ycal, f["force_noise_grid"], f["initial_variance"])
-            calib.append({**common, "method": m, "modes": choice[m], "force_noise": s,
+            s, ll = rec.calibrate(Hb, Rv, ycal, f["force_noise_grid"], f["initial_variance"])
+            calib.append({**common, "method": label, "modes": rec.basis.n_modes, "force_noise": s,
                           "sigma_normal_mm": float(np.sqrt(var_n)), "sigma_tangential_mm": float(np.sqrt(var_t)),
                           "log_likelihood": float(np.max(ll))})
             zb_rot = (rot @ z_b.reshape(truth.frames, -1).T).T
-            frames += scene.frame_rows(recs[m].at_nodes(recs[m].boundary_fit(Hb, zb_rot)),
-                                       {**common, "seed": 0, "method": f"{m}_noise_free"})
+            frames += scene.frame_rows(rec.at_nodes(rec.boundary_fit(Hb, zb_rot)),
+                                       {**common, "seed": 0, "method": f"{label}_noise_free"})
             for (snr_k, seed), task in sorted(tracked.items()):
                 if snr_k != snr or seed == int(f["calibration_seed"]):
                     continue
                 disp = task["displacement"][m]
-                failures.append({"snr_db": snr, "seed": seed, "method": m, "failed": disp is None,
-                                 "reason": task["reasons"][m], "tracking_seconds": task["seconds"][m]})
+                if label == m:
+                    failures.append({"snr_db": snr, "seed": seed, "method": m, "failed": disp is None,
+                                     "reason": task["reasons"][m], "tracking_seconds": task["seconds"][m]})
                 if disp is None:
                     continue
                 y = (rot @ disp[:, nodes_b].reshape(truth.frames, -1).T).T
-                est, seconds = recover(recs[m], Hb, Rv, y, s, f)
-                filter_seconds[m].append(seconds / truth.frames)
-                _score(scene, recs[m], est, {**common, "seed": seed, "method": m}, frames, strain, rmse)
-                frames += scene.frame_rows(disp, {**common, "seed": seed, "method": f"{m}_tracked"})
-                if seed == 0:
-                    kept[("b", m)] = est
+                est, seconds = recover(rec, Hb, Rv, y, s, f)
+                filter_seconds[label].append(seconds / truth.frames)
+                _score(scene, rec, est, {**common, "seed": seed, "method": label}, frames, strain, rmse)
+                if label == m:
+                    frames += scene.frame_rows(disp, {**common, "seed": seed, "method": f"{m}_tracked"})
+                    if seed == 0:
+                        kept[("b", m)] = est
         for (snr_k, seed), task in sorted(tracked.items()):
             if snr_k == snr and seed != int(f["calibration_seed"]):
                 good = [task["displacement"][m] for m in METHODS if task["displacement"][m] is not None]
@@ -369,11 +386,12 @@ def main(argv=None):
     strain = pd.DataFrame(strain)
     rmse = pd.DataFrame(rmse)
     cells_table = report.cell_table(frames, rmse, cfg)
+    cells_modes = report.cell_table(frames, rmse, cfg, VARIANTS[1][0])
     verdict = report.verdict(cells_table)
+    verdict_modes = report.verdict(cells_modes)
     basis_rows = pd.DataFrame(mode_rows)
-    timing_rows = pd.DataFrame([{"method": m, "modes": choice[m], "states": 3 * recs[m].r,
-                                 "filter_seconds_per_frame_median": float(np.median(filter_seconds[m]))}
-                                for m in METHODS])
+    timing_rows = pd.DataFrame([{"method": label, "filter_seconds_per_frame_median": float(np.median(sec))}
+                                for label, sec in filter_seconds.items() if sec])
     write_csv(frames, out / "frames.csv")
     write_csv(strain, out / "strain_segments.csv")
     write_csv(rmse, out / "strain_rmse.csv")
@@ -384,7 +402,7 @@ def main(argv=None):
     write_csv(pd.DataFrame(closure), out / "closure.csv")
     write_csv(pd.DataFrame(traj), out / "trajectories.csv")
     write_csv(pd.DataFrame(failures), out / "failures.csv")
-    write_csv(cells_table, out / "cells.csv")
+    write_csv(pd.concat([cells_table, cells_modes], ignore_index=True), out / "cells.csv")
     figures.error_per_frame(frames, paper, out / "error_per_frame")
     figures.bullseyes(strain, paper, out / "bullseye")
     figures.trajectories(geometry, scene, kept, picks, out / "trajectories")
@@ -396,10 +414,23 @@ def main(argv=None):
                    "check_seconds": check_df[["method", "modes", "reduced_seconds", "full_seconds"]].to_dict("records")}
     write_json(provenance(seed=cfg["seed"], parameters={"lv_motion": cfg, "lv_tracking": tcfg}, timestamp=False),
                out / "provenance.json")
-    report.write(out, cfg, tcfg, q, truth, scene, frames, rmse, cells_table, verdict, basis_rows, choice, check_df,
+    report.write(out, cfg, tcfg, q, truth, scene, frames, rmse, cells_table, verdict, cells_modes, verdict_modes,
+                 basis_rows, choice, check_df,
                  pd.DataFrame(calib), pd.DataFrame(closure), pd.DataFrame(failures), run_timings, paper)
     write_json(run_timings, out / "runtime.json")
     return 0
+
+
+def tracker_variances(residual, normals, tangential_factor):
+    """(normal, tangential) variance of a tracker's displacement error (F, k, 3) at nodes with unit normals
+    (k, 3): the mean squared normal component, and half the mean squared tangential length (per tangential
+    direction), or ``tangential_factor`` times the normal one when that is > 0."""
+    rn = np.einsum("fki,ki->fk", residual, normals)
+    var_n = float(np.mean(rn ** 2))
+    tang = residual - rn[..., None] * normals[None]
+    factor = float(tangential_factor)
+    var_t = factor * var_n if factor > 0 else float(np.mean(np.sum(tang ** 2, axis=2)) / 2.0)
+    return var_n, var_t
 
 
 def check_modes(cfg, quick):
