@@ -60,6 +60,14 @@ def verdict(cells):
     return out
 
 
+def counts(v):
+    """"W wins, L losses, T ties" with singular forms."""
+    def n(k, word):
+        k = int(v.get(k, 0))
+        return f"{k} {word if k == 1 else word + ('es' if word == 'loss' else 's')}"
+    return ", ".join((n("wins", "win"), n("losses", "loss"), n("ties", "tie")))
+
+
 def _mean_sd(frames, protocol, snr, method, key="error_mean"):
     d = frames[(frames.protocol == protocol) & (frames.snr_db == snr) & (frames.method == method)]
     if not len(d):
@@ -82,22 +90,21 @@ def write(out, cfg, tcfg, quick, truth, scene, frames, rmse, cells, verdict_, ce
         return float(at.get((protocol, method), np.nan))
     lines = ["# 3D LV motion recovery and strain from boundary data (paper Figs. 8-10)", ""]
     lead = (f"**Claim: EFGM recovers the LV's motion and strain better than P1 here: {verdict_['verdict']}** "
-            f"({verdict_['wins']} wins, {verdict_['losses']} losses, {verdict_['ties']} ties over the (protocol, SNR, "
+            f"({counts(verdict_)} over the (protocol, SNR, "
             "metric) cells).")
     if pa is not None:
         ma = verdict_modes["protocols"].get("a", {})
-        lead += (f" With the true boundary displacements plus noise (protocol a) the claim **{pa['verdict']}** "
-                 f"({pa['wins']} wins, {pa['losses']} losses, {pa['ties']} ties): at {paper:g} dB the mean "
+        lead += (f" With the true boundary displacements plus noise (protocol a) the verdict is **{pa['verdict']}** "
+                 f"({counts(pa)}): at {paper:g} dB the mean "
                  f"positional error is {g('a', 'efgm'):.3f} mm (EFGM) against {g('a', 'fem_p1'):.3f} mm (P1), "
                  f"where not moving at all scores {float(zero.get('a', np.nan)):.2f} mm. Most of that accuracy "
                  "comes from the basis knowing the two load patterns (pressure, active tension) as static "
                  f"corrections: with the eigenmodes alone the errors are {g('a', 'efgm_modes_only'):.3f} and "
-                 f"{g('a', 'fem_p1_modes_only'):.3f} mm, and the claim, judged the same way, "
-                 f"**{ma.get('verdict', '-')}** ({ma.get('wins', 0)} wins, {ma.get('losses', 0)} losses, "
-                 f"{ma.get('ties', 0)} ties).")
+                 f"{g('a', 'fem_p1_modes_only'):.3f} mm, and the verdict, judged the same way, is "
+                 f"**{ma.get('verdict', '-')}** ({counts(ma)}).")
     if pb is not None:
-        lead += (f" With the boundary tracked through the images (protocol b) the claim **{pb['verdict']}** "
-                 f"({pb['wins']} wins, {pb['losses']} losses, {pb['ties']} ties): the tracker's own error "
+        lead += (f" With the boundary tracked through the images (protocol b) the verdict is **{pb['verdict']}** "
+                 f"({counts(pb)}): the tracker's own error "
                  f"({float(tracked.mean()):.2f} mm) passes through, {g('b', 'efgm'):.2f} and {g('b', 'fem_p1'):.2f} mm "
                  f"against {float(zero.get('b', np.nan)):.2f} mm for no motion.")
     if quick:
