@@ -21,7 +21,7 @@ except ImportError:
 
 import meshfree
 from meshfree.fibers import active_stress_load
-from meshfree.imaging import metrics, snake, volume
+from meshfree.imaging import snake, volume
 from meshfree.scene.lv import cap_volume
 from studies.lv_tracking import images, tracking
 from studies.lv_tracking import truth as truth_module
@@ -231,3 +231,22 @@ def test_a_tracked_sequence_is_reproducible_and_scored(cfg, truth, grid):
     assert [f["frame"] for f in a[1]] == [0, 0]
     first = {r["method"]: r for r in a[0] if r["frame"] == 1}
     assert first["efgm"]["msd"] < 0.5 * grid.spacing[0] and first["fem_p1"]["msd"] < 0.5 * grid.spacing[0]
+
+
+def test_the_exported_sequence_is_the_trackers_noise_draw(cfg, truth, grid, tmp_path):
+    """studies.lv_tracking.export writes every frame's noisy and clean volume; frame 2's noisy volume is the
+    second draw of the sequence's generator (what the trackers see), to float32 rounding."""
+    import copy
+    from studies.lv_tracking import export
+    short = copy.copy(truth)
+    short.times = truth.times[:3]
+    clean = [images.render(cfg, truth, grid, k) for k in range(3)]
+    paths = export.export(cfg, short, clean, grid, 10.0, 1, tmp_path)
+    assert [p.name for p in paths] == ["noisy_001.vti", "noisy_002.vti", "noisy_003.vti"]
+    rng = tracking.noise_rng(cfg, 10.0, 1)
+    expected = [images.noisy(cfg, clean[k], 10.0, rng)[0] for k in range(2)][1]
+    got, g = volume.read_vti(tmp_path / "noisy_002.vti")
+    assert got.shape == expected.shape and np.max(np.abs(got - expected)) < 1e-5
+    assert np.allclose(g.spacing, grid.spacing) and np.allclose(g.origin, grid.origin)
+    assert (tmp_path / "noisy.pvd").read_text().count("<DataSet") == 3
+    assert (tmp_path / "clean_003.vti").exists()

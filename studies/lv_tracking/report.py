@@ -273,7 +273,9 @@ def write(out, cfg, quick, truth, summary, cells, failures, frames, verdict_, im
               "`quadrature.csv` and `quadrature_timings.csv` (the EFGM rule above), `fig4.png` (slices at frames 1, 4, 7, "
               "10, 13 and at the smallest cavity), `error_per_frame.png`, `paraview/` (the tracked and true surfaces "
               "per frame as `.vtu` with a `.pvd` time series per surface; the clean and the noisy images of the Fig. 4 "
-              "frames as `.vti`), `provenance.json`. Parameters: `config.toml`."]
+              "frames as `.vti`), `provenance.json`. Parameters: `config.toml`. A whole sequence (every frame's noisy "
+              "and clean volume, ~18 MB per noise draw) is written on demand by `python -m studies.lv_tracking.export "
+              "OUT [--snr DB] [--seed K]`, with the study's noise draws."]
     atomic_write_text(out / "README.md", "\n".join(lines) + "\n")
     claims = [{"study": "lv_tracking", "claim": CLAIM, "paper": "qualitative (figure; errors not tabulated)",
                "ours": f"{paper:g} dB: EFGM {err('efgm')}, P1 {err('fem_p1')}, still {err('static')}; "
