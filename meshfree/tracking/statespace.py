@@ -114,6 +114,21 @@ def _symmetrise(X: np.ndarray, name: str) -> np.ndarray:
     return 0.5 * (X + X.T)
 
 
+def _noise_matrix(value, name: str, n: int) -> np.ndarray:
+    """A noise covariance or spectral density (n, n): a scalar q >= 0 means q I; a matrix must be symmetric
+    positive semi-definite (StateSpaceError naming ``name`` otherwise)."""
+    if np.ndim(value) == 0:
+        q = float(value)
+        if not (np.isfinite(q) and q >= 0.0):
+            raise StateSpaceError(f"scalar {name} must be finite and >= 0, got {q}")
+        return q * np.eye(n)
+    W = _symmetrise(_dense(value, name, n), name)
+    ev = np.linalg.eigvalsh(W)
+    if ev.size and ev[0] < -_SYM_TOL * max(np.max(np.abs(ev)), np.finfo(float).tiny):
+        raise StateSpaceError(f"{name} is not positive semi-definite")
+    return W
+
+
 def _taylor_phi(Ah: np.ndarray):
     """Taylor series at the base step (||A h|| <= _THETA) for a stack Ah (..., k, k) of A*h.
 
@@ -238,18 +253,7 @@ def discretize(M, C, K, dt: float, *, process_noise=None) -> DiscreteSystem:
     dt = float(dt)
     if not (np.isfinite(dt) and dt > 0.0):
         raise StateSpaceError(f"dt must be a positive finite number, got {dt}")
-    W = None
-    if process_noise is not None:
-        if np.ndim(process_noise) == 0:
-            q = float(process_noise)
-            if not (np.isfinite(q) and q >= 0.0):
-                raise StateSpaceError(f"scalar process_noise must be finite and >= 0, got {q}")
-            W = q * np.eye(n)
-        else:
-            W = _symmetrise(_dense(process_noise, "process_noise", n), "process_noise")
-            ev = np.linalg.eigvalsh(W)
-            if ev.size and ev[0] < -_SYM_TOL * max(np.max(np.abs(ev)), np.finfo(float).tiny):
-                raise StateSpaceError("process_noise (W) is not positive semi-definite")
+    W = None if process_noise is None else _noise_matrix(process_noise, "process_noise", n)
 
     try:
         sla.cholesky(M, lower=True)
@@ -343,15 +347,7 @@ def with_force_state(system: DiscreteSystem, force_noise) -> DiscreteSystem:
     N, k = B.shape
     if A.shape != (N, N):
         raise StateSpaceError(f"system.A must have shape ({N}, {N}) for B of shape {B.shape}, got {A.shape}")
-    if np.ndim(force_noise) == 0:
-        s = float(force_noise)
-        if not (np.isfinite(s) and s >= 0.0):
-            raise StateSpaceError(f"a scalar force_noise must be finite and >= 0, got {force_noise!r}")
-        Wf = s * np.eye(k)
-    else:
-        Wf = _symmetrise(_dense(force_noise, "force_noise", k), "force_noise")
-        if np.linalg.eigvalsh(Wf)[0] < -1e-12 * max(np.max(np.abs(Wf)), np.finfo(float).tiny):
-            raise StateSpaceError("force_noise must be positive semi-definite")
+    Wf = _noise_matrix(force_noise, "force_noise", k)
     Aa = np.block([[A, B], [np.zeros((k, N)), np.eye(k)]])
     Ba = np.vstack([B, np.zeros((k, k))])
     Q = np.zeros((N, N)) if system.Q is None else np.asarray(system.Q, dtype=float)
