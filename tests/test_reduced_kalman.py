@@ -278,16 +278,17 @@ def test_bad_input():
     assert "\n" not in str(exc.value)
     with pytest.raises(ValueError):
         modal_basis(M, K, 0)
-    with pytest.raises(KalmanError, match="prior covariance is not positive definite"):
+    with pytest.raises(KalmanError, match=r"prior covariance\) is not positive semi-definite"):
         reduced_filter(y, basis, sysr, H, rv, z0, -np.eye(10))
     with pytest.raises(KalmanError, match="y must have shape"):
         reduced_filter(y[:, :-1], basis, sysr, H, rv, z0, P0)
-    # a covariance that is numerically singular is reported, not returned: two unobserved velocity states
-    # correlated to 1 - 1e-16 (a merely badly scaled one is fine: the check scales by the diagonal first)
+    # a singular prior (two unobserved velocity states correlated to 1) is accepted, as the full filter
+    # accepts it, and badly scaled ones too
     Pbad = np.eye(10)
-    Pbad[8, 9] = Pbad[9, 8] = 1.0 - 1e-16
-    with pytest.raises(KalmanError, match="numerically singular"):
-        reduced_filter(y, basis, sysr, H, rv, z0, Pbad)
+    Pbad[8, 9] = Pbad[9, 8] = 1.0
+    Pbad[8, 8] = Pbad[9, 9] = 1.0
+    means, _ = reduced_filter(y, basis, sysr, H, rv, z0, Pbad)
+    assert np.all(np.isfinite(means))
     scaled = np.diag(np.r_[np.full(5, 1e-8), np.full(5, 1e8)])         # unscaled condition 1e16
     means, _ = reduced_filter(y, basis, sysr, H, rv, z0, scaled)
     assert np.all(np.isfinite(means))

@@ -132,13 +132,18 @@ def test_lv_motion_quick(reproduced):
     r = rmse[rmse.protocol == "a"].groupby(["method", "component"]).rmse_segments.mean()
     for comp in ("circumferential", "radial"):
         assert r[("efgm", comp)] < 0.3 * r[("zero_strain", comp)] and r[("fem_p1", comp)] < 0.3 * r[("zero_strain", comp)]
-    cells = pd.read_csv(out / "cells.csv")
-    assert set(cells.metric) == {"position", "circumferential", "longitudinal", "radial"}
+    cells = pd.read_csv(out / "cells.csv", keep_default_na=False)
+    assert set(cells.metric) == {"position", "strain"} and set(cells.basis) == {"modes + load corrections", "modes only"}
     assert set(cells.outcome) <= {"win", "loss", "tie"}
+    assert set(cells[cells.protocol == "b"].tracker) == {"efgm", "fem_p1"}     # each tracker feeds both filters
     claims = json.loads((out / "claims.json").read_text())
-    assert len(claims) == 1 and claims[0]["verdict"] in GRADES
+    assert len(claims) == 1 and claims[0]["verdict"] in GRADES and claims[0]["verdict_modes_only"] in GRADES
     check = pd.read_csv(out / "check.csv")
-    assert (check.max_difference_mm > 0).all() and set(check.method) == {"efgm", "fem_p1"}
+    assert set(check.method) == {"efgm", "fem_p1"}
+    for _, g in check.groupby("method"):
+        g = g.sort_values("modes")
+        # nearly every mode: the reduced filter is the full one; two modes: far from it
+        assert g.max_relative_difference.iloc[-1] < 0.01 and g.max_relative_difference.iloc[0] > 0.1
     assert "3D left-ventricle motion" in (reproduced / "REPORT.md").read_text()
     for name in ("README.md", "bullseye.png", "trajectories.png", "error_per_frame.png", "check.png",
                  "paraview/lv_motion.pvd", "paraview/lv_motion_001.vtu", "provenance.json", "closure.csv"):

@@ -4,4 +4,4 @@ M V'' + C V' + K V = f, not a spatial model), linear-Gaussian filtering and smoo
 correlated process and measurement noise (:mod:`.kalman`: ``kalman_filter``, ``rts_smoother``,
 ``filter_and_smooth``), and a reduced-order filter for large models (:mod:`.reduced`: the lowest modes of
 (K, M) plus static corrections for the load patterns, the exact modal discretisation and an
-information-form update). Import the modules: ``from meshfree.tracking import kalman, reduced, statespace``."""
+update on measurements compressed once to the reduced size). Import the modules: ``from meshfree.tracking import kalman, reduced, statespace``."""

@@ -38,14 +38,17 @@ Filter (``ReducedKalman``, ``reduced_filter``)
 ----------------------------------------------
 Model as in :mod:`.kalman` on z: ``z_{t+1} = A z_t + u_t + w_t``, ``y_t = Hr z_t + v_t`` with
 ``Hr = [H Phi, 0]`` (H (m, n) observes displacements; an (m, 2n) H observing ``[V; V']`` gives
-``Hr = H blockdiag(Phi, Phi)``) and ``u_t = B Phi^T f_t`` for a known force.  As m >> 2r the update
-is in information form,
+``Hr = H blockdiag(Phi, Phi)``) and ``u_t = B Phi^T f_t`` for a known force.  As m >> 2r the
+measurements are compressed once: with R = L L^T (a scaling for a diagonal R, a dense Cholesky factor
+otherwise) the whitened ``L^-1 Hr = Qw Rw`` (thin QR; ``Rw^T Rw = Hr^T R^-1 Hr``, the information
+form's matrix), and each update works in those k = min(m, N) coordinates,
 
-    P_post^-1 = P_prior^-1 + Hr^T R^-1 Hr,   z_post = z_prior + P_post Hr^T R^-1 (y - Hr z_prior),
+    C = I + Rw P Rw^T,   z_post = z + P Rw^T C^-1 Qw^T L^-1 (y - Hr z),   P_post = P - P Rw^T C^-1 Rw P,
 
-where ``Hr^T R^-1 Hr`` (2r, 2r) is formed once from a Cholesky factor of R (dense), a symmetric LU
-(sparse) or a plain scaling (diagonal R: a scalar or an (m,) vector of variances); no m x m inverse
-is formed and each frame costs one (2r, m) product plus O(r^3).  Mapping a full prior
+the Kalman update by the push-through identity.  No m x m matrix is formed, each frame costs one (k, m)
+product plus O(N^3), and unlike the information form P^-1 + Hr^T R^-1 Hr no inverse of the prior is
+needed: a singular prior is fine (heavily damped stiff modes make a velocity a deterministic function
+of the frame's force).  Mapping a full prior
 ``x0 ~ N(x0, P0)`` into the basis (``project_state``): ``z0 = T^+ x0``, ``P0_r = T^+ P0 T^+^T`` with
 ``T^+ = blockdiag(Phi^T M, Phi^T M)`` (the M-orthogonal projection, the exact inverse of
 ``T = blockdiag(Phi, Phi)`` when the basis is complete).  With all modes the reduced filter is the
@@ -57,8 +60,8 @@ is not observed (``Hr`` has zero columns for it).  This is the model of a load t
 which holds a quasi-static displacement between frames.
 
 Likelihood (``filter(..., return_loglik=True)``): the innovation log-likelihood of the measurements,
-computed in the same information form (Woodbury and the determinant lemma, ``update``), for calibrating
-the noise levels as the full filter's is used.
+computed in the same compressed coordinates (``update``), for calibrating the noise levels as the full
+filter's is used.
 
 Errors: ``KalmanError`` with a one-line message for bad shapes, NaN/inf anywhere in the input
 (NaN in y is *not* a missing value here), M or R not symmetric positive definite, too many modes,
@@ -138,7 +141,9 @@ def _lowest_eigenpairs(M, K, k: int, sigma: float):
         Kd = K.toarray() if sp.issparse(K) else K
         return sla.eigh(0.5 * (Kd + Kd.T), 0.5 * (Md + Md.T), subset_by_index=[0, k - 1])
     Ms, Ks = sp.csc_matrix(M), sp.csc_matrix(K)
-    vals, vecs = spla.eigsh(Ks, k, Ms, sigma=sigma, which="LM")
+    # a fixed start vector: ARPACK's own is random, which would make the basis (and results) vary run to run
+    v0 = np.random.default_rng(0).standard_normal(n)
+    vals, vecs = spla.eigsh(Ks, k, Ms, sigma=sigma, which="LM", v0=v0)
     order = np.argsort(vals)
     return vals[order], vecs[:, order]
 
@@ -367,7 +372,8 @@ def _cholesky(X: np.ndarray, what: str):
 
 
 class ReducedKalman:
-    """Information-form Kalman filter on the reduced state z = [q; q'] (module docstring).
+    """Kalman filter on the reduced state z = [q; q'] (or [q; q'; g]) with the measurements compressed once
+(module docstring).
 
     basis : ModalBasis.  system : DiscreteSystem of ``reduced_system`` (Q may be None: no noise).
     H : (m, n) displacement observation (or (m, 2n) on [V; V']), dense or sparse.
@@ -408,35 +414,24 @@ class ReducedKalman:
         else:
             Hr = np.hstack([np.asarray(H[:, :n] @ Phi), np.asarray(H[:, n:] @ Phi), np.zeros((m, N - 2 * r))])
         self.m, self.Hr = m, Hr
-        self._solve_R, self._logdet_R = self._r_solver(R, m)
-        self._RiHr = self._solve_R(Hr)                         # R^-1 Hr, (m, N)
-        G = Hr.T @ self._RiHr
-        self.G = 0.5 * (G + G.T)                               # Hr^T R^-1 Hr
+        self._whiten, self._logdet_R = self._r_whitener(R, m)
+        # the measurements compressed once: the whitened Hr = Qw Rw (thin QR), so that every update works on
+        # min(m, N) numbers; Rw^T Rw = Hr^T R^-1 Hr
+        self._Qw, self._Rw = np.linalg.qr(self._whiten(Hr), mode="reduced")
+        self.G = self._Rw.T @ self._Rw
 
     @staticmethod
-    def _r_solver(R, m: int):
-        """(function X -> R^-1 X, log det R) after validating R (no m x m inverse is formed)."""
+    def _r_whitener(R, m: int):
+        """(function X -> L^-1 X with R = L L^T, log det R) after validating R. A diagonal R (a scalar, (m,)
+        variances, or a sparse or dense diagonal matrix) scales; any other is factorised densely."""
         if sp.issparse(R):
-            R = sp.csc_matrix(R, dtype=float)
+            R = sp.csr_matrix(R, dtype=float)
             if R.shape != (m, m):
                 raise KalmanError(f"R must have shape ({m}, {m}), got {R.shape}")
             if not np.all(np.isfinite(R.data)):
                 raise KalmanError("R contains NaN or inf")
             _check_symmetric(R, "R")
-            if (R - sp.diags(R.diagonal())).count_nonzero() == 0:
-                R = R.diagonal()
-            else:
-                try:
-                    lu = spla.splu(R, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                                   options={"SymmetricMode": True})
-                except RuntimeError:
-                    raise KalmanError("R is not positive definite (singular)") from None
-                d = lu.U.diagonal()
-                if np.array_equal(lu.perm_r, lu.perm_c):
-                    if not np.all(d > 1e-14 * np.abs(d).max()):
-                        raise KalmanError("R is not positive definite")
-                    return (lambda X: lu.solve(np.asarray(X, dtype=float))), float(np.sum(np.log(d)))
-                R = R.toarray()                                 # unsymmetric pivoting: dense check
+            R = R.diagonal() if (R - sp.diags(R.diagonal())).count_nonzero() == 0 else R.toarray()
         R = np.asarray(R, dtype=float)
         if not np.all(np.isfinite(R)):
             raise KalmanError("R contains NaN or inf")
@@ -447,38 +442,43 @@ class ReducedKalman:
                 raise KalmanError(f"R as variances must have shape ({m},), got {R.shape}")
             if not np.all(R > 0.0):
                 raise KalmanError("R is not positive definite (non-positive variance)")
-            return (lambda X: X / (R[:, None] if np.ndim(X) == 2 else R)), float(np.sum(np.log(R)))
+            sd = np.sqrt(R)
+            return (lambda X: X / (sd[:, None] if np.ndim(X) == 2 else sd)), float(np.sum(np.log(R)))
         if R.shape != (m, m):
             raise KalmanError(f"R must be a scalar, ({m},) or ({m}, {m}), got {R.shape}")
         _check_symmetric(R, "R")
         try:
-            cf = sla.cho_factor(0.5 * (R + R.T), lower=True, check_finite=False)
+            L = sla.cholesky(0.5 * (R + R.T), lower=True, check_finite=False)
         except np.linalg.LinAlgError:
             raise KalmanError("R is not positive definite (Cholesky failed)") from None
-        return (lambda X: sla.cho_solve(cf, X, check_finite=False)), 2.0 * float(np.sum(np.log(np.diag(cf[0]))))
+        if not np.all(np.diag(L) > 0.0):
+            raise KalmanError("R is not positive definite")
+        return (lambda X: sla.solve_triangular(L, X, lower=True, check_finite=False)), \
+            2.0 * float(np.sum(np.log(np.diag(L))))
 
     def update(self, z, P, y, t: int = 0, loglik: bool = False):
         """Measurement update of prior (z, P) with y (m,); returns the posterior (z, P) [, the log-likelihood
         of y under the prior, log N(y; Hr z, Hr P Hr^T + R), if ``loglik``].
 
-        The likelihood without the m x m innovation covariance S = Hr P Hr^T + R: with b = Hr^T R^-1 e
-        (e = y - Hr z) and the posterior information J = P^-1 + G, Woodbury gives
-        e^T S^-1 e = e^T R^-1 e - b^T J^-1 b, and the determinant lemma log det S = log det R + log det P
-        + log det J."""
-        L = _cholesky(P, f"frame {t}: prior covariance")
-        I = np.eye(P.shape[0])
-        info = sla.cho_solve((L, True), I, check_finite=False) + self.G
-        Li = _cholesky(info, f"frame {t}: posterior information matrix")
-        Pp = sla.cho_solve((Li, True), I, check_finite=False)
+        In the compressed coordinates (whitened innovation e~ = L^-1 (y - Hr z), u = Qw^T e~, the k x k matrix
+        C = I + Rw P Rw^T, which is positive definite for any PSD P): z+ = z + P Rw^T C^-1 u and
+        P+ = P - P Rw^T C^-1 Rw P (the Kalman update, by the push-through identity), so a singular prior is
+        fine (a velocity that the frame's force determines: overdamped stiff modes). The likelihood without
+        the m x m S = Hr P Hr^T + R: e^T S^-1 e = |e~|^2 - |u|^2 + u^T C^-1 u and log det S = log det R +
+        log det C."""
+        e = self._whiten(y - self.Hr @ z)
+        u = self._Qw.T @ e
+        PR = P @ self._Rw.T                                          # (N, k)
+        C = np.eye(len(u)) + self._Rw @ PR
+        Lc = _cholesky(C, f"frame {t}: innovation covariance (compressed)")
+        zp = z + PR @ sla.cho_solve((Lc, True), u, check_finite=False)
+        Pp = P - PR @ sla.cho_solve((Lc, True), PR.T, check_finite=False)
         Pp = 0.5 * (Pp + Pp.T)
-        b = self._RiHr.T @ y - self.G @ z                      # Hr^T R^-1 (y - Hr z)
-        zp = z + Pp @ b
         self._check(t, zp, Pp, "filtered")
         if not loglik:
             return zp, Pp
-        e = y - self.Hr @ z
-        quad = float(e @ self._solve_R(e)) - float(b @ Pp @ b)
-        logdet = self._logdet_R + 2.0 * float(np.sum(np.log(np.diag(L)))) + 2.0 * float(np.sum(np.log(np.diag(Li))))
+        quad = float(e @ e) - float(u @ u) + float(u @ sla.cho_solve((Lc, True), u, check_finite=False))
+        logdet = self._logdet_R + 2.0 * float(np.sum(np.log(np.diag(Lc))))
         ll = -0.5 * (quad + logdet + self.m * np.log(2.0 * np.pi))
         if not np.isfinite(ll):
             raise KalmanError(f"frame {t}: the log-likelihood is not finite")
@@ -520,6 +520,9 @@ class ReducedKalman:
             if not np.all(np.isfinite(arr)):
                 raise KalmanError(f"{name} contains NaN or inf")
         _check_symmetric(P, "P0_r")
+        ev = np.linalg.eigvalsh(0.5 * (P + P.T))
+        if ev[0] < -1e-10 * max(abs(ev).max(), np.finfo(float).tiny):
+            raise KalmanError("P0_r (the prior covariance) is not positive semi-definite")
         if u is not None:
             u = np.asarray(u, dtype=float)
             if u.shape != (T - 1, N):

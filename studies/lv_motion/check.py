@@ -1,12 +1,15 @@
-"""The reduced filter against the full filter on a coarse LV, and the mode count it gives.
+"""The reduced filter against the full filter on a coarse LV.
 
 On a coarse mesh of the same shell (``check.mesh_size``) the full filter (meshfree.tracking.kalman, dense,
-the state [V; V'; f] of 3n) is affordable. Both see protocol (a) at the paper's SNR (seed 0) with the same
-force noise (calibrated by the reduced filter with the most modes) and the same prior (the full prior
-v I projected onto the basis). Per mode count: the largest over the frames of the mean positional
-difference between the two filters at the nodes, absolute and relative to the full filter's own mean error
-in that frame, and each filter's own error against the truth (README: the full filter is the less
-accurate one here, so agreement with it does not pick the mode count; the study picks it by likelihood).
+the state [V; V'; f] of 3n) is affordable. Both see protocol (a) at the paper's SNR (seed 0) over the
+first ``check.frames`` frames (the contraction) and the same prior (the full prior v I, projected onto the
+basis for the reduced one). The force noise is the full filter's likelihood choice on the calibration draw
+(the best of the value the largest ordinary basis calibrates over the grid, a tenth and ten times it; in
+quick runs that value alone), and every reduced filter uses the same value, so the difference is the
+truncation alone. The mode count ``n - check.all_but`` is nearly the complete basis, where the two must
+agree. Per mode count: the largest over the frames of the mean positional difference between the two
+filters at the nodes, absolute and relative to the full filter's own mean error in that frame, and each
+filter's own error against the truth.
 """
 
 import time
@@ -31,9 +34,11 @@ def run(tcfg, cfg, quick, truth, cache_dir, progress=None):
         rec = model_module.Recovery(tcfg, cfg, method, mesh_size, dt)
         geo = rec.geometry
         n = rec.n
-        modes_m = sorted({min(k, n - 3) for k in modes})
+        modes_m = sorted({min(k, n - c["all_but"]) for k in modes} | {n - c["all_but"]})
         exact = exact_module.evaluate(tcfg, quick, truth, geo.vertices, cache_dir)
         U = exact.displacements()
+        if c["frames"] > 0:                    # the first frames: the contraction, where the motion is
+            U = U[:c["frames"]]
         nodes = model_module.surface_nodes(geo)
         z = U[:, nodes].reshape(len(U), -1)
         sigma2 = boundary_variance(z, cfg["boundary"]["paper_snr_db"])
@@ -42,29 +47,38 @@ def run(tcfg, cfg, quick, truth, cache_dir, progress=None):
                                             fcfg["calibration_seed"]).standard_normal(z.shape)
         H = rec.measurement_matrix(nodes)
         biggest = rec
-        rec.set_basis(modes_m[-1])
-        s, _ = biggest.calibrate(H, sigma2, y_cal, fcfg["force_noise_grid"], fcfg["initial_variance"])
-        # the full filter
+        rec.set_basis(max(k for k in modes_m if k < n - c["all_but"]) if len(modes_m) > 1 else modes_m[-1])
+        s, _, _ = biggest.calibrate(H, sigma2, y_cal, fcfg["force_noise_grid"], fcfg["initial_variance"])
+        # the full filter, its force noise calibrated by its own likelihood around the reduced filter's
         mdl = rec.model
         start = time.perf_counter()
-        full = statespace.with_force_state(statespace.discretize(mdl.M, mdl.C, rec.Kt, dt), s)
+        unit = statespace.with_force_state(statespace.discretize(mdl.M, mdl.C, rec.Kt, dt), 1.0)
         Hf = np.hstack([H.toarray(), np.zeros((H.shape[0], 2 * n))])
         v = fcfg["initial_variance"]
-        mf, _ = kalman_filter(y, full.A, Hf, full.Q, sigma2 * np.eye(H.shape[0]), np.zeros(3 * n), v * np.eye(3 * n))
-        full_seconds = time.perf_counter() - start
+        Rf = sigma2 * np.eye(H.shape[0])
+
+        def full(force, data, loglik=False):
+            return kalman_filter(data, unit.A, Hf, force * unit.Q, Rf, np.zeros(3 * n), v * np.eye(3 * n),
+                                 return_loglik=loglik)
+        local = [s] if quick else [s / 10.0, s, 10.0 * s]
+        ll = [full(x, y_cal, True)[2] for x in local]
+        s_full = local[int(np.argmax(ll))]
+        mf = full(s_full, y)[0]
+        full_seconds = (time.perf_counter() - start) / (len(local) + 1)
         full_nodes = rec.at_nodes(mf[:, :n])
         full_err = np.linalg.norm(full_nodes - U, axis=2).mean(1)
         for k in modes_m:
             rec.set_basis(k)
             r_rec = rec
             start = time.perf_counter()
-            V = r_rec.filter(H, sigma2, y, s, v)
+            V = r_rec.filter(H, sigma2, y, s_full, v)
             seconds = time.perf_counter() - start
             diff = np.linalg.norm(r_rec.at_nodes(V) - full_nodes, axis=2).mean(1)
             err = np.linalg.norm(r_rec.at_nodes(V) - U, axis=2).mean(1)
             rel = diff[1:] / full_err[1:]
             rows.append({"method": method, "nodes": int(len(geo.vertices)), "dofs": int(n), "modes": int(k),
-                         "states": int(3 * r_rec.r), "force_noise": s, "max_difference_mm": float(diff.max()),
+                         "states": int(3 * r_rec.r), "force_noise": s_full, "largest_basis_force_noise": s,
+                         "full_states": int(3 * n), "max_difference_mm": float(diff.max()),
                          "max_relative_difference": float(rel.max()), "mean_error_reduced_mm": float(err.mean()),
                          "mean_error_full_mm": float(full_err.mean()), "reduced_seconds": seconds,
                          "full_seconds": full_seconds})

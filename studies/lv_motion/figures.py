@@ -16,9 +16,12 @@ STYLE = {"efgm": ("EFGM", "#d62728", "-"), "fem_p1": ("P1 FEM", "#1f77b4", "--")
          "zero_motion": ("zero motion", "0.5", ":"), "nearest": ("nearest measured (model-free)", "#ff7f0e", "-."),
          "efgm_noise_free": ("EFGM noise-free fit", "#d62728", ":"),
          "fem_p1_noise_free": ("P1 noise-free fit", "#1f77b4", ":"),
-         "efgm_tracked": ("EFGM tracker itself", "#9467bd", "-."), "fem_p1_tracked": ("P1 tracker itself", "#17becf", "-."),
+         "efgm_modes_only": ("EFGM, eigenmodes alone", "#d62728", "-."),
+         "fem_p1_modes_only": ("P1, eigenmodes alone", "#1f77b4", "-."),
+         "tracked": ("the tracker itself", "#9467bd", "-."),
          "truth": ("truth", "#2ca02c", "-")}
-PROTOCOLS = {"a": "(a) true boundary displacements + noise", "b": "(b) boundary tracked through the images"}
+PROTOCOLS = {"a": "(a) true boundary displacements + noise", "b": "(b) boundary tracked through the images (EFGM tracker)"}
+SHOWN_TRACKER = {"a": "", "b": "efgm"}       # protocol (b)'s figures show the EFGM tracker's boundary
 
 
 def error_per_frame(frames, paper, stem):
@@ -26,8 +29,9 @@ def error_per_frame(frames, paper, stem):
     at the paper's SNR."""
     fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
     for col, protocol in enumerate(("a", "b")):
-        d = frames[(frames.protocol == protocol) & (frames.snr_db == paper)]
-        for row, (key, what) in enumerate((("error_mean", "all vertices"), ("midwall_mean", "mid-wall vertices"))):
+        d = frames[(frames.protocol == protocol) & (frames.snr_db == paper)
+                   & frames.tracker.isin(["", SHOWN_TRACKER[protocol]])]
+        for row, (key, what) in enumerate((("error_mean", "all vertices"), ("interior_mean", "interior vertices"))):
             ax = axes[row, col]
             for method, (label, colour, ls) in STYLE.items():
                 g = d[d.method == method].groupby("frame")[key].mean()
@@ -50,7 +54,8 @@ def bullseyes(strain, paper, stem):
     fig, axes = plt.subplots(3, 3 * len(protocols), figsize=(4.2 * 3 * len(protocols) / 1.6, 9.5))
     axes = np.atleast_2d(axes)
     for p_i, protocol in enumerate(protocols):
-        d = strain[(strain.protocol == protocol) & (strain.snr_db == paper)]
+        d = strain[(strain.protocol == protocol) & (strain.snr_db == paper)
+                   & strain.tracker.isin(["", SHOWN_TRACKER[protocol]])]
         for c, comp in enumerate(aha.STRAIN_NAMES):
             dc = d[d.component == comp]
             truth = dc.groupby("segment").truth.first()

@@ -166,7 +166,8 @@ class Recovery:
         return (V, out[2]) if loglik else V
 
     def calibrate(self, H, R, y, grid, initial_variance):
-        """(force noise of the largest log-likelihood over the grid, the log-likelihoods)."""
+        """(force noise of the largest log-likelihood over the grid, the log-likelihoods, whether it is an
+        end of the grid: the maximum is then not bracketed)."""
         ll = []
         for s in grid:
             try:
@@ -176,7 +177,8 @@ class Recovery:
         if not np.any(np.isfinite(ll)):
             raise meshfree.NumericalError(f"{LABELS[self.method]}: the filter failed at every force noise of "
                                           "the calibration grid")
-        return float(grid[int(np.argmax(ll))]), ll
+        best = int(np.argmax(ll))
+        return float(grid[best]), ll, bool(best in (0, len(grid) - 1))
 
     def boundary_fit(self, H, y):
         """The noise-free model baseline: per frame the basis' least-squares fit to boundary data y (F, m),

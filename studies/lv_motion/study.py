@@ -20,6 +20,7 @@ from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from meshfree.errors import NumericalError
+from meshfree.tracking.kalman import KalmanError
 from meshfree.provenance import provenance
 from studies import config as configuration
 from studies.lv_motion import aha, check, figures, report
@@ -91,9 +92,11 @@ class Scene:
         self.exact_cells = exact_cells
         v = geometry.vertices
         on_surface = np.unique(np.concatenate([f.ravel() for f in geometry.facets.values()]))
+        # the interior (mid-wall) vertices: on no surface, so never measured; a coarse mesh may have none,
+        # and then every vertex stands in (``interior_fallback``)
         interior = np.setdiff1d(np.arange(len(v)), on_surface)
-        t = geometry.transmural_coordinate(v[interior])
-        self.midwall = interior[np.abs(t - 0.5) < cfg["score"]["midwall"]]
+        self.interior_fallback = not len(interior)
+        self.interior = interior if len(interior) else np.arange(len(v))
         self.centroids = v[geometry.cells].mean(1)
         self.weights = cell_volumes
         self.frame = geometry.cardiac_frame(self.centroids)
@@ -115,14 +118,14 @@ class Scene:
         return out
 
     def frame_rows(self, est, common):
-        """Rows per frame: the mean and sd of the positional error over all vertices and mid-wall ones."""
+        """Rows per frame: the mean and sd of the positional error over all vertices and the interior ones."""
         E = np.linalg.norm(est - self.U, axis=2)
-        mid = E[:, self.midwall] if len(self.midwall) else np.full((len(E), 1), np.nan)   # coarse meshes: none
+        mid = E[:, self.interior]
         rows = []
         for k in range(len(E)):
-            rows.append({**common, "frame": k + 1, "time_ms": float(self.truth.times[k]),
+            rows.append({"tracker": "", **common, "frame": k + 1, "time_ms": float(self.truth.times[k]),
                          "error_mean": float(E[k].mean()), "error_sd": float(E[k].std()),
-                         "midwall_mean": float(mid[k].mean()), "midwall_sd": float(mid[k].std())})
+                         "interior_mean": float(mid[k].mean()), "interior_sd": float(mid[k].std())})
         return rows
 
     def strain_rows(self, strain, common):
@@ -132,11 +135,11 @@ class Scene:
         rows, rmse = [], []
         for c, name in enumerate(aha.STRAIN_NAMES):
             for s in range(16):
-                rows.append({**common, "segment": s + 1, "component": name, "value": float(seg[s, c]),
+                rows.append({"tracker": "", **common, "segment": s + 1, "component": name, "value": float(seg[s, c]),
                              "truth": float(self.true_segments[s, c])})
             d = seg[:16, c] - self.true_segments[:16, c]
             dp = (strain[keep, c] - self.true_strain[keep, c])
-            rmse.append({**common, "component": name, "rmse_segments": float(np.sqrt(np.nanmean(d ** 2))),
+            rmse.append({"tracker": "", **common, "component": name, "rmse_segments": float(np.sqrt(np.nanmean(d ** 2))),
                          "rmse_points": float(np.sqrt(np.average(dp ** 2, weights=self.weights[keep])))})
         return rows, rmse
 
@@ -163,14 +166,14 @@ def choose_modes(cfg, quick, recs, H, sigma2, y_cal, corrections=True):
         best = None
         for k in cands:
             rec.set_basis(k, corrections)
-            s, ll = rec.calibrate(H[m], sigma2, y_cal, f["force_noise_grid"], f["initial_variance"])
+            s, ll, edge = rec.calibrate(H[m], sigma2, y_cal, f["force_noise_grid"], f["initial_variance"])
             top = float(np.max(ll))
             states = int(3 * rec.r)
             if not corrections:                        # what the same modes capture: the corrected basis' record
                 rec.set_basis(k, True)
             capture = rec.basis.static_capture
             rows.append({"method": m, "corrections": bool(corrections), "modes": int(k), "states": states,
-                         "force_noise": s,
+                         "force_noise": s, "at_grid_edge": edge,
                          "log_likelihood": top, "static_capture_pressure": float(capture[0]),
                          "static_capture_tension": float(capture[1]),
                          "lowest_period_ms": float(2 * np.pi / np.sqrt(rec.basis.omega2[0]))})
@@ -194,10 +197,10 @@ RULES = {"seed": "count", "model.E_fiber": "positive", "model.E_cross": "positiv
          "model.density": "positive", "model.rayleigh": "nonnegative", "model.base_penalty": "positive",
          "model.efgm_quadrature_order": "count", "basis.candidates": "count", "basis.quick_candidates": "count",
          "check.mesh_size": "positive", "check.quick_mesh_size": "positive", "check.modes": "count",
-         "check.quick_modes": "count", "filter.initial_variance": "positive", "filter.force_noise_grid": "positive",
+         "check.quick_modes": "count", "check.all_but": "count", "check.frames": "nonnegative", "filter.initial_variance": "positive", "filter.force_noise_grid": "positive",
          "filter.calibration_seed": "count", "boundary.seeds": "count", "boundary.seeds_other": "count",
          "boundary.quick_seeds": "count", "images.seeds": "count", "images.quick_seeds": "count",
-         "images.tangential_factor": "nonnegative", "score.midwall": "positive", "score.trajectory_points": "count",
+         "images.tangential_factor": "nonnegative", "claim.min_decided": "count", "score.trajectory_points": "count",
          "score.neighbours": "count", "claim.confidence": "fraction", "claim.tie_margin": "nonnegative",
          "basis.modes": "nonnegative"}
 
@@ -276,6 +279,7 @@ def main(argv=None):
     frames, strain, rmse, calib, closure, traj = [], [], [], [], [], []
     filter_seconds = {m + suffix: [] for m in METHODS for suffix, _ in VARIANTS}
     kept, kept_V = {}, {}
+    filter_failures = []
     # ------------------------------------------------------------------ protocol (a)
     t0 = time.perf_counter()
     conds = boundary_conditions(cfg, q)
@@ -285,8 +289,9 @@ def main(argv=None):
         common = {"protocol": "a", "snr_db": snr}
         s_of = {}
         for m, label, rec in models():
-            s_of[label], ll = rec.calibrate(H_a[m], sigma2, cal, f["force_noise_grid"], f["initial_variance"])
-            calib.append({**common, "method": label, "modes": rec.basis.n_modes, "force_noise": s_of[label],
+            s_of[label], ll, edge = rec.calibrate(H_a[m], sigma2, cal, f["force_noise_grid"], f["initial_variance"])
+            calib.append({**common, "tracker": "", "method": label, "modes": rec.basis.n_modes,
+                          "force_noise": s_of[label], "at_grid_edge": edge,
                           "sigma_normal_mm": float(np.sqrt(sigma2)), "sigma_tangential_mm": float(np.sqrt(sigma2)),
                           "log_likelihood": float(np.max(ll))})
             fit = rec.at_nodes(rec.boundary_fit(H_a[m], z_a))
@@ -301,7 +306,12 @@ def main(argv=None):
             frames += scene.frame_rows(nearest_baseline(geometry, nodes_a, ymeas, cfg["score"]["neighbours"]),
                                        {**common, "seed": seed, "method": "nearest"})
             for m, label, rec in models():
-                est, seconds = recover(rec, H_a[m], sigma2, y, s_of[label], f)
+                run = recover(rec, H_a[m], sigma2, y, s_of[label], f)
+                if run is None:
+                    filter_failures.append({**common, "tracker": "", "seed": seed, "method": label,
+                                            "reason": rec.failure})
+                    continue
+                est, seconds = run
                 filter_seconds[label].append(seconds / truth.frames)
                 _score(scene, rec, est, {**common, "seed": seed, "method": label}, frames, strain, rmse)
                 if snr == paper and seed == 0 and label == m:
@@ -310,61 +320,71 @@ def main(argv=None):
     timings["protocol_a_s"] = time.perf_counter() - t0
 
     # ------------------------------------------------------------------ protocol (b)
+    # each tracker's boundary (the EFGM body's and the P1 body's) feeds both filters: the same information
     t0 = time.perf_counter()
     margin = tcfg["snake"]["base_margin"]
     v = geometry.vertices
     nodes_b = nodes_a[v[nodes_a, 2] < geometry.base_z - margin]
     normals = model_module.vertex_normals(geometry, nodes_b)
     rot = model_module.rotation(normals)
-    failures = []
+    failures, tracker_rows = [], []
+    cal_seed = int(f["calibration_seed"])
     for snr in sorted({s for s, _ in b_tasks}):
         common = {"protocol": "b", "snr_db": snr}
-        cal_task = tracked[(snr, int(f["calibration_seed"]))]
+        evaluation = sorted(seed for (snr_k, seed) in tracked if snr_k == snr and seed != cal_seed)
         frames += scene.frame_rows(np.zeros_like(scene.U), {**common, "seed": 0, "method": "zero_motion"})
         r0, e0 = scene.strain_rows(np.zeros((len(centroids), 3)), {**common, "seed": 0, "method": "zero_strain"})
         strain += r0
         rmse += e0
         z_b = scene.U[:, nodes_b]
+        zb_rot = (rot @ z_b.reshape(truth.frames, -1).T).T
         for m, label, rec in models():
-            cal_disp = cal_task["displacement"][m]
-            if cal_disp is None:
-                raise NumericalError(f"protocol (b): the {model_module.LABELS[m]} tracker failed on the calibration "
-                                     f"sequence ({cal_task['reasons'][m]})")
-            var_n, var_t = tracker_variances(cal_disp[:, nodes_b] - z_b, normals, cfg["images"]["tangential_factor"])
-            Rv = np.tile([var_n, var_t, var_t], len(nodes_b))
             Hb = rec.measurement_matrix(nodes_b, rotate=rot)
-            ycal = (rot @ cal_disp[:, nodes_b].reshape(truth.frames, -1).T).T
-            s, ll = rec.calibrate(Hb, Rv, ycal, f["force_noise_grid"], f["initial_variance"])
-            calib.append({**common, "method": label, "modes": rec.basis.n_modes, "force_noise": s,
-                          "sigma_normal_mm": float(np.sqrt(var_n)), "sigma_tangential_mm": float(np.sqrt(var_t)),
-                          "log_likelihood": float(np.max(ll))})
-            zb_rot = (rot @ z_b.reshape(truth.frames, -1).T).T
             frames += scene.frame_rows(rec.at_nodes(rec.boundary_fit(Hb, zb_rot)),
                                        {**common, "seed": 0, "method": f"{label}_noise_free"})
-            for (snr_k, seed), task in sorted(tracked.items()):
-                if snr_k != snr or seed == int(f["calibration_seed"]):
-                    continue
-                disp = task["displacement"][m]
-                if label == m:
-                    failures.append({"snr_db": snr, "seed": seed, "method": m, "failed": disp is None,
-                                     "reason": task["reasons"][m], "tracking_seconds": task["seconds"][m]})
-                if disp is None:
-                    continue
-                y = (rot @ disp[:, nodes_b].reshape(truth.frames, -1).T).T
-                est, seconds = recover(rec, Hb, Rv, y, s, f)
-                filter_seconds[label].append(seconds / truth.frames)
-                _score(scene, rec, est, {**common, "seed": seed, "method": label}, frames, strain, rmse)
-                if label == m:
-                    frames += scene.frame_rows(disp, {**common, "seed": seed, "method": f"{m}_tracked"})
-                    if seed == 0:
-                        kept[("b", m)] = est
-        for (snr_k, seed), task in sorted(tracked.items()):
-            if snr_k == snr and seed != int(f["calibration_seed"]):
-                good = [task["displacement"][m] for m in METHODS if task["displacement"][m] is not None]
-                if good:
-                    frames += scene.frame_rows(nearest_baseline(geometry, nodes_b, good[0][:, nodes_b],
+        for tracker in METHODS:
+            cal_disp = tracked[(snr, cal_seed)]["displacement"][tracker]
+            if cal_disp is None:
+                raise NumericalError(f"protocol (b): the {model_module.LABELS[tracker]} tracker failed on the "
+                                     f"calibration sequence ({tracked[(snr, cal_seed)]['reasons'][tracker]})")
+            var_n, var_t, measured_t = tracker_variances(cal_disp[:, nodes_b] - z_b, normals,
+                                                         cfg["images"]["tangential_factor"])
+            tracker_rows.append({"snr_db": snr, "tracker": tracker, "sigma_normal_mm": float(np.sqrt(var_n)),
+                                 "sigma_tangential_mm": float(np.sqrt(var_t)),
+                                 "measured_sigma_tangential_mm": float(np.sqrt(measured_t))})
+            Rv = np.tile([var_n, var_t, var_t], len(nodes_b))
+            ycal = (rot @ cal_disp[:, nodes_b].reshape(truth.frames, -1).T).T
+            tcommon = {**common, "tracker": tracker}
+            for seed in evaluation:
+                task = tracked[(snr, seed)]
+                disp = task["displacement"][tracker]
+                failures.append({"snr_db": snr, "seed": seed, "method": tracker, "failed": disp is None,
+                                 "reason": task["reasons"][tracker]})
+                if disp is not None:
+                    frames += scene.frame_rows(disp, {**tcommon, "seed": seed, "method": "tracked"})
+                    frames += scene.frame_rows(nearest_baseline(geometry, nodes_b, disp[:, nodes_b],
                                                                 cfg["score"]["neighbours"]),
-                                               {**common, "seed": seed, "method": "nearest"})
+                                               {**tcommon, "seed": seed, "method": "nearest"})
+            for m, label, rec in models():
+                Hb = rec.measurement_matrix(nodes_b, rotate=rot)
+                s_b, ll, edge = rec.calibrate(Hb, Rv, ycal, f["force_noise_grid"], f["initial_variance"])
+                calib.append({**tcommon, "method": label, "modes": rec.basis.n_modes, "force_noise": s_b,
+                              "at_grid_edge": edge, "sigma_normal_mm": float(np.sqrt(var_n)),
+                              "sigma_tangential_mm": float(np.sqrt(var_t)), "log_likelihood": float(np.max(ll))})
+                for seed in evaluation:
+                    disp = tracked[(snr, seed)]["displacement"][tracker]
+                    if disp is None:
+                        continue
+                    y = (rot @ disp[:, nodes_b].reshape(truth.frames, -1).T).T
+                    run = recover(rec, Hb, Rv, y, s_b, f)
+                    if run is None:
+                        filter_failures.append({**tcommon, "seed": seed, "method": label, "reason": rec.failure})
+                        continue
+                    est, seconds = run
+                    filter_seconds[label].append(seconds / truth.frames)
+                    _score(scene, rec, est, {**tcommon, "seed": seed, "method": label}, frames, strain, rmse)
+                    if seed == 0 and label == m and tracker == m:
+                        kept[("b", m)] = est
     timings["protocol_b_s"] = time.perf_counter() - t0
 
     # ------------------------------------------------------------------ trajectories and closure
@@ -382,13 +402,13 @@ def main(argv=None):
                     traj.append({"protocol": protocol, "method": name, "point": j, "node": int(node), "frame": k + 1,
                                  "x": pos[k, j, 0], "y": pos[k, j, 1], "z": pos[k, j, 2]})
 
-    frames = pd.DataFrame(frames)
-    strain = pd.DataFrame(strain)
-    rmse = pd.DataFrame(rmse)
+    frames = pd.DataFrame(frames).fillna({"tracker": ""})
+    strain = pd.DataFrame(strain).fillna({"tracker": ""})
+    rmse = pd.DataFrame(rmse).fillna({"tracker": ""})
     cells_table = report.cell_table(frames, rmse, cfg)
     cells_modes = report.cell_table(frames, rmse, cfg, VARIANTS[1][0])
-    verdict = report.verdict(cells_table)
-    verdict_modes = report.verdict(cells_modes)
+    verdict = report.verdict(cells_table, cfg["claim"]["min_decided"])
+    verdict_modes = report.verdict(cells_modes, cfg["claim"]["min_decided"])
     basis_rows = pd.DataFrame(mode_rows)
     timing_rows = pd.DataFrame([{"method": label, "filter_seconds_per_frame_median": float(np.median(sec))}
                                 for label, sec in filter_seconds.items() if sec])
@@ -402,6 +422,9 @@ def main(argv=None):
     write_csv(pd.DataFrame(closure), out / "closure.csv")
     write_csv(pd.DataFrame(traj), out / "trajectories.csv")
     write_csv(pd.DataFrame(failures), out / "failures.csv")
+    write_csv(pd.DataFrame(filter_failures, columns=["protocol", "snr_db", "tracker", "seed", "method", "reason"]),
+              out / "filter_failures.csv")
+    write_csv(pd.DataFrame(tracker_rows), out / "trackers.csv")
     write_csv(pd.concat([cells_table, cells_modes], ignore_index=True), out / "cells.csv")
     figures.error_per_frame(frames, paper, out / "error_per_frame")
     figures.bullseyes(strain, paper, out / "bullseye")
@@ -411,26 +434,29 @@ def main(argv=None):
     timings["seconds"] = time.perf_counter() - start
     timings["peak_rss_mb"] = tracking_study.peak_rss_mb()
     run_timings = {"timings": timings, "filter": timing_rows.to_dict("records"),
+                   "tracking_seconds": [{"snr_db": k[0], "seed": k[1], **task["seconds"]} for k, task in sorted(tracked.items())],
                    "check_seconds": check_df[["method", "modes", "reduced_seconds", "full_seconds"]].to_dict("records")}
     write_json(provenance(seed=cfg["seed"], parameters={"lv_motion": cfg, "lv_tracking": tcfg}, timestamp=False),
                out / "provenance.json")
     report.write(out, cfg, tcfg, q, truth, scene, frames, rmse, cells_table, verdict, cells_modes, verdict_modes,
                  basis_rows, choice, check_df,
-                 pd.DataFrame(calib), pd.DataFrame(closure), pd.DataFrame(failures), run_timings, paper)
+                 pd.DataFrame(calib), pd.DataFrame(closure), pd.DataFrame(failures), pd.DataFrame(tracker_rows),
+                 run_timings, paper)
     write_json(run_timings, out / "runtime.json")
     return 0
 
 
 def tracker_variances(residual, normals, tangential_factor):
-    """(normal, tangential) variance of a tracker's displacement error (F, k, 3) at nodes with unit normals
-    (k, 3): the mean squared normal component, and half the mean squared tangential length (per tangential
-    direction), or ``tangential_factor`` times the normal one when that is > 0."""
+    """(normal variance, tangential variance used, tangential variance measured) of a tracker's displacement
+    error (F, k, 3) at nodes with unit normals (k, 3): the mean squared normal component; half the mean
+    squared tangential length (per tangential direction); the one used is ``tangential_factor`` times the
+    normal one when that is > 0, else the measured one."""
     rn = np.einsum("fki,ki->fk", residual, normals)
     var_n = float(np.mean(rn ** 2))
     tang = residual - rn[..., None] * normals[None]
+    measured = float(np.mean(np.sum(tang ** 2, axis=2)) / 2.0)
     factor = float(tangential_factor)
-    var_t = factor * var_n if factor > 0 else float(np.mean(np.sum(tang ** 2, axis=2)) / 2.0)
-    return var_n, var_t
+    return var_n, (factor * var_n if factor > 0 else measured), measured
 
 
 def check_modes(cfg, quick):
@@ -438,9 +464,14 @@ def check_modes(cfg, quick):
 
 
 def recover(rec, H, R, y, s, f):
-    """(displacements at the vertices (F, nv, 3), filter seconds) of one filter run."""
+    """(displacements at the vertices (F, nv, 3), filter seconds) of one filter run, or None when the filter
+    reports numerical trouble (the reason in ``rec.failure``; the run is counted, not scored)."""
     t = time.perf_counter()
-    V = rec.filter(H, R, y, s, f["initial_variance"])
+    try:
+        V = rec.filter(H, R, y, s, f["initial_variance"])
+    except KalmanError as exc:
+        rec.failure = str(exc)
+        return None
     seconds = time.perf_counter() - t
     rec.last_V = V
     return rec.at_nodes(V), seconds
