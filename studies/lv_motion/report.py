@@ -260,7 +260,8 @@ def write(out, cfg, tcfg, quick, truth, scene, frames, rmse, cells, verdict_, ce
               "PDF); paraview/lv_motion.pvd (true and recovered displacements, errors and cardiac-frame strains per "
               "frame, protocol (a), seed 0); provenance.json, runtime.json."]
     atomic_write_text(out / "README.md", "\n".join(lines) + "\n")
-    write_json([{"study": "lv_motion", "claim": "EFGM recovers the LV's motion and strain better than P1 here",
-                 "evidence": f"basis with the load corrections: {counts(verdict_)}; eigenmodes alone: "
-                             f"{counts(verdict_modes)}", "verdict": verdict_["verdict"],
-                 "verdict_modes_only": verdict_modes["verdict"]}], out / "claims.json")
+    write_json([{"study": "lv_motion", "claim": "EFGM recovers the LV's motion and strain better than P1 (Figs. 8-10)",
+                 "paper": "qualitative (EFGM strains more consistent over the cycle; no numbers)",
+                 "ours": f"with the load corrections in the basis: {counts(verdict_)}; eigenmodes alone: "
+                         f"{counts(verdict_modes)} ({verdict_modes['verdict']})",
+                 "verdict": verdict_["verdict"], "verdict_modes_only": verdict_modes["verdict"]}], out / "claims.json")
