@@ -37,7 +37,7 @@ def cell_table(frames, rmse, cfg, suffix=""):
         for metric in METRICS:
             diff = (p.loc[seeds, metric] - e.loc[seeds, metric]).to_numpy()
             me, mp = float(e.loc[seeds, metric].mean()), float(p.loc[seeds, metric].mean())
-            mean_diff, half = t_interval(diff, c["confidence"]) if len(diff) > 1 else (float(np.mean(diff)), np.inf)
+            mean_diff, half = t_interval(diff, c["confidence"]) if len(diff) > 1 else (float(np.mean(diff)), np.nan)
             ratio = me / mp if mp > 0 else np.nan
             out = verdicts.outcome(ratio, c["tie_margin"])
             if out == "win" and not mean_diff - half > 0:
