@@ -97,7 +97,10 @@ def write_report(root, ran, quick):
     for name in STUDIES:                  # run times of studies not run in this call: from their last run
         path = root / name / "runtime.json"
         if name not in ran and path.exists():
-            ran[name] = json.loads(path.read_text())["seconds"]
+            data = json.loads(path.read_text())         # {"seconds": ...} or {"timings": {"seconds": ...}, ...}
+            seconds = data.get("seconds", data.get("timings", {}).get("seconds"))
+            if seconds is not None:
+                ran[name] = seconds
     claims = []
     for name in STUDIES:
         path = root / name / "claims.json"
