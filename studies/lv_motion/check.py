@@ -46,9 +46,8 @@ def run(tcfg, cfg, quick, truth, cache_dir, progress=None):
         y_cal = z + np.sqrt(sigma2) * noise(cfg, "boundary", cfg["boundary"]["paper_snr_db"],
                                             fcfg["calibration_seed"]).standard_normal(z.shape)
         H = rec.measurement_matrix(nodes)
-        biggest = rec
         rec.set_basis(max(k for k in modes_m if k < n - c["all_but"]) if len(modes_m) > 1 else modes_m[-1])
-        s, _, _ = biggest.calibrate(H, sigma2, y_cal, fcfg["force_noise_grid"], fcfg["initial_variance"])
+        s, _, _ = rec.calibrate(H, sigma2, y_cal, fcfg["force_noise_grid"], fcfg["initial_variance"])
         # the full filter, its force noise calibrated by its own likelihood around the reduced filter's
         mdl = rec.model
         start = time.perf_counter()
@@ -69,15 +68,14 @@ def run(tcfg, cfg, quick, truth, cache_dir, progress=None):
         full_err = np.linalg.norm(full_nodes - U, axis=2).mean(1)
         for k in modes_m:
             rec.set_basis(k)
-            r_rec = rec
             start = time.perf_counter()
-            V = r_rec.filter(H, sigma2, y, s_full, v)
+            V = rec.filter(H, sigma2, y, s_full, v)
             seconds = time.perf_counter() - start
-            diff = np.linalg.norm(r_rec.at_nodes(V) - full_nodes, axis=2).mean(1)
-            err = np.linalg.norm(r_rec.at_nodes(V) - U, axis=2).mean(1)
+            diff = np.linalg.norm(rec.at_nodes(V) - full_nodes, axis=2).mean(1)
+            err = np.linalg.norm(rec.at_nodes(V) - U, axis=2).mean(1)
             rel = diff[1:] / full_err[1:]
             rows.append({"method": method, "nodes": int(len(geo.vertices)), "dofs": int(n), "modes": int(k),
-                         "states": int(3 * r_rec.r), "force_noise": s_full, "largest_basis_force_noise": s,
+                         "states": int(3 * rec.r), "force_noise": s_full, "largest_basis_force_noise": s,
                          "full_states": int(3 * n), "max_difference_mm": float(diff.max()),
                          "max_relative_difference": float(rel.max()), "mean_error_reduced_mm": float(err.mean()),
                          "mean_error_full_mm": float(full_err.mean()), "reduced_seconds": seconds,

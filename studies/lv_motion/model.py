@@ -123,9 +123,11 @@ class Recovery:
                 self._modes = reduced.lowest_modes(self.model.M, self.Kt, max(int(n_modes), self.max_modes))
             basis = reduced.modal_basis(self.model.M, self.Kt, int(n_modes), loads=self.loads if corrections else (),
                                         modes=self._modes)
-            self._bases[key] = (basis, reduced.reduced_force_system(basis, self.model.C, self.dt, 1.0))
-        self.basis, self._unit_system = self._bases[key]
-        self._prior_unit = None
+            MPhi = np.asarray(self.model.M @ basis.Phi)
+            D = MPhi.T @ MPhi
+            self._bases[key] = (basis, reduced.reduced_force_system(basis, self.model.C, self.dt, 1.0),
+                                sla.block_diag(D, D, basis.Phi.T @ basis.Phi))
+        self.basis, self._unit_system, self._prior_unit = self._bases[key]
 
     def strain_points(self, points):
         """Gradient matrices at the points where strains are evaluated (the cell centroids)."""
@@ -150,11 +152,8 @@ class Recovery:
 
     def projected_prior(self, variance):
         """The prior covariance of frame 1 in the basis: the full ``variance * I`` on [V; V'; f] projected,
-        blockdiag(Phi^T M M Phi, Phi^T M M Phi, Phi^T Phi) * variance (V = Phi q, q = Phi^T M V; g = Phi^T f)."""
-        if getattr(self, "_prior_unit", None) is None:
-            MPhi = np.asarray(self.model.M @ self.basis.Phi)
-            D = MPhi.T @ MPhi
-            self._prior_unit = sla.block_diag(D, D, self.basis.Phi.T @ self.basis.Phi)
+        blockdiag(Phi^T M M Phi, Phi^T M M Phi, Phi^T Phi) * variance (V = Phi q, q = Phi^T M V; g = Phi^T f),
+        formed once per basis (:meth:`set_basis`)."""
         return float(variance) * self._prior_unit
 
     def filter(self, H, R, y, force_noise, initial_variance, loglik=False):

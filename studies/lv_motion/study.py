@@ -8,7 +8,6 @@ LV tracking study's images, per seed; then tables, figures, ParaView files and t
 (studies.lv_motion.report).
 """
 
-import json
 import multiprocessing
 import time
 from concurrent.futures import as_completed
@@ -41,10 +40,6 @@ METHODS = model_module.METHODS
 VARIANTS = (("", True), ("_modes_only", False))
 
 
-def plain(cfg):
-    return json.loads(json.dumps(cfg))
-
-
 # ----------------------------------------------------------------------------------------------- protocol (b)
 def track_task(tcfg, quick, snr_db, seed):
     """The LV tracking study's tracker on one noisy sequence: per method the tracked displacement of every
@@ -69,7 +64,7 @@ def track_task(tcfg, quick, snr_db, seed):
 
 def run_tracking(tcfg, quick, tasks, jobs):
     results = {}
-    c = plain(tcfg)
+    c = tracking_study.plain(tcfg)
     if jobs == 1:
         for snr, seed in tqdm(tasks, desc="track", disable=None):
             results[(snr, seed)] = track_task(c, quick, snr, seed)
@@ -86,7 +81,7 @@ def run_tracking(tcfg, quick, tasks, jobs):
 class Scene:
     """What every condition is scored on: the truth at the vertices and centroids, node sets, frames."""
 
-    def __init__(self, cfg, truth, geometry, exact_nodes, exact_cells, cell_volumes):
+    def __init__(self, truth, geometry, exact_nodes, exact_cells, cell_volumes):
         self.truth, self.geometry = truth, geometry
         self.U = exact_nodes.displacements()                          # (F, nv, 3)
         self.exact_cells = exact_cells
@@ -232,7 +227,7 @@ def main(argv=None):
     timings["tracking_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    with tqdm(total=2 * len(check_modes(cfg, q)), desc="check", disable=None) as bar:
+    with tqdm(total=2 * (len(check_modes(cfg, q)) + 1), desc="check", disable=None) as bar:   # + all but a few
         check_rows = check.run(tcfg, cfg, q, truth, CACHE, bar)
     timings["check_s"] = time.perf_counter() - t0
 
@@ -252,7 +247,7 @@ def main(argv=None):
         rec.strain_points(centroids)
     exact_nodes = exact_module.evaluate(tcfg, q, truth, geometry.vertices, CACHE)
     exact_cells = exact_module.evaluate(tcfg, q, truth, centroids, CACHE)
-    scene = Scene(cfg, truth, geometry, exact_nodes, exact_cells, volumes)
+    scene = Scene(truth, geometry, exact_nodes, exact_cells, volumes)
     timings["models_s"] = time.perf_counter() - t0
 
     f = cfg["filter"]
