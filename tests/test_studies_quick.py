@@ -140,10 +140,18 @@ def test_lv_motion_quick(reproduced):
     assert len(claims) == 1 and claims[0]["verdict"] in GRADES and claims[0]["verdict_modes_only"] in GRADES
     check = pd.read_csv(out / "check.csv")
     assert set(check.method) == {"efgm", "fem_p1"}
-    for _, g in check.groupby("method"):
+    assert set(check.corrections) == {True, False}
+    for _, g in check.groupby(["method", "corrections"]):
         g = g.sort_values("modes")
-        # nearly every mode: the reduced filter is the full one; two modes: far from it
-        assert g.max_relative_difference.iloc[-1] < 0.01 and g.max_relative_difference.iloc[0] > 0.1
+        # nearly every mode: the reduced filter is the full one, in its estimates and its error; two modes: far
+        assert g.near_complete.iloc[-1] and g.max_relative_difference.iloc[-1] < 0.01
+        assert abs(g.max_error_excess.iloc[-1]) < 0.01 and g.max_relative_difference.iloc[0] > 0.1
+    basis = pd.read_csv(out / "basis.csv")
+    for (m, corr), g in basis.groupby(["method", "corrections"]):
+        # the study's count is the check curve's: the smallest count within the margin, or the largest tried
+        c = check[(check.method == m) & (check.corrections == corr) & ~check.near_complete].sort_values("modes")
+        ok = c[c.max_error_excess <= 0.1]
+        assert g[g.chosen].modes.tolist() == [int(ok.modes.iloc[0]) if len(ok) else int(c.modes.iloc[-1])]
     assert "3D left-ventricle motion" in (reproduced / "REPORT.md").read_text()
     for name in ("README.md", "bullseye.png", "trajectories.png", "error_per_frame.png", "check.png",
                  "paraview/lv_motion.pvd", "paraview/lv_motion_001.vtu", "provenance.json", "closure.csv"):

@@ -5,11 +5,13 @@ the state [V; V'; f] of 3n) is affordable. Both see protocol (a) at the paper's 
 first ``check.frames`` frames (the contraction) and the same prior (the full prior v I, projected onto the
 basis for the reduced one). The force noise is the full filter's likelihood choice on the calibration draw
 (the best of the value the largest ordinary basis calibrates over the grid, a tenth and ten times it; in
-quick runs that value alone), and every reduced filter uses the same value, so the difference is the
+quick runs that value, unchecked), and every reduced filter uses the same value, so the difference is the
 truncation alone. The mode count ``n - check.all_but`` is nearly the complete basis, where the two must
 agree. Per mode count: the largest over the frames of the mean positional difference between the two
-filters at the nodes, absolute and relative to the full filter's own mean error in that frame, and each
-filter's own error against the truth.
+filters at the nodes, absolute and relative to the full filter's own mean error in that frame; each
+filter's own error against the truth; and the largest over the frames of the reduced filter's error excess
+over the full filter's, (e_r - e_f) / e_f, the curve the study's mode counts are read from (:func:`choose`),
+for both basis variants.
 """
 
 import time
@@ -20,13 +22,14 @@ from meshfree.tracking import statespace
 from meshfree.tracking.kalman import kalman_filter
 from studies.lv_motion import model as model_module
 from studies.lv_motion import truth as exact_module
+from studies.lv_tracking import truth as tracking_truth
 
 
 def run(tcfg, cfg, quick, truth, cache_dir, progress=None):
     """Rows of the check table (one per method and mode count)."""
     c = cfg["check"]
     mesh_size = c["quick_mesh_size"] if quick else c["mesh_size"]
-    modes = list(c["quick_modes"] if quick else c["modes"])
+    modes = list(tracking_truth.pick(c, "modes", quick))
     dt = float(truth.times[1] - truth.times[0])
     rows = []
     fcfg = cfg["filter"]
@@ -37,8 +40,9 @@ def run(tcfg, cfg, quick, truth, cache_dir, progress=None):
         modes_m = sorted({min(k, n - c["all_but"]) for k in modes} | {n - c["all_but"]})
         exact = exact_module.evaluate(tcfg, quick, truth, geo.vertices, cache_dir)
         U = exact.displacements()
-        if c["frames"] > 0:                    # the first frames: the contraction, where the motion is
-            U = U[:c["frames"]]
+        frames = int(tracking_truth.pick(c, "frames", quick))
+        if frames > 0:                         # the first frames: the contraction, where the motion is
+            U = U[:frames]
         nodes = model_module.surface_nodes(geo)
         z = U[:, nodes].reshape(len(U), -1)
         sigma2 = boundary_variance(z, cfg["boundary"]["paper_snr_db"])
@@ -60,29 +64,49 @@ def run(tcfg, cfg, quick, truth, cache_dir, progress=None):
             return kalman_filter(data, unit.A, Hf, force * unit.Q, Rf, np.zeros(3 * n), v * np.eye(3 * n),
                                  return_loglik=loglik)
         local = [s] if quick else [s / 10.0, s, 10.0 * s]
-        ll = [full(x, y_cal, True)[2] for x in local]
-        s_full = local[int(np.argmax(ll))]
+        s_full = local[int(np.argmax([full(x, y_cal, True)[2] for x in local]))] if len(local) > 1 else s
         mf = full(s_full, y)[0]
-        full_seconds = (time.perf_counter() - start) / (len(local) + 1)
+        full_seconds = (time.perf_counter() - start) / (len(local) + 1 if len(local) > 1 else 1)
         full_nodes = rec.at_nodes(mf[:, :n])
         full_err = np.linalg.norm(full_nodes - U, axis=2).mean(1)
-        for k in modes_m:
-            rec.set_basis(k)
-            start = time.perf_counter()
-            V = rec.filter(H, sigma2, y, s_full, v)
-            seconds = time.perf_counter() - start
-            diff = np.linalg.norm(rec.at_nodes(V) - full_nodes, axis=2).mean(1)
-            err = np.linalg.norm(rec.at_nodes(V) - U, axis=2).mean(1)
-            rel = diff[1:] / full_err[1:]
-            rows.append({"method": method, "nodes": int(len(geo.vertices)), "dofs": int(n), "modes": int(k),
-                         "states": int(3 * rec.r), "force_noise": s_full, "largest_basis_force_noise": s,
-                         "full_states": int(3 * n), "max_difference_mm": float(diff.max()),
-                         "max_relative_difference": float(rel.max()), "mean_error_reduced_mm": float(err.mean()),
-                         "mean_error_full_mm": float(full_err.mean()), "reduced_seconds": seconds,
-                         "full_seconds": full_seconds})
-            if progress is not None:
-                progress.update(1)
+        for suffix, corrections in model_module.VARIANTS:
+            for k in modes_m:
+                rec.set_basis(k, corrections)
+                start = time.perf_counter()
+                V = rec.filter(H, sigma2, y, s_full, v)
+                seconds = time.perf_counter() - start
+                diff = np.linalg.norm(rec.at_nodes(V) - full_nodes, axis=2).mean(1)
+                err = np.linalg.norm(rec.at_nodes(V) - U, axis=2).mean(1)
+                rel = diff[1:] / full_err[1:]
+                excess = (err[1:] - full_err[1:]) / full_err[1:]
+                rows.append({"method": method, "corrections": corrections, "nodes": int(len(geo.vertices)),
+                             "dofs": int(n), "modes": int(k), "near_complete": bool(k == n - c["all_but"]),
+                             "states": int(3 * rec.r), "last_mode_period_ms": rec.mode_period_ms(k),
+                             "force_noise": s_full, "largest_basis_force_noise": s, "full_states": int(3 * n),
+                             "max_difference_mm": float(diff.max()), "max_relative_difference": float(rel.max()),
+                             "max_error_excess": float(excess.max()), "mean_error_reduced_mm": float(err.mean()),
+                             "mean_error_full_mm": float(full_err.mean()), "reduced_seconds": seconds,
+                             "full_seconds": full_seconds})
+                if progress is not None:
+                    progress.update(1)
     return rows
+
+
+def choose(check, agreement):
+    """The mode count per basis variant and method read off the check curve: the smallest count tried (the
+    near-complete one aside) whose reduced filter's positional error exceeds the full filter's by at most
+    ``agreement`` (relative) in every frame but the first. {suffix: {method: modes}} and {suffix: {method:
+    met}}; where no count meets it, the largest tried, with met False."""
+    choice, met = {}, {}
+    for suffix, corrections in model_module.VARIANTS:
+        choice[suffix], met[suffix] = {}, {}
+        for method in model_module.METHODS:
+            d = check[(check.method == method) & (check.corrections == corrections) & ~check.near_complete]
+            d = d.sort_values("modes")
+            ok = d[d.max_error_excess <= agreement]
+            row = ok.iloc[0] if len(ok) else d.iloc[-1]
+            choice[suffix][method], met[suffix][method] = int(row.modes), bool(len(ok))
+    return choice, met
 
 
 def boundary_variance(z, snr_db):

@@ -101,19 +101,26 @@ def trajectories(geometry, scene, kept, picks, stem):
     plt.close(fig)
 
 
-def check_curve(check, stem):
-    """The reduced filter against the full one on the coarse LV: difference and errors vs the mode count."""
+def check_curve(check, stem, agreement):
+    """The reduced filter against the full one on the coarse LV, per basis variant: the error excess over
+    the full filter (the curve the mode counts are read from) and the errors vs the mode count."""
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for method in ("efgm", "fem_p1"):
         label, colour, ls = STYLE[method]
-        d = check[check.method == method].sort_values("modes")
-        axes[0].loglog(d.modes, d.max_difference_mm, "o" + ls, color=colour, label=label)
-        axes[1].semilogx(d.modes, d.mean_error_reduced_mm, "o" + ls, color=colour, label=f"{label} reduced")
-        axes[1].axhline(float(d.mean_error_full_mm.iloc[0]), color=colour, ls=":", label=f"{label} full filter")
-    axes[0].set_ylabel("largest per-frame mean difference\nreduced - full filter (mm)")
+        for corrections, marker, what in ((True, "o", "+ corrections"), (False, "s", "modes only")):
+            d = check[(check.method == method) & (check.corrections == corrections)].sort_values("modes")
+            mfc = colour if corrections else "none"
+            axes[0].semilogx(d.modes, d.max_error_excess, marker + ls, color=colour, mfc=mfc, label=f"{label}, {what}")
+            axes[1].semilogx(d.modes, d.mean_error_reduced_mm, marker + ls, color=colour, mfc=mfc,
+                             label=f"{label}, {what}")
+        axes[1].axhline(float(check[check.method == method].mean_error_full_mm.iloc[0]), color=colour, ls=":",
+                        label=f"{label} full filter")
+    axes[0].axhline(agreement, color="k", lw=0.8, ls="--", label="agreement margin")
+    axes[0].axhline(0.0, color="k", lw=0.5)
+    axes[0].set_ylabel("largest per-frame error excess\n(e_reduced - e_full) / e_full")
     axes[1].set_ylabel("mean positional error vs truth (mm)")
     for ax in axes:
-        ax.set_xlabel("eigenmodes (+ 2 static corrections)")
+        ax.set_xlabel("eigenmodes")
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=7)
     save_figure(fig, stem)

@@ -28,6 +28,9 @@ from studies.lv_tracking import truth as tracking_truth
 
 METHODS = ("efgm", "fem_p1")
 LABELS = {"efgm": "EFGM", "fem_p1": "P1"}
+# the reduced bases compared: the study's (eigenmodes + the static corrections of the two load patterns) and
+# the eigenmodes alone (what the filter recovers without knowing the load patterns); (label suffix, corrections)
+VARIANTS = (("", True), ("_modes_only", False))
 
 
 def model_scene(tcfg, cfg, mesh_size):
@@ -128,6 +131,13 @@ class Recovery:
             self._bases[key] = (basis, reduced.reduced_force_system(basis, self.model.C, self.dt, 1.0),
                                 sla.block_diag(D, D, basis.Phi.T @ basis.Phi))
         self.basis, self._unit_system, self._prior_unit = self._bases[key]
+
+    def mode_period_ms(self, k):
+        """The period 2 pi / omega of the k-th lowest eigenmode (1-based) of (K + K^b, M), undamped."""
+        if self._modes is None or self._modes.shape[1] < k:
+            self._modes = reduced.lowest_modes(self.model.M, self.Kt, max(int(k), self.max_modes))
+        phi = self._modes[:, k - 1]
+        return float(2 * np.pi / np.sqrt(phi @ (self.Kt @ phi)))
 
     def strain_points(self, points):
         """Gradient matrices at the points where strains are evaluated (the cell centroids)."""

@@ -167,35 +167,50 @@ def write(out, cfg, tcfg, quick, truth, scene, frames, rmse, cells, verdict_, ce
                      f"{r.efgm:.4f} | {r.fem_p1:.4f} | {r.ratio:.3f} | {r.fem_minus_efgm:+.4f} ± "
                      f"{r.fem_minus_efgm_ci:.4f} | {r.outcome} |")
     lines += ["", "## The reduced filter", ""]
+    b_cfg = cfg["basis"]
+    how = ("fixed by basis.modes" if int(b_cfg["modes"]) > 0 else
+           "the largest calibration likelihood on the study's LV" if b_cfg["choose"] == "likelihood" else
+           f"read off the full-filter check below (the smallest count within {b_cfg['agreement']:.0%} of the full "
+           "filter's error in every frame)")
     for suffix, what in (("", "eigenmodes + 2 static corrections"), ("_modes_only", "eigenmodes alone")):
         for m in ("efgm", "fem_p1"):
             b = basis[(basis.method == m) & (basis.corrections == (suffix == ""))]
             if not len(b) or m not in choice.get(suffix, {}):
                 continue
             chosen = b[b.modes == choice[suffix][m]].iloc[0]
-            lines.append(f"- {m}{suffix}: {choice[suffix][m]} {what} ({int(chosen.states)} states), chosen by the "
-                         f"largest calibration likelihood among {', '.join(str(k) for k in b.modes)}"
-                         f"{' (an end of the list: not bracketed)' if choice[suffix][m] in (b.modes.min(), b.modes.max()) else ''}; "
+            lk = int(chosen.likelihood_choice)
+            lines.append(f"- {m}{suffix}: {choice[suffix][m]} {what} ({int(chosen.states)} states), {how}"
+                         f"{'' if bool(chosen.check_met) else ' (no count tried meets it: the largest)'}; the "
+                         f"likelihood would choose {lk} among {', '.join(str(k) for k in b.modes)}"
+                         f"{' (an end of the list: not bracketed)' if lk in (b.modes.min(), b.modes.max()) else ''}; "
                          f"the eigenmodes alone capture {chosen.static_capture_pressure:.1%} of the static pressure "
-                         f"response and {chosen.static_capture_tension:.1%} of the active-tension one; lowest "
-                         f"period {chosen.lowest_period_ms:.0f} ms.")
+                         f"response and {chosen.static_capture_tension:.1%} of the active-tension one; periods "
+                         f"{chosen.lowest_period_ms:.0f} ms (lowest) to {chosen.last_mode_period_ms:.1f} ms "
+                         "(the last mode kept).")
     ft = {r["method"]: r for r in run_timings["filter"]}
     lines.append("- Filter time per frame (median over runs, after the model and basis are built): " + ", ".join(
         f"{m} {ft[m]['filter_seconds_per_frame_median'] * 1e3:.1f} ms" for m in ft) + ".")
     if len(check):
         lines += ["", "Against the full filter on a coarse LV (%d vertices, %d dofs, %d full states; protocol (a), "
-                  "%g dB, seed 0; the same force noise for both, the full filter's likelihood choice; check.csv, "
-                  "check.png):" % (check.nodes.iloc[0], check.dofs.iloc[0], check.full_states.iloc[0], paper), "",
-                  "| method | modes | states | largest per-frame mean difference (mm) | relative to the full "
-                  "filter's error | reduced error (mm) | full filter error (mm) |", "|---|---|---|---|---|---|---|"]
+                  "%g dB, seed 0, the first frames; the same force noise for both, the full filter's likelihood "
+                  "choice; check.csv, check.png). Excess: the largest over the frames of (e_reduced - e_full) / "
+                  "e_full, the positional errors against the truth; difference: the largest per-frame mean distance "
+                  "between the two filters' estimates:" % (check.nodes.iloc[0], check.dofs.iloc[0],
+                                                           check.full_states.iloc[0], paper), "",
+                  "| method | basis | modes | states | period of the last mode (ms) | excess | difference (mm) | "
+                  "difference / full error | reduced error (mm) | full filter error (mm) |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
         for _, r in check.iterrows():
-            lines.append(f"| {r.method} | {r.modes} | {r.states} | {r.max_difference_mm:.4f} | "
-                         f"{r.max_relative_difference:.3f} | {r.mean_error_reduced_mm:.4f} | {r.mean_error_full_mm:.4f} |")
+            lines.append(f"| {r.method} | {BASES['' if r.corrections else '_modes_only']} | {r.modes} | {r.states} | "
+                         f"{r.last_mode_period_ms:.1f} | {r.max_error_excess:+.3f} | {r.max_difference_mm:.4f} | "
+                         f"{r.max_relative_difference:.3f} | {r.mean_error_reduced_mm:.4f} | "
+                         f"{r.mean_error_full_mm:.4f} |")
         lines += ["", "With nearly every mode the reduced filter is the full one (and with every mode exactly: "
-                  "tests/test_reduced_kalman.py). The mode count of the study is not read off this curve: the "
-                  "coarse LV's modes are not the study mesh's, and agreement with the full filter is not accuracy "
-                  "(the columns above give both). It is the count of the largest calibration likelihood on the "
-                  "study's own LV, which needs no truth."]
+                  "tests/test_reduced_kalman.py). Far fewer modes are as accurate, though the estimates differ: the "
+                  "full filter's force noise reaches every dof, the reduced one's only the basis. The study's counts "
+                  f"are the smallest whose excess is at most {b_cfg['agreement']:.0%} (basis.agreement); a count carries over from the coarse LV "
+                  "to the study's because the lowest modes are the same shapes of the same shell (compare the "
+                  "periods of the last mode here and in basis.csv)."]
     lines += ["", "## Measurements and noise", "",
               "- Protocol (a): the true displacements of every endocardial and epicardial vertex plus Gaussian noise, "
               "sigma^2 = mean(z^2) / 10^(SNR/10) over all measured values and frames (the 2D study's definition); "

@@ -2,7 +2,7 @@
 
 Steps: the LV tracking study's ground-truth cycle (cached) evaluated exactly at the phantom's vertices and
 cell centroids (studies.lv_motion.truth); the reduced filter against the full one on a coarse LV
-(studies.lv_motion.check); per model the mode count of the largest likelihood; protocol (a), the true
+(studies.lv_motion.check); per model and basis the mode count read off that check; protocol (a), the true
 boundary displacements plus noise, per SNR and seed; protocol (b), the boundary motion tracked through the
 LV tracking study's images, per seed; then tables, figures, ParaView files and the README
 (studies.lv_motion.report).
@@ -35,9 +35,7 @@ HERE = Path(__file__).resolve().parent
 CACHE = REPO / "results" / "_cache"
 TRACKING_CONFIG = HERE.parent / "lv_tracking" / "config.toml"
 METHODS = model_module.METHODS
-# the reduced bases compared: the study's (eigenmodes + the static corrections of the two load patterns) and
-# the eigenmodes alone (what the filter recovers without knowing the load patterns); label suffixes
-VARIANTS = (("", True), ("_modes_only", False))
+VARIANTS = model_module.VARIANTS
 
 
 # ----------------------------------------------------------------------------------------------- protocol (b)
@@ -149,12 +147,17 @@ def nearest_baseline(geometry, nodes, y, k):
 
 
 # ----------------------------------------------------------------------------------------------- the study
-def choose_modes(cfg, quick, recs, H, sigma2, y_cal, corrections=True):
-    """Per model: the mode count of the largest calibration likelihood among the candidates (each with its
-    own calibrated force noise), unless ``basis.modes`` fixes it; with or without the static corrections.
+def choose_modes(cfg, quick, recs, H, sigma2, y_cal, check_table, corrections=True):
+    """Per model the mode count (``basis.modes`` when > 0, else by ``basis.choose``: the check curve, or the
+    largest calibration likelihood among the candidates) with or without the static corrections, and the
+    likelihood curve on the study's LV over the candidates (each with its own calibrated force noise).
     Returns (choice {method: modes}, rows)."""
-    fixed = int(cfg["basis"]["modes"])
-    cands = [fixed] if fixed > 0 else list(tracking_truth.pick(cfg["basis"], "candidates", quick))
+    b = cfg["basis"]
+    suffix = next(s for s, c in VARIANTS if c == corrections)
+    from_check, met = check.choose(check_table, b["agreement"])
+    fixed = int(b["modes"])
+    cands = sorted(set(tracking_truth.pick(b, "candidates", quick)) | set(from_check[suffix].values())
+                   | ({fixed} if fixed > 0 else set()))
     f = cfg["filter"]
     rows, choice = [], {}
     for m, rec in recs.items():
@@ -171,10 +174,16 @@ def choose_modes(cfg, quick, recs, H, sigma2, y_cal, corrections=True):
                          "force_noise": s, "at_grid_edge": edge,
                          "log_likelihood": top, "static_capture_pressure": float(capture[0]),
                          "static_capture_tension": float(capture[1]),
-                         "lowest_period_ms": float(2 * np.pi / np.sqrt(rec.basis.omega2[0]))})
+                         "lowest_period_ms": float(2 * np.pi / np.sqrt(rec.basis.omega2[0])),
+                         "last_mode_period_ms": rec.mode_period_ms(k),
+                         "check_choice": from_check[suffix][m], "check_met": met[suffix][m]})
             if best is None or top > best[1]:
                 best = (k, top)
-        choice[m] = int(best[0])
+        choice[m] = fixed if fixed > 0 else (int(best[0]) if b["choose"] == "likelihood" else from_check[suffix][m])
+        for row in rows:
+            if row["method"] == m:
+                row["likelihood_choice"] = int(best[0])
+                row["chosen"] = row["modes"] == choice[m]
     return choice, rows
 
 
@@ -197,7 +206,7 @@ RULES = {"seed": "count", "model.E_fiber": "positive", "model.E_cross": "positiv
          "boundary.quick_seeds": "count", "images.seeds": "count", "images.quick_seeds": "count",
          "images.tangential_factor": "nonnegative", "claim.min_decided": "count", "score.trajectory_points": "count",
          "score.neighbours": "count", "claim.confidence": "fraction", "claim.tie_margin": "nonnegative",
-         "basis.modes": "nonnegative"}
+         "basis.modes": "nonnegative", "basis.choose": ("check", "likelihood"), "basis.agreement": "nonnegative"}
 
 
 @configuration.command
@@ -227,13 +236,13 @@ def main(argv=None):
     timings["tracking_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    with tqdm(total=2 * (len(check_modes(cfg, q)) + 1), desc="check", disable=None) as bar:   # + all but a few
-        check_rows = check.run(tcfg, cfg, q, truth, CACHE, bar)
+    with tqdm(total=2 * len(VARIANTS) * (len(check_modes(cfg, q)) + 1), desc="check", disable=None) as bar:
+        check_df = pd.DataFrame(check.run(tcfg, cfg, q, truth, CACHE, bar))          # + all but a few modes
     timings["check_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     cands = tracking_truth.pick(cfg["basis"], "candidates", q)
-    top = max(int(cfg["basis"]["modes"]), max(cands))
+    top = max(int(cfg["basis"]["modes"]), max(cands), int(check_df.modes[~check_df.near_complete].max()))
     recs = {m: model_module.Recovery(tcfg, cfg, m, mesh_size, dt, max_modes=top) for m in METHODS}
     geometry = recs["efgm"].geometry
     for m in METHODS:
@@ -260,7 +269,7 @@ def main(argv=None):
     t0 = time.perf_counter()
     choice, mode_rows = {}, []
     for suffix, corrections in VARIANTS:
-        choice[suffix], rows = choose_modes(cfg, q, recs, H_a, sig_paper, y_cal, corrections)
+        choice[suffix], rows = choose_modes(cfg, q, recs, H_a, sig_paper, y_cal, check_df, corrections)
         mode_rows += rows
     timings["mode_choice_s"] = time.perf_counter() - t0
 
@@ -412,7 +421,6 @@ def main(argv=None):
     write_csv(rmse, out / "strain_rmse.csv")
     write_csv(pd.DataFrame(calib), out / "calibration.csv")
     write_csv(basis_rows, out / "basis.csv")
-    check_df = pd.DataFrame(check_rows)
     write_csv(check_df.drop(columns=["reduced_seconds", "full_seconds"]), out / "check.csv")
     write_csv(pd.DataFrame(closure), out / "closure.csv")
     write_csv(pd.DataFrame(traj), out / "trajectories.csv")
@@ -424,13 +432,13 @@ def main(argv=None):
     figures.error_per_frame(frames, paper, out / "error_per_frame")
     figures.bullseyes(strain, paper, out / "bullseye")
     figures.trajectories(geometry, scene, kept, picks, out / "trajectories")
-    figures.check_curve(check_df, out / "check")
+    figures.check_curve(check_df, out / "check", cfg["basis"]["agreement"])
     figures.paraview(geometry, scene, recs, kept, kept_V, out / "paraview")
     timings["seconds"] = time.perf_counter() - start
     timings["peak_rss_mb"] = tracking_study.peak_rss_mb()
     run_timings = {"timings": timings, "filter": timing_rows.to_dict("records"),
                    "tracking_seconds": [{"snr_db": k[0], "seed": k[1], **task["seconds"]} for k, task in sorted(tracked.items())],
-                   "check_seconds": check_df[["method", "modes", "reduced_seconds", "full_seconds"]].to_dict("records")}
+                   "check_seconds": check_df[["method", "corrections", "modes", "reduced_seconds", "full_seconds"]].to_dict("records")}
     write_json(provenance(seed=cfg["seed"], parameters={"lv_motion": cfg, "lv_tracking": tcfg}, timestamp=False),
                out / "provenance.json")
     report.write(out, cfg, tcfg, q, truth, scene, frames, rmse, cells_table, verdict, cells_modes, verdict_modes,
