@@ -27,6 +27,27 @@ def as_points(points, dim):
     return p
 
 
+def displacement_gradient(gradients, U):
+    """Displacement gradients (m, d, d), [k, i, j] = du_i / dx_j, from a model's gradient matrices at m points
+    (``model.gradient(points)``: d matrices (m, nodes), one per derivative direction) and its unknowns U
+    (nodes * d,) or (nodes, d), node-major. Either backend."""
+    G = list(gradients)
+    u = np.asarray(U).reshape(-1, len(G))
+    return np.stack([g @ u for g in G], axis=2)
+
+
+def frame_strains(frame, grad):
+    """Small-strain normal components (m, 3) along the three columns of ``frame`` (m, 3, 3):
+    e_a = a^T sym(grad) a, with ``grad`` (m, 3, 3), grad[k, i, j] = du_i / dx_j (for an LV's
+    ``cardiac_frame``: circumferential, longitudinal, radial). ValueError naming the shapes otherwise."""
+    f = np.asarray(frame, dtype=float)
+    g = np.asarray(grad, dtype=float)
+    if f.ndim != 3 or f.shape[1:] != (3, 3) or g.shape != f.shape:
+        raise ValueError(f"frame and grad must both be (m, 3, 3), not {f.shape} and {g.shape}")
+    strain = 0.5 * (g + np.swapaxes(g, 1, 2))
+    return np.einsum("mik,mij,mjk->mk", f, strain, f)         # e[m, k] = f[:, k]^T strain f[:, k]
+
+
 def _voigt(eps):
     """Engineering Voigt strains (m, 3 or 6) of tensor strains (m, d, d)."""
     d = eps.shape[1]

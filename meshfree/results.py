@@ -76,10 +76,8 @@ class Result:
 
     def displacement_gradient(self, points):
         """Displacement gradients (m, dim, dim), [i, j] = du_i / dx_j, at one point or many."""
-        from .fields import as_points
-        points = as_points(points, self.dim)
-        u = self.U.reshape(-1, self.dim)
-        return np.stack([g @ u for g in self.model.gradient(points)], axis=2)
+        from .fields import as_points, displacement_gradient
+        return displacement_gradient(self.model.gradient(as_points(points, self.dim)), self.U)
 
     def strain(self, points):
         """Small-strain tensors (m, dim, dim) at one point or many."""

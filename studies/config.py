@@ -375,6 +375,24 @@ def process_pool(jobs, **kwargs):
     return ProcessPoolExecutor(max_workers=jobs, initializer=watch_parent, initargs=(os.getpid(),), **kwargs)
 
 
+def run_in_pool(tasks, jobs, desc):
+    """Results of ``tasks`` [(function, args), ...] in task order, with a tqdm bar labelled ``desc``: in a pool
+    of ``jobs`` spawned workers (:func:`worker_environment`, :func:`process_pool`), or in this process when
+    ``jobs`` is 1. The functions and arguments must be picklable (module-level functions, plain data)."""
+    import multiprocessing
+    from concurrent.futures import as_completed
+
+    from tqdm import tqdm
+    if jobs == 1:
+        return [fn(*a) for fn, a in tqdm(tasks, desc=desc, disable=None)]
+    results = [None] * len(tasks)
+    with worker_environment(), process_pool(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {pool.submit(fn, *a): i for i, (fn, a) in enumerate(tasks)}
+        for fut in tqdm(as_completed(futures), total=len(futures), desc=desc, disable=None):
+            results[futures[fut]] = fut.result()
+    return results
+
+
 def _library_errors():
     """The library's own errors for bad arguments (ValueError subclasses beside SceneError)."""
     from meshfree.imaging.gvf import GVFError
@@ -442,4 +460,13 @@ def study_parser(prog, config, jobs=True):
         parser.add_argument("--jobs", type=jobs_count, default=2, help=f"worker processes (1 to {MAX_JOBS}, default 2)")
     parser.add_argument("--config", default=str(config))
     return parser
+
+
+def study_start(prog, config, rules, argv=None):
+    """The start every plain study's ``main`` shares: (arguments of :func:`study_parser`, the configuration
+    loaded from ``--config`` against the shipped ``config`` and checked against ``rules``)."""
+    args = study_parser(prog, config).parse_args(argv)
+    cfg = load(args.config, config)
+    check_rules(cfg, rules)
+    return args, cfg
 

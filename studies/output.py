@@ -160,13 +160,16 @@ def _named(exc, path):
     return OSError(exc.errno, f"cannot write: {exc.strerror or exc}", str(published(path)))
 
 
-def atomic_write_text(path, text):
+@contextlib.contextmanager
+def atomic_path(path, suffix=""):
+    """A temporary file name beside ``path`` (ending in ``suffix``) for the block to write; it replaces
+    ``path`` when the block succeeds and is removed when it fails. An OSError names the published path."""
     path = Path(path)
     tmp = None
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
+        os.close(fd)
+        yield tmp
         os.chmod(tmp, _umask_mode())                  # mkstemp makes 0600
         os.replace(tmp, path)
     except BaseException as exc:
@@ -175,6 +178,25 @@ def atomic_write_text(path, text):
         if isinstance(exc, OSError):
             raise _named(exc, path) from None
         raise
+
+
+def atomic_write_text(path, text):
+    with atomic_path(path) as tmp, open(tmp, "w") as fh:
+        fh.write(text)
+
+
+def write_vtu(path, mesh):
+    """Write the meshio Mesh ``mesh`` as a zlib-compressed binary .vtu, atomically."""
+    import meshio
+    with atomic_path(path, ".vtu") as tmp:
+        meshio.write(tmp, mesh, file_format="vtu", binary=True, compression="zlib")
+
+
+def write_pvd(path, entries):
+    """A ParaView time series: the .pvd collection of ``entries`` ((time, file name relative to it), ...)."""
+    body = "\n".join(f'    <DataSet timestep="{t:g}" part="0" file="{f}"/>' for t, f in entries)
+    atomic_write_text(path, '<?xml version="1.0"?>\n<VTKFile type="Collection" version="0.1">\n'
+                      f"  <Collection>\n{body}\n  </Collection>\n</VTKFile>\n")
 
 
 def write_csv(df, path, float_format="%.6g"):
@@ -192,19 +214,8 @@ def save_figure(fig, path_stem):
     stem = Path(path_stem)
     try:
         for ext, meta in (("png", {"Software": None}), ("pdf", {"CreationDate": None, "Producer": None})):
-            tmp = None
-            try:
-                fd, tmp = tempfile.mkstemp(prefix=f".{stem.name}.", suffix=f".{ext}", dir=stem.parent)
-                os.close(fd)
+            with atomic_path(stem.with_suffix(f".{ext}"), f".{ext}") as tmp:
                 fig.savefig(tmp, dpi=150, bbox_inches="tight", metadata=meta)
-                os.chmod(tmp, _umask_mode())
-                os.replace(tmp, stem.with_suffix(f".{ext}"))
-            except BaseException as exc:
-                if tmp is not None and os.path.exists(tmp):
-                    os.unlink(tmp)
-                if isinstance(exc, OSError):
-                    raise _named(exc, stem.with_suffix(f".{ext}")) from None
-                raise
     finally:
         plt.close(fig)
 
@@ -229,13 +240,5 @@ def write_npz(path, arrays):
     temporary file beside ``path``, then os.replace, so concurrent runs never see a partial entry."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".npz", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **{k: v for k, v in arrays.items() if k != "stats"}, stats=json.dumps(arrays["stats"]))
-        os.chmod(tmp, _umask_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path, ".npz") as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, **{k: v for k, v in arrays.items() if k != "stats"}, stats=json.dumps(arrays["stats"]))

@@ -8,7 +8,6 @@ commit its results were made at (noting when the code has changed since), and pr
 """
 
 import argparse
-import datetime
 import importlib
 import json
 import sys
@@ -145,6 +144,18 @@ def write_report(root, ran, quick):
                       + html + "\n</body></html>\n")
 
 
+def record_seconds(path, seconds):
+    """Put the run time as timed here into the study's runtime.json as "seconds", keeping what the study
+    wrote there (its own phases)."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        data = {}
+    data = data if isinstance(data, dict) else {}
+    data["seconds"] = seconds
+    write_json(data, path)
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="python -m studies.reproduce")
     parser.add_argument("--quick", action="store_true", help="small sizes, written under results/_quick/")
@@ -170,9 +181,10 @@ def main(argv=None):
         start = time.perf_counter()
         code = module.main(["--quick"] if args.quick else [])
         ran[name] = time.perf_counter() - start
-        write_json({"seconds": ran[name]}, results_dir(name, args.quick) / "runtime.json")
         if code != 0:
-            failed.append(name)
+            failed.append(name)                # its previous results stay as they were
+        else:
+            record_seconds(results_dir(name, args.quick) / "runtime.json", ran[name])
     root = results_dir("", args.quick) if args.quick else REPO / "results"
     write_report(root, ran, args.quick)
     for name, seconds in ran.items():

@@ -1,4 +1,5 @@
-"""The AHA 17-segment model, strain projection and bull's eye of studies.lv_motion.aha on the LV phantom."""
+"""The AHA 17-segment model and bull's eye of studies.lv_motion.aha and the cardiac-frame strain projection
+(meshfree.fields.frame_strains) on the LV phantom."""
 
 import matplotlib
 
@@ -10,6 +11,7 @@ import pytest  # noqa: E402
 from matplotlib.patches import Wedge  # noqa: E402
 
 from meshfree.scene.lv import LVGeometry, cap_volume  # noqa: E402
+from meshfree.fields import frame_strains  # noqa: E402
 from studies.lv_motion import aha  # noqa: E402
 
 
@@ -169,12 +171,12 @@ def _wall_points(lv, n, seed):
     return p
 
 
-def test_project_strain_uniform_tensor(lv):
+def test_frame_strains_uniform_tensor(lv):
     p = _wall_points(lv, 200, seed=1)
     frame = lv.cardiac_frame(p)
     G = np.random.default_rng(2).normal(size=(3, 3))
     grad = np.broadcast_to(G, (len(p), 3, 3))
-    got = aha.project_strain(frame, grad)
+    got = frame_strains(frame, grad)
     # independently: rotate the whole (non-symmetrised) tensor into the frame and take its diagonal
     rotated = np.einsum("mik,ij,mjl->mkl", frame, G, frame)
     expected = np.diagonal(rotated, axis1=1, axis2=2)
@@ -187,12 +189,12 @@ def test_project_strain_uniform_tensor(lv):
             assert got[m, k] == pytest.approx(a @ E @ a, abs=1e-13)
 
 
-def test_project_strain_rigid_rotation_is_zero(lv):
+def test_frame_strains_rigid_rotation_is_zero(lv):
     p = _wall_points(lv, 100, seed=3)
     frame = lv.cardiac_frame(p)
     W = np.random.default_rng(4).normal(size=(len(p), 3, 3))
     W = W - np.swapaxes(W, 1, 2)
-    assert np.abs(aha.project_strain(frame, W)).max() < 1e-14
+    assert np.abs(frame_strains(frame, W)).max() < 1e-14
 
 
 def _equator_points(n):
@@ -201,29 +203,29 @@ def _equator_points(n):
     return np.stack([rho * np.cos(phi), rho * np.sin(phi), np.zeros(n)], axis=1)
 
 
-def test_project_strain_in_plane_stretch_at_the_equator(lv):
+def test_frame_strains_in_plane_stretch_at_the_equator(lv):
     p = _equator_points(24)
     s = 0.07
     grad = np.broadcast_to(s * np.diag([1.0, 1.0, 0.0]), (len(p), 3, 3))   # u = s (x, y, 0)
-    e = aha.project_strain(lv.cardiac_frame(p), grad)
+    e = frame_strains(lv.cardiac_frame(p), grad)
     np.testing.assert_allclose(e[:, 0], s, rtol=0, atol=1e-12)   # circumferential
     np.testing.assert_allclose(e[:, 1], 0.0, rtol=0, atol=1e-12)  # longitudinal (+z here)
     np.testing.assert_allclose(e[:, 2], s, rtol=0, atol=1e-12)   # radial (in-plane radial here)
 
 
-def test_project_strain_axial_stretch_at_the_equator(lv):
+def test_frame_strains_axial_stretch_at_the_equator(lv):
     p = _equator_points(24)
     s = -0.15
     grad = np.broadcast_to(s * np.diag([0.0, 0.0, 1.0]), (len(p), 3, 3))   # u = s (0, 0, z)
-    e = aha.project_strain(lv.cardiac_frame(p), grad)
+    e = frame_strains(lv.cardiac_frame(p), grad)
     np.testing.assert_allclose(e[:, 0], 0.0, rtol=0, atol=1e-12)
     np.testing.assert_allclose(e[:, 1], s, rtol=0, atol=1e-12)
     np.testing.assert_allclose(e[:, 2], 0.0, rtol=0, atol=1e-12)
 
 
-def test_project_strain_rejects_bad_shapes():
+def test_frame_strains_rejects_bad_shapes():
     with pytest.raises(ValueError):
-        aha.project_strain(np.zeros((2, 3, 3)), np.zeros((3, 3, 3)))
+        frame_strains(np.zeros((2, 3, 3)), np.zeros((3, 3, 3)))
 
 
 def test_bullseye():

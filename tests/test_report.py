@@ -1,5 +1,6 @@
 """results/REPORT.md reads in ten minutes: claims first, a short section per study, links that resolve."""
 
+import json
 import re
 import shutil
 from pathlib import Path
@@ -34,3 +35,14 @@ def test_lead_takes_the_first_paragraph_and_cuts_the_first_table():
     lead = reproduce.lead(readme)
     assert lead.startswith("The main message.") and "More prose" not in lead and "Later" not in lead
     assert lead.count("\n| ") == reproduce.MAX_TABLE_ROWS + 2 and "25 more rows" in lead
+
+
+def test_reproduce_keeps_a_study_s_own_run_times(tmp_path):
+    from studies.reproduce import record_seconds
+    path = tmp_path / "runtime.json"
+    path.write_text(json.dumps({"timings": {"check_s": 12.5}, "filter": [1, 2]}))
+    record_seconds(path, 30.0)
+    assert json.loads(path.read_text()) == {"timings": {"check_s": 12.5}, "filter": [1, 2], "seconds": 30.0}
+    path.write_text("{broken")
+    record_seconds(path, 7.0)
+    assert json.loads(path.read_text()) == {"seconds": 7.0}

@@ -14,7 +14,6 @@ from .quadrature import boundary_order
 
 def assemble_loads(scene, model, t=0.0):
     """External load vector R (dofs,): body forces over the quadrature, tractions and pressures on boundaries."""
-    dim, n = scene.dim, model.n_nodes
     f = np.zeros(model.dofs)
     h = scene.discretization["spacing"]
     for load in scene.loads:

@@ -117,7 +117,6 @@ def support_radii(scene, nodes, sample_points, node_bits=None, n_shape=0, values
     :func:`meshfree.efgm.mls.adaptive_shape_functions`; Phi None also with ``values=False``). With visibility,
     ``sample_labels`` gives the sample points' regions (default :meth:`Scene.region_index`)."""
     e = scene.discretization["efgm"]
-    dim = scene.dim
     if isinstance(scene.discretization["nodes"], np.ndarray):
         spacing = local_spacing(nodes)
     else:

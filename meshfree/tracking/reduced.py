@@ -79,12 +79,12 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from .kalman import KalmanError
+from . import statespace
 from .statespace import DiscreteSystem, StateSpaceError, discretize, with_force_state
 
 __all__ = ["ModalBasis", "ReducedKalman", "lowest_modes", "modal_basis", "project_state", "reduced_filter",
            "reduced_force_system", "reduced_system", "to_full"]
 
-_SYM_TOL = 1e-10
 _DEPENDENT_TOL = 1e-8   # relative M-norm below which a correction vector is dropped
 _DENSE_N = 200          # problems up to this size use dense eigh
 _COND_MAX = 1e14        # largest accepted condition estimate of an information matrix
@@ -104,34 +104,12 @@ class ModalBasis(NamedTuple):
 
 
 def _square(X, name: str, n: int | None = None):
-    """Validated real square matrix, kept sparse (CSR) if sparse, else a float ndarray."""
-    if sp.issparse(X):
-        X = sp.csr_matrix(X, dtype=float)
-        data = X.data
-    else:
-        X = np.asarray(X)
-        if X.dtype.kind not in "biuf":
-            raise KalmanError(f"{name} must be a real matrix, got dtype {X.dtype}")
-        X = np.array(X, dtype=float)
-        data = X
-    if X.ndim != 2 or X.shape[0] != X.shape[1]:
-        raise KalmanError(f"{name} must be a square (n, n) matrix, got shape {X.shape}")
-    if n is not None and X.shape[0] != n:
-        raise KalmanError(f"{name} must have shape ({n}, {n}), got {X.shape}")
-    if not np.all(np.isfinite(data)):
-        raise KalmanError(f"{name} contains NaN or inf")
-    return X
-
-
-def _max_abs(X) -> float:
-    if sp.issparse(X):
-        return float(abs(X).max()) if X.nnz else 0.0
-    return float(np.max(np.abs(X), initial=0.0))
+    """Validated real square matrix, kept sparse (CSR) if sparse, else a float ndarray (KalmanError)."""
+    return statespace._square(X, name, n, KalmanError, sparse=True)
 
 
 def _check_symmetric(X, name: str) -> None:
-    if _max_abs(X - X.T) > _SYM_TOL * _max_abs(X):
-        raise KalmanError(f"{name} must be symmetric")
+    statespace._check_symmetric(X, name, KalmanError)
 
 
 def _lowest_eigenpairs(M, K, k: int, sigma: float):

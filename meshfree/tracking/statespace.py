@@ -93,24 +93,46 @@ class DiscreteSystem(NamedTuple):
     Q: np.ndarray | None
 
 
-def _dense(X, name: str, n: int | None = None) -> np.ndarray:
-    arr = X.toarray() if sp.issparse(X) else np.asarray(X)
-    if arr.dtype.kind not in "biuf":
-        raise StateSpaceError(f"{name} must be a real matrix, got dtype {arr.dtype}")
-    arr = np.array(arr, dtype=float)
+def _square(X, name: str, n: int | None = None, error=StateSpaceError, sparse: bool = False):
+    """Validated real square float matrix, raising ``error`` naming ``name``: kept sparse (CSR) when X is
+    sparse and ``sparse`` is true, else a dense ndarray (a copy)."""
+    if sparse and sp.issparse(X):
+        if X.dtype.kind not in "biuf":
+            raise error(f"{name} must be a real matrix, got dtype {X.dtype}")
+        arr = sp.csr_matrix(X, dtype=float)
+        data = arr.data
+    else:
+        arr = X.toarray() if sp.issparse(X) else np.asarray(X)
+        if arr.dtype.kind not in "biuf":
+            raise error(f"{name} must be a real matrix, got dtype {arr.dtype}")
+        arr = data = np.array(arr, dtype=float)
     if arr.ndim != 2 or arr.shape[0] != arr.shape[1]:
-        raise StateSpaceError(f"{name} must be a square (n, n) matrix, got shape {arr.shape}")
+        raise error(f"{name} must be a square (n, n) matrix, got shape {arr.shape}")
     if n is not None and arr.shape[0] != n:
-        raise StateSpaceError(f"{name} must have shape ({n}, {n}), got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise StateSpaceError(f"{name} contains NaN or inf")
+        raise error(f"{name} must have shape ({n}, {n}), got {arr.shape}")
+    if not np.all(np.isfinite(data)):
+        raise error(f"{name} contains NaN or inf")
     return arr
 
 
+def _dense(X, name: str, n: int | None = None) -> np.ndarray:
+    return _square(X, name, n)
+
+
+def _max_abs(X) -> float:
+    if sp.issparse(X):
+        return float(abs(X).max()) if X.nnz else 0.0
+    return float(np.max(np.abs(X), initial=0.0))
+
+
+def _check_symmetric(X, name: str, error=StateSpaceError) -> None:
+    """Raise ``error`` unless X (dense or sparse) is symmetric to a relative ``_SYM_TOL``."""
+    if _max_abs(X - X.T) > _SYM_TOL * _max_abs(X):
+        raise error(f"{name} must be symmetric")
+
+
 def _symmetrise(X: np.ndarray, name: str) -> np.ndarray:
-    scale = np.max(np.abs(X)) if X.size else 0.0
-    if np.max(np.abs(X - X.T), initial=0.0) > _SYM_TOL * scale:
-        raise StateSpaceError(f"{name} must be symmetric")
+    _check_symmetric(X, name)
     return 0.5 * (X + X.T)
 
 

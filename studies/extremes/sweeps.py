@@ -27,7 +27,6 @@ def method_name(backend_name, degree=None, basis=None, constraint=None):
 def build_cases(cfg, truth=None):
     """All independent cases: dicts with 'sweep', 'label' and parameters (order = table order)."""
     cases = []
-    h = cfg["cantilever"]["spacing"]
     p = cfg["penalty"]
     for af in p["alpha_factors"]:
         cases.append({"sweep": "penalty", "backend": "efgm", "constraint": "penalty", "alpha_factor": af})

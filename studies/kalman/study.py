@@ -9,16 +9,15 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from tqdm import tqdm
 
 from meshfree.provenance import provenance
 from studies import config as configuration
 from studies import verdicts
-from studies.output import REPO, atomic_write_text, results_dir, save_figure, write_csv, write_json
+from studies.output import REPO, atomic_write_text, results_dir, save_figure, write_csv, write_json, write_pvd, write_vtu
 
 from . import grid as kg
 from . import model as km
-from .grid import ci95, nodal_errors
+from .grid import ci95
 
 HERE = Path(__file__).resolve().parent
 TABLES = {1: False, 2: True}          # table number -> anisotropic model constraint
@@ -152,11 +151,9 @@ def write_time_series(cfg, truth, firsts, out):
                     data[f"{method}_{form}"] = pad(est[k])
                     data[f"{method}_{form}_error"] = np.linalg.norm(est[k] - truth[k], axis=1)
         name = f"frame_{k + 1:02d}.vtu"
-        meshio.write(str(folder / name), meshio.Mesh(pad(nodes), [("triangle", cells)], point_data=data),
-                     file_format="vtu")
-        entries.append(f'    <DataSet timestep="{t:.6g}" part="0" file="{name}"/>')
-    atomic_write_text(folder / "kalman.pvd", '<?xml version="1.0"?>\n<VTKFile type="Collection" version="0.1">\n'
-                      "  <Collection>\n" + "\n".join(entries) + "\n  </Collection>\n</VTKFile>\n")
+        write_vtu(folder / name, meshio.Mesh(pad(nodes), [("triangle", cells)], point_data=data))
+        entries.append((float(t), name))
+    write_pvd(folder / "kalman.pvd", entries)
 
 
 def figure_sensitivity(sens, q_used, out):
@@ -569,14 +566,8 @@ def main(argv=None):
     edge = km.edge_node_index(cfg, nodes)
     todo = [t for t in kg.tasks(cfg, grid) if t["method"] in backends]
     t1 = time.perf_counter()
-    results = [None] * len(todo)
-    import multiprocessing
-    from concurrent.futures import as_completed
-    with configuration.worker_environment(), \
-            configuration.process_pool(args.jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = {pool.submit(kg.run_task, dict(cfg), grid, t, truths, n_seeds): i for i, t in enumerate(todo)}
-        for fut in tqdm(as_completed(futures), total=len(futures), desc="kalman models", disable=None):
-            results[futures[fut]] = fut.result()
+    results = configuration.run_in_pool([(kg.run_task, (dict(cfg), grid, t, truths, n_seeds)) for t in todo],
+                                        args.jobs, "kalman models")
     timings["filters"] = time.perf_counter() - t1
     label = ["table", "method", "dilation", "interface", "position", "formulation", "snr_db"]
     per_seed = pd.DataFrame([r for res in results for r in res[0]])

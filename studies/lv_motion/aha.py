@@ -101,19 +101,6 @@ def segment_means(values, seg, exclude=(17,)):
     return means
 
 
-def project_strain(frame, grad):
-    """Small-strain normal components (m, 3) along the three columns of ``frame`` (m, 3, 3):
-    e_a = a^T sym(grad) a, with ``grad`` (m, 3, 3), grad[m, i, j] = d u_i / d x_j. Column order of the
-    frame: circumferential, longitudinal, radial for :meth:`LVGeometry.cardiac_frame`."""
-    f = np.asarray(frame, dtype=float)
-    g = np.asarray(grad, dtype=float)
-    if f.ndim != 3 or f.shape[1:] != (3, 3) or g.shape != f.shape:
-        raise ValueError(f"frame and grad must both be (m, 3, 3), not {f.shape} and {g.shape}")
-    strain = 0.5 * (g + np.swapaxes(g, 1, 2))
-    # e[m, k] = sum_ij f[m, i, k] strain[m, i, j] f[m, j, k]
-    return np.einsum("mik,mij,mjk->mk", f, strain, f)
-
-
 def bullseye(ax, values, title="", cmap="RdBu_r", vmin=None, vmax=None, fmt="{:+.2f}"):
     """Draw the 17-segment bull's eye of ``values`` (17,) (entry k - 1 for segment k) on the matplotlib
     Axes ``ax``: segment 17 the central disc (radius 1), the apical ring between radii 1 and 2, mid between

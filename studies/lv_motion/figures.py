@@ -1,7 +1,5 @@
 """Figures and ParaView files of the LV motion study."""
 
-import os
-import tempfile
 
 import matplotlib
 
@@ -9,8 +7,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from meshfree.fields import frame_strains  # noqa: E402
 from studies.lv_motion import aha  # noqa: E402
-from studies.output import atomic_write_text, save_figure  # noqa: E402
+from studies.output import save_figure, write_pvd, write_vtu  # noqa: E402
 
 STYLE = {"efgm": ("EFGM", "#d62728", "-"), "fem_p1": ("P1 FEM", "#1f77b4", "--"),
          "zero_motion": ("zero motion", "0.5", ":"), "nearest": ("nearest measured (model-free)", "#ff7f0e", "-."),
@@ -127,41 +126,32 @@ def check_curve(check, stem, agreement):
     plt.close(fig)
 
 
-def paraview(geometry, scene, recs, kept, kept_V, folder):
-    """One .vtu per frame of the phantom's tetrahedra (protocol (a), paper SNR, seed 0): point data the true
-    and recovered displacements and the errors, cell data the strain components in the cardiac frame (truth,
-    EFGM, P1); one .pvd time series."""
+def paraview(geometry, scene, recs, kept, kept_V, folder, stride=1):
+    """One .vtu per frame of the phantom's tetrahedra (protocol (a), paper SNR, seed 0) for every ``stride``-th
+    frame from the first, end-systole and the last: point data the true and recovered displacements and the
+    errors, cell data the strain components in the cardiac frame (truth, EFGM, P1); one .pvd time series."""
     import meshio
     folder.mkdir(parents=True, exist_ok=True)
-    v = geometry.vertices
+    v = geometry.vertices.astype(np.float32)
     cells = [("tetra", np.asarray(geometry.cells, dtype=np.int32))]
     entries = []
+    F = len(scene.U)
     methods = [m for m in ("efgm", "fem_p1") if ("a", m) in kept]
     Vs = {m: kept_V[("a", m)] for m in methods if ("a", m) in kept_V}
-    for k in range(len(scene.U)):
+    for k in sorted(set(range(0, F, int(stride))) | {scene.es, F - 1}):
         point = {"u_truth": scene.U[k].astype(np.float32)}
         cell = {}
-        e_true = aha.project_strain(scene.frame, scene.exact_cells.gradient(k))
+        e_true = frame_strains(scene.frame, scene.exact_cells.gradient(k))
         for c, name in enumerate(("Ecc", "Ell", "Err")):
             cell[f"{name}_truth"] = [e_true[:, c].astype(np.float32)]
         for m in methods:
             point[f"u_{m}"] = kept[("a", m)][k].astype(np.float32)
             point[f"error_{m}"] = np.linalg.norm(kept[("a", m)][k] - scene.U[k], axis=1).astype(np.float32)
             if m in Vs:
-                e = aha.project_strain(scene.frame, recs[m].gradients(Vs[m][k]))
+                e = frame_strains(scene.frame, recs[m].gradients(Vs[m][k]))
                 for c, name in enumerate(("Ecc", "Ell", "Err")):
                     cell[f"{name}_{m}"] = [e[:, c].astype(np.float32)]
         name = f"lv_motion_{k + 1:03d}.vtu"
-        mesh = meshio.Mesh(v, cells, point_data=point, cell_data=cell)
-        fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".vtu", dir=folder)
-        os.close(fd)
-        try:
-            meshio.write(tmp, mesh, file_format="vtu", binary=True, compression="zlib")
-            os.replace(tmp, folder / name)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        write_vtu(folder / name, meshio.Mesh(v, cells, point_data=point, cell_data=cell))
         entries.append((float(scene.truth.times[k]), name))
-    body = "\n".join(f'    <DataSet timestep="{t:g}" file="{f}"/>' for t, f in entries)
-    atomic_write_text(folder / "lv_motion.pvd", '<?xml version="1.0"?>\n<VTKFile type="Collection" version="0.1">\n'
-                      f"  <Collection>\n{body}\n  </Collection>\n</VTKFile>\n")
+    write_pvd(folder / "lv_motion.pvd", entries)

@@ -23,6 +23,7 @@ import scipy.sparse as sp
 
 import meshfree
 from meshfree.fibers import active_stress_load
+from meshfree.fields import displacement_gradient
 from meshfree.tracking import reduced
 from studies.lv_tracking import truth as tracking_truth
 
@@ -202,5 +203,4 @@ class Recovery:
 
     def gradients(self, v):
         """Displacement gradients (m, 3, 3) at the strain points of one displacement v (n,)."""
-        u = v.reshape(-1, 3)
-        return np.stack([g @ u for g in self.G_strain], 2)
+        return displacement_gradient(self.G_strain, v)

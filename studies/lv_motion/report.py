@@ -272,8 +272,9 @@ def write(out, cfg, tcfg, quick, truth, scene, frames, rmse, cells, verdict_, ce
               "Files: frames.csv (error per frame, method, tracker, seed), strain_segments.csv, strain_rmse.csv, "
               "cells.csv, calibration.csv, basis.csv, check.csv, trackers.csv, closure.csv, trajectories.csv, "
               "failures.csv, filter_failures.csv; figures error_per_frame, bullseye, trajectories, check (PNG + "
-              "PDF); paraview/lv_motion.pvd (true and recovered displacements, errors and cardiac-frame strains per "
-              "frame, protocol (a), seed 0); provenance.json, runtime.json."]
+              "PDF); paraview/lv_motion.pvd (true and recovered displacements, errors and cardiac-frame strains, "
+              f"every {cfg['score']['paraview_stride']} frames with end-systole and the last, protocol (a), seed 0); "
+              "provenance.json, runtime.json."]
     atomic_write_text(out / "README.md", "\n".join(lines) + "\n")
     write_json([{"study": "lv_motion", "claim": "EFGM recovers the LV's motion and strain better than P1 (Figs. 8-10)",
                  "paper": "qualitative (EFGM strains more consistent over the cycle; no numbers)",

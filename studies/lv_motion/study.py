@@ -8,9 +8,7 @@ LV tracking study's images, per seed; then tables, figures, ParaView files and t
 (studies.lv_motion.report).
 """
 
-import multiprocessing
 import time
-from concurrent.futures import as_completed
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +17,7 @@ from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from meshfree.errors import NumericalError
+from meshfree.fields import frame_strains
 from meshfree.tracking.kalman import KalmanError
 from meshfree.provenance import provenance
 from studies import config as configuration
@@ -61,18 +60,10 @@ def track_task(tcfg, quick, snr_db, seed):
 
 
 def run_tracking(tcfg, quick, tasks, jobs):
-    results = {}
+    """{(snr_db, seed): :func:`track_task`'s result} of the tracked sequences ``tasks`` [(snr_db, seed)]."""
     c = tracking_study.plain(tcfg)
-    if jobs == 1:
-        for snr, seed in tqdm(tasks, desc="track", disable=None):
-            results[(snr, seed)] = track_task(c, quick, snr, seed)
-        return results
-    with configuration.worker_environment(), \
-            configuration.process_pool(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = {pool.submit(track_task, c, quick, snr, seed): (snr, seed) for snr, seed in tasks}
-        for fut in tqdm(as_completed(futures), total=len(futures), desc="track", disable=None):
-            results[futures[fut]] = fut.result()
-    return results
+    results = configuration.run_in_pool([(track_task, (c, quick, snr, seed)) for snr, seed in tasks], jobs, "track")
+    return dict(zip(tasks, results))
 
 
 # ----------------------------------------------------------------------------------------------- scoring
@@ -95,7 +86,7 @@ class Scene:
         self.frame = geometry.cardiac_frame(self.centroids)
         self.segments = aha.segments(geometry, self.centroids)
         self.es = int(truth.stats["end_systole_frame"]) - 1
-        self.true_strain = aha.project_strain(self.frame, exact_cells.gradient(self.es))
+        self.true_strain = frame_strains(self.frame, exact_cells.gradient(self.es))
         self.true_segments = self.segment_means(self.true_strain)
 
     def segment_means(self, strain):
@@ -205,16 +196,13 @@ RULES = {"seed": "count", "model.E_fiber": "positive", "model.E_cross": "positiv
          "filter.calibration_seed": "count", "boundary.seeds": "count", "boundary.seeds_other": "count",
          "boundary.quick_seeds": "count", "images.seeds": "count", "images.quick_seeds": "count",
          "images.tangential_factor": "nonnegative", "claim.min_decided": "count", "score.trajectory_points": "count",
-         "score.neighbours": "count", "claim.confidence": "fraction", "claim.tie_margin": "nonnegative",
+         "score.neighbours": "count", "score.paraview_stride": "count", "claim.confidence": "fraction", "claim.tie_margin": "nonnegative",
          "basis.modes": "nonnegative", "basis.choose": ("check", "likelihood"), "basis.agreement": "nonnegative"}
 
 
 @configuration.command
 def main(argv=None):
-    parser = configuration.study_parser("python -m studies.lv_motion", HERE / "config.toml")
-    args = parser.parse_args(argv)
-    cfg = configuration.load(args.config, HERE / "config.toml")
-    configuration.check_rules(cfg, RULES)
+    args, cfg = configuration.study_start("python -m studies.lv_motion", HERE / "config.toml", RULES, argv)
     tcfg = configuration.load(TRACKING_CONFIG, TRACKING_CONFIG)
     q = args.quick
     start = time.perf_counter()
@@ -433,7 +421,7 @@ def main(argv=None):
     figures.bullseyes(strain, paper, out / "bullseye")
     figures.trajectories(geometry, scene, kept, picks, out / "trajectories")
     figures.check_curve(check_df, out / "check", cfg["basis"]["agreement"])
-    figures.paraview(geometry, scene, recs, kept, kept_V, out / "paraview")
+    figures.paraview(geometry, scene, recs, kept, kept_V, out / "paraview", cfg["score"]["paraview_stride"])
     timings["seconds"] = time.perf_counter() - start
     timings["peak_rss_mb"] = tracking_study.peak_rss_mb()
     run_timings = {"timings": timings, "filter": timing_rows.to_dict("records"),
@@ -482,7 +470,7 @@ def recover(rec, H, R, y, s, f):
 
 def _score(scene, rec, est, common, frames, strain, rmse):
     frames += scene.frame_rows(est, common)
-    e = aha.project_strain(scene.frame, rec.gradients(rec.last_V[scene.es]))
+    e = frame_strains(scene.frame, rec.gradients(rec.last_V[scene.es]))
     r, e_rows = scene.strain_rows(e, common)
     strain += r
     rmse += e_rows

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from meshfree.fields import displacement_gradient
 from studies.lv_tracking import truth as tracking_truth
 from studies.output import read_npz, write_npz
 
@@ -53,7 +54,7 @@ def evaluate(tcfg, quick, truth, points, cache_dir):
         P = model.interpolation(points)
         G = model.gradient(points)
         values = np.stack([P @ u.reshape(-1, 3) for u in U])
-        gradients = np.stack([np.stack([g @ u.reshape(-1, 3) for g in G], 2) for u in U])
+        gradients = np.stack([displacement_gradient(G, u) for u in U])
         cached = {"values": values, "gradients": gradients, "stats": {"points": m}}
         write_npz(path, cached)
     return Exact(cached["values"], cached["gradients"], np.stack([truth.pressure, truth.tension]))

@@ -16,7 +16,7 @@ from meshfree.imaging import volume
 from studies import config as configuration
 from studies.lv_tracking import images, tracking
 from studies.lv_tracking import truth as truth_module
-from studies.output import REPO, atomic_write_text
+from studies.output import REPO, write_pvd
 
 HERE = Path(__file__).resolve().parent
 
@@ -34,9 +34,7 @@ def export(cfg, truth, clean, grid, snr_db, seed, folder):
             volume.write_vti(folder / name, data.astype("float32"), grid)
             entries[kind].append((float(truth.times[k]), name))
     for kind, items in entries.items():
-        body = "\n".join(f'    <DataSet timestep="{t:g}" file="{f}"/>' for t, f in items)
-        atomic_write_text(folder / f"{kind}.pvd", '<?xml version="1.0"?>\n<VTKFile type="Collection" version="0.1">\n'
-                          f"  <Collection>\n{body}\n  </Collection>\n</VTKFile>\n")
+        write_pvd(folder / f"{kind}.pvd", items)
     return [folder / f for _, f in entries["noisy"]]
 
 

@@ -1,7 +1,5 @@
 """Figures and ParaView files of the LV tracking study."""
 
-import os
-import tempfile
 
 import matplotlib
 
@@ -11,7 +9,7 @@ import numpy as np  # noqa: E402
 from matplotlib.collections import LineCollection  # noqa: E402
 
 from meshfree.imaging import volume  # noqa: E402
-from studies.output import atomic_write_text, save_figure  # noqa: E402
+from studies.output import save_figure, write_pvd, write_vtu  # noqa: E402
 
 FIG4_FRAMES = (1, 4, 7, 10, 13)          # the paper's Fig. 4
 STYLE = {"truth": ("truth", "#2ca02c", "-"), "efgm": ("EFGM", "#d62728", "-"), "fem_p1": ("P1 FEM", "#1f77b4", "--"),
@@ -113,17 +111,7 @@ def error_per_frame(frames, snr, path):
 
 def _write_vtu(path, vertices, triangles):
     import meshio
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".vtu", dir=path.parent)
-    os.close(fd)
-    try:
-        meshio.write(tmp, meshio.Mesh(np.asarray(vertices, dtype=np.float32), [("triangle", np.asarray(triangles))]),
-                     file_format="vtu")
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    write_vtu(path, meshio.Mesh(np.asarray(vertices, dtype=np.float32), [("triangle", np.asarray(triangles))]))
 
 
 def paraview(cfg, truth, kept, clean, grid, snr, folder):
@@ -143,9 +131,7 @@ def paraview(cfg, truth, kept, clean, grid, snr, folder):
             _write_vtu(folder / fname, vv, tt)
             series[name].append((t_ms, fname))
     for name, entries in series.items():
-        body = "\n".join(f'    <DataSet timestep="{t:g}" file="{f}"/>' for t, f in entries)
-        atomic_write_text(folder / f"{name}.pvd", '<?xml version="1.0"?>\n<VTKFile type="Collection" version="0.1">\n'
-                          f"  <Collection>\n{body}\n  </Collection>\n</VTKFile>\n")
+        write_pvd(folder / f"{name}.pvd", entries)
     for frame in fig4_frames(truth.frames, truth.stats["end_systole_frame"]):
         volume.write_vti(folder / f"image_{frame:03d}.vti", kept["images"][frame - 1].astype(np.float32), grid)
         volume.write_vti(folder / f"clean_{frame:03d}.vti", clean[frame - 1].astype(np.float32), grid)

@@ -7,9 +7,7 @@ and the README (studies.lv_tracking.report).
 """
 
 import json
-import multiprocessing
 import time
-from concurrent.futures import as_completed
 from pathlib import Path
 
 import numpy as np
@@ -39,16 +37,11 @@ def clean_sequence(cfg, quick, truth, grid, jobs):
     cached = read_npz(path, {"clean": shape})
     if cached is not None:
         return cached["clean"]
-    frames = [None] * truth.frames
     if jobs == 1:
-        for k in tqdm(range(truth.frames), desc="render", disable=None):
-            frames[k] = images.render(cfg, truth, grid, k)
+        frames = [images.render(cfg, truth, grid, k) for k in tqdm(range(truth.frames), desc="render", disable=None)]
     else:
-        with configuration.worker_environment(), \
-                configuration.process_pool(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = {pool.submit(render_task, plain(cfg), quick, k): k for k in range(truth.frames)}
-            for fut in tqdm(as_completed(futures), total=len(futures), desc="render", disable=None):
-                frames[futures[fut]] = fut.result()
+        frames = configuration.run_in_pool([(render_task, (plain(cfg), quick, k)) for k in range(truth.frames)],
+                                           jobs, "render")
     clean = np.stack(frames)
     write_npz(path, {"clean": clean, "stats": {"frames": truth.frames}})
     return clean
@@ -78,18 +71,9 @@ def sequences(cfg, quick):
 
 
 def run_tasks(cfg, quick, tasks, jobs):
-    results = [None] * len(tasks)
     c = plain(cfg)
-    if jobs == 1:
-        for i, (snr, seed, keep) in enumerate(tqdm(tasks, desc="track", disable=None)):
-            results[i] = sequence_task(c, quick, snr, seed, keep, 1)
-        return results
-    with configuration.worker_environment(), \
-            configuration.process_pool(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = {pool.submit(sequence_task, c, quick, snr, seed, keep, 1): i for i, (snr, seed, keep) in enumerate(tasks)}
-        for fut in tqdm(as_completed(futures), total=len(futures), desc="track", disable=None):
-            results[futures[fut]] = fut.result()
-    return results
+    return configuration.run_in_pool([(sequence_task, (c, quick, snr, seed, keep, 1)) for snr, seed, keep in tasks],
+                                     jobs, "track")
 
 
 RULES = {"seed": "count", "image.seeds": "count", "image.seeds_other": "count", "image.quick_seeds": "count",
@@ -111,10 +95,7 @@ RULES = {"seed": "count", "image.seeds": "count", "image.seeds_other": "count", 
 
 @configuration.command
 def main(argv=None):
-    parser = configuration.study_parser("python -m studies.lv_tracking", HERE / "config.toml")
-    args = parser.parse_args(argv)
-    cfg = configuration.load(args.config, HERE / "config.toml")
-    configuration.check_rules(cfg, RULES)
+    args, cfg = configuration.study_start("python -m studies.lv_tracking", HERE / "config.toml", RULES, argv)
     t = cfg["truth"]
     if not t["pressure_delay"] < t["twitch"] <= t["period"]:
         raise configuration.ConfigError(f"{cfg.source}: keys truth.pressure_delay < truth.twitch <= truth.period "

@@ -30,6 +30,7 @@ import meshfree
 from meshfree import fibers
 from meshfree.errors import NumericalError
 from meshfree.fibers import active_stress_load
+from meshfree.fields import displacement_gradient, frame_strains
 from meshfree.imaging import volume
 from meshfree.scene import lv as lv_module
 from meshfree.scene.lv import LVGeometry
@@ -101,12 +102,7 @@ def truth_scene(cfg, quick):
 
 def cardiac_strains(geometry, model, U, points):
     """Strain components (m, 3): circumferential, longitudinal, radial (small strain) of U at points."""
-    u = U.reshape(-1, 3)
-    grad = np.stack([g @ u for g in model.gradient(points)], 2)       # (m, component, derivative)
-    eps = 0.5 * (grad + grad.transpose(0, 2, 1))
-    frame = geometry.cardiac_frame(points)
-    e = np.einsum("mia,mij,mja->ma", frame, eps, frame)
-    return e
+    return frame_strains(geometry.cardiac_frame(points), displacement_gradient(model.gradient(points), U))
 
 
 def midwall_points(geometry, order=2):

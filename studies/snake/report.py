@@ -76,7 +76,7 @@ def diagnosis_table(diagnosis):
 
 
 def write(out, cfg, quick, runs, cells, paired, baselines, diagnosis, traces, field, image_rows, verdicts, fig3):
-    claim, diag, var, fail = cfg["claim"], cfg["diagnosis"], cfg["variants"], cfg["failure"]
+    claim, var, fail = cfg["claim"], cfg["variants"], cfg["failure"]
     target, noise, d = fig3
     E, nu = cfg["snake"]["E"], cfg["snake"]["nu"]
     noise_ref = str(claim["noise_db"])

@@ -17,16 +17,13 @@ one factor changed at a time, to find why the inner contour collapses.
 """
 
 import json
-import multiprocessing
 import sys
 import time
 import zlib
-from concurrent.futures import as_completed
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from tqdm import tqdm
 
 import meshfree
 from meshfree.imaging import gvf, images, snake
@@ -454,20 +451,6 @@ def pick(cfg, table, key, quick):
     return cfg[table][f"quick_{key}" if quick else key]
 
 
-def run_tasks(jobs, tasks):
-    """Results of tasks [(function, args)] in task order, in a pool of ``jobs`` spawned workers (in this
-    process when jobs = 1)."""
-    if jobs == 1:
-        return [fn(*a) for fn, a in tqdm(tasks, desc="snake", disable=None)]
-    results = [None] * len(tasks)
-    with configuration.worker_environment(), \
-            configuration.process_pool(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = {pool.submit(fn, *a): i for i, (fn, a) in enumerate(tasks)}
-        for fut in tqdm(as_completed(futures), total=len(futures), desc="snake", disable=None):
-            results[futures[fut]] = fut.result()
-    return results
-
-
 # values the kind check of the configuration cannot judge (studies.config.check_rules)
 RULES = {"targets.names": TARGETS, "image.blur_sigma": "nonnegative", "gvf.mu": "positive", "seeds": "count",
          "variants.names": VARIANTS, "variants.pressure": "positive", "failure.*": "positive",
@@ -480,10 +463,7 @@ RULES = {"targets.names": TARGETS, "image.blur_sigma": "nonnegative", "gvf.mu": 
 
 @configuration.command
 def main(argv=None):
-    parser = configuration.study_parser("python -m studies.snake", HERE / "config.toml")
-    args = parser.parse_args(argv)
-    cfg = configuration.load(args.config, HERE / "config.toml")
-    configuration.check_rules(cfg, RULES)
+    args, cfg = configuration.study_start("python -m studies.snake", HERE / "config.toml", RULES, argv)
     start = time.perf_counter()
     out = results_dir("snake", args.quick)
     q = args.quick
@@ -502,7 +482,7 @@ def main(argv=None):
             vs = [v for v in variants if v == "gvf" or noise in cfg["variants"]["noise_db"]]
             for k in range(1 if noise == "clean" else draws):
                 tasks.append((image_task, (c, target, noise, k, defs, vs, (target, str(noise), k) == fig3[:2] + (0,))))
-    results = run_tasks(args.jobs, tasks)
+    results = configuration.run_in_pool(tasks, args.jobs, "snake")
     diag_res, image_res = results[:n_diag], results[n_diag:]
     runs = pd.DataFrame([r for res in image_res for r in res[0]])
     boundaries = pd.DataFrame([r for res in image_res for r in res[1]])
