@@ -1,5 +1,5 @@
 """Tests of meshfree.tracking.reduced (modal basis, static correction, reduced discretisation and the
-information-form reduced Kalman filter) on a spring-mass chain fixed at one end."""
+reduced Kalman filter, its update on the QR-compressed measurements) on a spring-mass chain fixed at one end."""
 
 import numpy as np
 import pytest
@@ -292,3 +292,4 @@ def test_bad_input():
     scaled = np.diag(np.r_[np.full(5, 1e-8), np.full(5, 1e8)])         # unscaled condition 1e16
     means, _ = reduced_filter(y, basis, sysr, H, rv, z0, scaled)
     assert np.all(np.isfinite(means))
+

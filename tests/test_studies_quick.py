@@ -145,13 +145,25 @@ def test_lv_motion_quick(reproduced):
         g = g.sort_values("modes")
         # nearly every mode: the reduced filter is the full one, in its estimates and its error; two modes: far
         assert g.near_complete.iloc[-1] and g.max_relative_difference.iloc[-1] < 0.01
-        assert abs(g.max_error_excess.iloc[-1]) < 0.01 and g.max_relative_difference.iloc[0] > 0.1
+        assert abs(g.error_excess.iloc[-1]) < 0.01 and g.max_relative_difference.iloc[0] > 0.1
+    per_frame = pd.read_csv(out / "check_frames.csv")
+    for (m, basis_name, k), g in per_frame[per_frame.basis != "full"].groupby(["method", "basis", "modes"]):
+        row = check[(check.method == m) & (check.corrections == (basis_name == "corrections")) & (check.modes == k)]
+        full = per_frame[(per_frame.method == m) & (per_frame.basis == "full")]
+        assert len(g) == len(full) and np.isclose(g.difference_mm.max(), row.max_difference_mm.iloc[0], rtol=1e-5)
+        assert np.isclose(g.error_mm.iloc[1:].mean() / full.error_mm.iloc[1:].mean() - 1,
+                          row.error_excess.iloc[0], rtol=1e-4, atol=1e-4)
+    # one count per basis for both models, the one the check's rule gives
+    import tomllib
+    from studies.lv_motion import check as check_module
+    agreement = tomllib.loads((REPO / "studies" / "lv_motion" / "config.toml").read_text())["basis"]["agreement"]
+    counts, _ = check_module.choose(check, agreement)
     basis = pd.read_csv(out / "basis.csv")
-    for (m, corr), g in basis.groupby(["method", "corrections"]):
-        # the study's count is the check curve's: the smallest count within the margin, or the largest tried
-        c = check[(check.method == m) & (check.corrections == corr) & ~check.near_complete].sort_values("modes")
-        ok = c[c.max_error_excess <= 0.1]
-        assert g[g.chosen].modes.tolist() == [int(ok.modes.iloc[0]) if len(ok) else int(c.modes.iloc[-1])]
+    for corr, g in basis.groupby("corrections"):
+        assert set(g[g.chosen].modes) == {counts["" if corr else "_modes_only"]} and g.chosen.sum() == 2
+    # the ParaView series: every other frame, end-systole and the last
+    vtus = sorted(int(p.stem.split("_")[-1]) for p in (out / "paraview").glob("lv_motion_*.vtu"))
+    assert vtus[:3] == [1, 3, 5] and 2 not in vtus and vtus[-1] == int(frames.frame.max())
     assert "3D left-ventricle motion" in (reproduced / "REPORT.md").read_text()
     for name in ("README.md", "bullseye.png", "trajectories.png", "error_per_frame.png", "check.png",
                  "paraview/lv_motion.pvd", "paraview/lv_motion_001.vtu", "provenance.json", "closure.csv"):

@@ -109,14 +109,16 @@ def check_curve(check, stem, agreement):
         for corrections, marker, what in ((True, "o", "+ corrections"), (False, "s", "modes only")):
             d = check[(check.method == method) & (check.corrections == corrections)].sort_values("modes")
             mfc = colour if corrections else "none"
-            axes[0].semilogx(d.modes, d.max_error_excess, marker + ls, color=colour, mfc=mfc, label=f"{label}, {what}")
+            axes[0].plot(d.modes, d.error_excess, marker + ls, color=colour, mfc=mfc, label=f"{label}, {what}")
             axes[1].semilogx(d.modes, d.mean_error_reduced_mm, marker + ls, color=colour, mfc=mfc,
                              label=f"{label}, {what}")
         axes[1].axhline(float(check[check.method == method].mean_error_full_mm.iloc[0]), color=colour, ls=":",
                         label=f"{label} full filter")
-    axes[0].axhline(agreement, color="k", lw=0.8, ls="--", label="agreement margin")
+    axes[0].axhline(agreement, color="k", lw=0.8, ls="--", label="allowed excess")
     axes[0].axhline(0.0, color="k", lw=0.5)
-    axes[0].set_ylabel("largest per-frame error excess\n(e_reduced - e_full) / e_full")
+    axes[0].set_xscale("log")
+    axes[0].set_yscale("symlog", linthresh=0.1)
+    axes[0].set_ylabel("error excess over the full filter\nE_reduced / E_full - 1 (frames after the first)")
     axes[1].set_ylabel("mean positional error vs truth (mm)")
     for ax in axes:
         ax.set_xlabel("eigenmodes")

@@ -83,6 +83,86 @@ def _mean_sd(d, key):
     return f"{d.groupby('seed')[key].mean().mean():.3f} ± {d[key.replace('mean', 'sd')].mean():.3f}"
 
 
+def _rule(cfg):
+    """How the mode counts were chosen, in words."""
+    b = cfg["basis"]
+    if int(b["modes"]) > 0:
+        return "fixed by basis.modes"
+    if b["choose"] == "likelihood":
+        return "the larger of the two models' largest calibration likelihoods on the study's LV"
+    return ("read off the full-filter check below: per model the smallest count whose error, averaged over the "
+            f"frames after the first, exceeds the full filter's by at most {b['agreement']:.0%} "
+            "(basis.agreement), and of the two models' counts the larger")
+
+
+def _reduced_filter_section(cfg, quick, basis, choice, check, run_timings, paper, n_frames):
+    lines = ["", "## The reduced filter", "",
+             f"One mode count per basis, the same for both models (the same effort), {_rule(cfg)}.", ""]
+    from_check = int(cfg["basis"]["modes"]) <= 0 and cfg["basis"]["choose"] == "check"
+    for suffix, what in (("", "eigenmodes + 2 static corrections"), ("_modes_only", "eigenmodes alone")):
+        if suffix not in choice:
+            continue
+        b = basis[(basis.corrections == (suffix == "")) & (basis.modes == choice[suffix])]
+        parts = []
+        for _, r in b.iterrows():
+            lk = int(r.likelihood_choice)
+            cands = sorted(basis[(basis.method == r.method) & (basis.corrections == (suffix == ""))].modes)
+            parts.append(f"{r.method}: {int(r.states)} states"
+                         f"{'; no count tried meets the check (its largest stands in)' if from_check and not bool(r.check_met) else ''}"
+                         f"; the likelihood would choose {lk} among {', '.join(str(k) for k in cands)}"
+                         f"{' (an end of the list: not bracketed)' if lk in (cands[0], cands[-1]) else ''}; these "
+                         f"eigenmodes alone capture {r.static_capture_pressure:.1%} of the static pressure response "
+                         f"and {r.static_capture_tension:.1%} of the active-tension one; periods "
+                         f"{r.lowest_period_ms:.1f} ms (lowest) to {r.last_mode_period_ms:.1f} ms (the last mode)")
+        lines.append(f"- {BASES[suffix]}: {choice[suffix]} {what}. " + ". ".join(parts) + ".")
+    ft = {r["method"]: r for r in run_timings["filter"]}
+    lines.append("- Filter time per frame (median over runs, after the model and basis are built): " + ", ".join(
+        f"{m} {ft[m]['filter_seconds_per_frame_median'] * 1e3:.1f} ms" for m in ft) + ".")
+    if not len(check):
+        return lines
+    frames = int(cfg["check"]["quick_frames" if quick else "frames"])
+    frames = min(frames, n_frames) if frames else n_frames
+    noise_text = ("the reduced filter's calibrated value, unchecked in this quick run" if quick else
+                  "the full filter's likelihood choice among the largest basis' value, a tenth and ten times it")
+    lines += ["", "Against the full filter on a coarse LV (%d vertices, %d dofs, %d full states; protocol (a), "
+              "%g dB, seed 0, %s; the same force noise for both, %s; check.csv, check_frames.csv per frame, "
+              "check.png). Excess: E_reduced / E_full - 1, the positional errors against the truth averaged over "
+              "the frames after the first (largest per frame beside it); difference: the largest per-frame mean "
+              "distance between the two filters' estimates:" % (
+                  check.nodes.iloc[0], check.dofs.iloc[0], check.full_states.iloc[0], paper,
+                  f"the first {frames} frames" if frames < n_frames else "every frame", noise_text), "",
+              "| method | basis | modes | states | period of the last mode (ms) | excess | largest per frame | "
+              "difference (mm) | difference / full error | reduced error (mm) | full filter error (mm) |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for _, r in check.iterrows():
+        lines.append(f"| {r.method} | {BASES['' if r.corrections else '_modes_only']} | {r.modes} | {r.states} | "
+                     f"{r.last_mode_period_ms:.1f} | {r.error_excess:+.3f} | {r.max_error_excess:+.3f} | "
+                     f"{r.max_difference_mm:.4f} | {r.max_relative_difference:.3f} | {r.mean_error_reduced_mm:.4f} | "
+                     f"{r.mean_error_full_mm:.4f} |")
+    ordinary = check[~check.near_complete]
+    better = int((ordinary.error_excess < 0).sum())
+    lines += ["", f"With nearly every mode the reduced filter is the full one (difference / full error "
+              f"{check[check.near_complete].max_relative_difference.max():.4f} at most; with every mode exactly: "
+              f"tests/test_reduced_kalman.py). Below that the two estimates differ, and in {better} of "
+              f"{len(ordinary)} rows the reduced filter is the more accurate: the full filter's force noise "
+              "reaches every dof, the reduced one's only the basis. So the rule asks that the reduction cost no "
+              "accuracy, not that the two agree. The check scores against the truth of the cycle the study "
+              "recovers (on the coarse mesh, its own noise draw): the counts are tuned with knowledge a filter "
+              "would not have in practice, which is why the likelihood's choices, which need no truth, are "
+              "reported beside them."]
+    periods = []
+    for _, r in basis[basis.corrections & basis.modes.isin(ordinary.modes.unique())].iterrows():
+        c = ordinary[(ordinary.method == r.method) & (ordinary.modes == r.modes)]
+        if len(c):
+            periods.append(r.last_mode_period_ms / float(c.last_mode_period_ms.iloc[0]) - 1.0)
+    if periods:
+        lines += ["", "A count carries over from the coarse LV to the study's mesh as far as the modes do: the "
+                  "period of the last mode kept differs between the two meshes by "
+                  f"{min(np.abs(periods)):.0%} to {max(np.abs(periods)):.0%} over the counts both tried "
+                  "(basis.csv, check.csv)."]
+    return lines
+
+
 def write(out, cfg, tcfg, quick, truth, scene, frames, rmse, cells, verdict_, cells_modes, verdict_modes, basis,
           choice, check, calib, closure, failures, trackers, run_timings, paper):
     frames = frames.fillna({"tracker": ""})
@@ -113,6 +193,9 @@ def write(out, cfg, tcfg, quick, truth, scene, frames, rmse, cells, verdict_, ce
                  f"(verdict {pa['verdict']}: {counts(pa)}). With the eigenmodes alone, which know nothing of the "
                  f"loads, the errors are {g('a', 'efgm_modes_only'):.3f} and {g('a', 'fem_p1_modes_only'):.3f} mm "
                  f"(verdict {ma.get('verdict', '-')}: {counts(ma)}).")
+    if "" in choice and "_modes_only" in choice:
+        lead += (f" Both models use {choice['']} eigenmodes + 2 corrections, and {choice['_modes_only']} eigenmodes "
+                 f"in the modes-only basis ({_rule(cfg)}; see the reduced filter below).")
     if pb is not None:
         lead += (" With the boundary tracked through the images (protocol b, each tracker's boundary fed to both "
                  f"filters) the tracker's error dominates: its own boundary motion is off by "
@@ -166,51 +249,7 @@ def write(out, cfg, tcfg, quick, truth, scene, frames, rmse, cells, verdict_, ce
         lines.append(f"| {r.basis} | {r.protocol} | {r.tracker or '-'} | {r.snr_db:g} | {r.metric} | {r.seeds} | "
                      f"{r.efgm:.4f} | {r.fem_p1:.4f} | {r.ratio:.3f} | {r.fem_minus_efgm:+.4f} ± "
                      f"{r.fem_minus_efgm_ci:.4f} | {r.outcome} |")
-    lines += ["", "## The reduced filter", ""]
-    b_cfg = cfg["basis"]
-    how = ("fixed by basis.modes" if int(b_cfg["modes"]) > 0 else
-           "the largest calibration likelihood on the study's LV" if b_cfg["choose"] == "likelihood" else
-           f"read off the full-filter check below (the smallest count within {b_cfg['agreement']:.0%} of the full "
-           "filter's error in every frame)")
-    for suffix, what in (("", "eigenmodes + 2 static corrections"), ("_modes_only", "eigenmodes alone")):
-        for m in ("efgm", "fem_p1"):
-            b = basis[(basis.method == m) & (basis.corrections == (suffix == ""))]
-            if not len(b) or m not in choice.get(suffix, {}):
-                continue
-            chosen = b[b.modes == choice[suffix][m]].iloc[0]
-            lk = int(chosen.likelihood_choice)
-            lines.append(f"- {m}{suffix}: {choice[suffix][m]} {what} ({int(chosen.states)} states), {how}"
-                         f"{'' if bool(chosen.check_met) else ' (no count tried meets it: the largest)'}; the "
-                         f"likelihood would choose {lk} among {', '.join(str(k) for k in b.modes)}"
-                         f"{' (an end of the list: not bracketed)' if lk in (b.modes.min(), b.modes.max()) else ''}; "
-                         f"the eigenmodes alone capture {chosen.static_capture_pressure:.1%} of the static pressure "
-                         f"response and {chosen.static_capture_tension:.1%} of the active-tension one; periods "
-                         f"{chosen.lowest_period_ms:.0f} ms (lowest) to {chosen.last_mode_period_ms:.1f} ms "
-                         "(the last mode kept).")
-    ft = {r["method"]: r for r in run_timings["filter"]}
-    lines.append("- Filter time per frame (median over runs, after the model and basis are built): " + ", ".join(
-        f"{m} {ft[m]['filter_seconds_per_frame_median'] * 1e3:.1f} ms" for m in ft) + ".")
-    if len(check):
-        lines += ["", "Against the full filter on a coarse LV (%d vertices, %d dofs, %d full states; protocol (a), "
-                  "%g dB, seed 0, the first frames; the same force noise for both, the full filter's likelihood "
-                  "choice; check.csv, check.png). Excess: the largest over the frames of (e_reduced - e_full) / "
-                  "e_full, the positional errors against the truth; difference: the largest per-frame mean distance "
-                  "between the two filters' estimates:" % (check.nodes.iloc[0], check.dofs.iloc[0],
-                                                           check.full_states.iloc[0], paper), "",
-                  "| method | basis | modes | states | period of the last mode (ms) | excess | difference (mm) | "
-                  "difference / full error | reduced error (mm) | full filter error (mm) |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
-        for _, r in check.iterrows():
-            lines.append(f"| {r.method} | {BASES['' if r.corrections else '_modes_only']} | {r.modes} | {r.states} | "
-                         f"{r.last_mode_period_ms:.1f} | {r.max_error_excess:+.3f} | {r.max_difference_mm:.4f} | "
-                         f"{r.max_relative_difference:.3f} | {r.mean_error_reduced_mm:.4f} | "
-                         f"{r.mean_error_full_mm:.4f} |")
-        lines += ["", "With nearly every mode the reduced filter is the full one (and with every mode exactly: "
-                  "tests/test_reduced_kalman.py). Far fewer modes are as accurate, though the estimates differ: the "
-                  "full filter's force noise reaches every dof, the reduced one's only the basis. The study's counts "
-                  f"are the smallest whose excess is at most {b_cfg['agreement']:.0%} (basis.agreement); a count carries over from the coarse LV "
-                  "to the study's because the lowest modes are the same shapes of the same shell (compare the "
-                  "periods of the last mode here and in basis.csv)."]
+    lines += _reduced_filter_section(cfg, quick, basis, choice, check, run_timings, paper, int(truth.frames))
     lines += ["", "## Measurements and noise", "",
               "- Protocol (a): the true displacements of every endocardial and epicardial vertex plus Gaussian noise, "
               "sigma^2 = mean(z^2) / 10^(SNR/10) over all measured values and frames (the 2D study's definition); "

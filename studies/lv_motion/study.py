@@ -139,20 +139,19 @@ def nearest_baseline(geometry, nodes, y, k):
 
 # ----------------------------------------------------------------------------------------------- the study
 def choose_modes(cfg, quick, recs, H, sigma2, y_cal, check_table, corrections=True):
-    """Per model the mode count (``basis.modes`` when > 0, else by ``basis.choose``: the check curve, or the
-    largest calibration likelihood among the candidates) with or without the static corrections, and the
-    likelihood curve on the study's LV over the candidates (each with its own calibrated force noise).
-    Returns (choice {method: modes}, rows)."""
+    """The mode count of one basis variant, one for both models (``basis.modes`` when > 0, else by
+    ``basis.choose``: the check curve, :func:`check.choose`, or the largest calibration likelihood on the
+    study's LV, the larger of the two models' choices), and per model the likelihood curve on the study's LV
+    over the candidates (each with its own calibrated force noise). Returns (modes, rows)."""
     b = cfg["basis"]
     suffix = next(s for s, c in VARIANTS if c == corrections)
     from_check, met = check.choose(check_table, b["agreement"])
     fixed = int(b["modes"])
-    cands = sorted(set(tracking_truth.pick(b, "candidates", quick)) | set(from_check[suffix].values())
+    cands = sorted(set(tracking_truth.pick(b, "candidates", quick)) | {from_check[suffix]}
                    | ({fixed} if fixed > 0 else set()))
     f = cfg["filter"]
-    rows, choice = [], {}
+    rows, best = [], {}
     for m, rec in recs.items():
-        best = None
         for k in cands:
             rec.set_basis(k, corrections)
             s, ll, edge = rec.calibrate(H[m], sigma2, y_cal, f["force_noise_grid"], f["initial_variance"])
@@ -167,14 +166,18 @@ def choose_modes(cfg, quick, recs, H, sigma2, y_cal, check_table, corrections=Tr
                          "static_capture_tension": float(capture[1]),
                          "lowest_period_ms": float(2 * np.pi / np.sqrt(rec.basis.omega2[0])),
                          "last_mode_period_ms": rec.mode_period_ms(k),
-                         "check_choice": from_check[suffix][m], "check_met": met[suffix][m]})
-            if best is None or top > best[1]:
-                best = (k, top)
-        choice[m] = fixed if fixed > 0 else (int(best[0]) if b["choose"] == "likelihood" else from_check[suffix][m])
-        for row in rows:
-            if row["method"] == m:
-                row["likelihood_choice"] = int(best[0])
-                row["chosen"] = row["modes"] == choice[m]
+                         "check_choice": from_check[suffix], "check_met": met[suffix][m]})
+            if m not in best or top > best[m][1]:
+                best[m] = (int(k), top)
+    if fixed > 0:
+        choice = fixed
+    elif b["choose"] == "likelihood":
+        choice = max(k for k, _ in best.values())
+    else:
+        choice = from_check[suffix]
+    for row in rows:
+        row["likelihood_choice"] = best[row["method"]][0]
+        row["chosen"] = row["modes"] == choice
     return choice, rows
 
 
@@ -203,6 +206,11 @@ RULES = {"seed": "count", "model.E_fiber": "positive", "model.E_cross": "positiv
 @configuration.command
 def main(argv=None):
     args, cfg = configuration.study_start("python -m studies.lv_motion", HERE / "config.toml", RULES, argv)
+    for key in ("frames", "quick_frames"):             # the first frame is not scored by the check
+        v = cfg["check"][key]
+        if not (float(v).is_integer() and (v == 0 or v >= 2)):
+            raise configuration.ConfigError(f"{cfg.source}: key check.{key} must be 0 or a whole number >= 2, "
+                                            f"got {v!r}")
     tcfg = configuration.load(TRACKING_CONFIG, TRACKING_CONFIG)
     q = args.quick
     start = time.perf_counter()
@@ -212,7 +220,7 @@ def main(argv=None):
     truth = tracking_truth.compute(tcfg, q, CACHE)
     dt = float(truth.times[1] - truth.times[0])
     mesh_size = tracking_truth.pick(tcfg["phantom"], "mesh_size", q)
-    # the tracked sequences of protocol (b) run in the workers while this process does protocol (a)
+    # the tracked sequences of protocol (b), and their calibration sequence
     im = cfg["images"]
     b_tasks = [(float(s), k) for s in im["snr_db"] for k in range(int(im["quick_seeds"] if q else im["seeds"]))]
     b_tasks += [(float(s), int(cfg["filter"]["calibration_seed"])) for s in im["snr_db"]]
@@ -225,7 +233,8 @@ def main(argv=None):
 
     t0 = time.perf_counter()
     with tqdm(total=2 * len(VARIANTS) * (len(check_modes(cfg, q)) + 1), desc="check", disable=None) as bar:
-        check_df = pd.DataFrame(check.run(tcfg, cfg, q, truth, CACHE, bar))          # + all but a few modes
+        check_rows, check_frames = check.run(tcfg, cfg, q, truth, CACHE, bar)        # + all but a few modes
+    check_df = pd.DataFrame(check_rows)
     timings["check_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -265,7 +274,7 @@ def main(argv=None):
         """(method, label, model) of every basis variant: the study's (load-pattern corrections) first."""
         for suffix, corrections in VARIANTS:
             for m in METHODS:
-                recs[m].set_basis(choice[suffix][m], corrections)
+                recs[m].set_basis(choice[suffix], corrections)
                 yield m, m + suffix, recs[m]
 
     frames, strain, rmse, calib, closure, traj = [], [], [], [], [], []
@@ -410,6 +419,7 @@ def main(argv=None):
     write_csv(pd.DataFrame(calib), out / "calibration.csv")
     write_csv(basis_rows, out / "basis.csv")
     write_csv(check_df.drop(columns=["reduced_seconds", "full_seconds"]), out / "check.csv")
+    write_csv(pd.DataFrame(check_frames), out / "check_frames.csv")
     write_csv(pd.DataFrame(closure), out / "closure.csv")
     write_csv(pd.DataFrame(traj), out / "trajectories.csv")
     write_csv(pd.DataFrame(failures), out / "failures.csv")
