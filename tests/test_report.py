@@ -46,3 +46,15 @@ def test_reproduce_keeps_a_study_s_own_run_times(tmp_path):
     path.write_text("{broken")
     record_seconds(path, 7.0)
     assert json.loads(path.read_text()) == {"seconds": 7.0}
+
+
+def test_reproduce_leaves_a_failed_study_s_results_alone(tmp_path, monkeypatch):
+    import types
+    folder = tmp_path / "snake"
+    folder.mkdir()
+    (folder / "runtime.json").write_text('{"seconds": 1.0}\n')
+    monkeypatch.setattr(reproduce.importlib, "import_module", lambda name: types.SimpleNamespace(main=lambda argv: 1))
+    monkeypatch.setattr(reproduce, "results_dir", lambda name, quick: tmp_path / name)
+    monkeypatch.setattr(reproduce, "write_report", lambda root, ran, quick: None)
+    assert reproduce.main(["--only", "snake"]) == 1
+    assert (folder / "runtime.json").read_text() == '{"seconds": 1.0}\n'
