@@ -3,6 +3,7 @@ of 2D contours, and the same distances between 3D triangle surfaces."""
 
 import numpy as np
 import pytest
+from scipy.integrate import trapezoid
 
 from meshfree.imaging import metrics as sm
 
@@ -65,7 +66,7 @@ def test_point_density_does_not_weight_the_mean():
                         np.linspace(np.pi / 8, 15 * np.pi / 8, 400, endpoint=False)])
     crowded = np.column_stack([s + R * np.cos(t), R * np.sin(t)])
     u = np.linspace(0, 2 * np.pi, 200001)
-    exact = np.trapz(np.abs(np.sqrt(R ** 2 + s ** 2 + 2 * R * s * np.cos(u)) - R), u) / (2 * np.pi)
+    exact = trapezoid(np.abs(np.sqrt(R ** 2 + s ** 2 + 2 * R * s * np.cos(u)) - R), u) / (2 * np.pi)
     got = sm.contour_distances(crowded, circle(R, 2880))
     assert got.mean == pytest.approx(exact, abs=2e-3)              # exact = 1.27 px for s = 2
     assert got.hausdorff == pytest.approx(s, abs=1e-3)
