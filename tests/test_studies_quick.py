@@ -205,3 +205,13 @@ def test_tradeoff_quick(reproduced):
     from studies.tradeoff import study             # the report from the tables is the run's report, byte for byte
     assert study.main(["--quick", "--report"]) == 0
     assert (out / "README.md").read_text() == text and json.loads((out / "claims.json").read_text()) == claims
+
+
+def test_generated_readmes_have_no_unformatted_fields(reproduced):
+    """A placeholder such as {x['key']:.3g} left in a generated README means a string that was not formatted."""
+    import re
+    readmes = sorted(reproduced.glob("*/README.md")) + [reproduced / "REPORT.md"]
+    assert len(readmes) >= 7
+    for path in readmes:
+        hits = re.findall(r"\{[A-Za-z_][A-Za-z_0-9]*(?:\[[^\]]*\])?(?::[^}]*)?\}", path.read_text())
+        assert not hits, f"{path.name}: {hits[:3]}"

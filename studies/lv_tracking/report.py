@@ -243,7 +243,7 @@ def write(out, cfg, quick, truth, summary, cells, failures, frames, verdict_, im
               f"{st['cavity_volume'][0] / 1e3:.3g} ml at frame 1, smallest at frame {st['end_systole_frame']} "
               f"(ejection fraction {100 * st['ejection_fraction']:.3g} %); the wall's own volume changes by "
               f"{100 * st['wall_volume_change']:+.2g} % there (linear kinematics, ν = {t['nu']:g}, and the hydrostatic "
-              "part of the active stress; a real wall keeps its volume within a few per cent). Solve time {st['seconds']:.3g} s; the "
+              f"part of the active stress; a real wall keeps its volume within a few per cent). Solve time {st['seconds']:.3g} s; the "
               f"truth and the clean images took {truth_seconds:.3g} s in this run (0 when cached).",
               "- Why the pressure is small: the linear passive model inflates by about "
               f"{100 * st['unit_strain_pressure'][0]:.2g} % circumferential strain per kPa, so a systolic pressure of "
