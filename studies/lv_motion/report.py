@@ -218,8 +218,10 @@ def write(out, cfg, tcfg, quick, truth, scene, frames, rmse, cells, verdict_, ce
                     continue
                 lines.append(f"| ({protocol}) {snr:g} dB | {tracker or '-'} | {m} | {_mean_sd(sel, 'error_mean')} | "
                              f"{_mean_sd(sel, 'interior_mean')} |")
-    lines += ["", "Mean over seeds and frames; ± the mean over frames of the sd over vertices. Interior vertices "
-              f"({len(scene.interior)}) lie on no surface and are never measured. `nearest`: each vertex takes the "
+    interior_text = (f"Interior vertices ({len(scene.interior)}) lie on no surface and are never measured." if not
+                     scene.interior_fallback else "This mesh has no interior vertices: every vertex stands in.")
+    lines += ["", "Mean over seeds and frames; ± the mean over frames of the sd over vertices. " + interior_text +
+              " `nearest`: each vertex takes the "
               "mean measurement of its nearest measured nodes (no model); `tracked`: protocol (b)'s input itself, "
               "the tracked body's motion at every vertex; `*_modes_only`: the same filter with the eigenmodes "
               "alone; `*_noise_free`: the basis' least-squares fit to the exact boundary displacements of each "
@@ -309,7 +311,7 @@ def write(out, cfg, tcfg, quick, truth, scene, frames, rmse, cells, verdict_, ce
               f"choice {t['mode_choice_s']:.0f} s, protocol (a) {t['protocol_a_s']:.0f} s, (b) {t['protocol_b_s']:.0f} s); "
               f"peak memory {t['peak_rss_mb']:.0f} MB.", "",
               "Files: frames.csv (error per frame, method, tracker, seed), strain_segments.csv, strain_rmse.csv, "
-              "cells.csv, calibration.csv, basis.csv, check.csv, trackers.csv, closure.csv, trajectories.csv, "
+              "cells.csv, calibration.csv, basis.csv, check.csv, check_frames.csv, trackers.csv, closure.csv, trajectories.csv, "
               "failures.csv, filter_failures.csv; figures error_per_frame, bullseye, trajectories, check (PNG + "
               "PDF); paraview/lv_motion.pvd (true and recovered displacements, errors and cardiac-frame strains, "
               f"every {cfg['score']['paraview_stride']} frames with end-systole and the last, protocol (a), seed 0); "
