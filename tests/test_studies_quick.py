@@ -120,6 +120,7 @@ def test_lv_motion_quick(reproduced):
     """Protocol (a): both filters remove most of the zero-motion error and beat the model-free baseline; the
     noise-free fits are far below the filters; strains beat the zero-strain estimate; the tables are complete."""
     import json
+    import re
     from studies.verdicts import GRADES
     out = reproduced / "lv_motion"
     frames = pd.read_csv(out / "frames.csv")
@@ -164,6 +165,8 @@ def test_lv_motion_quick(reproduced):
     # the ParaView series: every other frame, end-systole and the last
     vtus = sorted(int(p.stem.split("_")[-1]) for p in (out / "paraview").glob("lv_motion_*.vtu"))
     assert vtus[:3] == [1, 3, 5] and 2 not in vtus and vtus[-1] == int(frames.frame.max())
+    listed = re.findall(r'file="(lv_motion_\d+\.vtu)"', (out / "paraview" / "lv_motion.pvd").read_text())
+    assert sorted(listed) == sorted(p.name for p in (out / "paraview").glob("lv_motion_*.vtu"))   # no stale frames
     assert "3D left-ventricle motion" in (reproduced / "REPORT.md").read_text()
     for name in ("README.md", "bullseye.png", "trajectories.png", "error_per_frame.png", "check.png",
                  "paraview/lv_motion.pvd", "paraview/lv_motion_001.vtu", "provenance.json", "closure.csv"):

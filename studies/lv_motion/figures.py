@@ -134,6 +134,8 @@ def paraview(geometry, scene, recs, kept, kept_V, folder, stride=1):
     errors, cell data the strain components in the cardiac frame (truth, EFGM, P1); one .pvd time series."""
     import meshio
     folder.mkdir(parents=True, exist_ok=True)
+    for old in folder.glob("lv_motion_*.vtu"):         # a previous run's frames (the results folder is staged
+        old.unlink()                                   # from a copy of the last one)
     v = geometry.vertices.astype(np.float32)
     cells = [("tetra", np.asarray(geometry.cells, dtype=np.int32))]
     entries = []
